@@ -1,0 +1,293 @@
+"""The ``zswarm`` command.
+
+    zswarm run SCENARIO [--out DIR] [--mode lockstep|realtime]   the swarm as processes
+    zswarm simulate SCENARIO --out DIR                           the batch simulator
+    zswarm router [--listen ENDPOINT ...] [--config FILE]        a zenoh router
+    zswarm agent|world|observer SCENARIO ... --connect ENDPOINT  one process, by hand
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from swarm import codec, keys, metrics, msgs
+from swarm.bus import zenoh_config
+from swarm.errors import ScenarioError
+from swarm.lifecycle import configure_logging, stop_on_signals
+from swarm.scenario import Scenario
+
+log = logging.getLogger("zswarm")
+
+
+def free_port() -> int:
+    """A TCP port free on loopback now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _load(args: argparse.Namespace) -> Scenario:
+    from swarm.process import scenario_from_args
+    scenario = scenario_from_args(args)
+    if scenario.kinematics != "single_integrator":
+        raise ScenarioError(f"{scenario.source}: kinematics: 'unicycle' is not supported yet "
+                            f"(single_integrator only)")
+    if scenario.leader is not None:
+        raise ScenarioError(f"{scenario.source}: leader: leader scenarios are not supported "
+                            f"yet")
+    return scenario
+
+
+def warn_stiffness(scenario: Scenario) -> float:
+    """Print a warning when dt is large against the closed loop's stiffness; returns dt·λ."""
+    lam = metrics.stiffness(scenario.potential, scenario.positions, scenario.edges)
+    ratio = scenario.run.dt * lam
+    if ratio > 1.0:
+        print(f"zswarm: warning: dt = {scenario.run.dt:g} s is large against the potential's "
+              f"stiffness (~{lam:.3g} 1/s): dt*stiffness = {ratio:.3g}; the sampled loop "
+              f"needs < 2 to be stable, and < 1 to be accurate: lower run.dt", file=sys.stderr)
+    return ratio
+
+
+def _print_verdict(report: dict[str, Any], out: Path | None) -> None:
+    print(f"verdict: {'PASSED' if report.get('passed') else 'FAILED'}"
+          f"{'' if report.get('complete', True) else ' (run incomplete)'}")
+    for name, c in report.get("checks", {}).items():
+        print(f"  {'ok  ' if c['passed'] else 'FAIL'} {name:24s} value {c['value']:.6g}  "
+              f"limit {c['limit']:.6g}")
+    if report.get("dropped_total"):
+        print(f"  dropped messages: {report['dropped']}")
+    if out is not None:
+        print(f"files: {out / 'trajectory.npz'}, {out / 'report.json'}, {out / 'run.rrd'}")
+        print(f"open the recording: rerun {out / 'run.rrd'}")
+
+
+# ---- zswarm simulate -------------------------------------------------------------------------
+def cmd_simulate(args: argparse.Namespace) -> int:
+    os.environ.setdefault("CI", "1")               # rerun: no telemetry (see observer)
+    from observer.recorder import Recorder, write_report, write_trajectory
+    from observer.report import build_report, lyapunov_series, min_distance_series, speed_series
+    from world.sim import simulate
+
+    scenario = _load(args)
+    warn_stiffness(scenario)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    traj = simulate(scenario)
+    report = build_report(scenario, traj, "batch", wall_s=traj.wall_s)
+    write_trajectory(out / "trajectory.npz", traj)
+    write_report(out / "report.json", report)
+    rec = Recorder(scenario, out / "run.rrd")
+    rec.log_batch(traj, min_distance_series(traj), lyapunov_series(scenario, traj),
+                  speed_series(traj))
+    rec.close()
+    print(f"simulated {traj.ticks} ticks in {traj.wall_s:.2f} s "
+          f"({traj.ticks / max(traj.wall_s, 1e-9):.0f} ticks/s)")
+    _print_verdict(report, out)
+    return 0 if report["passed"] else 1
+
+
+# ---- zswarm router ---------------------------------------------------------------------------
+def cmd_router(args: argparse.Namespace) -> int:
+    configure_logging("router", args.log_level)
+    listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
+    try:
+        cfg = zenoh_config("router", listen=listen, config_file=args.config)
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        print(f"zswarm: router: {exc}", file=sys.stderr)
+        return 2
+    stop = stop_on_signals()
+    with session:
+        log.info("router: listening on %s", ", ".join(listen) or "the config's endpoints")
+        stop.wait()
+    return 0
+
+
+# ---- zswarm run ------------------------------------------------------------------------------
+class _Presence:
+    """Liveliness tokens currently present, from a subscriber with history."""
+
+    def __init__(self, session: zenoh.Session, ns: str) -> None:
+        self._lock = threading.Lock()
+        self.keys: set[str] = set()
+        self._sub = session.liveliness().declare_subscriber(keys.all_alive(ns), self._on,
+                                                            history=True)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.keys.add(str(sample.key_expr))
+            else:
+                self.keys.discard(str(sample.key_expr))
+
+    def missing(self, expected: list[str]) -> list[str]:
+        with self._lock:
+            return [k for k in expected if k not in self.keys]
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from launch.supervise import Supervisor
+
+    configure_logging("launch", args.log_level)
+    scenario = _load(args)
+    warn_stiffness(scenario)
+    mode, ns, n = scenario.run.mode, scenario.namespace, scenario.n
+    out: Path = args.out or Path("runs") / scenario.name
+    out.mkdir(parents=True, exist_ok=True)
+    stop = stop_on_signals()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--connect", endpoint, "--namespace", ns, "--mode", mode,
+              "--log-level", args.log_level]
+    if args.duration is not None:
+        common += ["--duration", str(args.duration)]
+    sup = Supervisor(out / "logs")
+    print(f"zswarm run {scenario.name}: {n} agents, {mode}, dt {scenario.run.dt:g} s, "
+          f"{scenario.run.ticks} ticks; router {endpoint}; logs in {out / 'logs'}")
+    started = time.monotonic()
+    code = 3
+    with zenoh.open(zenoh_config("router", listen=[endpoint])) as hub:
+        presence = _Presence(hub, ns)
+        truth = hub.declare_subscriber(keys.truth(ns), zenoh.handlers.RingChannel(1))
+        control = hub.declare_publisher(keys.control(ns),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        try:
+            scenario_path = str(Path(args.scenario).resolve())
+            observer = sup.start("observer", "observer", scenario_path, *common, "--out",
+                                 str(out.resolve()), "--timeout", str(args.timeout))
+            sup.start("world", "world", scenario_path, *common, "--sense", args.sense,
+                      "--start-timeout", str(args.timeout))
+            for i in range(n):
+                sup.start(f"agent-{i}", "agent", scenario_path, *common, "--id", str(i))
+            expected = ([keys.alive(ns, "world"), keys.alive(ns, "observer")]
+                        + [keys.alive(ns, "agent", i) for i in range(n)])
+            code = _supervise(args, scenario, sup, observer, presence, truth, expected, stop,
+                              started)
+        finally:
+            if any(c.alive() for c in sup.children):
+                control.put(codec.encode(msgs.Control(msgs.SCHEMA, "stop")))
+            sup.stop_all()
+            presence.close()
+            truth.undeclare()
+    report_path = out / "report.json"
+    if code in (0, 1) and report_path.exists():
+        _print_verdict(json.loads(report_path.read_text()), out)
+    return code
+
+
+def _supervise(args: argparse.Namespace, scenario: Scenario, sup: Any, observer: Any,
+               presence: _Presence, truth: Any, expected: list[str],
+               stop: threading.Event, started: float) -> int:
+    deadline = started + args.timeout
+    ready = False
+    last_print = 0.0
+    essential = {"world", "observer", *(f"agent-{i}" for i in range(scenario.n))}
+    while not stop.is_set():
+        if not observer.alive():
+            return observer.proc.returncode if observer.proc.returncode in (0, 1) else 3
+        dead = sup.wait_any_exit(essential - {"observer"})
+        if dead is not None:
+            print(f"zswarm: {dead.name} exited with status {dead.proc.returncode}; its log:\n"
+                  f"{dead.tail()}", file=sys.stderr)
+            return 3
+        now = time.monotonic()
+        if now > deadline:
+            print(f"zswarm: run timed out after {args.timeout:.0f} s", file=sys.stderr)
+            return 3
+        if not ready:
+            missing = presence.missing(expected)
+            if not missing:
+                ready = True
+                print(f"all {len(expected)} processes alive after {now - started:.2f} s; "
+                      f"running")
+        elif now - last_print >= args.progress:
+            last_print = now
+            sample = truth.try_recv()
+            if sample is not None:
+                try:
+                    msg = codec.decode(sample.payload.to_bytes(), msgs.Truth)
+                    q, _theta, u = codec.truth_arrays(msg)
+                    print(f"t = {msg.time:7.2f} s  tick {msg.tick:6d}/{scenario.run.ticks}  "
+                          f"min distance {metrics.min_pair_distance(q):.4f} m  "
+                          f"max speed {metrics.max_speed(u):.4g} m/s", flush=True)
+                except Exception as exc:                  # progress is cosmetic: never fatal
+                    log.debug("launch: progress skipped: %s", exc)
+        stop.wait(0.05)
+    print("zswarm: interrupted; stopping every process", file=sys.stderr)
+    return 130
+
+
+# ---- the parser ------------------------------------------------------------------------------
+def _delegate(package: str, argv: list[str]) -> int:
+    if package == "observer" and os.environ.get("ZSWARM_RERUN_ANALYTICS") != "1":
+        os.environ.setdefault("CI", "1")
+    import importlib
+    module = importlib.import_module(f"{package}.__main__")
+    return int(module.main(argv))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="zswarm", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run a scenario as separate processes over zenoh")
+    r.add_argument("scenario")
+    r.add_argument("--out", type=Path, default=None, help="output folder (runs/NAME)")
+    r.add_argument("--mode", choices=["lockstep", "realtime"], default=None)
+    r.add_argument("--namespace", default=None, help="key namespace (default: the scenario's)")
+    r.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
+    r.add_argument("--sense", choices=["odom", "query"], default="odom",
+                   help="how agents get their scan (see zswarm world --help)")
+    r.add_argument("--timeout", type=float, default=600.0, metavar="S",
+                   help="wall-time limit of the whole run [s]")
+    r.add_argument("--progress", type=float, default=1.0, metavar="S",
+                   help="progress line every S seconds")
+    r.add_argument("--log-level", default="INFO")
+    r.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("simulate", help="run a scenario in one process (batch simulator)")
+    s.add_argument("scenario")
+    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
+    s.set_defaults(func=cmd_simulate, namespace=None, mode=None)
+
+    ro = sub.add_parser("router", help="a zenoh router for the swarm")
+    ro.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    ro.add_argument("--config", default=None, help="a router JSON5 config (zenohd format)")
+    ro.add_argument("--log-level", default="INFO")
+    ro.set_defaults(func=cmd_router)
+
+    for name in ("agent", "world", "observer"):
+        d = sub.add_parser(name, help=f"run one {name} process (see zswarm {name} --help)",
+                           add_help=False)
+        d.set_defaults(delegate=name)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("agent", "world", "observer"):
+        return _delegate(argv[0], argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ScenarioError as exc:
+        print(f"zswarm: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,1 @@
+"""zswarm leader package."""

@@ -1,0 +1,42 @@
+"""``python -m observer SCENARIO --out DIR --connect ENDPOINT``: record, check, verdict."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+# rerun's SDK skips its usage telemetry when CI is set: an observer on a robot network talks
+# to its zenoh router and writes files, nothing else. ZSWARM_RERUN_ANALYTICS=1 keeps it.
+if os.environ.get("ZSWARM_RERUN_ANALYTICS") != "1":
+    os.environ.setdefault("CI", "1")
+
+from observer.node import ObserverNode  # noqa: E402  (after the environment is set)
+from swarm.process import add_process_args, run_process  # noqa: E402
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="zswarm observer",
+                                description="Record a run, check it, exit with the verdict.")
+    add_process_args(p)
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
+                   help="give up (and write what it has) after S seconds")
+    p.add_argument("--log-every", type=int, default=1, metavar="N",
+                   help="log every N-th tick to rerun (the .npz keeps all)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_process(
+        args, "observer",
+        lambda scenario, session: ObserverNode(scenario, session, args.out, scenario.run.mode,
+                                               log_every=args.log_every),
+        lambda node, parent: node.run(timeout_s=args.timeout, parent=parent))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""ObserverNode: collects ground truth and everything public, streams it to rerun, and
+writes the run's files and verdict when the world's final tick arrives.
+
+It only reads: truth, every pose and command (validated and counted, so spoofed or broken
+messages show in the report), and every process's drop counters.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from observer.recorder import Recorder, write_report, write_trajectory
+from observer.report import build_report
+from swarm import codec, keys, metrics, msgs
+from swarm.drops import DropCounter
+from swarm.errors import Rejected
+from swarm.lifecycle import ParentWatch
+from swarm.scenario import Scenario
+from swarm.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+
+class ObserverNode:
+    """The observer of ``scenario``, writing to ``out``.
+
+    Args:
+        scenario: the scenario being run.
+        session: an open zenoh session (owned by the caller).
+        out: output folder (created).
+        mode: ``lockstep`` or ``realtime`` (which checks apply).
+        log_every: log every n-th tick to rerun (the .npz keeps every tick).
+    """
+
+    def __init__(self, scenario: Scenario, session: zenoh.Session, out: Path, mode: str, *,
+                 log_every: int = 1) -> None:
+        self.scenario, self.out, self.mode = scenario, out, mode
+        ns = self._ns = scenario.namespace
+        out.mkdir(parents=True, exist_ok=True)
+        self.drops = DropCounter("observer", log)
+        self.stop_event = threading.Event()
+        self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._rows: dict[int, msgs.Truth] = {}
+        self._final: msgs.Truth | None = None
+        self._remote: dict[str, dict[str, int]] = {}
+        self._log_every = max(1, log_every)
+        self._recorder = Recorder(scenario, out / "run.rrd")
+        self._subs = [
+            session.declare_subscriber(keys.truth(ns), self._on("truth")),
+            session.declare_subscriber(keys.all_poses(ns), self._on("pose")),
+            session.declare_subscriber(keys.all_cmds(ns), self._on("cmd")),
+            session.declare_subscriber(keys.all_stats(ns), self._on("stats")),
+            session.declare_subscriber(keys.control(ns), self._on("control")),
+        ]
+        self._token = session.liveliness().declare_token(keys.alive(ns, "observer"))
+        self.report: dict[str, Any] | None = None
+
+    def _on(self, kind: str):  # type: ignore[no-untyped-def]
+        def handler(sample: zenoh.Sample) -> None:
+            self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+        return handler
+
+    def request_stop(self) -> None:
+        self.stop_event.set()
+        self._events.put(("stop", "", b""))
+
+    def _handle(self, kind: str, key: str, payload: bytes) -> None:
+        try:
+            if kind == "truth":
+                self._on_truth(codec.decode(payload, msgs.Truth))
+            elif kind in ("pose", "cmd"):
+                i = keys.agent_id_of(self._ns, key)
+                if not 0 <= i < self.scenario.n:
+                    raise Rejected("unknown_id", f"no agent {i}")
+                codec.decode(payload, msgs.Pose if kind == "pose" else msgs.Cmd, agent_id=i)
+            elif kind == "stats":
+                st = codec.decode(payload, msgs.Stats)
+                self._remote[f"{st.role}/{st.agent_id}"] = dict(st.dropped)
+            elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
+                self.stop_event.set()
+        except Rejected as exc:
+            self.drops.drop(exc, key)
+        except ValueError as exc:
+            self.drops.drop(Rejected("bad_key", str(exc)), key)
+
+    def _on_truth(self, msg: msgs.Truth) -> None:
+        if len(msg.theta) != self.scenario.n:
+            raise Rejected("shape", f"truth has {len(msg.theta)} robots, expected "
+                                    f"{self.scenario.n}")
+        if msg.tick in self._rows:
+            return
+        self._rows[msg.tick] = msg
+        if msg.final:
+            self._final = msg
+        if msg.tick % self._log_every == 0 or msg.final:
+            q, _theta, u = codec.truth_arrays(msg)
+            self._recorder.log_tick(msg.tick, msg.time, q, metrics.min_pair_distance(q),
+                                    metrics.lyapunov(q, self.scenario.edges,
+                                                     self.scenario.potential),
+                                    metrics.max_speed(u))
+
+    def trajectory(self) -> Trajectory:
+        """Everything received so far, in tick order."""
+        rows = [self._rows[k] for k in sorted(self._rows)]
+        n = self.scenario.n
+        if not rows:
+            z = np.zeros((0, n, 2))
+            return Trajectory(np.zeros(0), z, np.zeros((0, n)), z.copy(),
+                              np.zeros((0, n), bool), self.scenario.edges)
+        return Trajectory(
+            t=np.array([r.time for r in rows]),
+            q=np.array([r.q for r in rows]).reshape(len(rows), n, 2),
+            theta=np.array([r.theta for r in rows]),
+            u=np.array([r.u for r in rows]).reshape(len(rows), n, 2),
+            saturated=np.array([r.saturated for r in rows], dtype=bool),
+            edges=self.scenario.edges, leader=-1,
+            alive=np.array([r.alive for r in rows], dtype=bool))
+
+    def run(self, *, timeout_s: float = 600.0, parent: ParentWatch | None = None) -> int:
+        """Collect until the final tick (or stop, or ``timeout_s``), then write the files.
+
+        Returns:
+            0 if every applicable check passed, 1 otherwise.
+        """
+        start = time.monotonic()
+        first_at: float | None = None
+        while self._final is None and not self.stop_event.is_set():
+            if time.monotonic() - start > timeout_s:
+                log.error("observer: no final tick within %.0f s", timeout_s)
+                break
+            if parent is not None and parent.orphaned():
+                log.warning("observer: launcher gone, writing what it has")
+                break
+            try:
+                self._handle(*self._events.get(timeout=0.2))
+            except queue.Empty:
+                continue
+            if first_at is None and self._rows:
+                first_at = time.monotonic()
+        while True:                                # take in what is already queued
+            try:
+                self._handle(*self._events.get_nowait())
+            except queue.Empty:
+                break
+        wall = time.monotonic() - (first_at if first_at is not None else start)
+        return self.finish(wall)
+
+    def finish(self, wall_s: float) -> int:
+        traj = self.trajectory()
+        dropped = {**self._remote, "observer/0": dict(self.drops.counts)}
+        dropped = {who: c for who, c in dropped.items() if c}
+        expected = self.scenario.run.ticks + 1
+        complete = self._final is not None and traj.ticks == expected
+        if self._final is not None and traj.ticks != expected:
+            log.error("observer: %d of %d ticks received", traj.ticks, expected)
+        write_trajectory(self.out / "trajectory.npz", traj)
+        if traj.ticks:
+            self.report = build_report(self.scenario, traj, self.mode, wall_s=wall_s,
+                                       dropped=dropped, complete=complete)
+        else:
+            self.report = {"scenario": self.scenario.name, "mode": self.mode, "passed": False,
+                           "complete": False, "checks": {}, "ticks": 0, "wall_s": wall_s,
+                           "dropped": dropped}
+        write_report(self.out / "report.json", self.report)
+        verdict = "PASSED" if self.report["passed"] else "FAILED"
+        self._recorder.event(f"verdict: {verdict}", "INFO" if self.report["passed"] else "WARN")
+        self._recorder.close()
+        log.info("observer: %s (%d ticks, %d dropped)", verdict, traj.ticks,
+                 sum(sum(c.values()) for c in dropped.values()))
+        return 0 if self.report["passed"] else 1
+
+    def close(self) -> None:
+        self._token.undeclare()
+        for sub in self._subs:
+            sub.undeclare()

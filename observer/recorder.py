@@ -1,0 +1,125 @@
+"""The run's files: the rerun recording (streamed tick by tick, or in one batch), the
+trajectory ``.npz`` and ``report.json``. The only module of zswarm that imports rerun."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import rerun as rr
+import rerun.blueprint as rrb
+
+from swarm.scenario import Scenario
+from swarm.trajectory import Trajectory
+
+FloatArray = npt.NDArray[np.float64]
+
+AGENT_COLOR = [230, 60, 60]
+SENSE_COLOR = [150, 150, 150, 90]
+LINK_COLOR = [90, 140, 230]
+
+
+def _blueprint(scenario: Scenario) -> rrb.Blueprint:
+    lo = scenario.positions.min(axis=0) - scenario.potential.d
+    hi = scenario.positions.max(axis=0) + scenario.potential.d
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="swarm", origin="/world", visual_bounds=rrb.VisualBounds2D(
+                x_range=[float(lo[0]), float(hi[0])], y_range=[float(lo[1]), float(hi[1])])),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="min distance [m]", origin="/metrics/min_distance"),
+                rrb.TimeSeriesView(name="V", origin="/metrics/V"),
+                rrb.TimeSeriesView(name="max speed [m/s]", origin="/metrics/max_speed")),
+            column_shares=[2, 1]),
+        rrb.TimePanel(timeline="sim_time"), collapse_panels=True)
+
+
+class Recorder:
+    """A rerun recording of one run, written to ``path`` as it is logged.
+
+    Static style is logged once; each tick logs positions, sensing discs, links and the
+    three series on the ``sim_time`` (seconds) and ``tick`` timelines.
+    """
+
+    def __init__(self, scenario: Scenario, path: Path, *, app_id: str = "zswarm") -> None:
+        self.scenario = scenario
+        self.n, self.d = scenario.n, scenario.potential.d
+        self._edges = scenario.edges.tolist()
+        self._rec = rr.RecordingStream(app_id, recording_id=f"{scenario.name}")
+        self._rec.save(str(path), default_blueprint=_blueprint(scenario))
+        rec = self._rec
+        rec.log("/world/agents", rr.Points2D.from_fields(
+            colors=[AGENT_COLOR] * self.n, radii=0.04,
+            labels=[str(i) for i in range(self.n)]), static=True)
+        rec.log("/world/sensing", rr.Ellipses2D.from_fields(
+            half_sizes=[[self.d, self.d]] * self.n, colors=[SENSE_COLOR], line_radii=0.005),
+            static=True)
+        rec.log("/world/links", rr.LineStrips2D.from_fields(colors=[LINK_COLOR], radii=0.01),
+                static=True)
+        for name, color in (("min_distance", [255, 0, 0]), ("V", [0, 120, 255]),
+                            ("max_speed", [0, 170, 0])):
+            rec.log(f"/metrics/{name}", rr.SeriesLines(colors=[color], names=name), static=True)
+        if scenario.checks.min_distance > 0:
+            rec.log("/metrics/min_distance/limit", rr.SeriesLines(colors=[[120, 0, 0]],
+                                                                  names="limit"), static=True)
+
+    def log_tick(self, k: int, t: float, q: FloatArray, dmin: float, v: float,
+                 speed: float) -> None:
+        """One tick: positions q (N, 2) [m] and the three metrics."""
+        rec = self._rec
+        rec.set_time("sim_time", duration=t)
+        rec.set_time("tick", sequence=k)
+        rec.log("/world/agents", rr.Points2D.from_fields(positions=q))
+        rec.log("/world/sensing", rr.Ellipses2D.from_fields(centers=q))
+        rec.log("/world/links", rr.LineStrips2D.from_fields(
+            strips=[[q[i], q[j]] for i, j in self._edges]))
+        rec.log("/metrics/min_distance", rr.Scalars(dmin))
+        rec.log("/metrics/V", rr.Scalars(v))
+        rec.log("/metrics/max_speed", rr.Scalars(speed))
+
+    def log_batch(self, traj: Trajectory, dmin: FloatArray, v: FloatArray,
+                  speed: FloatArray) -> None:
+        """A whole trajectory at once (the batch simulator), as columns."""
+        rec, n, k = self._rec, self.n, traj.ticks
+        times = [rr.TimeColumn("sim_time", duration=traj.t),
+                 rr.TimeColumn("tick", sequence=np.arange(k))]
+        rec.send_columns("/world/agents", indexes=times, columns=rr.Points2D.columns(
+            positions=traj.q.reshape(-1, 2)).partition([n] * k))
+        rec.send_columns("/world/sensing", indexes=times, columns=rr.Ellipses2D.columns(
+            centers=traj.q.reshape(-1, 2)).partition([n] * k))
+        if self._edges:
+            e = np.asarray(self._edges)
+            strips = np.stack([traj.q[:, e[:, 0]], traj.q[:, e[:, 1]]], axis=2)  # (K, E, 2, 2)
+            rec.send_columns("/world/links", indexes=times, columns=rr.LineStrips2D.columns(
+                strips=list(strips.reshape(-1, 2, 2))).partition([len(e)] * k))
+        for name, series in (("min_distance", dmin), ("V", v), ("max_speed", speed)):
+            rec.send_columns(f"/metrics/{name}", indexes=times,
+                             columns=rr.Scalars.columns(scalars=series))
+
+    def event(self, text: str, level: str = "INFO") -> None:
+        self._rec.log("/events", rr.TextLog(text, level=level))
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        self._rec.flush()
+        self._rec.disconnect()
+
+
+def write_trajectory(path: Path, traj: Trajectory) -> None:
+    """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive)."""
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, t=traj.t, q=traj.q, theta=traj.theta, u=traj.u,
+                        edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
+                        leader=np.int64(traj.leader), saturated=traj.saturated,
+                        alive=traj.alive)
+    tmp.replace(path)
+
+
+def write_report(path: Path, report: dict[str, Any]) -> None:
+    """``report.json``, written atomically."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)

@@ -1,0 +1,121 @@
+"""The verdict of a run: the paper's checks on a recorded trajectory (pure)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from swarm import graph, metrics
+from swarm.scenario import Scenario
+from swarm.trajectory import Trajectory
+
+# V may rise by rounding only: relative tolerance of the Lyapunov check (lockstep).
+LYAPUNOV_RTOL_LOCKSTEP = 1e-9
+# realtime: agents act on data up to a period old, so V may rise slightly between samples.
+LYAPUNOV_RTOL_REALTIME = 1e-3
+CENTER_DRIFT_LIMIT = 1e-9  # [m], Lemma 3 in lockstep
+
+
+def lyapunov_series(scenario: Scenario, traj: Trajectory) -> np.ndarray:
+    """V at every recorded tick, (K,)."""
+    return np.array([metrics.lyapunov(q, scenario.edges, scenario.potential) for q in traj.q])
+
+
+def min_distance_series(traj: Trajectory) -> np.ndarray:
+    """Minimum pair distance at every recorded tick, (K,) [m]."""
+    return np.array([metrics.min_pair_distance(q) for q in traj.q])
+
+
+def speed_series(traj: Trajectory) -> np.ndarray:
+    """max ‖u_i‖ at every recorded tick, (K,) [m/s]."""
+    return np.sqrt((traj.u**2).sum(axis=2)).max(axis=1)
+
+
+def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:
+    return {"passed": bool(passed), "value": float(value), "limit": float(limit), **extra}
+
+
+def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: float,
+                 dropped: dict[str, dict[str, int]] | None = None,
+                 complete: bool = True) -> dict[str, Any]:
+    """The report.json content: ``passed``, one entry per applicable check, metrics.
+
+    Args:
+        scenario: the scenario run.
+        traj: the recorded trajectory (at least one tick).
+        mode: ``lockstep``, ``realtime`` or ``batch`` (batch counts as lockstep).
+        wall_s: wall time of the run [s].
+        dropped: rejected messages per process and reason.
+        complete: false when the run ended before its final tick (then it cannot pass).
+    """
+    n, edges, pot = scenario.n, scenario.edges, scenario.potential
+    v = lyapunov_series(scenario, traj)
+    dmin = min_distance_series(traj)
+    speed = speed_series(traj)
+    q_end = traj.q[-1]
+    saturation = bool(traj.saturated.any())
+    lockstep = mode in ("lockstep", "batch")
+
+    comps = graph.components(n, edges)
+    comp_rows = []
+    for comp in comps:
+        qc = traj.q[:, comp]
+        betas = metrics.pair_betas(q_end[comp])
+        rho_bar = pot.rho_bar(betas)
+        comp_rows.append({
+            "agents": comp,
+            "beta_max": metrics.beta_max(q_end[comp]),
+            "beta_max_bound": metrics.size_bound(rho_bar, len(comp)),
+            "rho_bar": rho_bar,
+            "center_drift": float(np.linalg.norm(qc.mean(axis=1) - qc[0].mean(axis=0),
+                                                 axis=1).max()),
+        })
+    worst = max(comp_rows, key=lambda c: c["beta_max"] / c["beta_max_bound"]
+                if c["beta_max_bound"] > 0 else math.inf)
+    center_drift = float(np.linalg.norm(traj.q.mean(axis=1) - traj.q[0].mean(axis=0),
+                                        axis=1).max())
+    rtol = LYAPUNOV_RTOL_LOCKSTEP if lockstep else LYAPUNOV_RTOL_REALTIME
+    v_rise = float(np.max(np.diff(v))) if len(v) > 1 else 0.0
+    v_limit = rtol * max(1.0, abs(float(v[0])))
+
+    checks: dict[str, dict[str, Any]] = {
+        "collision_free": _check(dmin.min() > scenario.checks.min_distance, dmin.min(),
+                                 scenario.checks.min_distance),
+        "converged": _check(speed[-1] <= scenario.checks.converged_speed, speed[-1],
+                            scenario.checks.converged_speed),
+        "lyapunov_nonincreasing": _check(v_rise <= v_limit, v_rise, v_limit),
+        "size_bound": _check(all(c["beta_max"] <= c["beta_max_bound"] for c in comp_rows),
+                             worst["beta_max"], worst["beta_max_bound"],
+                             rho_bar=worst["rho_bar"],
+                             rho_bar_source=("k (|rho| <= k/beta everywhere)"
+                                             if pot.kind == "log_barrier" else
+                                             "max |rho(beta)| beta over the final pair "
+                                             "distances")),
+    }
+    if lockstep and traj.leader < 0 and not saturation:
+        checks["center_fixed"] = _check(center_drift <= CENTER_DRIFT_LIMIT, center_drift,
+                                        CENTER_DRIFT_LIMIT)
+    passed = complete and all(c["passed"] for c in checks.values())
+    return {
+        "scenario": scenario.name,
+        "mode": mode,
+        "passed": bool(passed),
+        "complete": complete,
+        "checks": checks,
+        "saturation_engaged": saturation,
+        "min_distance": float(dmin.min()),
+        "final_max_speed": float(speed[-1]),
+        "center_drift": center_drift,
+        "beta_max": worst["beta_max"],
+        "beta_max_bound": worst["beta_max_bound"],
+        "V0": float(v[0]),
+        "V_final": float(v[-1]),
+        "ticks": int(traj.ticks),
+        "sim_time": float(traj.t[-1]),
+        "wall_s": float(wall_s),
+        "components": comp_rows,
+        "dropped": dropped or {},
+        "dropped_total": int(sum(sum(d.values()) for d in (dropped or {}).values())),
+    }

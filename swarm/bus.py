@@ -1,0 +1,95 @@
+"""Zenoh session configuration: clients connect to a router, multicast off by default.
+
+Also the command-line flags every process shares (``--connect``, ``--zenoh-config``,
+``--namespace``), so that each process can be started by hand on any host.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable, Sequence
+
+import zenoh
+
+from swarm import codec, msgs
+from swarm.drops import DropCounter
+
+__all__ = ["StatsReporter", "add_bus_args", "config_from_args", "wait_until", "zenoh_config"]
+
+
+def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
+                 listen: Sequence[str] = (), lease_ms: int | None = 1000,
+                 multicast: bool = False, config_file: str | None = None) -> zenoh.Config:
+    """A zenoh Config.
+
+    Args:
+        mode: ``client`` (every zswarm process) or ``router``.
+        connect: endpoints to connect to, e.g. ``tcp/127.0.0.1:7447``.
+        listen: endpoints to listen on (routers).
+        lease_ms: link lease [ms]; a frozen process is declared dead after it.
+        multicast: multicast scouting (off: clients are told where the router is).
+        config_file: a JSON5 zenoh config to start from; the arguments above override it
+            where given.
+
+    Raises:
+        zenoh.ZError: a bad endpoint or config file.
+    """
+    c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    if connect or not config_file:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen or not config_file:
+        c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if lease_ms is not None:
+        c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+    return c
+
+
+def add_bus_args(parser: argparse.ArgumentParser) -> None:
+    """``--connect`` (repeatable), ``--zenoh-config`` and ``--namespace``."""
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--zenoh-config", metavar="FILE", default=None,
+                        help="a zenoh JSON5 config to start from")
+    parser.add_argument("--namespace", default=None,
+                        help="key namespace (default: the scenario's)")
+
+
+def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Config:
+    """The client config a process's flags ask for."""
+    return zenoh_config(mode, connect=args.connect, config_file=args.zenoh_config)
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.001) -> bool:
+    """Poll ``predicate`` until true or ``timeout_s`` passes; returns the last value."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() >= deadline:
+            return predicate()
+        time.sleep(poll_s)
+    return True
+
+
+class StatsReporter:
+    """Publishes a process's drop counters on its stats key when they change, at most every
+    ``period_s``, so the observer can put every process's drops in the report."""
+
+    def __init__(self, session: zenoh.Session, key: str, role: str, agent_id: int,
+                 drops: DropCounter, period_s: float = 0.2) -> None:
+        self._pub = session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._role, self._id, self._drops, self._period = role, agent_id, drops, period_s
+        self._sent_version, self._last = 0, -float("inf")
+
+    def poll(self, *, force: bool = False) -> None:
+        """Publish if the counters changed and the period passed (or ``force``)."""
+        now = time.monotonic()
+        if self._drops.version == self._sent_version or (not force and
+                                                          now - self._last < self._period):
+            return
+        self._sent_version, self._last = self._drops.version, now
+        self._pub.put(codec.encode(msgs.Stats(msgs.SCHEMA, self._role, self._id,
+                                              dict(self._drops.counts))))

@@ -1,0 +1,149 @@
+"""Typed msgpack codec of the wire messages, and the numpy <-> message crossing.
+
+One reused Encoder, one typed Decoder per message type. Decoding checks what msgspec does not:
+every float is finite, the schema matches, and the id agrees with the key it came on. A bad
+payload raises :class:`swarm.errors.Rejected`; callers count and drop it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, TypeVar
+
+import msgspec
+import numpy as np
+import numpy.typing as npt
+
+from swarm import msgs
+from swarm.errors import Rejected
+
+__all__ = [
+    "FloatArray",
+    "cmd",
+    "decode",
+    "encode",
+    "odom",
+    "offsets_array",
+    "pose",
+    "scan",
+    "truth",
+    "truth_arrays",
+]
+
+FloatArray = npt.NDArray[np.float64]
+M = TypeVar("M", bound=msgspec.Struct)
+
+_ENCODER = msgspec.msgpack.Encoder()
+_DECODERS: dict[type[Any], msgspec.msgpack.Decoder[Any]] = {}
+
+# Fields whose values are lists of floats, per message type.
+_FLOAT_LISTS = {
+    msgs.Truth: ("q", "theta", "u"),
+    msgs.Scan: ("offsets",),
+    msgs.Odom: ("scan",),
+}
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    """msgpack bytes of ``msg``."""
+    return _ENCODER.encode(msg)
+
+
+def _decoder(kind: type[M]) -> msgspec.msgpack.Decoder[M]:
+    dec = _DECODERS.get(kind)
+    if dec is None:
+        dec = _DECODERS[kind] = msgspec.msgpack.Decoder(kind)
+    return dec
+
+
+def _check_finite(msg: msgspec.Struct) -> None:
+    for name in msg.__struct_fields__:
+        value = getattr(msg, name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise Rejected("nonfinite", f"{type(msg).__name__}.{name} = {value}")
+    for name in _FLOAT_LISTS.get(type(msg), ()):
+        values = getattr(msg, name)
+        if values is not None and not all(math.isfinite(v) for v in values):
+            raise Rejected("nonfinite", f"{type(msg).__name__}.{name} has a non-finite value")
+
+
+def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
+    """Decode and validate one payload.
+
+    Args:
+        payload: msgpack bytes.
+        kind: the message type expected on this key.
+        agent_id: the id named by the key; the message's ``agent_id`` must equal it.
+
+    Raises:
+        Rejected: undecodable (``decode``), wrong schema (``version``), a non-finite number
+            (``nonfinite``), an id other than the key's (``id_mismatch``), or inconsistent
+            lengths (``shape``).
+    """
+    try:
+        msg = _decoder(kind).decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise Rejected("decode", f"{kind.__name__}: {exc}") from None
+    if getattr(msg, "schema", None) != msgs.SCHEMA:
+        raise Rejected("version", f"{kind.__name__} schema {getattr(msg, 'schema', None)}")
+    _check_finite(msg)
+    if agent_id is not None and getattr(msg, "agent_id", agent_id) != agent_id:
+        raise Rejected(
+            "id_mismatch", f"{kind.__name__} says agent {getattr(msg, 'agent_id')}, key {agent_id}"
+        )
+    if isinstance(msg, msgs.Truth):
+        n = len(msg.theta)
+        if not (len(msg.q) == len(msg.u) == 2 * n and len(msg.saturated) == len(msg.alive) == n):
+            raise Rejected("shape", "Truth arrays disagree in length")
+    if (isinstance(msg, msgs.Scan) and len(msg.offsets) % 2) or (
+        isinstance(msg, msgs.Odom) and msg.scan is not None and len(msg.scan) % 2
+    ):
+        raise Rejected("shape", f"{kind.__name__} offsets have odd length")
+    return msg
+
+
+def pose(agent_id: int, tick: int, time: float, p: FloatArray, theta: float = 0.0) -> msgs.Pose:
+    """A Pose from a position ``p`` (2,) [m]."""
+    return msgs.Pose(msgs.SCHEMA, agent_id, tick, float(time), float(p[0]), float(p[1]),
+                     float(theta))
+
+
+def cmd(agent_id: int, tick: int, time: float, u: FloatArray, *, wz: float = 0.0,
+        saturated: bool = False) -> msgs.Cmd:
+    """A Cmd from a velocity ``u`` (2,): (vx, vy) [m/s]."""
+    return msgs.Cmd(msgs.SCHEMA, agent_id, tick, float(time), float(u[0]), float(u[1]),
+                    float(wz), bool(saturated))
+
+
+def odom(agent_id: int, tick: int, time: float, p: FloatArray, theta: float,
+         scan_offsets: FloatArray | None = None) -> msgs.Odom:
+    """An Odom from a position ``p`` (2,), optionally with the tick's scan (S, 2)."""
+    flat = None if scan_offsets is None else scan_offsets.ravel().tolist()
+    return msgs.Odom(msgs.SCHEMA, agent_id, tick, float(time), float(p[0]), float(p[1]),
+                     float(theta), flat)
+
+
+def scan(agent_id: int, tick: int, time: float, offsets: FloatArray) -> msgs.Scan:
+    """A Scan from offsets (S, 2) [m]."""
+    return msgs.Scan(msgs.SCHEMA, agent_id, tick, float(time), offsets.ravel().tolist())
+
+
+def offsets_array(flat: list[float]) -> FloatArray:
+    """(S, 2) offsets from a flat list."""
+    return np.asarray(flat, dtype=np.float64).reshape(-1, 2)
+
+
+def truth(tick: int, time: float, q: FloatArray, theta: FloatArray, u: FloatArray,
+          saturated: npt.NDArray[np.bool_], alive: npt.NDArray[np.bool_], *,
+          final: bool = False) -> msgs.Truth:
+    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated and alive (N,)."""
+    return msgs.Truth(msgs.SCHEMA, tick, float(time), q.ravel().tolist(), theta.tolist(),
+                      u.ravel().tolist(), [bool(s) for s in saturated],
+                      [bool(a) for a in alive], final)
+
+
+def truth_arrays(msg: msgs.Truth) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(q (N, 2), theta (N,), u (N, 2)) of a Truth."""
+    return (np.asarray(msg.q, dtype=np.float64).reshape(-1, 2),
+            np.asarray(msg.theta, dtype=np.float64),
+            np.asarray(msg.u, dtype=np.float64).reshape(-1, 2))

@@ -1,0 +1,90 @@
+"""The paper's control laws, per agent (what an agent process runs) and vectorized over the
+swarm (what the batch simulator runs). Both give the same numbers to rounding.
+
+Law (5): u_i = −2 Σ_{j∈M_i} ρ_ij (q_i − q_j) − Σ_{j∈N_i} (q_i − q_j).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from swarm.potentials import Potential
+
+__all__ = ["FloatArray", "saturate", "saturate_all", "single_integrator",
+           "single_integrator_swarm"]
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
+
+
+def single_integrator(q_i: FloatArray, neighbours: FloatArray, offsets: FloatArray,
+                      potential: Potential) -> FloatArray:
+    """Law (5) for one agent, from its own data only.
+
+    Args:
+        q_i: own position (2,) [m].
+        neighbours: positions of the communication set N_i, (M, 2) [m].
+        offsets: sensed offsets q_j − q_i of the bodies within d, (S, 2) [m].
+        potential: the repulsive potential.
+
+    Returns:
+        u_i (2,) [m/s], world frame.
+    """
+    beta = np.einsum("ij,ij->i", offsets, offsets)
+    rho = potential.rho(beta)
+    repulsion = 2.0 * (rho[:, None] * offsets).sum(axis=0)      # −2 Σ ρ (q_i − q_j)
+    attraction = (neighbours - q_i).sum(axis=0)                  # −Σ (q_i − q_j)
+    return np.asarray(repulsion + attraction, dtype=np.float64)
+
+
+def single_integrator_swarm(q: FloatArray, edges: IntArray, pairs: IntArray,
+                            potential: Potential) -> FloatArray:
+    """Law (5) for every agent at once: u = −(L ⊗ I₂) q − 2 (R₂ ⊗ I₂) q.
+
+    Args:
+        q: positions (N, 2) [m].
+        edges: undirected communication links (E, 2), each once.
+        pairs: ordered sensing pairs (P, 2) ``(i, j)`` with ‖q_i − q_j‖ ≤ d, both orders.
+        potential: the repulsive potential.
+
+    Returns:
+        u (N, 2) [m/s].
+    """
+    u = np.zeros_like(q)
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        off = q[j] - q[i]
+        rho = potential.rho(np.einsum("ij,ij->i", off, off))
+        np.add.at(u, i, 2.0 * rho[:, None] * off)
+    if len(edges):
+        a, b = edges[:, 0], edges[:, 1]
+        diff = q[b] - q[a]
+        np.add.at(u, a, diff)
+        np.add.at(u, b, -diff)
+    return u
+
+
+def saturate(u: FloatArray, max_speed: float) -> tuple[FloatArray, bool]:
+    """Scale ``u`` (2,) down to ‖u‖ ≤ ``max_speed`` keeping its direction (so V still falls).
+
+    ``max_speed`` 0 means no saturation. Returns (u, whether it was scaled).
+    """
+    if max_speed <= 0.0:
+        return u, False
+    norm = float(np.sqrt(u[0] * u[0] + u[1] * u[1]))
+    if norm <= max_speed:
+        return u, False
+    return u * (max_speed / norm), True
+
+
+def saturate_all(u: FloatArray, max_speed: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """:func:`saturate` row by row for u (N, 2); returns (u, saturated (N,))."""
+    sat = np.zeros(len(u), dtype=bool)
+    if max_speed <= 0.0:
+        return u, sat
+    norm = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
+    sat = norm > max_speed
+    out = u.copy()
+    out[sat] = u[sat] * (max_speed / norm[sat])[:, None]
+    return out, sat

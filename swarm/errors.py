@@ -1,0 +1,31 @@
+"""The exception tree of zswarm.
+
+    ZswarmError
+    ├── ScenarioError      a scenario file or override is invalid (CLI exit status 2)
+    └── Rejected           a wire message was refused (counted and dropped, never fatal)
+"""
+
+from __future__ import annotations
+
+__all__ = ["Rejected", "ScenarioError", "ZswarmError"]
+
+
+class ZswarmError(Exception):
+    """Base of every zswarm error."""
+
+
+class ScenarioError(ZswarmError, ValueError):
+    """A scenario is invalid. The message is one line naming the file and the field."""
+
+
+class Rejected(ZswarmError):
+    """A wire payload was refused.
+
+    Attributes:
+        reason: a short counter name: ``decode``, ``nonfinite``, ``id_mismatch``, ``version``.
+    """
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail

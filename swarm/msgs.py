@@ -1,0 +1,119 @@
+"""Wire messages: frozen, tagged msgspec Structs, msgpack-encoded (see ``codec``).
+
+Evolution rule: append fields with defaults only; a breaking change bumps ``SCHEMA``. Every
+message starts with ``schema`` so a receiver can refuse a payload from an incompatible build.
+Positions in metres, world frame; angles in radians in (-pi, pi]; times in simulated seconds.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import msgspec
+
+__all__ = ["SCHEMA", "Cmd", "Control", "Goal", "Odom", "Pose", "Scan", "Stats", "Truth"]
+
+SCHEMA = 1
+
+
+class Pose(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="pose"):
+    """An agent's own pose, as it believes it (from its odometry)."""
+
+    schema: int
+    agent_id: int
+    tick: int
+    time: float
+    x: float
+    y: float
+    theta: float
+
+
+class Cmd(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="cmd"):
+    """A velocity command, like a ROS Twist.
+
+    Single integrator: ``(vx, vy)`` world-frame velocity [m/s], ``wz = 0``.
+    Unicycle: ``vx`` forward speed in the body frame [m/s], ``vy = 0``, ``wz`` turn rate [rad/s].
+    ``saturated`` is true when the law's output was scaled down to ``max_speed``.
+    """
+
+    schema: int
+    agent_id: int
+    tick: int
+    time: float
+    vx: float
+    vy: float
+    wz: float = 0.0
+    saturated: bool = False
+
+
+class Odom(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="odom"):
+    """The world's odometry of one robot.
+
+    ``scan`` optionally carries the range scan of this tick (flat ``[dx0, dy0, dx1, ...]``
+    offsets q_j - q_i), so that a simulator world can spare the agent the sensing query.
+    """
+
+    schema: int
+    agent_id: int
+    tick: int
+    time: float
+    x: float
+    y: float
+    theta: float
+    scan: list[float] | None = None
+
+
+class Scan(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="scan"):
+    """Reply to a sensing query: offsets q_j - q_i of every body within d, anonymous.
+
+    ``offsets`` is flat, ``[dx0, dy0, dx1, dy1, ...]`` [m], world frame.
+    """
+
+    schema: int
+    agent_id: int
+    tick: int
+    time: float
+    offsets: list[float]
+
+
+class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth"):
+    """Ground truth at one tick: state q_k and the commands u_k applied from it.
+
+    ``q`` and ``u`` are flat ``(2N,)``; ``theta`` is ``(N,)``; ``alive`` and ``saturated`` are
+    per robot. ``final`` marks the last tick of the run.
+    """
+
+    schema: int
+    tick: int
+    time: float
+    q: list[float]
+    theta: list[float]
+    u: list[float]
+    saturated: list[bool]
+    alive: list[bool]
+    final: bool = False
+
+
+class Goal(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="goal"):
+    """A goal for the leader [m]; ``epsilon`` is its arrival radius [m]."""
+
+    schema: int
+    x: float
+    y: float
+    epsilon: float
+
+
+class Control(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="control"):
+    """Run control from launch to every process."""
+
+    schema: int
+    command: Literal["start", "stop"]
+
+
+class Stats(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="stats"):
+    """Counters of rejected messages of one process, by reason."""
+
+    schema: int
+    role: str
+    agent_id: int
+    dropped: dict[str, int]

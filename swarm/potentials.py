@@ -1,0 +1,115 @@
+"""Repulsive potentials V(β) and ρ = ∂V/∂β of the paper, with β = ‖q_i − q_j‖² [m²].
+
+Both satisfy the paper's requirements 1)-4): a function of β, V → ∞ as β → 0, C¹, and zero
+(with zero gradient) beyond the cut-off.
+
+- ``log_barrier``: V = k (ln(d²/β) + β/d² − 1) for β < d², else 0;
+  ρ = k (1/d² − 1/β), so |ρ| ≤ k/β and the size bound (9) holds with ρ̄ = k.
+- ``paper``: V = a / (β (d² − β)²) − h for β < d²/3, else 0, with a = 4 h d⁶ / 27, the
+  construction the paper's parameters point to (C¹ at d²/3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["FloatArray", "Potential", "log_barrier_rho", "log_barrier_value", "paper_a",
+           "paper_rho", "paper_value"]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def log_barrier_value(beta: FloatArray, d: float, k: float) -> FloatArray:
+    """V(β) of ``log_barrier`` [m²], same shape as ``beta``."""
+    beta = np.asarray(beta, dtype=np.float64)
+    d2 = d * d
+    inside = beta < d2
+    b = np.where(inside, beta, d2)
+    with np.errstate(divide="ignore"):
+        v = k * (np.log(d2 / b) + b / d2 - 1.0)
+    return np.where(inside, v, 0.0)
+
+
+def log_barrier_rho(beta: FloatArray, d: float, k: float) -> FloatArray:
+    """ρ = ∂V/∂β of ``log_barrier`` (dimensionless), ≤ 0 inside d, 0 beyond."""
+    beta = np.asarray(beta, dtype=np.float64)
+    d2 = d * d
+    inside = beta < d2
+    b = np.where(inside, beta, d2)
+    with np.errstate(divide="ignore"):
+        r = k * (1.0 / d2 - 1.0 / b)
+    return np.where(inside, r, 0.0)
+
+
+def paper_a(d: float, h: float) -> float:
+    """a = 4 h d⁶ / 27, which makes ``paper`` C¹ at β = d²/3."""
+    return 4.0 * h * d**6 / 27.0
+
+
+def paper_value(beta: FloatArray, d: float, h: float) -> FloatArray:
+    """V(β) of ``paper``: a / (β (d² − β)²) − h for β < d²/3, else 0."""
+    beta = np.asarray(beta, dtype=np.float64)
+    d2 = d * d
+    cut = d2 / 3.0
+    inside = beta < cut
+    b = np.where(inside, beta, cut)
+    with np.errstate(divide="ignore"):
+        v = paper_a(d, h) / (b * (d2 - b) ** 2) - h
+    return np.where(inside, v, 0.0)
+
+
+def paper_rho(beta: FloatArray, d: float, h: float) -> FloatArray:
+    """ρ of ``paper``: −a (d² − 3β) / (β² (d² − β)³) for β < d²/3, else 0."""
+    beta = np.asarray(beta, dtype=np.float64)
+    d2 = d * d
+    cut = d2 / 3.0
+    inside = beta < cut
+    b = np.where(inside, beta, cut)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = -paper_a(d, h) * (d2 - 3.0 * b) / (b * b * (d2 - b) ** 3)
+    return np.where(inside, r, 0.0)
+
+
+@dataclass(frozen=True)
+class Potential:
+    """A repulsive potential chosen by the scenario.
+
+    Attributes:
+        kind: ``log_barrier`` or ``paper``.
+        d: sensing radius [m]; the potential is zero beyond it.
+        gain: ``k`` of log_barrier [m²] or ``h`` of paper (dimensionless).
+    """
+
+    kind: Literal["log_barrier", "paper"]
+    d: float
+    gain: float
+
+    def value(self, beta: FloatArray) -> FloatArray:
+        """V(β), same shape as ``beta``."""
+        if self.kind == "log_barrier":
+            return log_barrier_value(beta, self.d, self.gain)
+        return paper_value(beta, self.d, self.gain)
+
+    def rho(self, beta: FloatArray) -> FloatArray:
+        """ρ(β) = ∂V/∂β, same shape as ``beta``."""
+        if self.kind == "log_barrier":
+            return log_barrier_rho(beta, self.d, self.gain)
+        return paper_rho(beta, self.d, self.gain)
+
+    def rho_prime(self, beta: FloatArray, rel_step: float = 1e-6) -> FloatArray:
+        """∂ρ/∂β by a central difference (used only for the stiffness estimate)."""
+        beta = np.asarray(beta, dtype=np.float64)
+        h = rel_step * beta
+        return (self.rho(beta + h) - self.rho(beta - h)) / (2.0 * h)
+
+    def rho_bar(self, beta: FloatArray) -> float:
+        """ρ̄ of the size bound (9): k for log_barrier (|ρ| ≤ k/β everywhere); for ``paper``,
+        whose |ρ|·β is unbounded as β → 0, max |ρ(β)|·β over the given pair distances."""
+        if self.kind == "log_barrier":
+            return self.gain
+        beta = np.asarray(beta, dtype=np.float64)
+        return float(np.max(np.abs(self.rho(beta)) * beta)) if beta.size else 0.0

@@ -1,0 +1,95 @@
+"""The shell every process shares: flags → typed scenario → zenoh session → node → exit code.
+
+Exit codes: 0 success (observer: every check passed), 1 a failed verdict, 2 bad usage or a
+bad scenario (refused before anything starts), 3 a runtime failure (e.g. the start barrier).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+from typing import Protocol, TypeVar
+
+import zenoh
+
+from swarm.bus import add_bus_args, config_from_args
+from swarm.errors import ScenarioError
+from swarm.lifecycle import ParentWatch, configure_logging, stop_on_signals
+from swarm.scenario import Scenario, load_scenario
+
+__all__ = ["Node", "add_process_args", "run_process", "scenario_from_args"]
+
+log = logging.getLogger(__name__)
+
+
+class Node(Protocol):
+    def request_stop(self) -> None: ...
+    def close(self) -> None: ...
+
+
+N = TypeVar("N", bound=Node)
+
+
+def add_process_args(parser: argparse.ArgumentParser) -> None:
+    """The scenario path, bus flags, ``--mode`` and ``--log-level``."""
+    parser.add_argument("scenario", help="scenario TOML file")
+    add_bus_args(parser)
+    parser.add_argument("--mode", choices=["lockstep", "realtime"], default=None,
+                        help="time model (default: the scenario's run.mode)")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """Load the scenario and apply the CLI overrides (namespace, mode, duration).
+
+    Raises:
+        ScenarioError: a bad file or override.
+    """
+    scenario = load_scenario(args.scenario)
+    if getattr(args, "namespace", None):
+        scenario = scenario.replace(namespace=args.namespace)
+    changes = {}
+    if getattr(args, "mode", None):
+        changes["mode"] = args.mode
+    if getattr(args, "duration", None) is not None:
+        changes["duration"] = args.duration
+    return scenario.with_run(**changes) if changes else scenario
+
+
+def run_process(args: argparse.Namespace, who: str,
+                make: Callable[[Scenario, zenoh.Session], N],
+                serve: Callable[[N, ParentWatch], int]) -> int:
+    """Load, open a client session, build the node, serve it until done or signalled, close.
+
+    The session is closed on every path (an open session hangs the interpreter at exit).
+    """
+    configure_logging(who, args.log_level)
+    try:
+        scenario = scenario_from_args(args)
+    except ScenarioError as exc:
+        print(f"zswarm: {exc}", file=sys.stderr)
+        return 2
+    parent = ParentWatch()
+    try:
+        config = config_from_args(args)
+    except zenoh.ZError as exc:
+        print(f"zswarm: bad zenoh config: {exc}", file=sys.stderr)
+        return 2
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        print(f"zswarm: {who}: cannot open a zenoh session: {exc}", file=sys.stderr)
+        return 3
+    with session:
+        try:
+            node = make(scenario, session)
+        except NotImplementedError as exc:
+            print(f"zswarm: {who}: {exc}", file=sys.stderr)
+            return 2
+        stop_on_signals(node.request_stop)
+        try:
+            return serve(node, parent)
+        finally:
+            node.close()

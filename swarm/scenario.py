@@ -1,0 +1,429 @@
+"""Scenario files (TOML), validated strictly: an unknown key or a bad value is a
+:class:`ScenarioError` whose one-line message names the file and the field.
+
+Schema (README "Scenario file"): top level ``name``, ``namespace``, ``kinematics``, ``seed``;
+tables ``[graph]``, ``[agents]``, ``[potential]``, ``[leader]``, ``[run]``, ``[checks]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from swarm import graph
+from swarm.errors import ScenarioError
+from swarm.potentials import Potential
+
+__all__ = ["Checks", "Leader", "RunConfig", "Scenario", "load_scenario", "parse_scenario"]
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
+
+_NAMESPACE = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """``[run]``: timing and saturation."""
+
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    dt: float = 0.01                 # control period [s]
+    duration: float = 30.0           # simulated time [s]
+    max_speed: float = 0.0           # [m/s]; 0 means no saturation
+    max_turn_rate: float = 0.0       # [rad/s], unicycle; 0 means no saturation
+
+    @property
+    def ticks(self) -> int:
+        """Number of integration steps K; the run has states 0..K."""
+        return max(1, round(self.duration / self.dt))
+
+
+@dataclass(frozen=True)
+class Checks:
+    """``[checks]``: thresholds of the verdict."""
+
+    min_distance: float = 0.0        # a pair closer than this [m] is a collision
+    converged_speed: float = 1e-3    # max ‖u‖ at the end [m/s] for "converged"
+
+
+@dataclass(frozen=True)
+class Leader:
+    """``[leader]``: the member that knows the goal (law (11))."""
+
+    agent_id: int
+    goal: tuple[float, float] | None = None
+    epsilon: float = 0.01
+    waypoints: tuple[tuple[float, float], ...] = ()
+    mode: Literal["goal", "stationary"] = "goal"
+    avoid: bool = False
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. ``positions`` (N, 2) [m], ``headings`` (N,) [rad], ``edges``
+    (E, 2) normalized (i < j)."""
+
+    name: str
+    positions: FloatArray
+    headings: FloatArray
+    edges: IntArray
+    potential: Potential
+    namespace: str = "zswarm"
+    kinematics: Literal["single_integrator", "unicycle"] = "single_integrator"
+    seed: int = 0
+    leader: Leader | None = None
+    run: RunConfig = field(default_factory=RunConfig)
+    checks: Checks = field(default_factory=Checks)
+    source: str = "<scenario>"
+
+    @property
+    def n(self) -> int:
+        return len(self.positions)
+
+    def neighbours(self) -> list[list[int]]:
+        """N_i of every agent."""
+        return graph.neighbours(self.n, self.edges)
+
+    def replace(self, **changes: Any) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+    def with_run(self, **changes: Any) -> Scenario:
+        """A copy with ``[run]`` fields overridden (CLI overrides), validated."""
+        run = dataclasses.replace(self.run, **changes)
+        _check_run(run, self.source)
+        return dataclasses.replace(self, run=run)
+
+
+class _Table:
+    """Reads one TOML table, tracking which keys were used so unknown ones are errors."""
+
+    def __init__(self, data: Mapping[str, Any], where: str, source: str) -> None:
+        if not isinstance(data, Mapping):
+            raise ScenarioError(f"{source}: {where}: must be a table, got {type(data).__name__}")
+        self.data, self.where, self.source = data, where, source
+        self.used: set[str] = set()
+
+    def name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def fail(self, key: str, why: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {self.name(key)}: {why}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def get(self, key: str, check: Callable[[Any], Any], default: Any = ...) -> Any:
+        self.used.add(key)
+        if key not in self.data:
+            if default is ...:
+                raise self.fail(key, "missing")
+            return default
+        try:
+            return check(self.data[key])
+        except (TypeError, ValueError) as exc:
+            raise self.fail(key, str(exc)) from None
+
+    def table(self, key: str, required: bool = False) -> _Table | None:
+        self.used.add(key)
+        if key not in self.data:
+            if required:
+                raise self.fail(key, "missing table")
+            return None
+        return _Table(self.data[key], self.name(key), self.source)
+
+    def done(self) -> None:
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise self.fail(unknown[0], "unknown key")
+
+
+def _real(v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise TypeError(f"must be a number, got {type(v).__name__} {v!r}")
+    if not math.isfinite(v):
+        raise ValueError(f"must be finite, got {v!r}")
+    return float(v)
+
+
+def _positive(v: Any) -> float:
+    x = _real(v)
+    if x <= 0:
+        raise ValueError(f"must be > 0, got {v!r}")
+    return x
+
+
+def _nonneg(v: Any) -> float:
+    x = _real(v)
+    if x < 0:
+        raise ValueError(f"must be >= 0, got {v!r}")
+    return x
+
+
+def _int(v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise TypeError(f"must be an integer, got {type(v).__name__} {v!r}")
+    return v
+
+
+def _str(v: Any) -> str:
+    if not isinstance(v, str):
+        raise TypeError(f"must be a string, got {type(v).__name__} {v!r}")
+    return v
+
+
+def _bool(v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise TypeError(f"must be true or false, got {v!r}")
+    return v
+
+
+def _choice(*options: str) -> Callable[[Any], str]:
+    def check(v: Any) -> str:
+        s = _str(v)
+        if s not in options:
+            raise ValueError(f"must be one of {', '.join(map(repr, options))}, got {s!r}")
+        return s
+    return check
+
+
+def _point(v: Any) -> tuple[float, float]:
+    if not isinstance(v, list) or len(v) != 2:
+        raise TypeError(f"must be a pair [x, y], got {v!r}")
+    return (_real(v[0]), _real(v[1]))
+
+
+def _points(v: Any) -> list[tuple[float, float]]:
+    if not isinstance(v, list):
+        raise TypeError(f"must be a list of [x, y] pairs, got {type(v).__name__}")
+    out = []
+    for k, p in enumerate(v):
+        try:
+            out.append(_point(p))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"[{k}] {exc}") from None
+    return out
+
+
+def _check_run(run: RunConfig, source: str) -> None:
+    if run.mode not in ("lockstep", "realtime"):
+        raise ScenarioError(f"{source}: run.mode: must be 'lockstep' or 'realtime', "
+                            f"got {run.mode!r}")
+    for key in ("dt", "duration"):
+        v = getattr(run, key)
+        if not (math.isfinite(v) and v > 0):
+            raise ScenarioError(f"{source}: run.{key}: must be > 0, got {v!r}")
+    if run.dt > run.duration:
+        raise ScenarioError(f"{source}: run.dt: must not exceed run.duration ({run.duration})")
+    for key in ("max_speed", "max_turn_rate"):
+        v = getattr(run, key)
+        if not (math.isfinite(v) and v >= 0):
+            raise ScenarioError(f"{source}: run.{key}: must be >= 0, got {v!r}")
+
+
+def _graph(t: _Table, n: int, rng: np.random.Generator) -> IntArray:
+    if t.has("edges") == t.has("kind"):
+        raise t.fail("edges", "give exactly one of graph.edges or graph.kind")
+    if t.has("edges"):
+        raw = t.get("edges", lambda v: v)
+        if not isinstance(raw, list):
+            raise t.fail("edges", "must be a list of [i, j] pairs")
+        pairs = []
+        for k, e in enumerate(raw):
+            where = f"edges[{k}]"
+            if (not isinstance(e, list) or len(e) != 2
+                    or not all(isinstance(x, int) and not isinstance(x, bool) for x in e)):
+                raise t.fail(where, f"must be a pair of agent ids [i, j], got {e!r}")
+            i, j = e
+            if not (0 <= i < n and 0 <= j < n):
+                raise t.fail(where, f"links agent {i if not 0 <= i < n else j}, "
+                                    f"which does not exist (ids are 0..{n - 1})")
+            if i == j:
+                raise t.fail(where, f"links agent {i} to itself")
+            pairs.append((i, j))
+        t.done()
+        return graph.normalize(pairs)
+    kind = t.get("kind", _choice("path", "ring", "star", "complete", "random"))
+    if kind == "random":
+        p = t.get("p", _positive, 0.5)
+        if p > 1:
+            raise t.fail("p", f"must be <= 1, got {p}")
+        connected = t.get("connected", _bool, True)
+        t.done()
+        try:
+            return graph.random_graph(n, p, rng, connected=connected)
+        except ValueError as exc:
+            raise t.fail("p", str(exc)) from None
+    if kind == "star":
+        centre = t.get("centre", _int, 0)
+        if not 0 <= centre < n:
+            raise t.fail("centre", f"agent {centre} does not exist (ids are 0..{n - 1})")
+        t.done()
+        return graph.star(n, centre)
+    t.done()
+    return {"path": graph.path, "ring": graph.ring, "complete": graph.complete}[kind](n)
+
+
+def _agents(t: _Table, rng: np.random.Generator) -> FloatArray:
+    if t.has("positions") == t.has("count"):
+        raise t.fail("positions", "give exactly one of agents.positions or agents.count")
+    if t.has("positions"):
+        pts = t.get("positions", _points)
+        if len(pts) < 2:
+            raise t.fail("positions", f"needs at least 2 agents, got {len(pts)}")
+        return np.asarray(pts, dtype=np.float64)
+    count = t.get("count", _int)
+    if count < 2:
+        raise t.fail("count", f"needs at least 2 agents, got {count}")
+    r = t.table("random", required=True)
+    assert r is not None
+    box = r.get("box", _point)
+    if box[0] >= box[1]:
+        raise r.fail("box", f"must be [low, high] with low < high, got {list(box)}")
+    sep = r.get("min_separation", _positive)
+    r.done()
+    pts: list[npt.NDArray[np.float64]] = []
+    for _ in range(200 * count):
+        p = rng.uniform(box[0], box[1], size=2)
+        if all(np.hypot(*(p - o)) >= sep for o in pts):
+            pts.append(p)
+            if len(pts) == count:
+                return np.asarray(pts)
+    raise r.fail("min_separation", f"cannot place {count} agents {sep} m apart in box "
+                                   f"{list(box)}")
+
+
+def _potential(t: _Table) -> Potential:
+    kind = t.get("kind", _choice("log_barrier", "paper"))
+    d = t.get("d", _positive)
+    if kind == "log_barrier":
+        if t.has("h"):
+            raise t.fail("h", "only for kind = 'paper' (log_barrier uses k)")
+        gain = t.get("k", _positive)
+    else:
+        if t.has("k"):
+            raise t.fail("k", "only for kind = 'log_barrier' (paper uses h)")
+        gain = t.get("h", _positive, 1.0)
+    t.done()
+    return Potential(kind, d, gain)
+
+
+def _leader(t: _Table, n: int) -> Leader:
+    agent_id = t.get("id", _int)
+    if not 0 <= agent_id < n:
+        raise t.fail("id", f"agent {agent_id} does not exist (ids are 0..{n - 1})")
+    mode = t.get("mode", _choice("goal", "stationary"), "goal")
+    goal = t.get("goal", _point, None)
+    waypoints = tuple(t.get("waypoints", _points, []))
+    if mode == "goal" and goal is None and not waypoints:
+        raise t.fail("goal", "missing (or give leader.waypoints, or mode = 'stationary')")
+    leader = Leader(agent_id, goal, t.get("epsilon", _positive, 0.01), waypoints, mode,
+                    t.get("avoid", _bool, False))
+    t.done()
+    return leader
+
+
+def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
+    """A :class:`Scenario` from parsed TOML.
+
+    Raises:
+        ScenarioError: naming the first bad or unknown field.
+    """
+    top = _Table(data, "", source)
+    name = top.get("name", _str)
+    namespace = top.get("namespace", _str, "zswarm")
+    if not _NAMESPACE.match(namespace):
+        raise top.fail("namespace", f"must be key chunks of letters, digits, '_' or '-', "
+                                    f"separated by '/', got {namespace!r}")
+    kinematics = top.get("kinematics", _choice("single_integrator", "unicycle"),
+                         "single_integrator")
+    seed = top.get("seed", _int, 0)
+    rng = np.random.default_rng(seed)
+
+    agents_t = top.table("agents", required=True)
+    assert agents_t is not None
+    positions = _agents(agents_t, rng)
+    n = len(positions)
+    headings_raw = agents_t.get("headings", lambda v: v, None)
+    agents_t.done()
+    if headings_raw is None:
+        headings = np.zeros(n)
+    else:
+        if not isinstance(headings_raw, list) or len(headings_raw) != n:
+            raise agents_t.fail("headings", f"must be a list of {n} angles [rad]")
+        try:
+            headings = np.asarray([_real(h) for h in headings_raw])
+        except (TypeError, ValueError) as exc:
+            raise agents_t.fail("headings", str(exc)) from None
+
+    graph_t = top.table("graph", required=True)
+    assert graph_t is not None
+    edges = _graph(graph_t, n, rng)
+
+    potential_t = top.table("potential", required=True)
+    assert potential_t is not None
+    potential = _potential(potential_t)
+
+    leader_t = top.table("leader")
+    leader = _leader(leader_t, n) if leader_t is not None else None
+
+    run_t = top.table("run")
+    run = RunConfig()
+    if run_t is not None:
+        run = RunConfig(
+            mode=run_t.get("mode", _choice("lockstep", "realtime"), run.mode),
+            dt=run_t.get("dt", _positive, run.dt),
+            duration=run_t.get("duration", _positive, run.duration),
+            max_speed=run_t.get("max_speed", _nonneg, run.max_speed),
+            max_turn_rate=run_t.get("max_turn_rate", _nonneg, run.max_turn_rate),
+        )
+        run_t.done()
+    _check_run(run, source)
+
+    checks_t = top.table("checks")
+    checks = Checks()
+    if checks_t is not None:
+        checks = Checks(
+            min_distance=checks_t.get("min_distance", _nonneg, checks.min_distance),
+            converged_speed=checks_t.get("converged_speed", _positive, checks.converged_speed),
+        )
+        checks_t.done()
+    top.done()
+
+    diff = positions[:, None, :] - positions[None, :, :]
+    dist = np.sqrt((diff**2).sum(axis=2)) + np.diag(np.full(n, np.inf))
+    i, j = np.unravel_index(np.argmin(dist), dist.shape)
+    if dist[i, j] <= checks.min_distance:
+        raise ScenarioError(
+            f"{source}: agents.positions: agents {min(i, j)} and {max(i, j)} collide at the "
+            f"start ({dist[i, j]:.3g} m apart, checks.min_distance = {checks.min_distance})")
+
+    return Scenario(name=name, positions=positions, headings=headings, edges=edges,
+                    potential=potential, namespace=namespace, kinematics=kinematics, seed=seed,
+                    leader=leader, run=run, checks=checks, source=source)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file.
+
+    Raises:
+        ScenarioError: unreadable file, bad TOML, or a bad field.
+    """
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{source}: cannot read: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return parse_scenario(data, source)

@@ -1,0 +1,36 @@
+"""A recorded run, as the batch simulator produces it and the observer assembles it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["Trajectory"]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass
+class Trajectory:
+    """t (K,) [s], q (K, N, 2) [m], theta (K, N) [rad], u (K, N, 2) the commands (vx, vy) or
+    (v, ω), saturated (K, N), alive (K, N), edges (E, 2), leader id or −1, wall time [s]."""
+
+    t: FloatArray
+    q: FloatArray
+    theta: FloatArray
+    u: FloatArray
+    saturated: npt.NDArray[np.bool_]
+    edges: npt.NDArray[np.intp]
+    leader: int = -1
+    wall_s: float = 0.0
+    alive: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
+
+    def __post_init__(self) -> None:
+        if self.alive.size == 0:
+            self.alive = np.ones(self.saturated.shape, dtype=bool)
+
+    @property
+    def ticks(self) -> int:
+        return len(self.t)

@@ -1,0 +1,318 @@
+"""WorldNode: the simulated physical world on zenoh.
+
+Integrates each robot's kinematics from its latest command, publishes each robot's odometry
+to that robot only, serves range sensing on ``{ns}/sense/{i}``, and publishes ground truth.
+
+Start barrier: nothing moves until every expected agent's liveliness token is present, every
+odometry publisher and the truth publisher have a matching subscriber.
+
+lockstep: for each k, odom_k to every live robot; wait for cmd_k of every live robot
+(retransmitting odom_k every ``retransmit_s`` to those missing); truth_k; integrate dt.
+A robot whose token is gone is not waited for and holds still.
+realtime: every dt of wall time, integrate from each robot's latest command (zero once older
+than ``cmd_timeout_s``: the motor driver's watchdog stops the robot), then publish.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Literal
+
+import numpy as np
+import zenoh
+
+from swarm import codec, keys, msgs
+from swarm.bus import StatsReporter
+from swarm.drops import DropCounter
+from swarm.errors import Rejected
+from swarm.lifecycle import ParentWatch
+from swarm.scenario import Scenario
+from world.kinematics import single_integrator_step
+from world.sensing import SpatialGrid
+
+log = logging.getLogger(__name__)
+
+
+class BarrierTimeout(RuntimeError):
+    """The expected processes did not all appear in time."""
+
+
+class WorldNode:
+    """The world of ``scenario``.
+
+    Args:
+        scenario: the scenario (positions, kinematics, dt, duration).
+        session: an open zenoh session (owned by the caller).
+        mode: ``lockstep`` or ``realtime``.
+        scan_in_odom: carry each robot's scan in its odometry (a simulator's shortcut that
+            spares the sense query; the queryable is served either way).
+        expect_observer: hold the start until an observer's truth subscriber is present.
+        cmd_timeout_s: realtime command watchdog [s].
+        retransmit_s: lockstep: resend odom_k to robots silent this long [s].
+    """
+
+    def __init__(self, scenario: Scenario, session: zenoh.Session,
+                 mode: Literal["lockstep", "realtime"], *, scan_in_odom: bool = False,
+                 expect_observer: bool = True, cmd_timeout_s: float | None = None,
+                 retransmit_s: float = 0.25) -> None:
+        if scenario.kinematics != "single_integrator":
+            raise NotImplementedError("the world runs single_integrator robots only")
+        self.scenario, self.mode, self._session = scenario, mode, session
+        ns = self._ns = scenario.namespace
+        n = self.n = scenario.n
+        self.q = scenario.positions.copy()
+        self.theta = scenario.headings.copy()
+        self._dt = scenario.run.dt
+        self._scan_in_odom, self._expect_observer = scan_in_odom, expect_observer
+        self._cmd_timeout = cmd_timeout_s if cmd_timeout_s is not None else 5 * self._dt
+        self._retransmit = retransmit_s
+        self.tick = 0
+        self.drops = DropCounter("world", log)
+        self.stop_event = threading.Event()
+        self.alive = np.zeros(n, dtype=bool)
+        self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._u = np.zeros((n, 2))
+        self._sat = np.zeros(n, dtype=bool)
+        self._cmd_tick = np.full(n, -1)
+        self._cmd_at = np.full(n, -np.inf)
+        self._lock = threading.Lock()
+        self._grid = SpatialGrid(self.q.copy(), scenario.potential.d)
+        self._grid_tick = 0
+
+        block = zenoh.CongestionControl.BLOCK
+        self._odom_pubs = [session.declare_publisher(keys.odom(ns, i), congestion_control=block)
+                           for i in range(n)]
+        self._truth_pub = session.declare_publisher(keys.truth(ns), congestion_control=block)
+        self._subs = [session.declare_subscriber(keys.all_cmds(ns), self._on("cmd")),
+                      session.declare_subscriber(keys.control(ns), self._on("control"))]
+        self._alive_sub = session.liveliness().declare_subscriber(
+            keys.alive_of(ns, "agent"), self._on_alive, history=True)
+        self._observer_sub = session.liveliness().declare_subscriber(
+            keys.alive(ns, "observer"), self._on_alive, history=True)
+        self.observer_alive = False
+        self._sense = session.declare_queryable(keys.all_sense(ns),
+                                                zenoh.handlers.FifoChannel(1024))
+        self._sense_thread = threading.Thread(target=self._serve_sense, name="sense",
+                                              daemon=True)
+        self._sense_thread.start()
+        self._stats = StatsReporter(session, keys.stats(ns, "world"), "world", 0, self.drops)
+        self._token = session.liveliness().declare_token(keys.alive(ns, "world"))
+
+    def _on(self, kind: str):  # type: ignore[no-untyped-def]
+        def handler(sample: zenoh.Sample) -> None:
+            self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+        return handler
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        up = b"1" if sample.kind == zenoh.SampleKind.PUT else b"0"
+        self._events.put(("alive", str(sample.key_expr), up))
+
+    def request_stop(self) -> None:
+        self.stop_event.set()
+        self._events.put(("stop", "", b""))
+
+    # ---- sensing --------------------------------------------------------------------------
+    def _serve_sense(self) -> None:
+        for query in self._sense:                  # ends when the queryable is undeclared
+            with query:
+                try:
+                    i = keys.agent_id_of(self._ns, str(query.key_expr))
+                except ValueError:
+                    continue
+                if not 0 <= i < self.n:
+                    continue
+                with self._lock:
+                    grid, tick = self._grid, self._grid_tick
+                scan = codec.scan(i, tick, tick * self._dt, grid.offsets(i))
+                query.reply(query.key_expr, codec.encode(scan))
+
+    def _snapshot(self) -> SpatialGrid:
+        grid = SpatialGrid(self.q.copy(), self.scenario.potential.d)
+        with self._lock:
+            self._grid, self._grid_tick = grid, self.tick
+        return grid
+
+    # ---- events ---------------------------------------------------------------------------
+    def _drain(self, timeout: float) -> None:
+        """Handle queued events, waiting at most ``timeout`` [s] for the first."""
+        try:
+            kind, key, payload = self._events.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return
+        while True:
+            self._handle(kind, key, payload)
+            try:
+                kind, key, payload = self._events.get_nowait()
+            except queue.Empty:
+                return
+
+    def _handle(self, kind: str, key: str, payload: bytes) -> None:
+        if kind == "stop":
+            return
+        if kind == "alive" and key == keys.alive(self._ns, "observer"):
+            self.observer_alive = payload == b"1"
+            return
+        if kind == "alive":
+            try:
+                i = keys.agent_id_of(self._ns, key)
+            except ValueError:
+                return
+            if 0 <= i < self.n:
+                self.alive[i] = payload == b"1"
+                if not self.alive[i]:
+                    log.warning("world: robot %d lost its token at tick %d; holding it",
+                                i, self.tick)
+            return
+        try:
+            if kind == "cmd":
+                i = keys.agent_id_of(self._ns, key)
+                if not 0 <= i < self.n:
+                    raise Rejected("unknown_id", f"no robot {i}")
+                c = codec.decode(payload, msgs.Cmd, agent_id=i)
+                if c.tick >= self._cmd_tick[i]:
+                    self._cmd_tick[i], self._cmd_at[i] = c.tick, time.monotonic()
+                    self._u[i] = (c.vx, c.vy)
+                    self._sat[i] = c.saturated
+            elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
+                self.stop_event.set()
+        except Rejected as exc:
+            self.drops.drop(exc, key)
+        except ValueError as exc:
+            self.drops.drop(Rejected("bad_key", str(exc)), key)
+
+    # ---- the run --------------------------------------------------------------------------
+    def wait_ready(self, timeout_s: float) -> None:
+        """The start barrier.
+
+        Raises:
+            BarrierTimeout: not everything appeared within ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        last_report = 0.0
+        while not self.stop_event.is_set():
+            self._drain(0.01)
+            odom_ok = all(p.matching_status.matching for p in self._odom_pubs)
+            truth_ok = not self._expect_observer or (
+                self.observer_alive and self._truth_pub.matching_status.matching)
+            if self.alive.all() and odom_ok and truth_ok:
+                log.info("world: all %d robots and the observer present; starting", self.n)
+                return
+            now = time.monotonic()
+            if now >= deadline:
+                missing = [i for i in range(self.n) if not self.alive[i]]
+                raise BarrierTimeout(f"world: start barrier timed out: agents missing "
+                                     f"{missing}, observer {'ok' if truth_ok else 'missing'}")
+            if now - last_report > 5.0:
+                last_report = now
+                log.info("world: waiting for agents %s%s",
+                         [i for i in range(self.n) if not self.alive[i]],
+                         "" if truth_ok else " and the observer")
+
+    def _publish_odom(self, i: int, grid: SpatialGrid) -> None:
+        scan = grid.offsets(i) if self._scan_in_odom else None
+        msg = codec.odom(i, self.tick, self.tick * self._dt, self.q[i], float(self.theta[i]),
+                         scan)
+        self._odom_pubs[i].put(codec.encode(msg))
+
+    def _publish_truth(self, final: bool) -> None:
+        self._truth_pub.put(codec.encode(codec.truth(
+            self.tick, self.tick * self._dt, self.q, self.theta, self._u, self._sat,
+            self.alive, final=final)))
+
+    def run(self, *, start_timeout_s: float = 120.0, parent: ParentWatch | None = None) -> int:
+        """Barrier, then the whole run, then serve until stopped. Returns the exit status."""
+        self._parent = parent
+        try:
+            self.wait_ready(start_timeout_s)
+        except BarrierTimeout as exc:
+            log.error("%s", exc)
+            return 3
+        t0 = time.monotonic()
+        ticks = self.scenario.run.ticks
+        if self.mode == "realtime":
+            grid = self._snapshot()
+            for i in np.flatnonzero(self.alive):
+                self._publish_odom(int(i), grid)
+        runner = self._lockstep_tick if self.mode == "lockstep" else self._realtime_tick
+        while self.tick <= ticks and not self._should_stop():
+            if not runner(ticks, t0):
+                break
+            self._stats.poll()
+        wall = time.monotonic() - t0
+        log.info("world: %d ticks in %.2f s (%.0f ticks/s)", self.tick, wall,
+                 self.tick / wall if wall > 0 else 0.0)
+        while not self._should_stop():             # keep serving sense until told to stop
+            self._drain(0.2)
+            self._stats.poll()
+        self._stats.poll(force=True)
+        return 0
+
+    def _should_stop(self) -> bool:
+        if self._parent is not None and self._parent.orphaned():
+            log.warning("world: launcher gone, exiting")
+            return True
+        return self.stop_event.is_set()
+
+    def _lockstep_tick(self, ticks: int, _t0: float) -> bool:
+        grid = self._snapshot()
+        k = self.tick
+        for i in np.flatnonzero(self.alive):
+            self._publish_odom(int(i), grid)
+        sent = time.monotonic()
+        while True:
+            waiting = np.flatnonzero(self.alive & (self._cmd_tick < k))
+            if waiting.size == 0:
+                break
+            if self._should_stop():
+                return False
+            if time.monotonic() - sent > self._retransmit:
+                for i in waiting:
+                    self._publish_odom(int(i), grid)
+                sent = time.monotonic()
+            self._drain(self._retransmit)
+        held = ~self.alive | (self._cmd_tick != k)
+        self._u[held] = 0.0                        # a robot without a token holds still
+        self._sat[held] = False
+        self._publish_truth(final=k == ticks)
+        if k == ticks:
+            self.tick += 1
+            return False
+        self.q = single_integrator_step(self.q, self._u, self._dt,
+                                        self.scenario.run.max_speed)
+        self.tick += 1
+        return True
+
+    def _realtime_tick(self, ticks: int, t0: float) -> bool:
+        k = self.tick
+        due = t0 + k * self._dt
+        while (now := time.monotonic()) < due:
+            self._drain(due - now)
+            if self._should_stop():
+                return False
+        self._drain(0.0)
+        fresh = self.alive & (now - self._cmd_at <= self._cmd_timeout)
+        self._u[~fresh] = 0.0                      # watchdog: stale command, robot stops
+        self._sat[~fresh] = False
+        self._publish_truth(final=k == ticks)
+        if k == ticks:
+            self.tick += 1
+            return False
+        self.q = single_integrator_step(self.q, self._u, self._dt,
+                                        self.scenario.run.max_speed)
+        self.tick += 1
+        grid = self._snapshot()
+        for i in np.flatnonzero(self.alive):
+            self._publish_odom(int(i), grid)
+        return True
+
+    def close(self) -> None:
+        self._token.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+        self._alive_sub.undeclare()
+        self._observer_sub.undeclare()
+        self._sense.undeclare()
+        self._sense_thread.join(timeout=2.0)

@@ -1,0 +1,49 @@
+"""Range sensing through a uniform grid of cell size d: each query looks at the 3 × 3 cells
+around the agent, so its cost depends on the local density, not on N."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
+
+
+class SpatialGrid:
+    """A snapshot of the swarm's positions q (N, 2) [m], indexed by cells of size d [m]."""
+
+    def __init__(self, q: FloatArray, d: float) -> None:
+        self.q, self.d, self._d2 = q, d, d * d
+        cells = np.floor(q / d).astype(np.int64)
+        self._cell_of = [tuple(c) for c in cells.tolist()]
+        self._members: dict[tuple[int, int], list[int]] = {}
+        for i, c in enumerate(self._cell_of):
+            self._members.setdefault(c, []).append(i)
+
+    def _candidates(self, i: int) -> list[int]:
+        cx, cy = self._cell_of[i]
+        out: list[int] = []
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                out.extend(self._members.get((cx + dx, cy + dy), ()))
+        return out
+
+    def near(self, i: int) -> IntArray:
+        """Indices j ≠ i with ‖q_j − q_i‖ ≤ d, ascending."""
+        cand = np.array(sorted(j for j in self._candidates(i) if j != i), dtype=np.intp)
+        if cand.size == 0:
+            return cand
+        off = self.q[cand] - self.q[i]
+        return cand[np.einsum("ij,ij->i", off, off) <= self._d2]
+
+    def offsets(self, i: int) -> FloatArray:
+        """The scan of agent i: offsets q_j − q_i (S, 2) [m] of every body within d, ordered
+        by index (anonymous: no ids leave the world)."""
+        return np.asarray(self.q[self.near(i)] - self.q[i], dtype=np.float64)
+
+    def pairs(self) -> IntArray:
+        """Every ordered pair (i, j), i ≠ j, within d, (P, 2)."""
+        rows = [np.stack([np.full(len(js), i), js], axis=1)
+                for i in range(len(self.q)) if len(js := self.near(i))]
+        return np.concatenate(rows).astype(np.intp) if rows else np.zeros((0, 2), np.intp)

@@ -1,0 +1,56 @@
+"""The batch simulator: every agent and the world in one process, the same maths as the
+distributed run (law (5) vectorized, the same sensing and integration), no zenoh.
+
+The step contract matches the lockstep world: at tick k every agent computes u_k from q_k;
+then q_{k+1} = q_k + u_k dt. States 0..K are recorded, with the commands u_k issued at each
+(u_K is what the agents would command at the end, used by the convergence check).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import numpy.typing as npt
+
+from swarm.control import saturate_all, single_integrator_swarm
+from swarm.scenario import Scenario
+from swarm.trajectory import Trajectory
+from world.kinematics import single_integrator_step
+from world.sensing import SpatialGrid
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def swarm_command(scenario: Scenario, q: FloatArray) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """Every agent's saturated command at positions q (N, 2): (u (N, 2), saturated (N,))."""
+    pairs = SpatialGrid(q, scenario.potential.d).pairs()
+    u = single_integrator_swarm(q, scenario.edges, pairs, scenario.potential)
+    return saturate_all(u, scenario.run.max_speed)
+
+
+def simulate(scenario: Scenario) -> Trajectory:
+    """Run ``scenario`` for run.ticks periods.
+
+    Raises:
+        NotImplementedError: kinematics or a leader this simulator does not run yet.
+    """
+    if scenario.kinematics != "single_integrator":
+        raise NotImplementedError("the batch simulator runs single_integrator only")
+    if scenario.leader is not None:
+        raise NotImplementedError("leader scenarios are not supported yet")
+    run = scenario.run
+    k_end, n = run.ticks, scenario.n
+    q = np.empty((k_end + 1, n, 2))
+    u = np.empty((k_end + 1, n, 2))
+    sat = np.empty((k_end + 1, n), dtype=bool)
+    q[0] = scenario.positions
+    start = time.perf_counter()
+    for k in range(k_end + 1):
+        u[k], sat[k] = swarm_command(scenario, q[k])
+        if k < k_end:
+            q[k + 1] = single_integrator_step(q[k], u[k], run.dt, run.max_speed)
+    wall = time.perf_counter() - start
+    t = np.arange(k_end + 1) * run.dt
+    theta = np.tile(scenario.headings, (k_end + 1, 1))
+    return Trajectory(t, q, theta, u, sat, scenario.edges, -1, wall)
