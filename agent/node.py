@@ -60,38 +60,57 @@ class AgentNode:
         self._nbrs = {j: _Neighbour() for j in scenario.neighbours()[agent_id]}
         self.drops = DropCounter(f"agent {agent_id}", log)
         self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
-        self.stop_event = threading.Event()
-        self.ticks_done = 0
-
-        block = zenoh.CongestionControl.BLOCK
-        pose_cc = block if mode == "lockstep" else zenoh.CongestionControl.DROP
-        self._pose_pub = session.declare_publisher(keys.pose(ns, agent_id),
-                                                   congestion_control=pose_cc)
-        self._cmd_pub = session.declare_publisher(keys.cmd(ns, agent_id), congestion_control=block)
-        self._querier = session.declare_querier(keys.sense(ns, agent_id), timeout=_RETRY_S)
-        self._subs = [
-            session.declare_subscriber(keys.odom(ns, agent_id), self._on("odom")),
-            session.declare_subscriber(keys.control(ns), self._on("control")),
-            *(session.declare_subscriber(keys.pose(ns, j), self._on("pose")) for j in self._nbrs),
-        ]
-        self._alive_sub = session.liveliness().declare_subscriber(
-            keys.alive_of(ns, "agent"), self._on_alive, history=True)
-        self._stats = StatsReporter(session, keys.stats(ns, "agent", agent_id), "agent",
-                                    agent_id, self.drops)
+        self._lock = threading.Lock()              # neighbours, pending tick, drop counters
         self._odom: msgs.Odom | None = None
         self._odom_at = -float("inf")
         self._pending: int | None = None         # lockstep tick waiting for neighbours
         self._done_tick = -1
         self._last_pose: bytes | None = None
         self._last_cmd: bytes | None = None
+        self.stop_event = threading.Event()
+        self.ticks_done = 0
+
+        block = zenoh.CongestionControl.BLOCK
+        pose_cc = block if mode == "lockstep" else zenoh.CongestionControl.DROP
+        self._pose_pub = session.declare_publisher(keys.pose(ns, agent_id),
+                                                   congestion_control=pose_cc, express=True)
+        self._cmd_pub = session.declare_publisher(keys.cmd(ns, agent_id), congestion_control=block,
+                                                   express=True)
+        self._querier = session.declare_querier(keys.sense(ns, agent_id), timeout=_RETRY_S)
+        self._subs = [
+            session.declare_subscriber(keys.odom(ns, agent_id), self._on("odom")),
+            session.declare_subscriber(keys.control(ns), self._on("control")),
+            *(session.declare_subscriber(keys.pose(ns, j), self._on_pose) for j in self._nbrs),
+        ]
+        self._alive_sub = session.liveliness().declare_subscriber(
+            keys.alive_of(ns, "agent"), self._on_alive, history=True)
+        self._stats = StatsReporter(session, keys.stats(ns, "agent", agent_id), "agent",
+                                    agent_id, self.drops)
         # Declared last: presence means every subscription above is in place.
         self._token = session.liveliness().declare_token(keys.alive(ns, "agent", agent_id))
 
-    # ---- zenoh callbacks: copy bytes into the queue, nothing else -------------------------
+    # ---- zenoh callbacks: decode and store (poses), or queue (the rest); no zenoh calls ----
     def _on(self, kind: str):  # type: ignore[no-untyped-def]
         def handler(sample: zenoh.Sample) -> None:
             self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
         return handler
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            j = keys.agent_id_of(self._ns, key)
+            pose = codec.decode(sample.payload.to_bytes(), msgs.Pose, agent_id=j)
+        except Rejected as exc:
+            with self._lock:
+                self.drops.drop(exc, key)
+            return
+        with self._lock:
+            nb = self._nbrs[j]
+            if nb.pose is None or pose.tick >= nb.pose.tick:
+                nb.pose = pose
+            wake = self._ready_locked()
+        if wake:                                   # only the pose that completes a tick wakes us
+            self._events.put(("ready", key, b""))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         up = b"1" if sample.kind == zenoh.SampleKind.PUT else b"0"
@@ -110,10 +129,7 @@ class AgentNode:
             if parent is not None and parent.orphaned():
                 log.warning("agent %d: launcher gone, exiting", self.agent_id)
                 break
-            if self.mode == "realtime":
-                timeout = max(0.0, next_tick - time.monotonic())
-            else:
-                timeout = 0.25
+            timeout = max(0.0, next_tick - time.monotonic()) if self.mode == "realtime" else 0.25
             try:
                 kind, key, payload = self._events.get(timeout=timeout)
                 self._handle(kind, key, payload)
@@ -124,18 +140,22 @@ class AgentNode:
                 next_tick += self._dt
                 if next_tick < time.monotonic() - self._dt:     # fell behind: do not burst
                     next_tick = time.monotonic() + self._dt
-            self._stats.poll()
-        self._stats.poll(force=True)
+            with self._lock:
+                self._stats.poll()
+        with self._lock:
+            self._stats.poll(force=True)
         return 0
 
     def _handle(self, kind: str, key: str, payload: bytes) -> None:
-        if kind == "stop":
+        if kind == "ready":
+            self._try_lockstep()
             return
         if kind == "alive":
             j = keys.agent_id_of(self._ns, key)
             if j in self._nbrs:
-                self._nbrs[j].alive = payload == b"1"
-                if not self._nbrs[j].alive:
+                with self._lock:
+                    self._nbrs[j].alive = payload == b"1"
+                if payload != b"1":
                     log.warning("agent %d: neighbour %d is gone; keeping its last pose (stale)",
                                 self.agent_id, j)
                 self._try_lockstep()
@@ -143,18 +163,11 @@ class AgentNode:
         try:
             if kind == "odom":
                 self._on_odom(codec.decode(payload, msgs.Odom, agent_id=self.agent_id))
-            elif kind == "pose":
-                j = keys.agent_id_of(self._ns, key)
-                pose = codec.decode(payload, msgs.Pose, agent_id=j)
-                nb = self._nbrs[j]
-                if nb.pose is None or pose.tick >= nb.pose.tick:
-                    nb.pose = pose
-                self._try_lockstep()
-            elif kind == "control":
-                if codec.decode(payload, msgs.Control).command == "stop":
-                    self.stop_event.set()
+            elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
+                self.stop_event.set()
         except Rejected as exc:
-            self.drops.drop(exc, key)
+            with self._lock:
+                self.drops.drop(exc, key)
 
     def _on_odom(self, odom: msgs.Odom) -> None:
         self._odom, self._odom_at = odom, time.monotonic()
@@ -165,27 +178,41 @@ class AgentNode:
                 self._pose_pub.put(self._last_pose)
                 self._cmd_pub.put(self._last_cmd)
             return
-        self._pending = odom.tick
+        with self._lock:
+            self._pending = odom.tick
         self._last_pose = codec.encode(codec.pose(self.agent_id, odom.tick, odom.time,
                                                   np.array([odom.x, odom.y]), odom.theta))
         self._pose_pub.put(self._last_pose)
         self._try_lockstep()
 
-    def _try_lockstep(self) -> None:
+    def _ready_locked(self) -> bool:
+        """Lockstep: the pending tick has pose_k of every live neighbour (hold the lock)."""
         k = self._pending
-        if self.mode != "lockstep" or k is None or self._odom is None:
+        if k is None:
+            return False
+        return all(not nb.alive or (nb.pose is not None and nb.pose.tick >= k)
+                   for nb in self._nbrs.values())
+
+    def _try_lockstep(self) -> None:
+        if self.mode != "lockstep" or self._odom is None:
             return
-        for nb in self._nbrs.values():
-            if nb.alive and (nb.pose is None or nb.pose.tick < k):
-                return                             # still waiting for this neighbour's pose_k
-        offsets = self._scan(self._odom)
+        with self._lock:
+            if not self._ready_locked():
+                return
+            k = self._pending
+        odom = self._odom
+        assert k is not None
+        assert odom.tick == k
+        offsets = self._scan(odom)
         if offsets is None:
             return                                 # the world will retransmit odom_k
-        u, saturated = self._command(self._odom, offsets)
-        self._last_cmd = codec.encode(codec.cmd(self.agent_id, k, self._odom.time, u,
+        u, saturated = self._command(odom, offsets)
+        self._last_cmd = codec.encode(codec.cmd(self.agent_id, k, odom.time, u,
                                                 saturated=saturated))
         self._cmd_pub.put(self._last_cmd)
-        self._pending, self._done_tick = None, k
+        with self._lock:
+            self._pending = None
+        self._done_tick = k
         self.ticks_done += 1
 
     def _realtime_tick(self) -> None:
@@ -217,7 +244,8 @@ class AgentNode:
                 scan = codec.decode(reply.ok.payload.to_bytes(), msgs.Scan,
                                     agent_id=self.agent_id)
             except Rejected as exc:
-                self.drops.drop(exc, str(reply.ok.key_expr))
+                with self._lock:
+                    self.drops.drop(exc, str(reply.ok.key_expr))
                 continue
             if self.mode == "lockstep" and scan.tick != odom.tick:
                 continue
@@ -227,7 +255,8 @@ class AgentNode:
     def _command(self, odom: msgs.Odom,
                  offsets: codec.FloatArray) -> tuple[codec.FloatArray, bool]:
         q_i = np.array([odom.x, odom.y])
-        known = [nb.pose for nb in self._nbrs.values() if nb.pose is not None]
+        with self._lock:
+            known = [nb.pose for nb in self._nbrs.values() if nb.pose is not None]
         nbr_q = np.array([[p.x, p.y] for p in known]).reshape(-1, 2)
         u = control.single_integrator(q_i, nbr_q, offsets, self._potential)
         return control.saturate(u, self._max_speed)

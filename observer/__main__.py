@@ -12,8 +12,8 @@ from pathlib import Path
 if os.environ.get("ZSWARM_RERUN_ANALYTICS") != "1":
     os.environ.setdefault("CI", "1")
 
-from observer.node import ObserverNode  # noqa: E402  (after the environment is set)
-from swarm.process import add_process_args, run_process  # noqa: E402
+from observer.node import ObserverNode
+from swarm.process import add_process_args, run_process
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,11 +21,11 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="Record a run, check it, exit with the verdict.")
     add_process_args(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
     p.add_argument("--timeout", type=float, default=600.0, metavar="S",
                    help="give up (and write what it has) after S seconds")
-    p.add_argument("--log-every", type=int, default=1, metavar="N",
-                   help="log every N-th tick to rerun (the .npz keeps all)")
+    p.add_argument("--log-every", type=int, default=0, metavar="N",
+                   help="log every N-th tick to rerun (the .npz keeps all); default: "
+                        "at most 50 Hz of simulated time")
     return p
 
 

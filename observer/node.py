@@ -37,26 +37,28 @@ class ObserverNode:
         session: an open zenoh session (owned by the caller).
         out: output folder (created).
         mode: ``lockstep`` or ``realtime`` (which checks apply).
-        log_every: log every n-th tick to rerun (the .npz keeps every tick).
+        log_every: log every n-th tick to rerun (the .npz keeps every tick); 0 picks the
+            smallest n that keeps the recording at or below 50 Hz of simulated time.
     """
 
     def __init__(self, scenario: Scenario, session: zenoh.Session, out: Path, mode: str, *,
-                 log_every: int = 1) -> None:
+                 log_every: int = 0) -> None:
         self.scenario, self.out, self.mode = scenario, out, mode
         ns = self._ns = scenario.namespace
         out.mkdir(parents=True, exist_ok=True)
         self.drops = DropCounter("observer", log)
         self.stop_event = threading.Event()
         self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._lock = threading.Lock()              # drop counters (callbacks count too)
         self._rows: dict[int, msgs.Truth] = {}
         self._final: msgs.Truth | None = None
         self._remote: dict[str, dict[str, int]] = {}
-        self._log_every = max(1, log_every)
+        self._log_every = log_every or max(1, round(0.02 / scenario.run.dt))
         self._recorder = Recorder(scenario, out / "run.rrd")
         self._subs = [
             session.declare_subscriber(keys.truth(ns), self._on("truth")),
-            session.declare_subscriber(keys.all_poses(ns), self._on("pose")),
-            session.declare_subscriber(keys.all_cmds(ns), self._on("cmd")),
+            session.declare_subscriber(keys.all_poses(ns), self._validator(msgs.Pose)),
+            session.declare_subscriber(keys.all_cmds(ns), self._validator(msgs.Cmd)),
             session.declare_subscriber(keys.all_stats(ns), self._on("stats")),
             session.declare_subscriber(keys.control(ns), self._on("control")),
         ]
@@ -68,6 +70,24 @@ class ObserverNode:
             self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
         return handler
 
+    def _validator(self, kind: type[msgs.Pose] | type[msgs.Cmd]):  # type: ignore[no-untyped-def]
+        """A callback that validates (and counts) a pose or command in place: the observer
+        keeps nothing of them, so they need not cross to the main thread."""
+        def handler(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            try:
+                i = keys.agent_id_of(self._ns, key)
+                if not 0 <= i < self.scenario.n:
+                    raise Rejected("unknown_id", f"no agent {i}")
+                codec.decode(sample.payload.to_bytes(), kind, agent_id=i)
+            except Rejected as exc:
+                with self._lock:
+                    self.drops.drop(exc, key)
+            except ValueError as exc:
+                with self._lock:
+                    self.drops.drop(Rejected("bad_key", str(exc)), key)
+        return handler
+
     def request_stop(self) -> None:
         self.stop_event.set()
         self._events.put(("stop", "", b""))
@@ -76,20 +96,14 @@ class ObserverNode:
         try:
             if kind == "truth":
                 self._on_truth(codec.decode(payload, msgs.Truth))
-            elif kind in ("pose", "cmd"):
-                i = keys.agent_id_of(self._ns, key)
-                if not 0 <= i < self.scenario.n:
-                    raise Rejected("unknown_id", f"no agent {i}")
-                codec.decode(payload, msgs.Pose if kind == "pose" else msgs.Cmd, agent_id=i)
             elif kind == "stats":
                 st = codec.decode(payload, msgs.Stats)
                 self._remote[f"{st.role}/{st.agent_id}"] = dict(st.dropped)
             elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
                 self.stop_event.set()
         except Rejected as exc:
-            self.drops.drop(exc, key)
-        except ValueError as exc:
-            self.drops.drop(Rejected("bad_key", str(exc)), key)
+            with self._lock:
+                self.drops.drop(exc, key)
 
     def _on_truth(self, msg: msgs.Truth) -> None:
         if len(msg.theta) != self.scenario.n:
@@ -155,7 +169,8 @@ class ObserverNode:
 
     def finish(self, wall_s: float) -> int:
         traj = self.trajectory()
-        dropped = {**self._remote, "observer/0": dict(self.drops.counts)}
+        with self._lock:
+            dropped = {**self._remote, "observer/0": dict(self.drops.counts)}
         dropped = {who: c for who, c in dropped.items() if c}
         expected = self.scenario.run.ticks + 1
         complete = self._final is not None and traj.ticks == expected

@@ -45,6 +45,11 @@ def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if lease_ms is not None:
         c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+    if mode == "client":
+        # Start in any order and survive a router restart: keep retrying the router in the
+        # background instead of failing open().
+        c.insert_json5("connect/timeout_ms", json.dumps(-1))
+        c.insert_json5("connect/exit_on_failure", json.dumps(False))
     return c
 
 

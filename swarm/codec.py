@@ -87,10 +87,9 @@ def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
     if getattr(msg, "schema", None) != msgs.SCHEMA:
         raise Rejected("version", f"{kind.__name__} schema {getattr(msg, 'schema', None)}")
     _check_finite(msg)
-    if agent_id is not None and getattr(msg, "agent_id", agent_id) != agent_id:
-        raise Rejected(
-            "id_mismatch", f"{kind.__name__} says agent {getattr(msg, 'agent_id')}, key {agent_id}"
-        )
+    msg_id = getattr(msg, "agent_id", agent_id)
+    if agent_id is not None and msg_id != agent_id:
+        raise Rejected("id_mismatch", f"{kind.__name__} says agent {msg_id}, key {agent_id}")
     if isinstance(msg, msgs.Truth):
         n = len(msg.theta)
         if not (len(msg.q) == len(msg.u) == 2 * n and len(msg.saturated) == len(msg.alive) == n):

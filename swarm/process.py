@@ -38,6 +38,8 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
     add_bus_args(parser)
     parser.add_argument("--mode", choices=["lockstep", "realtime"], default=None,
                         help="time model (default: the scenario's run.mode)")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="override run.duration [s]")
     parser.add_argument("--log-level", default="INFO")
 
 

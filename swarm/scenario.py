@@ -290,13 +290,13 @@ def _agents(t: _Table, rng: np.random.Generator) -> FloatArray:
         raise r.fail("box", f"must be [low, high] with low < high, got {list(box)}")
     sep = r.get("min_separation", _positive)
     r.done()
-    pts: list[npt.NDArray[np.float64]] = []
+    placed: list[npt.NDArray[np.float64]] = []
     for _ in range(200 * count):
         p = rng.uniform(box[0], box[1], size=2)
-        if all(np.hypot(*(p - o)) >= sep for o in pts):
-            pts.append(p)
-            if len(pts) == count:
-                return np.asarray(pts)
+        if all(np.hypot(*(p - o)) >= sep for o in placed):
+            placed.append(p)
+            if len(placed) == count:
+                return np.asarray(placed)
     raise r.fail("min_separation", f"cannot place {count} agents {sep} m apart in box "
                                    f"{list(box)}")
 
@@ -340,12 +340,14 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     top = _Table(data, "", source)
     name = top.get("name", _str)
     namespace = top.get("namespace", _str, "zswarm")
-    if not _NAMESPACE.match(namespace):
+    if not _NAMESPACE.fullmatch(namespace):  # match() with $ accepts a trailing newline
         raise top.fail("namespace", f"must be key chunks of letters, digits, '_' or '-', "
                                     f"separated by '/', got {namespace!r}")
     kinematics = top.get("kinematics", _choice("single_integrator", "unicycle"),
                          "single_integrator")
     seed = top.get("seed", _int, 0)
+    if seed < 0:  # numpy's default_rng raises a bare ValueError on it
+        raise top.fail("seed", f"must be >= 0, got {seed}")
     rng = np.random.default_rng(seed)
 
     agents_t = top.table("agents", required=True)

@@ -12,7 +12,6 @@ from world.node import WorldNode
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zswarm world", description="Run the simulated world.")
     add_process_args(p)
-    p.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
     p.add_argument("--sense", choices=["odom", "query"], default="odom",
                    help="odom: carry each robot's scan in its odometry (fast; the sense "
                         "queryable is served too); query: agents must ask {ns}/sense/{i}")

@@ -83,10 +83,11 @@ class WorldNode:
         self._grid_tick = 0
 
         block = zenoh.CongestionControl.BLOCK
-        self._odom_pubs = [session.declare_publisher(keys.odom(ns, i), congestion_control=block)
+        self._odom_pubs = [session.declare_publisher(keys.odom(ns, i), congestion_control=block,
+                                                     express=True)
                            for i in range(n)]
         self._truth_pub = session.declare_publisher(keys.truth(ns), congestion_control=block)
-        self._subs = [session.declare_subscriber(keys.all_cmds(ns), self._on("cmd")),
+        self._subs = [session.declare_subscriber(keys.all_cmds(ns), self._on_cmd),
                       session.declare_subscriber(keys.control(ns), self._on("control"))]
         self._alive_sub = session.liveliness().declare_subscriber(
             keys.alive_of(ns, "agent"), self._on_alive, history=True)
@@ -109,6 +110,33 @@ class WorldNode:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         up = b"1" if sample.kind == zenoh.SampleKind.PUT else b"0"
         self._events.put(("alive", str(sample.key_expr), up))
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        """Decode and store a command; wake the loop only when it completes the tick."""
+        key = str(sample.key_expr)
+        try:
+            i = keys.agent_id_of(self._ns, key)
+            if not 0 <= i < self.n:
+                raise Rejected("unknown_id", f"no robot {i}")
+            c = codec.decode(sample.payload.to_bytes(), msgs.Cmd, agent_id=i)
+        except Rejected as exc:
+            with self._lock:
+                self.drops.drop(exc, key)
+            return
+        except ValueError as exc:
+            with self._lock:
+                self.drops.drop(Rejected("bad_key", str(exc)), key)
+            return
+        with self._lock:
+            if c.tick < self._cmd_tick[i]:
+                return
+            self._cmd_tick[i], self._cmd_at[i] = c.tick, time.monotonic()
+            self._u[i] = (c.vx, c.vy)
+            self._sat[i] = c.saturated
+            complete = self.mode == "lockstep" and not (
+                self.alive & (self._cmd_tick < self.tick)).any()
+        if complete:
+            self._events.put(("complete", key, b""))
 
     def request_stop(self) -> None:
         self.stop_event.set()
@@ -161,27 +189,20 @@ class WorldNode:
             except ValueError:
                 return
             if 0 <= i < self.n:
-                self.alive[i] = payload == b"1"
+                with self._lock:
+                    self.alive[i] = payload == b"1"
                 if not self.alive[i]:
                     log.warning("world: robot %d lost its token at tick %d; holding it",
                                 i, self.tick)
             return
+        if kind == "complete":
+            return
         try:
-            if kind == "cmd":
-                i = keys.agent_id_of(self._ns, key)
-                if not 0 <= i < self.n:
-                    raise Rejected("unknown_id", f"no robot {i}")
-                c = codec.decode(payload, msgs.Cmd, agent_id=i)
-                if c.tick >= self._cmd_tick[i]:
-                    self._cmd_tick[i], self._cmd_at[i] = c.tick, time.monotonic()
-                    self._u[i] = (c.vx, c.vy)
-                    self._sat[i] = c.saturated
-            elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
+            if kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
                 self.stop_event.set()
         except Rejected as exc:
-            self.drops.drop(exc, key)
-        except ValueError as exc:
-            self.drops.drop(Rejected("bad_key", str(exc)), key)
+            with self._lock:
+                self.drops.drop(exc, key)
 
     # ---- the run --------------------------------------------------------------------------
     def wait_ready(self, timeout_s: float) -> None:
@@ -263,7 +284,8 @@ class WorldNode:
             self._publish_odom(int(i), grid)
         sent = time.monotonic()
         while True:
-            waiting = np.flatnonzero(self.alive & (self._cmd_tick < k))
+            with self._lock:
+                waiting = np.flatnonzero(self.alive & (self._cmd_tick < k))
             if waiting.size == 0:
                 break
             if self._should_stop():
@@ -273,16 +295,18 @@ class WorldNode:
                     self._publish_odom(int(i), grid)
                 sent = time.monotonic()
             self._drain(self._retransmit)
-        held = ~self.alive | (self._cmd_tick != k)
-        self._u[held] = 0.0                        # a robot without a token holds still
-        self._sat[held] = False
-        self._publish_truth(final=k == ticks)
+        with self._lock:
+            held = ~self.alive | (self._cmd_tick != k)
+            self._u[held] = 0.0                    # a robot without a token holds still
+            self._sat[held] = False
+            self._publish_truth(final=k == ticks)
         if k == ticks:
             self.tick += 1
             return False
-        self.q = single_integrator_step(self.q, self._u, self._dt,
-                                        self.scenario.run.max_speed)
-        self.tick += 1
+        with self._lock:
+            self.q = single_integrator_step(self.q, self._u, self._dt,
+                                            self.scenario.run.max_speed)
+            self.tick += 1
         return True
 
     def _realtime_tick(self, ticks: int, t0: float) -> bool:
@@ -293,16 +317,18 @@ class WorldNode:
             if self._should_stop():
                 return False
         self._drain(0.0)
-        fresh = self.alive & (now - self._cmd_at <= self._cmd_timeout)
-        self._u[~fresh] = 0.0                      # watchdog: stale command, robot stops
-        self._sat[~fresh] = False
-        self._publish_truth(final=k == ticks)
+        with self._lock:
+            fresh = self.alive & (now - self._cmd_at <= self._cmd_timeout)
+            self._u[~fresh] = 0.0                  # watchdog: stale command, robot stops
+            self._sat[~fresh] = False
+            self._publish_truth(final=k == ticks)
         if k == ticks:
             self.tick += 1
             return False
-        self.q = single_integrator_step(self.q, self._u, self._dt,
-                                        self.scenario.run.max_speed)
-        self.tick += 1
+        with self._lock:
+            self.q = single_integrator_step(self.q, self._u, self._dt,
+                                            self.scenario.run.max_speed)
+            self.tick += 1
         grid = self._snapshot()
         for i in np.flatnonzero(self.alive):
             self._publish_odom(int(i), grid)

@@ -15,7 +15,10 @@ class SpatialGrid:
 
     def __init__(self, q: FloatArray, d: float) -> None:
         self.q, self.d, self._d2 = q, d, d * d
-        cells = np.floor(q / d).astype(np.int64)
+        # Cells a hair larger than d: with cells of exactly d, rounding in q / d can put two
+        # bodies exactly d apart two cells apart (x = -1e-17 and x = 1.0 with d = 1), outside
+        # the 3 x 3 search. The margin keeps the search exact while |q| / d < 1e6.
+        cells = np.floor(q / (d * (1.0 + 1e-9))).astype(np.int64)
         self._cell_of = [tuple(c) for c in cells.tolist()]
         self._members: dict[tuple[int, int], list[int]] = {}
         for i, c in enumerate(self._cell_of):
