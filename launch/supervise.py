@@ -16,6 +16,8 @@ from typing import IO
 
 log = logging.getLogger(__name__)
 
+ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+
 
 @dataclass
 class Child:
@@ -47,6 +49,10 @@ class Supervisor:
         path = self.log_dir / f"{name}.log"
         out = path.open("wb")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        # One zenoh RX worker per process: a swarm on a small machine runs a dozen sessions,
+        # and the default two workers each cost context switches on every message (measured
+        # in BENCHMARKS.md). A user's own ZENOH_RUNTIME wins.
+        env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
         proc = subprocess.Popen([sys.executable, "-m", package, *args], stdout=out,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env=env)
