@@ -150,7 +150,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     out: Path = args.out or Path("runs") / scenario.name
     out.mkdir(parents=True, exist_ok=True)
     stop = stop_on_signals()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = args.listen or f"tcp/127.0.0.1:{free_port()}"
     common = ["--connect", endpoint, "--namespace", ns, "--mode", mode,
               "--log-level", args.log_level]
     if args.duration is not None:
@@ -251,6 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=["lockstep", "realtime"], default=None)
     r.add_argument("--namespace", default=None, help="key namespace (default: the scenario's)")
     r.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
+    r.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="where the embedded router listens (default: a free loopback port)")
     r.add_argument("--sense", choices=["odom", "query"], default="odom",
                    help="how agents get their scan (see zswarm world --help)")
     r.add_argument("--timeout", type=float, default=600.0, metavar="S",

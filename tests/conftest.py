@@ -26,3 +26,30 @@ def rng(request: pytest.FixtureRequest) -> np.random.Generator:
     seed = zlib.crc32(request.node.nodeid.encode())
     print(f"rng seed = {seed}")
     return np.random.default_rng(seed)
+
+
+# ---- fixtures of the integration and end-to-end tests --------------------------------------
+import os  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+
+from support import Zswarm, free_port  # noqa: E402
+
+
+@pytest.fixture
+def namespace(request: pytest.FixtureRequest) -> str:
+    """A key namespace of this test alone, so tests cannot see each other's traffic."""
+    return f"t{os.getpid()}x{zlib.crc32(request.node.nodeid.encode()):08x}"
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def zswarm() -> Iterator[Zswarm]:
+    z = Zswarm()
+    try:
+        yield z
+    finally:
+        z.close()

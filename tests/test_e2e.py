@@ -1,0 +1,216 @@
+"""End-to-end: ``zswarm run`` starts a router, the world, the observer and one process per
+agent; these tests check what a user sees: the verdict, the files, equality with the batch
+simulator, robustness to bad messages, and that nothing is left running."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import threading
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+import zenoh
+from support import SCENARIOS, Zswarm, processes_with, wait_until
+
+from swarm import codec, keys, msgs
+from swarm.bus import zenoh_config
+
+pytestmark = pytest.mark.e2e
+
+FIG1 = str(SCENARIOS / "fig1.toml")
+
+
+def _report(out: Path) -> dict:
+    return json.loads((out / "report.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def fig1_batch(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``zswarm simulate`` of fig1, shared by the tests that compare against it."""
+    out = tmp_path_factory.mktemp("fig1-batch")
+    z = Zswarm()
+    try:
+        r = z.run("simulate", FIG1, "--out", str(out))
+    finally:
+        z.close()
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out
+
+
+def test_simulate_writes_the_three_files_and_passes(fig1_batch: Path) -> None:
+    report = _report(fig1_batch)
+    assert report["passed"] is True
+    assert set(report["checks"]) == {"collision_free", "converged", "lyapunov_nonincreasing",
+                                     "center_fixed", "size_bound"}
+    traj = np.load(fig1_batch / "trajectory.npz")
+    k = report["ticks"]
+    assert traj["t"].shape == (k,)
+    assert traj["q"].shape == (k, 9, 2)
+    assert traj["theta"].shape == (k, 9)
+    assert traj["u"].shape == (k, 9, 2)
+    assert traj["edges"].shape[1] == 2
+    assert int(traj["leader"]) == -1
+    assert (fig1_batch / "run.rrd").stat().st_size > 0
+
+
+def test_run_lockstep_equals_simulate_and_passes(zswarm: Zswarm, tmp_path: Path,
+                                                 namespace: str, fig1_batch: Path) -> None:
+    out = tmp_path / "run"
+    r = zswarm.run("run", FIG1, "--mode", "lockstep", "--out", str(out),
+                   "--namespace", namespace)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "verdict: PASSED" in r.stdout
+    assert f"rerun {out / 'run.rrd'}" in r.stdout
+    assert "min distance" in r.stdout      # live progress
+    assert "max speed" in r.stdout
+    report = _report(out)
+    assert report["passed"]
+    assert report["complete"]
+    for name in ("collision_free", "converged", "lyapunov_nonincreasing", "center_fixed",
+                 "size_bound"):
+        assert report["checks"][name]["passed"], name
+    assert report["saturation_engaged"] is False
+    assert report["center_drift"] <= 1e-9
+    run, batch = np.load(out / "trajectory.npz"), np.load(fig1_batch / "trajectory.npz")
+    assert run["q"].shape == batch["q"].shape
+    assert np.abs(run["q"] - batch["q"]).max() <= 1e-9
+    assert np.abs(run["u"] - batch["u"]).max() <= 1e-9
+    assert sorted(p.name for p in (out / "logs").iterdir()) == sorted(
+        ["world.log", "observer.log", *(f"agent-{i}.log" for i in range(9))])
+
+
+def test_run_lockstep_with_sense_queries_equals_simulate(zswarm: Zswarm, tmp_path: Path,
+                                                         namespace: str,
+                                                         fig1_batch: Path) -> None:
+    """The contract path: agents ask {ns}/sense/{i}; same numbers as the scan in odometry."""
+    out = tmp_path / "run"
+    r = zswarm.run("run", FIG1, "--sense", "query", "--out", str(out),
+                   "--namespace", namespace)
+    assert r.returncode == 0, r.stdout + r.stderr
+    run, batch = np.load(out / "trajectory.npz"), np.load(fig1_batch / "trajectory.npz")
+    assert run["q"].shape == batch["q"].shape
+    assert np.abs(run["q"] - batch["q"]).max() <= 1e-9
+
+
+def test_run_realtime_converges_without_collision(zswarm: Zswarm, tmp_path: Path,
+                                                  namespace: str) -> None:
+    out = tmp_path / "rt"
+    r = zswarm.run("run", FIG1, "--mode", "realtime", "--out", str(out),
+                   "--namespace", namespace)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = _report(out)
+    assert report["mode"] == "realtime"
+    assert report["checks"]["collision_free"]["passed"]
+    assert report["checks"]["converged"]["passed"]
+    assert "center_fixed" not in report["checks"]      # Lemma 3 needs simultaneous updates
+
+
+def _inject_rogue_messages(endpoint: str, ns: str, started: threading.Event,
+                           sent: list[str]) -> None:
+    """Once the run is ticking: garbage, a NaN pose, and a pose under another agent's key."""
+    with zenoh.open(zenoh_config("client", connect=[endpoint])) as s:
+        truth = s.declare_subscriber(keys.truth(ns), zenoh.handlers.RingChannel(1))
+        assert wait_until(lambda: truth.try_recv() is not None, timeout_s=60)
+        pub = s.declare_publisher(keys.pose(ns, 3),
+                                  congestion_control=zenoh.CongestionControl.BLOCK)
+        assert wait_until(lambda: pub.matching_status.matching, timeout_s=10)
+        pub.put(b"\xc1 this is not msgpack")
+        sent.append("garbage")
+        pub.put(msgspec.msgpack.encode(msgs.Pose(msgs.SCHEMA, 3, 1, 0.0, math.nan, 0.0, 0.0)))
+        sent.append("nan")
+        pub.put(codec.encode(codec.pose(5, 1, 0.0, np.array([0.0, 0.0]))))   # 5 on 3's key
+        sent.append("spoof")
+        started.set()
+        truth.undeclare()
+
+
+def test_run_drops_and_counts_bad_messages_and_still_passes(zswarm: Zswarm, tmp_path: Path,
+                                                            namespace: str, endpoint: str,
+                                                            fig1_batch: Path) -> None:
+    out = tmp_path / "rogue"
+    sent: list[str] = []
+    done = threading.Event()
+    rogue = threading.Thread(target=_inject_rogue_messages,
+                             args=(endpoint, namespace, done, sent), daemon=True)
+    rogue.start()
+    r = zswarm.run("run", FIG1, "--out", str(out), "--namespace", namespace,
+                   "--listen", endpoint)
+    rogue.join(timeout=30)
+    assert sent == ["garbage", "nan", "spoof"], "the rogue client did not get to publish"
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = _report(out)
+    assert report["passed"]
+    expected = {"decode": 1, "nonfinite": 1, "id_mismatch": 1}
+    assert report["dropped"]["observer/0"] == expected
+    # Agent 3's communication neighbours subscribe to its pose key: each dropped all three.
+    for j in (2, 4, 8):
+        assert report["dropped"][f"agent/{j}"] == expected, report["dropped"]
+    assert report["dropped_total"] == 4 * 3
+    assert "dropped message on" in (out / "logs" / "agent-2.log").read_text()
+    run, batch = np.load(out / "trajectory.npz"), np.load(fig1_batch / "trajectory.npz")
+    assert np.abs(run["q"] - batch["q"]).max() <= 1e-9       # nothing bad got through
+
+
+def test_run_split_graph_each_component_keeps_its_centre(zswarm: Zswarm, tmp_path: Path,
+                                                         namespace: str) -> None:
+    out = tmp_path / "split"
+    r = zswarm.run("run", str(SCENARIOS / "split.toml"), "--out", str(out),
+                   "--namespace", namespace)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = _report(out)
+    assert len(report["components"]) == 2
+    for comp in report["components"]:
+        assert comp["center_drift"] <= 1e-9
+        assert comp["beta_max"] <= comp["beta_max_bound"]
+
+
+def test_sigint_to_run_leaves_no_process_behind(zswarm: Zswarm, tmp_path: Path,
+                                                namespace: str) -> None:
+    proc = zswarm.start("run", FIG1, "--mode", "realtime", "--duration", "120",
+                        "--out", str(tmp_path / "int"), "--namespace", namespace)
+    assert proc.stdout is not None
+    seen: list[str] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            seen.append(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
+    children = processes_with(namespace)
+    assert len(children) >= 12                 # launcher + world + observer + 9 agents
+    os.kill(proc.pid, signal.SIGINT)
+    try:
+        code = proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        pytest.fail("zswarm run did not exit within 30 s of SIGINT")
+    assert code == 130
+    assert wait_until(lambda: not processes_with(namespace), timeout_s=10), \
+        processes_with(namespace)
+
+
+def test_run_refuses_a_bad_scenario_before_starting(zswarm: Zswarm, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(Path(FIG1).read_text().replace("dt = 0.01", "dt = -0.01"))
+    r = zswarm.run("run", str(bad), "--out", str(tmp_path / "never"))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "run.dt" in lines[0]
+    assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.parametrize("package", ["agent", "world", "observer", "launch"])
+def test_every_process_package_runs_as_a_module(package: str) -> None:
+    r = subprocess.run([os.sys.executable, "-m", package, "--help"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "usage:" in r.stdout
