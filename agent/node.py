@@ -82,8 +82,9 @@ class AgentNode:
             session.declare_subscriber(keys.control(ns), self._on("control")),
             *(session.declare_subscriber(keys.pose(ns, j), self._on_pose) for j in self._nbrs),
         ]
-        self._alive_sub = session.liveliness().declare_subscriber(
-            keys.alive_of(ns, "agent"), self._on_alive, history=True)
+        # Presence of the communication set only: this agent watches nobody else.
+        self._alive_subs = [session.liveliness().declare_subscriber(
+            keys.alive(ns, "agent", j), self._on_alive, history=True) for j in self._nbrs]
         self._stats = StatsReporter(session, keys.stats(ns, "agent", agent_id), "agent",
                                     agent_id, self.drops)
         # Declared last: presence means every subscription above is in place.
@@ -266,4 +267,5 @@ class AgentNode:
         self._token.undeclare()
         for sub in self._subs:
             sub.undeclare()
-        self._alive_sub.undeclare()
+        for sub in self._alive_subs:
+            sub.undeclare()

@@ -1,0 +1,69 @@
+"""The launcher's own checks: the stiffness warning, and refusals with exit status 2."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+from support import SCENARIOS, Zswarm
+
+from launch.cli import warn_stiffness
+from swarm.scenario import load_scenario, parse_scenario
+
+# The paper's Fig. 1 parameters: d^2 = 1e-5, h = 1, a = (4/27) 1e-15, agents micrometres apart.
+PAPER_SCALE = {
+    "name": "paper-scale",
+    "graph": {"kind": "ring"},
+    "agents": {"positions": [[0.0, 0.0], [4e-3, 0.0], [2e-3, 3e-3], [-1e-3, 3e-3]]},
+    "potential": {"kind": "paper", "d": math.sqrt(1e-5), "h": 1.0},
+    "run": {"dt": 0.01, "duration": 0.05},
+}
+
+
+def test_stiffness_warning_fires_at_paper_scale(capsys: pytest.CaptureFixture[str]) -> None:
+    ratio = warn_stiffness(parse_scenario(PAPER_SCALE))
+    err = capsys.readouterr().err
+    assert ratio > 1e3
+    assert "warning: dt = 0.01 s is large" in err
+    assert err.count("\n") == 1
+
+
+def test_stiffness_warning_is_silent_for_fig1(capsys: pytest.CaptureFixture[str]) -> None:
+    ratio = warn_stiffness(load_scenario(SCENARIOS / "fig1.toml"))
+    assert ratio < 1.0
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.e2e
+def test_simulate_warns_at_paper_scale(zswarm: Zswarm, tmp_path: Path) -> None:
+    path = tmp_path / "paper.toml"
+    path.write_text(
+        'name = "paper-scale"\n[graph]\nkind = "ring"\n'
+        '[agents]\npositions = [[0.0, 0.0], [4e-3, 0.0], [2e-3, 3e-3], [-1e-3, 3e-3]]\n'
+        f'[potential]\nkind = "paper"\nd = {math.sqrt(1e-5)!r}\nh = 1.0\n'
+        '[run]\ndt = 0.01\nduration = 0.05\n')
+    r = zswarm.run("simulate", str(path), "--out", str(tmp_path / "out"))
+    assert "large against the potential's stiffness" in r.stderr
+    assert (tmp_path / "out" / "report.json").exists()
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize(("edit", "field"), [
+    (("kinematics = \"single_integrator\"", "kinematics = \"hovercraft\""), "kinematics"),
+    (("k = 0.05", "k = -1.0"), "potential.k"),
+    (("[0, 1], [1, 2]", "[0, 1], [1, 20]"), "graph.edges[1]"),
+    (("seed = 1", "seed = 1\ncolour = \"red\""), "colour"),
+])
+def test_simulate_refuses_bad_scenarios_naming_the_field(zswarm: Zswarm, tmp_path: Path,
+                                                         edit: tuple[str, str],
+                                                         field: str) -> None:
+    text = (SCENARIOS / "fig1.toml").read_text()
+    assert edit[0] in text
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace(edit[0], edit[1], 1))
+    r = zswarm.run("simulate", str(bad), "--out", str(tmp_path / "out"))
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert f": {field}:" in r.stderr
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,194 @@
+"""Integration: each node in-process against real zenoh sessions on loopback (a router
+session and one client session per node, multicast off, a namespace per test)."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from support import wait_until
+
+from agent.node import AgentNode
+from observer.node import ObserverNode
+from swarm import codec, keys, msgs
+from swarm.bus import zenoh_config
+from swarm.scenario import Scenario, parse_scenario
+from world.node import BarrierTimeout, WorldNode
+from world.sensing import SpatialGrid
+from world.sim import simulate
+
+pytestmark = pytest.mark.integration
+
+
+def _scenario(namespace: str, **run: object) -> Scenario:
+    return parse_scenario({
+        "name": "tri", "namespace": namespace,
+        "graph": {"kind": "path"},
+        "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4]]},
+        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+        "run": {"dt": 0.01, "duration": 0.5, "max_speed": 5.0, **run},
+    })
+
+
+@pytest.fixture
+def router(endpoint: str) -> Iterator[str]:
+    with zenoh.open(zenoh_config("router", listen=[endpoint])):
+        yield endpoint
+
+
+@pytest.fixture
+def sessions(router: str) -> Iterator[list[zenoh.Session]]:
+    """Opens client sessions on demand (``sessions.append(...)`` style through ``open``)."""
+    opened: list[zenoh.Session] = []
+    yield opened
+    for s in opened:
+        s.close()
+
+
+def _client(router: str, opened: list[zenoh.Session]) -> zenoh.Session:
+    s = zenoh.open(zenoh_config("client", connect=[router]))
+    opened.append(s)
+    return s
+
+
+def _serve(node: object, results: dict[str, int], name: str) -> threading.Thread:
+    t = threading.Thread(target=lambda: results.__setitem__(name, node.run()), daemon=True)
+    t.start()
+    return t
+
+
+def test_lockstep_nodes_in_process_equal_the_batch_simulator(
+        router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path) -> None:
+    sc = _scenario(namespace)
+    observer = ObserverNode(sc, _client(router, sessions), tmp_path, "lockstep")
+    agents = [AgentNode(sc, i, _client(router, sessions), "lockstep") for i in range(sc.n)]
+    world = WorldNode(sc, _client(router, sessions), "lockstep", scan_in_odom=False)
+    results: dict[str, int] = {}
+    threads = [_serve(a, results, f"agent{i}") for i, a in enumerate(agents)]
+    threads.append(_serve(world, results, "world"))
+    try:
+        code = observer.run(timeout_s=60)
+    finally:
+        for node in (world, *agents):
+            node.request_stop()
+        for t in threads:
+            t.join(timeout=10)
+        for node in (world, *agents, observer):
+            node.close()
+    assert results == {"world": 0, **{f"agent{i}": 0 for i in range(sc.n)}}
+    report = observer.report
+    assert report is not None
+    assert report["complete"]
+    # 0.5 s is too short to converge: every other check passes, and the verdict says so.
+    assert {k: c["passed"] for k, c in report["checks"].items()} == {
+        "collision_free": True, "converged": False, "lyapunov_nonincreasing": True,
+        "size_bound": True, "center_fixed": True}
+    assert code == 1
+    traj, batch = observer.trajectory(), simulate(sc)
+    assert traj.q.shape == batch.q.shape
+    assert np.abs(traj.q - batch.q).max() <= 1e-12
+    assert all(a.ticks_done == sc.run.ticks + 1 for a in agents)
+    assert (tmp_path / "trajectory.npz").exists()
+    assert (tmp_path / "report.json").exists()
+
+
+def test_world_serves_the_range_scan_of_the_asking_robot(
+        router: str, sessions: list[zenoh.Session], namespace: str) -> None:
+    sc = _scenario(namespace)
+    world = WorldNode(sc, _client(router, sessions), "lockstep")
+    asker = _client(router, sessions)
+    try:
+        replies = list(asker.get(keys.sense(namespace, 1), timeout=5.0))
+        assert len(replies) == 1
+        assert replies[0].ok is not None
+        scan = codec.decode(replies[0].ok.payload.to_bytes(), msgs.Scan, agent_id=1)
+        expected = SpatialGrid(sc.positions, sc.potential.d).offsets(1)
+        assert scan.tick == 0
+        np.testing.assert_array_equal(codec.offsets_array(scan.offsets), expected)
+        assert len(expected) == 2                  # both others are within d of agent 1
+    finally:
+        world.close()
+
+
+def test_world_start_barrier_times_out_without_agents(
+        router: str, sessions: list[zenoh.Session], namespace: str) -> None:
+    world = WorldNode(_scenario(namespace), _client(router, sessions), "lockstep")
+    try:
+        with pytest.raises(BarrierTimeout, match=r"agents missing \[0, 1, 2\]"):
+            world.wait_ready(timeout_s=0.5)
+    finally:
+        world.close()
+
+
+def test_agent_commands_zero_on_stale_odometry(
+        router: str, sessions: list[zenoh.Session], namespace: str) -> None:
+    sc = _scenario(namespace, mode="realtime")
+    agent = AgentNode(sc, 0, _client(router, sessions), "realtime", stale_s=0.2)
+    test = _client(router, sessions)
+    cmds = test.declare_subscriber(keys.cmd(namespace, 0), zenoh.handlers.FifoChannel(4096))
+    odom = test.declare_publisher(keys.odom(namespace, 0))
+    world_scan = np.array([[0.8, 0.1]])
+    results: dict[str, int] = {}
+    thread = _serve(agent, results, "agent")
+    try:
+        assert wait_until(lambda: odom.matching_status.matching, timeout_s=5)
+        msg = codec.encode(codec.odom(0, 0, 0.0, sc.positions[0], 0.0, world_scan))
+        got: list[msgs.Cmd] = []
+
+        def moving() -> bool:
+            odom.put(msg)
+            while (s := cmds.try_recv()) is not None:
+                got.append(codec.decode(s.payload.to_bytes(), msgs.Cmd, agent_id=0))
+            return any(c.vx != 0.0 for c in got)
+
+        assert wait_until(moving, timeout_s=5, poll_s=0.01)   # fresh odometry: it moves
+        got.clear()
+
+        def stopped() -> bool:                     # no more odometry: it must stop
+            while (s := cmds.try_recv()) is not None:
+                got.append(codec.decode(s.payload.to_bytes(), msgs.Cmd, agent_id=0))
+            return len(got) >= 3 and all(c.vx == c.vy == 0.0 for c in got[-3:])
+
+        assert wait_until(stopped, timeout_s=5)
+    finally:
+        agent.request_stop()
+        thread.join(timeout=5)
+        agent.close()
+    assert results == {"agent": 0}
+
+
+def test_world_watchdog_stops_a_robot_whose_commands_stop(
+        router: str, sessions: list[zenoh.Session], namespace: str) -> None:
+    sc = _scenario(namespace, mode="realtime", duration=30.0)
+    world = WorldNode(sc, _client(router, sessions), "realtime", expect_observer=False,
+                      cmd_timeout_s=0.1)
+    test = _client(router, sessions)
+    tokens = [test.liveliness().declare_token(keys.alive(namespace, "agent", i))
+              for i in range(sc.n)]
+    odoms = [test.declare_subscriber(keys.odom(namespace, i), zenoh.handlers.RingChannel(1))
+             for i in range(sc.n)]
+    truth = test.declare_subscriber(keys.truth(namespace), zenoh.handlers.RingChannel(1))
+    cmd = test.declare_publisher(keys.cmd(namespace, 0),
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
+    results: dict[str, int] = {}
+    thread = _serve(world, results, "world")
+    try:
+        def u0() -> float:
+            s = truth.try_recv()
+            return np.nan if s is None else codec.truth_arrays(
+                codec.decode(s.payload.to_bytes(), msgs.Truth))[2][0, 0]
+
+        assert wait_until(lambda: odoms[0].try_recv() is not None, timeout_s=10)
+        cmd.put(codec.encode(codec.cmd(0, 0, 0.0, np.array([0.3, 0.0]))))
+        assert wait_until(lambda: u0() == 0.3, timeout_s=5)      # the command is applied
+        assert wait_until(lambda: u0() == 0.0, timeout_s=5)      # then the watchdog stops it
+    finally:
+        world.request_stop()
+        thread.join(timeout=5)
+        world.close()
+        del tokens
+    assert results == {"world": 0}
