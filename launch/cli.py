@@ -111,7 +111,9 @@ def cmd_router(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     with session:
         log.info("router: listening on %s", ", ".join(listen) or "the config's endpoints")
-        stop.wait()
+        while not stop.wait(0.5):                  # wake now and then: signals run promptly
+            pass
+        log.info("router: stopping")
     return 0
 
 

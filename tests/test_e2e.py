@@ -214,3 +214,35 @@ def test_every_process_package_runs_as_a_module(package: str) -> None:
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "usage:" in r.stdout
+
+
+def test_processes_started_by_hand_in_any_order_run_to_a_verdict(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,
+        fig1_batch: Path) -> None:
+    """Agents first, router last: clients keep retrying the router and the world's start
+    barrier holds until every agent and the observer are present."""
+    common = ["--connect", endpoint, "--namespace", namespace, "--mode", "lockstep"]
+    agents = [zswarm.start("agent", FIG1, "--id", str(i), *common) for i in range(9)]
+    observer = zswarm.start("observer", FIG1, "--out", str(tmp_path / "hand"), *common)
+    world = zswarm.start("world", FIG1, *common)
+    router = zswarm.start("router", "--listen", endpoint)
+    try:
+        assert observer.wait(timeout=180) == 0, observer.communicate()[1]
+    finally:
+        for p in (*agents, world, router):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        codes = [p.wait(timeout=30) for p in (*agents, world, router)]
+    assert codes == [0] * 11                    # each shuts down cleanly on SIGINT
+    run, batch = np.load(tmp_path / "hand" / "trajectory.npz"), np.load(
+        fig1_batch / "trajectory.npz")
+    assert np.abs(run["q"] - batch["q"]).max() <= 1e-9
+
+
+def test_run_timeout_stops_everything(zswarm: Zswarm, tmp_path: Path, namespace: str) -> None:
+    r = zswarm.run("run", FIG1, "--mode", "realtime", "--duration", "300", "--timeout", "8",
+                   "--out", str(tmp_path / "slow"), "--namespace", namespace)
+    assert r.returncode == 3
+    assert "timed out" in r.stderr
+    assert wait_until(lambda: not processes_with(namespace), timeout_s=10), \
+        processes_with(namespace)
