@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+import zenoh
+
 from agent.node import AgentNode
 from swarm.process import add_process_args, run_process
+from swarm.scenario import Scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
-    def make(scenario, session):  # type: ignore[no-untyped-def]
+    def make(scenario: Scenario, session: zenoh.Session) -> AgentNode:
         if not 0 <= args.agent_id < scenario.n:
             raise NotImplementedError(f"--id {args.agent_id}: the scenario has agents "
                                       f"0..{scenario.n - 1}")

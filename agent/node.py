@@ -12,7 +12,6 @@ delays the tick. Realtime: every dt, with the latest data held; stale odometry â
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -22,7 +21,7 @@ import numpy as np
 import zenoh
 
 from swarm import codec, control, keys, msgs
-from swarm.bus import StatsReporter
+from swarm.bus import Inbox, StatsReporter
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -59,7 +58,7 @@ class AgentNode:
         ns = self._ns = scenario.namespace
         self._nbrs = {j: _Neighbour() for j in scenario.neighbours()[agent_id]}
         self.drops = DropCounter(f"agent {agent_id}", log)
-        self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._events = Inbox()
         self._lock = threading.Lock()              # neighbours, pending tick, drop counters
         self._odom: msgs.Odom | None = None
         self._odom_at = -float("inf")
@@ -78,24 +77,21 @@ class AgentNode:
                                                    express=True)
         self._querier = session.declare_querier(keys.sense(ns, agent_id), timeout=_RETRY_S)
         self._subs = [
-            session.declare_subscriber(keys.odom(ns, agent_id), self._on("odom")),
-            session.declare_subscriber(keys.control(ns), self._on("control")),
+            session.declare_subscriber(keys.odom(ns, agent_id), self._events.handler("odom")),
+            session.declare_subscriber(keys.control(ns), self._events.handler("control")),
             *(session.declare_subscriber(keys.pose(ns, j), self._on_pose) for j in self._nbrs),
         ]
         # Presence of the communication set only: this agent watches nobody else.
-        self._alive_subs = [session.liveliness().declare_subscriber(
-            keys.alive(ns, "agent", j), self._on_alive, history=True) for j in self._nbrs]
+        self._alive_subs = [
+            session.liveliness().declare_subscriber(keys.alive(ns, "agent", j),
+                                                    self._events.liveliness(), history=True)
+            for j in self._nbrs]
         self._stats = StatsReporter(session, keys.stats(ns, "agent", agent_id), "agent",
                                     agent_id, self.drops)
         # Declared last: presence means every subscription above is in place.
         self._token = session.liveliness().declare_token(keys.alive(ns, "agent", agent_id))
 
     # ---- zenoh callbacks: decode and store (poses), or queue (the rest); no zenoh calls ----
-    def _on(self, kind: str):  # type: ignore[no-untyped-def]
-        def handler(sample: zenoh.Sample) -> None:
-            self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
-        return handler
-
     def _on_pose(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
@@ -111,16 +107,12 @@ class AgentNode:
                 nb.pose = pose
             wake = self._ready_locked()
         if wake:                                   # only the pose that completes a tick wakes us
-            self._events.put(("ready", key, b""))
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        up = b"1" if sample.kind == zenoh.SampleKind.PUT else b"0"
-        self._events.put(("alive", str(sample.key_expr), up))
+            self._events.put("ready", key)
 
     def request_stop(self) -> None:
         """Thread- and signal-safe: ask the loop to exit."""
         self.stop_event.set()
-        self._events.put(("stop", "", b""))
+        self._events.put("stop")
 
     # ---- the loop -------------------------------------------------------------------------
     def run(self, *, parent: ParentWatch | None = None) -> int:
@@ -131,11 +123,9 @@ class AgentNode:
                 log.warning("agent %d: launcher gone, exiting", self.agent_id)
                 break
             timeout = max(0.0, next_tick - time.monotonic()) if self.mode == "realtime" else 0.25
-            try:
-                kind, key, payload = self._events.get(timeout=timeout)
-                self._handle(kind, key, payload)
-            except queue.Empty:
-                pass
+            event = self._events.get(timeout)
+            if event is not None:
+                self._handle(*event)
             if self.mode == "realtime" and time.monotonic() >= next_tick:
                 self._realtime_tick()
                 next_tick += self._dt

@@ -8,9 +8,9 @@ messages show in the report), and every process's drop counters.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ import zenoh
 from observer.recorder import Recorder, write_report, write_trajectory
 from observer.report import build_report
 from swarm import codec, keys, metrics, msgs
+from swarm.bus import Inbox
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -48,7 +49,7 @@ class ObserverNode:
         out.mkdir(parents=True, exist_ok=True)
         self.drops = DropCounter("observer", log)
         self.stop_event = threading.Event()
-        self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._events = Inbox()
         self._lock = threading.Lock()              # drop counters (callbacks count too)
         self._rows: dict[int, msgs.Truth] = {}
         self._final: msgs.Truth | None = None
@@ -56,21 +57,17 @@ class ObserverNode:
         self._log_every = log_every or max(1, round(0.02 / scenario.run.dt))
         self._recorder = Recorder(scenario, out / "run.rrd")
         self._subs = [
-            session.declare_subscriber(keys.truth(ns), self._on("truth")),
+            session.declare_subscriber(keys.truth(ns), self._events.handler("truth")),
             session.declare_subscriber(keys.all_poses(ns), self._validator(msgs.Pose)),
             session.declare_subscriber(keys.all_cmds(ns), self._validator(msgs.Cmd)),
-            session.declare_subscriber(keys.all_stats(ns), self._on("stats")),
-            session.declare_subscriber(keys.control(ns), self._on("control")),
+            session.declare_subscriber(keys.all_stats(ns), self._events.handler("stats")),
+            session.declare_subscriber(keys.control(ns), self._events.handler("control")),
         ]
         self._token = session.liveliness().declare_token(keys.alive(ns, "observer"))
         self.report: dict[str, Any] | None = None
 
-    def _on(self, kind: str):  # type: ignore[no-untyped-def]
-        def handler(sample: zenoh.Sample) -> None:
-            self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
-        return handler
-
-    def _validator(self, kind: type[msgs.Pose] | type[msgs.Cmd]):  # type: ignore[no-untyped-def]
+    def _validator(self, kind: type[msgs.Pose] | type[msgs.Cmd]
+                   ) -> Callable[[zenoh.Sample], None]:
         """A callback that validates (and counts) a pose or command in place: the observer
         keeps nothing of them, so they need not cross to the main thread."""
         def handler(sample: zenoh.Sample) -> None:
@@ -90,7 +87,7 @@ class ObserverNode:
 
     def request_stop(self) -> None:
         self.stop_event.set()
-        self._events.put(("stop", "", b""))
+        self._events.put("stop")
 
     def _handle(self, kind: str, key: str, payload: bytes) -> None:
         try:
@@ -153,17 +150,14 @@ class ObserverNode:
             if parent is not None and parent.orphaned():
                 log.warning("observer: launcher gone, writing what it has")
                 break
-            try:
-                self._handle(*self._events.get(timeout=0.2))
-            except queue.Empty:
+            event = self._events.get(0.2)
+            if event is None:
                 continue
+            self._handle(*event)
             if first_at is None and self._rows:
                 first_at = time.monotonic()
-        while True:                                # take in what is already queued
-            try:
-                self._handle(*self._events.get_nowait())
-            except queue.Empty:
-                break
+        while (event := self._events.get_nowait()) is not None:    # what is already queued
+            self._handle(*event)
         wall = time.monotonic() - (first_at if first_at is not None else start)
         return self.finish(wall)
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import time
 from collections.abc import Callable, Sequence
 
@@ -16,7 +17,8 @@ import zenoh
 from swarm import codec, msgs
 from swarm.drops import DropCounter
 
-__all__ = ["StatsReporter", "add_bus_args", "config_from_args", "wait_until", "zenoh_config"]
+__all__ = ["Inbox", "StatsReporter", "add_bus_args", "config_from_args", "wait_until",
+           "zenoh_config"]
 
 
 def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
@@ -98,3 +100,46 @@ class StatsReporter:
         self._sent_version, self._last = self._drops.version, now
         self._pub.put(codec.encode(msgs.Stats(msgs.SCHEMA, self._role, self._id,
                                               dict(self._drops.counts))))
+
+
+Event = tuple[str, str, bytes]
+
+
+class Inbox:
+    """The one queue between a node's zenoh callbacks and its loop.
+
+    Callbacks only copy ``(kind, key, payload)`` in (no zenoh calls, no work); the node's
+    loop takes events out and does the work on its own thread.
+    """
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue[Event] = queue.SimpleQueue()
+
+    def handler(self, kind: str) -> Callable[[zenoh.Sample], None]:
+        """A subscriber callback queueing ``(kind, key, payload bytes)``."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._q.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+        return on_sample
+
+    def liveliness(self, kind: str = "alive") -> Callable[[zenoh.Sample], None]:
+        """A liveliness callback queueing ``(kind, key, b"1")`` on PUT, ``b"0"`` on DELETE."""
+        def on_token(sample: zenoh.Sample) -> None:
+            up = b"1" if sample.kind == zenoh.SampleKind.PUT else b"0"
+            self._q.put((kind, str(sample.key_expr), up))
+        return on_token
+
+    def put(self, kind: str, key: str = "", payload: bytes = b"") -> None:
+        self._q.put((kind, key, payload))
+
+    def get(self, timeout: float) -> Event | None:
+        """The next event, or None after ``timeout`` [s]."""
+        try:
+            return self._q.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return None
+
+    def get_nowait(self) -> Event | None:
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None

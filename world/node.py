@@ -16,7 +16,6 @@ than ``cmd_timeout_s``: the motor driver's watchdog stops the robot), then publi
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from typing import Literal
@@ -25,7 +24,7 @@ import numpy as np
 import zenoh
 
 from swarm import codec, keys, msgs
-from swarm.bus import StatsReporter
+from swarm.bus import Inbox, StatsReporter
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -73,7 +72,7 @@ class WorldNode:
         self.drops = DropCounter("world", log)
         self.stop_event = threading.Event()
         self.alive = np.zeros(n, dtype=bool)
-        self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._events = Inbox()
         self._u = np.zeros((n, 2))
         self._sat = np.zeros(n, dtype=bool)
         self._cmd_tick = np.full(n, -1)
@@ -88,11 +87,11 @@ class WorldNode:
                            for i in range(n)]
         self._truth_pub = session.declare_publisher(keys.truth(ns), congestion_control=block)
         self._subs = [session.declare_subscriber(keys.all_cmds(ns), self._on_cmd),
-                      session.declare_subscriber(keys.control(ns), self._on("control"))]
+                      session.declare_subscriber(keys.control(ns), self._events.handler("control"))]
         self._alive_sub = session.liveliness().declare_subscriber(
-            keys.alive_of(ns, "agent"), self._on_alive, history=True)
+            keys.alive_of(ns, "agent"), self._events.liveliness(), history=True)
         self._observer_sub = session.liveliness().declare_subscriber(
-            keys.alive(ns, "observer"), self._on_alive, history=True)
+            keys.alive(ns, "observer"), self._events.liveliness(), history=True)
         self.observer_alive = False
         self._sense = session.declare_queryable(keys.all_sense(ns),
                                                 zenoh.handlers.FifoChannel(1024))
@@ -101,15 +100,6 @@ class WorldNode:
         self._sense_thread.start()
         self._stats = StatsReporter(session, keys.stats(ns, "world"), "world", 0, self.drops)
         self._token = session.liveliness().declare_token(keys.alive(ns, "world"))
-
-    def _on(self, kind: str):  # type: ignore[no-untyped-def]
-        def handler(sample: zenoh.Sample) -> None:
-            self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
-        return handler
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        up = b"1" if sample.kind == zenoh.SampleKind.PUT else b"0"
-        self._events.put(("alive", str(sample.key_expr), up))
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         """Decode and store a command; wake the loop only when it completes the tick."""
@@ -136,11 +126,11 @@ class WorldNode:
             complete = self.mode == "lockstep" and not (
                 self.alive & (self._cmd_tick < self.tick)).any()
         if complete:
-            self._events.put(("complete", key, b""))
+            self._events.put("complete", key)
 
     def request_stop(self) -> None:
         self.stop_event.set()
-        self._events.put(("stop", "", b""))
+        self._events.put("stop")
 
     # ---- sensing --------------------------------------------------------------------------
     def _serve_sense(self) -> None:
@@ -166,16 +156,10 @@ class WorldNode:
     # ---- events ---------------------------------------------------------------------------
     def _drain(self, timeout: float) -> None:
         """Handle queued events, waiting at most ``timeout`` [s] for the first."""
-        try:
-            kind, key, payload = self._events.get(timeout=max(0.0, timeout))
-        except queue.Empty:
-            return
-        while True:
-            self._handle(kind, key, payload)
-            try:
-                kind, key, payload = self._events.get_nowait()
-            except queue.Empty:
-                return
+        event = self._events.get(timeout)
+        while event is not None:
+            self._handle(*event)
+            event = self._events.get_nowait()
 
     def _handle(self, kind: str, key: str, payload: bytes) -> None:
         if kind == "stop":
