@@ -72,8 +72,12 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
             "center_drift": float(np.linalg.norm(qc.mean(axis=1) - qc[0].mean(axis=0),
                                                  axis=1).max()),
         })
-    worst = max(comp_rows, key=lambda c: c["beta_max"] / c["beta_max_bound"]
-                if c["beta_max_bound"] > 0 else math.inf)
+    def ratio(c: dict[str, Any]) -> float:          # a lone agent has β_max = bound = 0
+        if c["beta_max_bound"] > 0:
+            return float(c["beta_max"] / c["beta_max_bound"])
+        return math.inf if c["beta_max"] > 0 else 0.0
+
+    worst = max(comp_rows, key=ratio)
     center_drift = float(np.linalg.norm(traj.q.mean(axis=1) - traj.q[0].mean(axis=0),
                                         axis=1).max())
     rtol = LYAPUNOV_RTOL_LOCKSTEP if lockstep else LYAPUNOV_RTOL_REALTIME

@@ -111,12 +111,12 @@ def test_run_realtime_converges_without_collision(zswarm: Zswarm, tmp_path: Path
     assert "center_fixed" not in report["checks"]      # Lemma 3 needs simultaneous updates
 
 
-def _inject_rogue_messages(endpoint: str, ns: str, started: threading.Event,
-                           sent: list[str]) -> None:
+def _inject_rogue_messages(endpoint: str, ns: str) -> list[str]:
     """Once the run is ticking: garbage, a NaN pose, and a pose under another agent's key."""
+    sent = []
     with zenoh.open(zenoh_config("client", connect=[endpoint])) as s:
         truth = s.declare_subscriber(keys.truth(ns), zenoh.handlers.RingChannel(1))
-        assert wait_until(lambda: truth.try_recv() is not None, timeout_s=60)
+        assert wait_until(lambda: truth.try_recv() is not None, timeout_s=30)
         pub = s.declare_publisher(keys.pose(ns, 3),
                                   congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_until(lambda: pub.matching_status.matching, timeout_s=10)
@@ -126,24 +126,32 @@ def _inject_rogue_messages(endpoint: str, ns: str, started: threading.Event,
         sent.append("nan")
         pub.put(codec.encode(codec.pose(5, 1, 0.0, np.array([0.0, 0.0]))))   # 5 on 3's key
         sent.append("spoof")
-        started.set()
         truth.undeclare()
+    return sent
+
+
+def _lines(proc: subprocess.Popen[str]) -> list[str]:
+    """Collects a process's stdout lines on a thread (the list fills as they come)."""
+    seen: list[str] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        seen.extend(proc.stdout)
+
+    threading.Thread(target=read, daemon=True).start()
+    return seen
 
 
 def test_run_drops_and_counts_bad_messages_and_still_passes(zswarm: Zswarm, tmp_path: Path,
                                                             namespace: str, endpoint: str,
                                                             fig1_batch: Path) -> None:
     out = tmp_path / "rogue"
-    sent: list[str] = []
-    done = threading.Event()
-    rogue = threading.Thread(target=_inject_rogue_messages,
-                             args=(endpoint, namespace, done, sent), daemon=True)
-    rogue.start()
-    r = zswarm.run("run", FIG1, "--out", str(out), "--namespace", namespace,
-                   "--listen", endpoint)
-    rogue.join(timeout=30)
-    assert sent == ["garbage", "nan", "spoof"], "the rogue client did not get to publish"
-    assert r.returncode == 0, r.stdout + r.stderr
+    proc = zswarm.start("run", FIG1, "--out", str(out), "--namespace", namespace,
+                        "--listen", endpoint)
+    seen = _lines(proc)
+    assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
+    assert _inject_rogue_messages(endpoint, namespace) == ["garbage", "nan", "spoof"]
+    assert proc.wait(timeout=120) == 0, "".join(seen)
     report = _report(out)
     assert report["passed"]
     expected = {"decode": 1, "nonfinite": 1, "id_mismatch": 1}
@@ -174,16 +182,7 @@ def test_sigint_to_run_leaves_no_process_behind(zswarm: Zswarm, tmp_path: Path,
                                                 namespace: str) -> None:
     proc = zswarm.start("run", FIG1, "--mode", "realtime", "--duration", "120",
                         "--out", str(tmp_path / "int"), "--namespace", namespace)
-    assert proc.stdout is not None
-    seen: list[str] = []
-
-    def read() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            seen.append(line)
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
+    seen = _lines(proc)
     assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
     children = processes_with(namespace)
     assert len(children) >= 12                 # launcher + world + observer + 9 agents
