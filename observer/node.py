@@ -20,7 +20,7 @@ import zenoh
 from observer.recorder import Recorder, write_report, write_trajectory
 from observer.report import build_report
 from swarm import codec, keys, metrics, msgs
-from swarm.bus import Inbox
+from swarm.bus import Inbox, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -187,6 +187,4 @@ class ObserverNode:
         return 0 if self.report["passed"] else 1
 
     def close(self) -> None:
-        self._token.undeclare()
-        for sub in self._subs:
-            sub.undeclare()
+        undeclare_all(self._token, *self._subs)

@@ -11,14 +11,15 @@ import json
 import queue
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import zenoh
 
 from swarm import codec, msgs
 from swarm.drops import DropCounter
 
-__all__ = ["Inbox", "StatsReporter", "add_bus_args", "config_from_args", "wait_until",
-           "zenoh_config"]
+__all__ = ["Inbox", "StatsReporter", "add_bus_args", "config_from_args", "undeclare_all",
+           "wait_until", "zenoh_config"]
 
 
 def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
@@ -143,3 +144,9 @@ class Inbox:
             return self._q.get_nowait()
         except queue.Empty:
             return None
+
+
+def undeclare_all(*entities: Any) -> None:
+    """Undeclare zenoh subscribers, queryables, publishers and liveliness tokens."""
+    for entity in entities:
+        entity.undeclare()

@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 from swarm import codec, keys, msgs
-from swarm.bus import Inbox, StatsReporter
+from swarm.bus import Inbox, StatsReporter, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -319,10 +319,6 @@ class WorldNode:
         return True
 
     def close(self) -> None:
-        self._token.undeclare()
-        for sub in self._subs:
-            sub.undeclare()
-        self._alive_sub.undeclare()
-        self._observer_sub.undeclare()
-        self._sense.undeclare()
+        undeclare_all(self._token, *self._subs, self._alive_sub, self._observer_sub,
+                      self._sense)
         self._sense_thread.join(timeout=2.0)

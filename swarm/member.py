@@ -1,0 +1,289 @@
+"""MemberNode: the zenoh shell of one swarm member (an agent or the leader).
+
+Reads its own odometry, the poses of its communication set N_i and a range scan M_i (from
+the odometry when the world carries it, else by querying its own sense key); computes its
+control law (a subclass's :meth:`MemberNode.law`); publishes its command and its pose.
+Subscribes to nothing else.
+
+Lockstep: odom_k → publish pose_k → wait for pose_k of every live neighbour → scan_k → cmd_k.
+A repeated odom_k (the world's retransmit) repeats pose_k and cmd_k, so a lost message only
+delays the tick. Realtime: every dt, with the latest data held; stale odometry → zero command.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import zenoh
+
+from swarm import codec, control, keys, msgs
+from swarm.bus import Inbox, StatsReporter, undeclare_all
+from swarm.drops import DropCounter
+from swarm.errors import Rejected
+from swarm.lifecycle import ParentWatch
+from swarm.scenario import Scenario
+
+__all__ = ["MemberNode"]
+
+log = logging.getLogger(__name__)
+
+_RETRY_S = 0.5          # lockstep: wait this long for a scan reply before retrying
+
+
+@dataclass
+class _Neighbour:
+    pose: msgs.Pose | None = None
+    alive: bool = True   # lockstep waits for a neighbour until its token is seen to go
+
+
+class MemberNode:
+    """The controller shell of swarm member ``agent_id``.
+
+    Args:
+        scenario: the scenario (only this member's part of it is used).
+        agent_id: this robot's id.
+        session: an open zenoh session (owned by the caller).
+        mode: ``lockstep`` or ``realtime``.
+        neighbours: the ids whose poses this member's law uses (N_i for an agent).
+        role: ``agent`` or ``leader``: the leader declares ``alive/leader/{i}`` too.
+        uses_scan: whether the law needs the range scan (else no sense query is made).
+        stale_s: realtime: odometry older than this [s] makes the command zero.
+    """
+
+    def __init__(self, scenario: Scenario, agent_id: int, session: zenoh.Session,
+                 mode: Literal["lockstep", "realtime"], *, neighbours: list[int],
+                 role: keys.Role = "agent", uses_scan: bool = True,
+                 stale_s: float = 0.5) -> None:
+        self.agent_id, self.mode, self._session = agent_id, mode, session
+        self.role = role
+        self.potential = scenario.potential
+        self._dt, self._max_speed = scenario.run.dt, scenario.run.max_speed
+        self._stale_s, self._uses_scan = stale_s, uses_scan
+        ns = self._ns = scenario.namespace
+        self._nbrs = {j: _Neighbour() for j in neighbours}
+        self.drops = DropCounter(f"{role} {agent_id}", log)
+        self._events = Inbox()
+        self._lock = threading.Lock()              # neighbours, pending tick, drop counters
+        self._odom: msgs.Odom | None = None
+        self._odom_at = -float("inf")
+        self._pending: int | None = None         # lockstep tick waiting for neighbours
+        self._done_tick = -1
+        self._last_pose: bytes | None = None
+        self._last_cmd: bytes | None = None
+        self.stop_event = threading.Event()
+        self.ticks_done = 0
+
+        block = zenoh.CongestionControl.BLOCK
+        pose_cc = block if mode == "lockstep" else zenoh.CongestionControl.DROP
+        self._pose_pub = session.declare_publisher(keys.pose(ns, agent_id),
+                                                   congestion_control=pose_cc, express=True)
+        self._cmd_pub = session.declare_publisher(keys.cmd(ns, agent_id), congestion_control=block,
+                                                   express=True)
+        self._querier = session.declare_querier(keys.sense(ns, agent_id), timeout=_RETRY_S)
+        self._subs = [
+            session.declare_subscriber(keys.odom(ns, agent_id), self._events.handler("odom")),
+            session.declare_subscriber(keys.control(ns), self._events.handler("control")),
+            *(session.declare_subscriber(keys.pose(ns, j), self._on_pose) for j in self._nbrs),
+        ]
+        # Presence of the communication set only: this agent watches nobody else.
+        self._alive_subs = [
+            session.liveliness().declare_subscriber(keys.alive(ns, "agent", j),
+                                                    self._events.liveliness(), history=True)
+            for j in self._nbrs]
+        self._stats = StatsReporter(session, keys.stats(ns, role, agent_id), role, agent_id,
+                                    self.drops)
+        self._extra = self.subscribe(session)
+        # Declared last: presence means every subscription above is in place. Every member,
+        # the leader included, is a robot under alive/agent/{i}; the leader says so too.
+        self._tokens = [session.liveliness().declare_token(keys.alive(ns, "agent", agent_id))]
+        if role != "agent":
+            self._tokens.append(session.liveliness().declare_token(
+                keys.alive(ns, role, agent_id)))
+
+    # ---- what a member's law adds ---------------------------------------------------------
+    def law(self, q_i: codec.FloatArray, neighbours: codec.FloatArray,
+            offsets: codec.FloatArray) -> codec.FloatArray:
+        """u_i (2,) [m/s] before saturation, from own position, neighbour positions (M, 2)
+        and sensed offsets (S, 2)."""
+        raise NotImplementedError
+
+    def subscribe(self, session: zenoh.Session) -> list[zenoh.Subscriber[None]]:
+        """Extra subscriptions of a subclass (their events reach :meth:`handle_extra`)."""
+        return []
+
+    def handle_extra(self, kind: str, key: str, payload: bytes) -> None:
+        """An event from :meth:`subscribe`'s subscriptions, on the loop's thread."""
+
+    # ---- zenoh callbacks: decode and store (poses), or queue (the rest); no zenoh calls ----
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            j = keys.agent_id_of(self._ns, key)
+            pose = codec.decode(sample.payload.to_bytes(), msgs.Pose, agent_id=j)
+        except Rejected as exc:
+            with self._lock:
+                self.drops.drop(exc, key)
+            return
+        with self._lock:
+            nb = self._nbrs[j]
+            if nb.pose is None or pose.tick >= nb.pose.tick:
+                nb.pose = pose
+            wake = self._ready_locked()
+        if wake:                                   # only the pose that completes a tick wakes us
+            self._events.put("ready", key)
+
+    def request_stop(self) -> None:
+        """Thread- and signal-safe: ask the loop to exit."""
+        self.stop_event.set()
+        self._events.put("stop")
+
+    # ---- the loop -------------------------------------------------------------------------
+    def run(self, *, parent: ParentWatch | None = None) -> int:
+        """Serve until stopped; returns the exit status (0)."""
+        next_tick = time.monotonic()
+        while not self.stop_event.is_set():
+            if parent is not None and parent.orphaned():
+                log.warning("%s %d: launcher gone, exiting", self.role, self.agent_id)
+                break
+            timeout = max(0.0, next_tick - time.monotonic()) if self.mode == "realtime" else 0.25
+            event = self._events.get(timeout)
+            if event is not None:
+                self._handle(*event)
+            if self.mode == "realtime" and time.monotonic() >= next_tick:
+                self._realtime_tick()
+                next_tick += self._dt
+                if next_tick < time.monotonic() - self._dt:     # fell behind: do not burst
+                    next_tick = time.monotonic() + self._dt
+            with self._lock:
+                self._stats.poll()
+        with self._lock:
+            self._stats.poll(force=True)
+        return 0
+
+    def _handle(self, kind: str, key: str, payload: bytes) -> None:
+        if kind == "ready":
+            self._try_lockstep()
+            return
+        if kind == "alive":
+            j = keys.agent_id_of(self._ns, key)
+            if j in self._nbrs:
+                with self._lock:
+                    self._nbrs[j].alive = payload == b"1"
+                if payload != b"1":
+                    log.warning("%s %d: neighbour %d is gone; keeping its last pose (stale)",
+                                self.role, self.agent_id, j)
+                self._try_lockstep()
+            return
+        try:
+            if kind == "odom":
+                self._on_odom(codec.decode(payload, msgs.Odom, agent_id=self.agent_id))
+            elif kind == "control":
+                if codec.decode(payload, msgs.Control).command == "stop":
+                    self.stop_event.set()
+            else:
+                self.handle_extra(kind, key, payload)
+        except Rejected as exc:
+            with self._lock:
+                self.drops.drop(exc, key)
+
+    def _on_odom(self, odom: msgs.Odom) -> None:
+        self._odom, self._odom_at = odom, time.monotonic()
+        if self.mode != "lockstep":
+            return
+        if odom.tick <= self._done_tick:           # the world retransmits: repeat ourselves
+            if odom.tick == self._done_tick and self._last_pose and self._last_cmd:
+                self._pose_pub.put(self._last_pose)
+                self._cmd_pub.put(self._last_cmd)
+            return
+        with self._lock:
+            self._pending = odom.tick
+        self._last_pose = codec.encode(codec.pose(self.agent_id, odom.tick, odom.time,
+                                                  np.array([odom.x, odom.y]), odom.theta))
+        self._pose_pub.put(self._last_pose)
+        self._try_lockstep()
+
+    def _ready_locked(self) -> bool:
+        """Lockstep: the pending tick has pose_k of every live neighbour (hold the lock)."""
+        k = self._pending
+        if k is None:
+            return False
+        return all(not nb.alive or (nb.pose is not None and nb.pose.tick >= k)
+                   for nb in self._nbrs.values())
+
+    def _try_lockstep(self) -> None:
+        if self.mode != "lockstep" or self._odom is None:
+            return
+        with self._lock:
+            if not self._ready_locked():
+                return
+            k = self._pending
+        odom = self._odom
+        assert k is not None
+        assert odom.tick == k
+        offsets = self._scan(odom)
+        if offsets is None:
+            return                                 # the world will retransmit odom_k
+        u, saturated = self._command(odom, offsets)
+        self._last_cmd = codec.encode(codec.cmd(self.agent_id, k, odom.time, u,
+                                                saturated=saturated))
+        self._cmd_pub.put(self._last_cmd)
+        with self._lock:
+            self._pending = None
+        self._done_tick = k
+        self.ticks_done += 1
+
+    def _realtime_tick(self) -> None:
+        odom = self._odom
+        if odom is None:
+            return                                 # not started: the world has not spoken
+        if time.monotonic() - self._odom_at > self._stale_s:
+            u, saturated = np.zeros(2), False      # stale odometry: stand still
+        else:
+            self._pose_pub.put(codec.encode(codec.pose(
+                self.agent_id, odom.tick, odom.time, np.array([odom.x, odom.y]), odom.theta)))
+            offsets = self._scan(odom)
+            if offsets is None:
+                u, saturated = np.zeros(2), False  # blind: no range data, stand still
+            else:
+                u, saturated = self._command(odom, offsets)
+        self._cmd_pub.put(codec.encode(codec.cmd(self.agent_id, odom.tick, odom.time, u,
+                                                 saturated=saturated)))
+        self.ticks_done += 1
+
+    def _scan(self, odom: msgs.Odom) -> codec.FloatArray | None:
+        """This tick's offsets (S, 2): from the odometry if carried, else a sense query."""
+        if not self._uses_scan:
+            return np.zeros((0, 2))
+        if odom.scan is not None:
+            return codec.offsets_array(odom.scan)
+        for reply in self._querier.get(parameters=f"tick={odom.tick}"):
+            if reply.ok is None:
+                continue
+            try:
+                scan = codec.decode(reply.ok.payload.to_bytes(), msgs.Scan,
+                                    agent_id=self.agent_id)
+            except Rejected as exc:
+                with self._lock:
+                    self.drops.drop(exc, str(reply.ok.key_expr))
+                continue
+            if self.mode == "lockstep" and scan.tick != odom.tick:
+                continue
+            return codec.offsets_array(scan.offsets)
+        return None
+
+    def _command(self, odom: msgs.Odom,
+                 offsets: codec.FloatArray) -> tuple[codec.FloatArray, bool]:
+        q_i = np.array([odom.x, odom.y])
+        with self._lock:
+            known = [nb.pose for nb in self._nbrs.values() if nb.pose is not None]
+        nbr_q = np.array([[p.x, p.y] for p in known]).reshape(-1, 2)
+        return control.saturate(self.law(q_i, nbr_q, offsets), self._max_speed)
+
+    def close(self) -> None:
+        """Undeclare everything; the caller closes the session."""
+        undeclare_all(*self._tokens, *self._subs, *self._extra, *self._alive_subs)
