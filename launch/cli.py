@@ -3,7 +3,8 @@
     zswarm run SCENARIO [--out DIR] [--mode lockstep|realtime]   the swarm as processes
     zswarm simulate SCENARIO --out DIR                           the batch simulator
     zswarm router [--listen ENDPOINT ...] [--config FILE]        a zenoh router
-    zswarm agent|world|observer SCENARIO ... --connect ENDPOINT  one process, by hand
+    zswarm agent|leader|world|observer SCENARIO ... --connect E  one process, by hand
+    zswarm goal X Y [--epsilon E] --connect ENDPOINT             a new goal for the leader
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import socket
 import sys
@@ -22,7 +24,7 @@ from typing import Any
 import zenoh
 
 from swarm import codec, keys, metrics, msgs
-from swarm.bus import zenoh_config
+from swarm.bus import wait_until, zenoh_config
 from swarm.errors import ScenarioError
 from swarm.lifecycle import configure_logging, stop_on_signals
 from swarm.scenario import Scenario
@@ -43,9 +45,6 @@ def _load(args: argparse.Namespace) -> Scenario:
     if scenario.kinematics != "single_integrator":
         raise ScenarioError(f"{scenario.source}: kinematics: 'unicycle' is not supported yet "
                             f"(single_integrator only)")
-    if scenario.leader is not None:
-        raise ScenarioError(f"{scenario.source}: leader: leader scenarios are not supported "
-                            f"yet")
     return scenario
 
 
@@ -173,10 +172,15 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  str(out.resolve()), "--timeout", str(args.timeout))
             sup.start("world", "world", scenario_path, *common, "--sense", args.sense,
                       "--start-timeout", str(args.timeout))
+            leader = scenario.leader.agent_id if scenario.leader is not None else -1
             for i in range(n):
-                sup.start(f"agent-{i}", "agent", scenario_path, *common, "--id", str(i))
+                if i == leader:                  # the leader runs in place of agent i
+                    sup.start(f"leader-{i}", "leader", scenario_path, *common, "--id", str(i))
+                else:
+                    sup.start(f"agent-{i}", "agent", scenario_path, *common, "--id", str(i))
             expected = ([keys.alive(ns, "world"), keys.alive(ns, "observer")]
-                        + [keys.alive(ns, "agent", i) for i in range(n)])
+                        + [keys.alive(ns, "agent", i) for i in range(n)]
+                        + ([keys.alive(ns, "leader", leader)] if leader >= 0 else []))
             code = _supervise(args, scenario, sup, observer, presence, truth, expected, stop,
                               started)
         finally:
@@ -197,7 +201,7 @@ def _supervise(args: argparse.Namespace, scenario: Scenario, sup: Any, observer:
     deadline = started + args.timeout
     ready = False
     last_print = 0.0
-    essential = {"world", "observer", *(f"agent-{i}" for i in range(scenario.n))}
+    essential = {c.name for c in sup.children}
     while not stop.is_set():
         if not observer.alive():
             return observer.proc.returncode if observer.proc.returncode in (0, 1) else 3
@@ -231,6 +235,41 @@ def _supervise(args: argparse.Namespace, scenario: Scenario, sup: Any, observer:
         stop.wait(0.05)
     print("zswarm: interrupted; stopping every process", file=sys.stderr)
     return 130
+
+
+# ---- zswarm goal ----------------------------------------------------------------------------
+def cmd_goal(args: argparse.Namespace) -> int:
+    """Publish a goal for the leader once it is present; exit 0 when delivered."""
+    goal = msgs.Goal(msgs.SCHEMA, args.x, args.y, args.epsilon)
+    if not all(math.isfinite(v) for v in (args.x, args.y, args.epsilon)) or args.epsilon <= 0:
+        print("zswarm: goal: x, y must be finite and --epsilon > 0", file=sys.stderr)
+        return 2
+    ns = args.namespace or "zswarm"
+    try:
+        session = zenoh.open(zenoh_config("client", connect=args.connect,
+                                          config_file=args.zenoh_config))
+    except zenoh.ZError as exc:
+        print(f"zswarm: goal: {exc}", file=sys.stderr)
+        return 2
+    with session:
+        pub = session.declare_publisher(keys.goal(ns),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def leader_present() -> bool:
+            replies = session.liveliness().get(keys.alive_of(ns, "leader"), timeout=1.0)
+            return any(r.ok is not None for r in replies)
+
+        if not (wait_until(leader_present, args.timeout, poll_s=0.1)
+                and wait_until(lambda: pub.matching_status.matching, args.timeout)):
+            print(f"zswarm: goal: no leader in namespace {ns!r} within {args.timeout:g} s",
+                  file=sys.stderr)
+            return 3
+        pub.put(codec.encode(goal))
+        # A round trip through the router after the put: the goal has left this process.
+        leader_present()
+        pub.undeclare()
+    print(f"goal ({args.x:g}, {args.y:g}), epsilon {args.epsilon:g} sent to the leader")
+    return 0
 
 
 # ---- the parser ------------------------------------------------------------------------------
@@ -276,7 +315,18 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--log-level", default="INFO")
     ro.set_defaults(func=cmd_router)
 
-    for name in ("agent", "world", "observer"):
+    g = sub.add_parser("goal", help="give the leader a new goal at run time")
+    g.add_argument("x", type=float)
+    g.add_argument("y", type=float)
+    g.add_argument("--epsilon", type=float, default=0.01, help="arrival radius [m]")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    g.add_argument("--zenoh-config", default=None)
+    g.add_argument("--namespace", default=None, help="key namespace (default zswarm)")
+    g.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                   help="wait at most S seconds for the leader")
+    g.set_defaults(func=cmd_goal)
+
+    for name in ("agent", "leader", "world", "observer"):
         d = sub.add_parser(name, help=f"run one {name} process (see zswarm {name} --help)",
                            add_help=False)
         d.set_defaults(delegate=name)
@@ -285,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("agent", "world", "observer"):
+    if argv and argv[0] in ("agent", "leader", "world", "observer"):
         return _delegate(argv[0], argv[1:])
     args = build_parser().parse_args(argv)
     try:

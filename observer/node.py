@@ -23,6 +23,7 @@ from swarm import codec, keys, metrics, msgs
 from swarm.bus import Inbox, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
+from swarm.goals import check_goal
 from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
@@ -62,7 +63,9 @@ class ObserverNode:
             session.declare_subscriber(keys.all_cmds(ns), self._validator(msgs.Cmd)),
             session.declare_subscriber(keys.all_stats(ns), self._events.handler("stats")),
             session.declare_subscriber(keys.control(ns), self._events.handler("control")),
+            session.declare_subscriber(keys.goal(ns), self._events.handler("goal")),
         ]
+        self.goals: list[tuple[float, float, float]] = []   # run-time goals, as the leader
         self._token = session.liveliness().declare_token(keys.alive(ns, "observer"))
         self.report: dict[str, Any] | None = None
 
@@ -98,6 +101,11 @@ class ObserverNode:
                 self._remote[f"{st.role}/{st.agent_id}"] = dict(st.dropped)
             elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
                 self.stop_event.set()
+            elif kind == "goal" and self.scenario.leader is not None:
+                goal = check_goal(codec.decode(payload, msgs.Goal))
+                if self.scenario.leader.mode != "stationary":
+                    self.goals.append((goal.x, goal.y, goal.epsilon))
+                    self._recorder.log_goal(goal.x, goal.y, goal.epsilon)
         except Rejected as exc:
             with self._lock:
                 self.drops.drop(exc, key)
@@ -132,7 +140,8 @@ class ObserverNode:
             theta=np.array([r.theta for r in rows]),
             u=np.array([r.u for r in rows]).reshape(len(rows), n, 2),
             saturated=np.array([r.saturated for r in rows], dtype=bool),
-            edges=self.scenario.edges, leader=-1,
+            edges=self.scenario.edges,
+            leader=self.scenario.leader.agent_id if self.scenario.leader is not None else -1,
             alive=np.array([r.alive for r in rows], dtype=bool))
 
     def run(self, *, timeout_s: float = 600.0, parent: ParentWatch | None = None) -> int:
@@ -173,7 +182,7 @@ class ObserverNode:
         write_trajectory(self.out / "trajectory.npz", traj)
         if traj.ticks:
             self.report = build_report(self.scenario, traj, self.mode, wall_s=wall_s,
-                                       dropped=dropped, complete=complete)
+                                       dropped=dropped, complete=complete, goals=self.goals)
         else:
             self.report = {"scenario": self.scenario.name, "mode": self.mode, "passed": False,
                            "complete": False, "checks": {}, "ticks": 0, "wall_s": wall_s,

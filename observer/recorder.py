@@ -18,6 +18,8 @@ from swarm.trajectory import Trajectory
 FloatArray = npt.NDArray[np.float64]
 
 AGENT_COLOR = [230, 60, 60]
+LEADER_COLOR = [40, 90, 255]
+GOAL_COLOR = [40, 200, 90]
 SENSE_COLOR = [150, 150, 150, 90]
 LINK_COLOR = [90, 140, 230]
 
@@ -51,9 +53,19 @@ class Recorder:
         self._rec = rr.RecordingStream(app_id, recording_id=f"{scenario.name}")
         self._rec.save(str(path), default_blueprint=_blueprint(scenario))
         rec = self._rec
+        lead = scenario.leader
+        lid = lead.agent_id if lead is not None else -1
         rec.log("/world/agents", rr.Points2D.from_fields(
-            colors=[AGENT_COLOR] * self.n, radii=0.04,
-            labels=[str(i) for i in range(self.n)]), static=True)
+            colors=[LEADER_COLOR if i == lid else AGENT_COLOR for i in range(self.n)],
+            radii=[0.07 if i == lid else 0.04 for i in range(self.n)],
+            labels=[f"L{i}" if i == lid else str(i) for i in range(self.n)]), static=True)
+        if lead is not None and lead.mode != "stationary":
+            path = [list(scenario.positions[lid]), *map(list, lead.waypoints or [lead.goal])]
+            rec.log("/world/plan", rr.LineStrips2D([path], colors=[GOAL_COLOR], radii=0.01),
+                    static=True)
+            rec.log("/world/plan/waypoints", rr.Points2D(path[1:], colors=[GOAL_COLOR],
+                                                         radii=0.05), static=True)
+            self.log_goal(*path[-1], lead.epsilon, static=True)
         rec.log("/world/sensing", rr.Ellipses2D.from_fields(
             half_sizes=[[self.d, self.d]] * self.n, colors=[SENSE_COLOR], line_radii=0.005),
             static=True)
@@ -98,6 +110,16 @@ class Recorder:
         for name, series in (("min_distance", dmin), ("V", v), ("max_speed", speed)):
             rec.send_columns(f"/metrics/{name}", indexes=times,
                              columns=rr.Scalars.columns(scalars=series))
+
+    def log_goal(self, x: float, y: float, epsilon: float, *, static: bool = False) -> None:
+        """The leader's final goal [m] (L-d of Fig. 2), with its ε circle."""
+        self._rec.log("/world/goal", rr.Points2D([[x, y]], colors=[GOAL_COLOR], radii=0.06,
+                                                 labels=["goal"]), static=static)
+        self._rec.log("/world/goal/epsilon", rr.Ellipses2D(centers=[[x, y]],
+                                                           half_sizes=[[epsilon, epsilon]],
+                                                           colors=[GOAL_COLOR]), static=static)
+        if not static:
+            self.event(f"new goal ({x:g}, {y:g}), epsilon {epsilon:g}")
 
     def event(self, text: str, level: str = "INFO") -> None:
         self._rec.log("/events", rr.TextLog(text, level=level))

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from swarm import graph, metrics
+from swarm.goals import GoalPlan
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
 
@@ -39,7 +40,8 @@ def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, 
 
 def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: float,
                  dropped: dict[str, dict[str, int]] | None = None,
-                 complete: bool = True) -> dict[str, Any]:
+                 complete: bool = True,
+                 goals: list[tuple[float, float, float]] | None = None) -> dict[str, Any]:
     """The report.json content: ``passed``, one entry per applicable check, metrics.
 
     Args:
@@ -49,6 +51,8 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         wall_s: wall time of the run [s].
         dropped: rejected messages per process and reason.
         complete: false when the run ended before its final tick (then it cannot pass).
+        goals: goals (x, y, epsilon) given to the leader at run time, in order; the last
+            one is the goal the leader must end at.
     """
     n, edges, pot = scenario.n, scenario.edges, scenario.potential
     v = lyapunov_series(scenario, traj)
@@ -98,9 +102,14 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
                                              "max |rho(beta)| beta over the final pair "
                                              "distances")),
     }
-    if lockstep and traj.leader < 0 and not saturation:
-        checks["center_fixed"] = _check(center_drift <= CENTER_DRIFT_LIMIT, center_drift,
-                                        CENTER_DRIFT_LIMIT)
+    leader_info: dict[str, Any] = {}
+    lead = scenario.leader
+    if lead is None:
+        if lockstep and not saturation:
+            checks["center_fixed"] = _check(center_drift <= CENTER_DRIFT_LIMIT, center_drift,
+                                            CENTER_DRIFT_LIMIT)
+    else:
+        leader_info = _leader_checks(scenario, traj, checks, comp_rows, goals or [])
     passed = complete and all(c["passed"] for c in checks.values())
     return {
         "scenario": scenario.name,
@@ -120,6 +129,53 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "sim_time": float(traj.t[-1]),
         "wall_s": float(wall_s),
         "components": comp_rows,
+        **leader_info,
         "dropped": dropped or {},
         "dropped_total": int(sum(sum(d.values()) for d in (dropped or {}).values())),
     }
+
+
+LEADER_FIXED_LIMIT = 1e-12  # [m]: a stationary leader's u is exactly 0
+
+
+def _leader_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[str, Any]],
+                   comp_rows: list[dict[str, Any]],
+                   goals: list[tuple[float, float, float]]) -> dict[str, Any]:
+    """The checks of a run with a leader (section IV-D); returns the leader's metrics.
+
+    ``aggregated``: every follower ends within the Theorem 4 bound of the leader,
+    ‖q_i − q_L‖² ≤ 2 ρ̄ N (N − 1)². A moving leader is not a gradient descent on V, so
+    ``lyapunov_nonincreasing`` applies only to a stationary one.
+    """
+    lead = scenario.leader
+    assert lead is not None
+    i = lead.agent_id
+    q_end = traj.q[-1]
+    followers = [j for j in range(scenario.n) if j != i]
+    to_leader = ((q_end[followers] - q_end[i]) ** 2).sum(axis=1)
+    comp = next(c for c in comp_rows if i in c["agents"])
+    bound = metrics.size_bound(comp["rho_bar"], scenario.n)
+    checks["aggregated"] = _check(float(to_leader.max()) <= bound, float(to_leader.max()),
+                                  bound)
+    info: dict[str, Any] = {"leader": i, "leader_mode": lead.mode}
+    if lead.mode == "stationary":
+        drift = float(np.linalg.norm(traj.q[:, i] - traj.q[0, i], axis=1).max())
+        checks["leader_fixed"] = _check(drift <= LEADER_FIXED_LIMIT, drift, LEADER_FIXED_LIMIT)
+        return info
+    checks.pop("lyapunov_nonincreasing")
+    plan = GoalPlan.from_leader(lead)
+    reached = 0
+    for q in traj.q[:, i]:                  # replay the scenario's plan over the trajectory
+        reached += plan.advance(q)
+    if goals:
+        x, y, eps = goals[-1]
+        final, epsilon = np.array([x, y]), eps
+    else:
+        final, epsilon = np.asarray(plan.waypoints[-1], dtype=np.float64), plan.epsilon
+    miss = float(np.linalg.norm(q_end[i] - final))
+    checks["leader_at_goal"] = _check(miss <= epsilon, miss, epsilon,
+                                      goal=[float(final[0]), float(final[1])])
+    info.update({"goal": [float(final[0]), float(final[1])], "goal_epsilon": epsilon,
+                 "runtime_goals": len(goals),
+                 "waypoints_reached": reached + (miss < epsilon and not goals)})
+    return info

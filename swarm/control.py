@@ -11,8 +11,8 @@ import numpy.typing as npt
 
 from swarm.potentials import Potential
 
-__all__ = ["FloatArray", "saturate", "saturate_all", "single_integrator",
-           "single_integrator_swarm"]
+__all__ = ["FloatArray", "leader", "repulsion", "saturate", "saturate_all",
+           "single_integrator", "single_integrator_swarm"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -31,11 +31,24 @@ def single_integrator(q_i: FloatArray, neighbours: FloatArray, offsets: FloatArr
     Returns:
         u_i (2,) [m/s], world frame.
     """
+    attraction = (neighbours - q_i).sum(axis=0)                  # −Σ (q_i − q_j)
+    return np.asarray(repulsion(offsets, potential) + attraction, dtype=np.float64)
+
+
+def repulsion(offsets: FloatArray, potential: Potential) -> FloatArray:
+    """The repulsive term of law (5), −2 Σ_{j∈M_i} ρ_ij (q_i − q_j), from sensed offsets
+    q_j − q_i (S, 2) [m]; (2,) [m/s]."""
     beta = np.einsum("ij,ij->i", offsets, offsets)
     rho = potential.rho(beta)
-    repulsion = 2.0 * (rho[:, None] * offsets).sum(axis=0)      # −2 Σ ρ (q_i − q_j)
-    attraction = (neighbours - q_i).sum(axis=0)                  # −Σ (q_i − q_j)
-    return np.asarray(repulsion + attraction, dtype=np.float64)
+    return np.asarray(2.0 * (rho[:, None] * offsets).sum(axis=0), dtype=np.float64)
+
+
+def leader(q_i: FloatArray, q_goal: FloatArray, epsilon: float) -> FloatArray:
+    """Law (11): u = −(q − q_goal) while ‖q − q_goal‖ ≥ ε, else 0; (2,) [m/s]."""
+    e = q_i - q_goal
+    if float(np.sqrt(e[0] * e[0] + e[1] * e[1])) < epsilon:
+        return np.zeros(2)
+    return np.asarray(-e, dtype=np.float64)
 
 
 def single_integrator_swarm(q: FloatArray, edges: IntArray, pairs: IntArray,

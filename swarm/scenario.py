@@ -323,10 +323,18 @@ def _leader(t: _Table, n: int) -> Leader:
     mode = t.get("mode", _choice("goal", "stationary"), "goal")
     goal = t.get("goal", _point, None)
     waypoints = tuple(t.get("waypoints", _points, []))
+    if goal is not None and waypoints:
+        raise t.fail("waypoints", "give leader.goal or leader.waypoints, not both")
+    if waypoints == () and t.has("waypoints"):
+        raise t.fail("waypoints", "must list at least one [x, y]")
     if mode == "goal" and goal is None and not waypoints:
         raise t.fail("goal", "missing (or give leader.waypoints, or mode = 'stationary')")
-    leader = Leader(agent_id, goal, t.get("epsilon", _positive, 0.01), waypoints, mode,
-                    t.get("avoid", _bool, False))
+    if mode == "stationary" and (goal is not None or waypoints):
+        raise t.fail("mode", "a stationary leader has no goal or waypoints")
+    avoid = t.get("avoid", _bool, False)
+    if mode == "stationary" and avoid:
+        raise t.fail("avoid", "a stationary leader does not move (u = 0), so it cannot avoid")
+    leader = Leader(agent_id, goal, t.get("epsilon", _positive, 0.01), waypoints, mode, avoid)
     t.done()
     return leader
 

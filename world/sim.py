@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from swarm.control import saturate_all, single_integrator_swarm
+from swarm.goals import GoalPlan, leader_command
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
 from world.kinematics import single_integrator_step
@@ -22,10 +23,19 @@ from world.sensing import SpatialGrid
 FloatArray = npt.NDArray[np.float64]
 
 
-def swarm_command(scenario: Scenario, q: FloatArray) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
-    """Every agent's saturated command at positions q (N, 2): (u (N, 2), saturated (N,))."""
-    pairs = SpatialGrid(q, scenario.potential.d).pairs()
-    u = single_integrator_swarm(q, scenario.edges, pairs, scenario.potential)
+def swarm_command(scenario: Scenario, q: FloatArray, plan: GoalPlan | None = None
+                  ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """Every member's saturated command at positions q (N, 2): (u (N, 2), saturated (N,)).
+
+    Followers run law (5), vectorized; the leader (with its goal ``plan``) runs law (11).
+    """
+    grid = SpatialGrid(q, scenario.potential.d)
+    u = single_integrator_swarm(q, scenario.edges, grid.pairs(), scenario.potential)
+    lead = scenario.leader
+    if lead is not None and plan is not None:
+        i = lead.agent_id
+        offsets = grid.offsets(i) if lead.avoid else np.zeros((0, 2))
+        u[i] = leader_command(plan, q[i], offsets, scenario.potential, avoid=lead.avoid)
     return saturate_all(u, scenario.run.max_speed)
 
 
@@ -33,12 +43,10 @@ def simulate(scenario: Scenario) -> Trajectory:
     """Run ``scenario`` for run.ticks periods.
 
     Raises:
-        NotImplementedError: kinematics or a leader this simulator does not run yet.
+        NotImplementedError: kinematics this simulator does not run yet.
     """
     if scenario.kinematics != "single_integrator":
         raise NotImplementedError("the batch simulator runs single_integrator only")
-    if scenario.leader is not None:
-        raise NotImplementedError("leader scenarios are not supported yet")
     run = scenario.run
     k_end, n = run.ticks, scenario.n
     q = np.empty((k_end + 1, n, 2))
@@ -46,11 +54,13 @@ def simulate(scenario: Scenario) -> Trajectory:
     sat = np.empty((k_end + 1, n), dtype=bool)
     q[0] = scenario.positions
     start = time.perf_counter()
+    plan = GoalPlan.from_leader(scenario.leader) if scenario.leader is not None else None
     for k in range(k_end + 1):
-        u[k], sat[k] = swarm_command(scenario, q[k])
+        u[k], sat[k] = swarm_command(scenario, q[k], plan)
         if k < k_end:
             q[k + 1] = single_integrator_step(q[k], u[k], run.dt, run.max_speed)
     wall = time.perf_counter() - start
     t = np.arange(k_end + 1) * run.dt
     theta = np.tile(scenario.headings, (k_end + 1, 1))
-    return Trajectory(t, q, theta, u, sat, scenario.edges, -1, wall)
+    leader = scenario.leader.agent_id if scenario.leader is not None else -1
+    return Trajectory(t, q, theta, u, sat, scenario.edges, leader, wall)

@@ -1,0 +1,64 @@
+"""LeaderNode: the member that knows the goal, law (11), on zenoh.
+
+Goals come from the scenario's ``[leader]`` table (a goal, or waypoints each held until
+reached) and at run time from ``{ns}/leader/goal`` (``zswarm goal``), which replaces the plan.
+A bad goal (undecodable, non-finite, epsilon not positive) is dropped, counted and logged; the
+leader keeps its current goal.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Literal
+
+import zenoh
+
+from swarm import codec, keys, msgs
+from swarm.goals import GoalPlan, check_goal, leader_command
+from swarm.member import MemberNode
+from swarm.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+class LeaderNode(MemberNode):
+    """The leader, member ``scenario.leader.agent_id``.
+
+    Its law needs no neighbour poses; it needs the range scan only with ``avoid``.
+    """
+
+    def __init__(self, scenario: Scenario, session: zenoh.Session,
+                 mode: Literal["lockstep", "realtime"], *, stale_s: float = 0.5) -> None:
+        if scenario.leader is None:
+            raise NotImplementedError("the scenario has no [leader] table")
+        self.spec = scenario.leader
+        self.plan = GoalPlan.from_leader(self.spec)
+        super().__init__(scenario, self.spec.agent_id, session, mode, neighbours=[],
+                         role="leader", uses_scan=self.spec.avoid, stale_s=stale_s)
+        log.info("leader %d: %s", self.agent_id,
+                 "stationary" if self.plan.goal is None else
+                 f"goals {self.plan.waypoints}, epsilon {self.plan.epsilon}")
+
+    def subscribe(self, session: zenoh.Session) -> list[zenoh.Subscriber[None]]:
+        return [session.declare_subscriber(keys.goal(self._ns), self._events.handler("goal"))]
+
+    def handle_extra(self, kind: str, key: str, payload: bytes) -> None:
+        if kind != "goal":
+            return
+        goal = check_goal(codec.decode(payload, msgs.Goal))    # Rejected: counted upstream
+        if self.spec.mode == "stationary":
+            log.warning("leader %d: stationary; ignoring goal (%g, %g)", self.agent_id,
+                        goal.x, goal.y)
+            return
+        self.plan.replace((goal.x, goal.y), goal.epsilon)
+        log.info("leader %d: new goal (%g, %g), epsilon %g", self.agent_id, goal.x, goal.y,
+                 goal.epsilon)
+
+    def law(self, q_i: codec.FloatArray, neighbours: codec.FloatArray,
+            offsets: codec.FloatArray) -> codec.FloatArray:
+        before = self.plan.index
+        u = leader_command(self.plan, q_i, offsets, self.potential, avoid=self.spec.avoid)
+        if self.plan.index != before:
+            log.info("leader %d: waypoint %d reached; heading for %s", self.agent_id, before,
+                     self.plan.waypoints[self.plan.index])
+        return u
