@@ -8,11 +8,13 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 from swarm.bus import wait_until
 
-__all__ = ["ROOT", "SCENARIOS", "Zswarm", "free_port", "processes_with", "wait_until"]
+__all__ = ["ROOT", "SCENARIOS", "Zswarm", "collect_lines", "free_port", "processes_with",
+           "wait_until"]
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -79,3 +81,15 @@ class Zswarm:
             for stream in (p.stdout, p.stderr):
                 if stream is not None:
                     stream.close()
+
+
+def collect_lines(proc: subprocess.Popen[str]) -> list[str]:
+    """A process's stdout lines, collected on a thread (the list fills as they come)."""
+    seen: list[str] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        seen.extend(proc.stdout)
+
+    threading.Thread(target=read, daemon=True).start()
+    return seen

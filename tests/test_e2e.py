@@ -9,14 +9,13 @@ import math
 import os
 import signal
 import subprocess
-import threading
 from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
 import zenoh
-from support import SCENARIOS, Zswarm, processes_with, wait_until
+from support import SCENARIOS, Zswarm, collect_lines, processes_with, wait_until
 
 from swarm import codec, keys, msgs
 from swarm.bus import zenoh_config
@@ -130,25 +129,13 @@ def _inject_rogue_messages(endpoint: str, ns: str) -> list[str]:
     return sent
 
 
-def _lines(proc: subprocess.Popen[str]) -> list[str]:
-    """Collects a process's stdout lines on a thread (the list fills as they come)."""
-    seen: list[str] = []
-
-    def read() -> None:
-        assert proc.stdout is not None
-        seen.extend(proc.stdout)
-
-    threading.Thread(target=read, daemon=True).start()
-    return seen
-
-
 def test_run_drops_and_counts_bad_messages_and_still_passes(zswarm: Zswarm, tmp_path: Path,
                                                             namespace: str, endpoint: str,
                                                             fig1_batch: Path) -> None:
     out = tmp_path / "rogue"
     proc = zswarm.start("run", FIG1, "--out", str(out), "--namespace", namespace,
                         "--listen", endpoint)
-    seen = _lines(proc)
+    seen = collect_lines(proc)
     assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
     assert _inject_rogue_messages(endpoint, namespace) == ["garbage", "nan", "spoof"]
     assert proc.wait(timeout=120) == 0, "".join(seen)
@@ -182,7 +169,7 @@ def test_sigint_to_run_leaves_no_process_behind(zswarm: Zswarm, tmp_path: Path,
                                                 namespace: str) -> None:
     proc = zswarm.start("run", FIG1, "--mode", "realtime", "--duration", "120",
                         "--out", str(tmp_path / "int"), "--namespace", namespace)
-    seen = _lines(proc)
+    seen = collect_lines(proc)
     assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
     children = processes_with(namespace)
     assert len(children) >= 12                 # launcher + world + observer + 9 agents
