@@ -42,9 +42,6 @@ def free_port() -> int:
 def _load(args: argparse.Namespace) -> Scenario:
     from swarm.process import scenario_from_args
     scenario = scenario_from_args(args)
-    if scenario.kinematics != "single_integrator":
-        raise ScenarioError(f"{scenario.source}: kinematics: 'unicycle' is not supported yet "
-                            f"(single_integrator only)")
     return scenario
 
 
@@ -229,7 +226,8 @@ def _supervise(args: argparse.Namespace, scenario: Scenario, sup: Any, observer:
                     q, _theta, u = codec.truth_arrays(msg)
                     print(f"t = {msg.time:7.2f} s  tick {msg.tick:6d}/{scenario.run.ticks}  "
                           f"min distance {metrics.min_pair_distance(q):.4f} m  "
-                          f"max speed {metrics.max_speed(u):.4g} m/s", flush=True)
+                          f"max speed {metrics.max_speed(u, scenario.kinematics):.4g} m/s",
+                          flush=True)
                 except Exception as exc:                  # progress is cosmetic: never fatal
                     log.debug("launch: progress skipped: %s", exc)
         stop.wait(0.05)

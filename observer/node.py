@@ -124,7 +124,9 @@ class ObserverNode:
             self._recorder.log_tick(msg.tick, msg.time, q, metrics.min_pair_distance(q),
                                     metrics.lyapunov(q, self.scenario.edges,
                                                      self.scenario.potential),
-                                    metrics.max_speed(u))
+                                    metrics.max_speed(u, self.scenario.kinematics),
+                                    theta=_theta if self.scenario.kinematics == "unicycle"
+                                    else None)
 
     def trajectory(self) -> Trajectory:
         """Everything received so far, in tick order."""
@@ -142,7 +144,8 @@ class ObserverNode:
             saturated=np.array([r.saturated for r in rows], dtype=bool),
             edges=self.scenario.edges,
             leader=self.scenario.leader.agent_id if self.scenario.leader is not None else -1,
-            alive=np.array([r.alive for r in rows], dtype=bool))
+            alive=np.array([r.alive for r in rows], dtype=bool),
+            kinematics=self.scenario.kinematics)
 
     def run(self, *, timeout_s: float = 600.0, parent: ParentWatch | None = None) -> int:
         """Collect until the final tick (or stop, or ``timeout_s``), then write the files.

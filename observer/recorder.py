@@ -71,6 +71,9 @@ class Recorder:
             static=True)
         rec.log("/world/links", rr.LineStrips2D.from_fields(colors=[LINK_COLOR], radii=0.01),
                 static=True)
+        if scenario.kinematics == "unicycle":
+            rec.log("/world/headings", rr.Arrows2D.from_fields(colors=[AGENT_COLOR],
+                                                               radii=0.01), static=True)
         for name, color in (("min_distance", [255, 0, 0]), ("V", [0, 120, 255]),
                             ("max_speed", [0, 170, 0])):
             rec.log(f"/metrics/{name}", rr.SeriesLines(colors=[color], names=name), static=True)
@@ -79,8 +82,8 @@ class Recorder:
                                                                   names="limit"), static=True)
 
     def log_tick(self, k: int, t: float, q: FloatArray, dmin: float, v: float,
-                 speed: float) -> None:
-        """One tick: positions q (N, 2) [m] and the three metrics."""
+                 speed: float, *, theta: FloatArray | None = None) -> None:
+        """One tick: positions q (N, 2) [m], headings (unicycles) and the three metrics."""
         rec = self._rec
         rec.set_time("sim_time", duration=t)
         rec.set_time("tick", sequence=k)
@@ -88,6 +91,9 @@ class Recorder:
         rec.log("/world/sensing", rr.Ellipses2D.from_fields(centers=q))
         rec.log("/world/links", rr.LineStrips2D.from_fields(
             strips=[[q[i], q[j]] for i, j in self._edges]))
+        if theta is not None:
+            rec.log("/world/headings", rr.Arrows2D.from_fields(
+                origins=q, vectors=self._heading_vectors(theta)))
         rec.log("/metrics/min_distance", rr.Scalars(dmin))
         rec.log("/metrics/V", rr.Scalars(v))
         rec.log("/metrics/max_speed", rr.Scalars(speed))
@@ -107,6 +113,10 @@ class Recorder:
             strips = np.stack([traj.q[:, e[:, 0]], traj.q[:, e[:, 1]]], axis=2)  # (K, E, 2, 2)
             rec.send_columns("/world/links", indexes=times, columns=rr.LineStrips2D.columns(
                 strips=list(strips.reshape(-1, 2, 2))).partition([len(e)] * k))
+        if traj.kinematics == "unicycle":
+            rec.send_columns("/world/headings", indexes=times, columns=rr.Arrows2D.columns(
+                origins=traj.q.reshape(-1, 2),
+                vectors=self._heading_vectors(traj.theta.reshape(-1))).partition([n] * k))
         for name, series in (("min_distance", dmin), ("V", v), ("max_speed", speed)):
             rec.send_columns(f"/metrics/{name}", indexes=times,
                              columns=rr.Scalars.columns(scalars=series))
@@ -120,6 +130,10 @@ class Recorder:
                                                            colors=[GOAL_COLOR]), static=static)
         if not static:
             self.event(f"new goal ({x:g}, {y:g}), epsilon {epsilon:g}")
+
+    def _heading_vectors(self, theta: FloatArray) -> FloatArray:
+        """Arrows of length d/4 along each heading, (M, 2)."""
+        return np.stack([np.cos(theta), np.sin(theta)], axis=-1) * (self.d / 4.0)
 
     def event(self, text: str, level: str = "INFO") -> None:
         self._rec.log("/events", rr.TextLog(text, level=level))

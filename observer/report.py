@@ -30,8 +30,8 @@ def min_distance_series(traj: Trajectory) -> np.ndarray:
 
 
 def speed_series(traj: Trajectory) -> np.ndarray:
-    """max ‖u_i‖ at every recorded tick, (K,) [m/s]."""
-    return np.sqrt((traj.u**2).sum(axis=2)).max(axis=1)
+    """The fastest robot's speed at every recorded tick, (K,) [m/s]."""
+    return metrics.speeds(traj.u, traj.kinematics).max(axis=1)
 
 
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:
@@ -88,11 +88,24 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     v_rise = float(np.max(np.diff(v))) if len(v) > 1 else 0.0
     v_limit = rtol * max(1.0, abs(float(v[0])))
 
+    if scenario.kinematics == "unicycle":
+        # Theorem 5: the unicycles reach the single-integrator equilibria (L + 2 R₂) q = 0;
+        # v = ‖f‖² and ω do not measure that, the residual ‖f_i‖ does (the leader's own
+        # arrival is leader_at_goal's to judge).
+        resid = metrics.equilibrium_residual(q_end, edges, pot)
+        members = [j for j in range(n) if scenario.leader is None
+                   or j != scenario.leader.agent_id]
+        final_speed = float(resid[members].max())
+        converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
+                           scenario.checks.converged_speed, measure="max |f_i| at the end")
+    else:
+        final_speed = float(speed[-1])
+        converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
+                           scenario.checks.converged_speed, measure="max |u_i| at the end")
     checks: dict[str, dict[str, Any]] = {
         "collision_free": _check(dmin.min() > scenario.checks.min_distance, dmin.min(),
                                  scenario.checks.min_distance),
-        "converged": _check(speed[-1] <= scenario.checks.converged_speed, speed[-1],
-                            scenario.checks.converged_speed),
+        "converged": converged,
         "lyapunov_nonincreasing": _check(v_rise <= v_limit, v_rise, v_limit),
         "size_bound": _check(all(c["beta_max"] <= c["beta_max_bound"] for c in comp_rows),
                              worst["beta_max"], worst["beta_max_bound"],
@@ -120,6 +133,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "saturation_engaged": saturation,
         "min_distance": float(dmin.min()),
         "final_max_speed": float(speed[-1]),
+        "final_residual": final_speed,
         "center_drift": center_drift,
         "beta_max": worst["beta_max"],
         "beta_max_bound": worst["beta_max_bound"],

@@ -6,13 +6,26 @@ Law (5): u_i = −2 Σ_{j∈M_i} ρ_ij (q_i − q_j) − Σ_{j∈N_i} (q_i − q
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
 from swarm.potentials import Potential
 
-__all__ = ["FloatArray", "leader", "repulsion", "saturate", "saturate_all",
-           "single_integrator", "single_integrator_swarm"]
+__all__ = [
+    "FloatArray",
+    "clamp",
+    "leader",
+    "repulsion",
+    "robot_command",
+    "saturate",
+    "saturate_all",
+    "single_integrator",
+    "single_integrator_swarm",
+    "unicycle",
+    "wrap",
+]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -101,3 +114,57 @@ def saturate_all(u: FloatArray, max_speed: float) -> tuple[FloatArray, npt.NDArr
     out = u.copy()
     out[sat] = u[sat] * (max_speed / norm[sat])[:, None]
     return out, sat
+
+
+def wrap(angle: float) -> float:
+    """An angle [rad] wrapped into (−π, π] (unchanged if already there)."""
+    if -math.pi < angle <= math.pi:
+        return angle
+    a = math.fmod(angle + math.pi, 2.0 * math.pi)
+    if a <= 0.0:
+        a += 2.0 * math.pi
+    return a - math.pi
+
+
+def unicycle(f: FloatArray, theta: float) -> tuple[float, float]:
+    """Laws (14)-(15) for one unicycle: (v [m/s], ω [rad/s]) from f_i (2,) and heading θ_i.
+
+    f_i = ((L + 2 R₂) q)_i, the negative of the single-integrator command, evaluated from the
+    agent's own data. v = −sgn(f·h) ‖f‖², with h = (cos θ, sin θ) and sgn(0) = 1 as the
+    paper defines it; ω = −wrap(θ − atan2(f_y, f_x)). Where f is exactly zero (a leader
+    inside ε, a stationary leader) its direction is undefined and ω = 0: a robot at rest
+    does not spin.
+    """
+    fx, fy = float(f[0]), float(f[1])
+    if fx == 0.0 and fy == 0.0:
+        return 0.0, 0.0
+    along = fx * math.cos(theta) + fy * math.sin(theta)
+    v = -(1.0 if along >= 0.0 else -1.0) * (fx * fx + fy * fy)
+    omega = -wrap(theta - math.atan2(fy, fx))
+    return v, omega
+
+
+def clamp(value: float, limit: float) -> tuple[float, bool]:
+    """``value`` limited to [−limit, limit] (``limit`` 0 means none); and whether it was."""
+    if limit <= 0.0 or abs(value) <= limit:
+        return value, False
+    return math.copysign(limit, value), True
+
+
+def robot_command(u: FloatArray, theta: float, kinematics: str, max_speed: float,
+                  max_turn_rate: float) -> tuple[FloatArray, float, bool]:
+    """What a member sends its robot, from its single-integrator law's u (2,) [m/s].
+
+    Single integrator: u saturated to ``max_speed`` (direction kept); unicycle: laws
+    (14)-(15) with f = −u, v clamped to ``max_speed`` and ω to ``max_turn_rate``.
+
+    Returns:
+        (command (2,), wz, saturated): ((vx, vy), 0) world frame, or ((v, 0), ω) body frame.
+    """
+    if kinematics == "unicycle":
+        v, omega = unicycle(-u, theta)
+        v, sat_v = clamp(v, max_speed)
+        omega, sat_w = clamp(omega, max_turn_rate)
+        return np.array([v, 0.0]), omega, sat_v or sat_w
+    out, sat = saturate(u, max_speed)
+    return out, 0.0, sat

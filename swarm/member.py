@@ -63,6 +63,7 @@ class MemberNode:
         self.role = role
         self.potential = scenario.potential
         self._dt, self._max_speed = scenario.run.dt, scenario.run.max_speed
+        self._max_turn_rate, self.kinematics = scenario.run.max_turn_rate, scenario.kinematics
         self._stale_s, self._uses_scan = stale_s, uses_scan
         ns = self._ns = scenario.namespace
         self._nbrs = {j: _Neighbour() for j in neighbours}
@@ -228,8 +229,8 @@ class MemberNode:
         offsets = self._scan(odom)
         if offsets is None:
             return                                 # the world will retransmit odom_k
-        u, saturated = self._command(odom, offsets)
-        self._last_cmd = codec.encode(codec.cmd(self.agent_id, k, odom.time, u,
+        u, wz, saturated = self._command(odom, offsets)
+        self._last_cmd = codec.encode(codec.cmd(self.agent_id, k, odom.time, u, wz=wz,
                                                 saturated=saturated))
         self._cmd_pub.put(self._last_cmd)
         with self._lock:
@@ -242,16 +243,16 @@ class MemberNode:
         if odom is None:
             return                                 # not started: the world has not spoken
         if time.monotonic() - self._odom_at > self._stale_s:
-            u, saturated = np.zeros(2), False      # stale odometry: stand still
+            u, wz, saturated = np.zeros(2), 0.0, False   # stale odometry: stand still
         else:
             self._pose_pub.put(codec.encode(codec.pose(
                 self.agent_id, odom.tick, odom.time, np.array([odom.x, odom.y]), odom.theta)))
             offsets = self._scan(odom)
             if offsets is None:
-                u, saturated = np.zeros(2), False  # blind: no range data, stand still
+                u, wz, saturated = np.zeros(2), 0.0, False   # blind: no range data, stop
             else:
-                u, saturated = self._command(odom, offsets)
-        self._cmd_pub.put(codec.encode(codec.cmd(self.agent_id, odom.tick, odom.time, u,
+                u, wz, saturated = self._command(odom, offsets)
+        self._cmd_pub.put(codec.encode(codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz,
                                                  saturated=saturated)))
         self.ticks_done += 1
 
@@ -277,12 +278,13 @@ class MemberNode:
         return None
 
     def _command(self, odom: msgs.Odom,
-                 offsets: codec.FloatArray) -> tuple[codec.FloatArray, bool]:
+                 offsets: codec.FloatArray) -> tuple[codec.FloatArray, float, bool]:
         q_i = np.array([odom.x, odom.y])
         with self._lock:
             known = [nb.pose for nb in self._nbrs.values() if nb.pose is not None]
         nbr_q = np.array([[p.x, p.y] for p in known]).reshape(-1, 2)
-        return control.saturate(self.law(q_i, nbr_q, offsets), self._max_speed)
+        return control.robot_command(self.law(q_i, nbr_q, offsets), odom.theta,
+                                     self.kinematics, self._max_speed, self._max_turn_rate)
 
     def close(self) -> None:
         """Undeclare everything; the caller closes the session."""

@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from swarm.control import single_integrator_swarm
 from swarm.potentials import Potential
 
-__all__ = ["beta_max", "center", "lyapunov", "max_speed", "min_pair_distance",
-           "pair_betas", "size_bound", "stiffness"]
+__all__ = ["beta_max", "center", "equilibrium_residual", "lyapunov", "max_speed",
+           "min_pair_distance", "pair_betas", "size_bound", "speeds", "stiffness"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -49,9 +50,17 @@ def size_bound(rho_bar: float, n: int) -> float:
     return 2.0 * rho_bar * n * (n - 1) ** 2
 
 
-def max_speed(u: FloatArray) -> float:
-    """max_i ‖u_i‖ [m/s] (the norm of each row)."""
-    return float(np.sqrt((u * u).sum(axis=1)).max()) if len(u) else 0.0
+def max_speed(u: FloatArray, kinematics: str = "single_integrator") -> float:
+    """The fastest robot's speed [m/s]: ‖(vx, vy)‖ of a single integrator's command, |v| of a
+    unicycle's (v, ω); u (N, 2)."""
+    return float(speeds(u, kinematics).max()) if len(u) else 0.0
+
+
+def speeds(u: FloatArray, kinematics: str = "single_integrator") -> FloatArray:
+    """Each robot's speed [m/s], (..., N) from commands (..., N, 2)."""
+    if kinematics == "unicycle":
+        return np.asarray(np.abs(u[..., 0]), dtype=np.float64)
+    return np.asarray(np.sqrt((u * u).sum(axis=-1)), dtype=np.float64)
 
 
 def stiffness(potential: Potential, q: FloatArray, edges: IntArray) -> float:
@@ -78,3 +87,15 @@ def stiffness(potential: Potential, q: FloatArray, edges: IntArray) -> float:
     b = float(np.sqrt(lo * hi))
     pair = 8.0 * abs(float(potential.rho_prime(np.array(b)))) * b
     return max(lap, pair)
+
+
+def equilibrium_residual(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:
+    """‖f_i‖ = ‖((L + 2 R₂) q)_i‖ for every agent (N,) [m/s]: zero exactly at the equilibria
+    of Theorems 1 and 5 (all pairs within d found by brute force)."""
+    n = len(q)
+    ii, jj = np.nonzero(~np.eye(n, dtype=bool))
+    off = q[jj] - q[ii]
+    near = np.einsum("ij,ij->i", off, off) <= potential.d**2
+    pairs = np.stack([ii[near], jj[near]], axis=1).astype(np.intp)
+    u = single_integrator_swarm(q, edges, pairs, potential)
+    return np.asarray(np.sqrt((u * u).sum(axis=1)), dtype=np.float64)

@@ -26,6 +26,7 @@ class Trajectory:
     leader: int = -1
     wall_s: float = 0.0
     alive: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
+    kinematics: str = "single_integrator"
 
     def __post_init__(self) -> None:
         if self.alive.size == 0:

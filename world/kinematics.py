@@ -19,3 +19,43 @@ def single_integrator_step(q: FloatArray, u: FloatArray, dt: float,
     """
     u_sat, _ = saturate_all(u, max_speed)
     return np.asarray(q + u_sat * dt, dtype=np.float64)
+
+
+def unicycle_step(q: FloatArray, theta: FloatArray, v: FloatArray, omega: FloatArray,
+                  dt: float, max_speed: float, max_turn_rate: float,
+                  ) -> tuple[FloatArray, FloatArray]:
+    """The exact motion of unicycles (12) holding (v, ω) for dt: an arc of radius v/ω, or a
+    straight line where |ω dt| is below 1e-9 (where the arc formula loses its digits).
+
+    Args:
+        q: positions (N, 2) [m]; theta: headings (N,) [rad].
+        v: forward speeds (N,) [m/s]; omega: turn rates (N,) [rad/s], clamped to
+            ``max_speed`` and ``max_turn_rate`` (0: no limit) as a motor driver would.
+
+    Returns:
+        (q (N, 2), theta (N,)) after dt, theta wrapped into (−π, π].
+    """
+    v = np.asarray(v, dtype=np.float64)
+    omega = np.asarray(omega, dtype=np.float64)
+    if max_speed > 0:
+        v = np.clip(v, -max_speed, max_speed)
+    if max_turn_rate > 0:
+        omega = np.clip(omega, -max_turn_rate, max_turn_rate)
+    turn = omega * dt
+    straight = np.abs(turn) < 1e-9
+    theta_next = theta + turn
+    safe = np.where(straight, 1.0, omega)
+    dx = np.where(straight, v * np.cos(theta) * dt,
+                  v / safe * (np.sin(theta_next) - np.sin(theta)))
+    dy = np.where(straight, v * np.sin(theta) * dt,
+                  -v / safe * (np.cos(theta_next) - np.cos(theta)))
+    q_next = q + np.stack([dx, dy], axis=1)
+    return np.asarray(q_next, dtype=np.float64), wrap_all(theta_next)
+
+
+def wrap_all(theta: FloatArray) -> FloatArray:
+    """Angles [rad] wrapped into (−π, π] (unchanged if already there; −π becomes π)."""
+    a = np.mod(theta + np.pi, 2.0 * np.pi)
+    a = np.where(a <= 0.0, a + 2.0 * np.pi, a) - np.pi
+    inside = (theta > -np.pi) & (theta <= np.pi)
+    return np.asarray(np.where(inside, theta, a), dtype=np.float64)

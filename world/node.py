@@ -29,7 +29,7 @@ from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
-from world.kinematics import single_integrator_step
+from world.kinematics import single_integrator_step, unicycle_step
 from world.sensing import SpatialGrid
 
 log = logging.getLogger(__name__)
@@ -57,13 +57,12 @@ class WorldNode:
                  mode: Literal["lockstep", "realtime"], *, scan_in_odom: bool = False,
                  expect_observer: bool = True, cmd_timeout_s: float | None = None,
                  retransmit_s: float = 0.25) -> None:
-        if scenario.kinematics != "single_integrator":
-            raise NotImplementedError("the world runs single_integrator robots only")
         self.scenario, self.mode, self._session = scenario, mode, session
         ns = self._ns = scenario.namespace
         n = self.n = scenario.n
         self.q = scenario.positions.copy()
         self.theta = scenario.headings.copy()
+        self._unicycle = scenario.kinematics == "unicycle"
         self._dt = scenario.run.dt
         self._scan_in_odom, self._expect_observer = scan_in_odom, expect_observer
         self._cmd_timeout = cmd_timeout_s if cmd_timeout_s is not None else 5 * self._dt
@@ -121,7 +120,8 @@ class WorldNode:
             if c.tick < self._cmd_tick[i]:
                 return
             self._cmd_tick[i], self._cmd_at[i] = c.tick, time.monotonic()
-            self._u[i] = (c.vx, c.vy)
+            # single integrator: (vx, vy) world frame; unicycle: (v, ω) body frame
+            self._u[i] = (c.vx, c.wz) if self._unicycle else (c.vx, c.vy)
             self._sat[i] = c.saturated
             complete = self.mode == "lockstep" and not (
                 self.alive & (self._cmd_tick < self.tick)).any()
@@ -288,8 +288,7 @@ class WorldNode:
             self.tick += 1
             return False
         with self._lock:
-            self.q = single_integrator_step(self.q, self._u, self._dt,
-                                            self.scenario.run.max_speed)
+            self._integrate()
             self.tick += 1
         return True
 
@@ -310,13 +309,22 @@ class WorldNode:
             self.tick += 1
             return False
         with self._lock:
-            self.q = single_integrator_step(self.q, self._u, self._dt,
-                                            self.scenario.run.max_speed)
+            self._integrate()
             self.tick += 1
         grid = self._snapshot()
         for i in np.flatnonzero(self.alive):
             self._publish_odom(int(i), grid)
         return True
+
+    def _integrate(self) -> None:
+        """One period dt of every robot's kinematics from its held command (hold the lock)."""
+        run = self.scenario.run
+        if self._unicycle:
+            self.q, self.theta = unicycle_step(self.q, self.theta, self._u[:, 0],
+                                               self._u[:, 1], self._dt, run.max_speed,
+                                               run.max_turn_rate)
+        else:
+            self.q = single_integrator_step(self.q, self._u, self._dt, run.max_speed)
 
     def close(self) -> None:
         undeclare_all(self._token, *self._subs, self._alive_sub, self._observer_sub,

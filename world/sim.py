@@ -13,11 +13,11 @@ import time
 import numpy as np
 import numpy.typing as npt
 
-from swarm.control import saturate_all, single_integrator_swarm
+from swarm.control import robot_command, saturate_all, single_integrator, single_integrator_swarm
 from swarm.goals import GoalPlan, leader_command
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
-from world.kinematics import single_integrator_step
+from world.kinematics import single_integrator_step, unicycle_step
 from world.sensing import SpatialGrid
 
 FloatArray = npt.NDArray[np.float64]
@@ -39,14 +39,39 @@ def swarm_command(scenario: Scenario, q: FloatArray, plan: GoalPlan | None = Non
     return saturate_all(u, scenario.run.max_speed)
 
 
+def unicycle_command(scenario: Scenario, q: FloatArray, theta: FloatArray,
+                     plan: GoalPlan | None) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """Every unicycle's (v, ω) (N, 2) and saturation flags, agent by agent with exactly the
+    agent's own arithmetic (law (5) or (11) per member, then (14)-(15)): the heading law turns
+    on the sign of f·h and the direction of f, which rounding must not be allowed to flip
+    between the distributed run and this one."""
+    grid = SpatialGrid(q, scenario.potential.d)
+    nbrs = scenario.neighbours()
+    lead = scenario.leader
+    run = scenario.run
+    out = np.zeros((len(q), 2))
+    sat = np.zeros(len(q), dtype=bool)
+    for i in range(len(q)):
+        offsets = grid.offsets(i)
+        if lead is not None and plan is not None and i == lead.agent_id:
+            u = leader_command(plan, q[i], offsets if lead.avoid else np.zeros((0, 2)),
+                               scenario.potential, avoid=lead.avoid)
+        else:
+            nbr_q = np.array([[q[j, 0], q[j, 1]] for j in nbrs[i]]).reshape(-1, 2)
+            u = single_integrator(np.array([q[i, 0], q[i, 1]]), nbr_q, offsets,
+                                  scenario.potential)
+        cmd, wz, sat[i] = robot_command(u, float(theta[i]), "unicycle", run.max_speed,
+                                        run.max_turn_rate)
+        out[i] = (cmd[0], wz)
+    return out, sat
+
+
 def simulate(scenario: Scenario) -> Trajectory:
     """Run ``scenario`` for run.ticks periods.
 
     Raises:
         NotImplementedError: kinematics this simulator does not run yet.
     """
-    if scenario.kinematics != "single_integrator":
-        raise NotImplementedError("the batch simulator runs single_integrator only")
     run = scenario.run
     k_end, n = run.ticks, scenario.n
     q = np.empty((k_end + 1, n, 2))
@@ -54,13 +79,25 @@ def simulate(scenario: Scenario) -> Trajectory:
     sat = np.empty((k_end + 1, n), dtype=bool)
     q[0] = scenario.positions
     start = time.perf_counter()
+    theta = np.empty((k_end + 1, n))
+    theta[0] = scenario.headings
     plan = GoalPlan.from_leader(scenario.leader) if scenario.leader is not None else None
+    unicycle = scenario.kinematics == "unicycle"
     for k in range(k_end + 1):
-        u[k], sat[k] = swarm_command(scenario, q[k], plan)
-        if k < k_end:
+        if unicycle:
+            u[k], sat[k] = unicycle_command(scenario, q[k], theta[k], plan)
+        else:
+            u[k], sat[k] = swarm_command(scenario, q[k], plan)
+        if k == k_end:
+            break
+        if unicycle:
+            q[k + 1], theta[k + 1] = unicycle_step(q[k], theta[k], u[k, :, 0], u[k, :, 1],
+                                                   run.dt, run.max_speed, run.max_turn_rate)
+        else:
             q[k + 1] = single_integrator_step(q[k], u[k], run.dt, run.max_speed)
+            theta[k + 1] = theta[k]
     wall = time.perf_counter() - start
     t = np.arange(k_end + 1) * run.dt
-    theta = np.tile(scenario.headings, (k_end + 1, 1))
     leader = scenario.leader.agent_id if scenario.leader is not None else -1
-    return Trajectory(t, q, theta, u, sat, scenario.edges, leader, wall)
+    return Trajectory(t, q, theta, u, sat, scenario.edges, leader, wall,
+                      kinematics=scenario.kinematics)
