@@ -24,8 +24,8 @@ def single_integrator_step(q: FloatArray, u: FloatArray, dt: float,
 def unicycle_step(q: FloatArray, theta: FloatArray, v: FloatArray, omega: FloatArray,
                   dt: float, max_speed: float, max_turn_rate: float,
                   ) -> tuple[FloatArray, FloatArray]:
-    """The exact motion of unicycles (12) holding (v, ω) for dt: an arc of radius v/ω, or a
-    straight line where |ω dt| is below 1e-9 (where the arc formula loses its digits).
+    """The exact motion of unicycles (12) holding (v, ω) for dt: an arc of radius v/ω (a
+    straight line when ω = 0).
 
     Args:
         q: positions (N, 2) [m]; theta: headings (N,) [rad].
@@ -42,13 +42,14 @@ def unicycle_step(q: FloatArray, theta: FloatArray, v: FloatArray, omega: FloatA
     if max_turn_rate > 0:
         omega = np.clip(omega, -max_turn_rate, max_turn_rate)
     turn = omega * dt
-    straight = np.abs(turn) < 1e-9
     theta_next = theta + turn
-    safe = np.where(straight, 1.0, omega)
-    dx = np.where(straight, v * np.cos(theta) * dt,
-                  v / safe * (np.sin(theta_next) - np.sin(theta)))
-    dy = np.where(straight, v * np.sin(theta) * dt,
-                  -v / safe * (np.cos(theta_next) - np.cos(theta)))
+    # sin(θ+a) − sin θ = 2 cos(θ + a/2) sin(a/2), and likewise for cos: the arc as
+    # v dt · sinc(a/2) along the mean heading, exact for every ω and free of the cancellation
+    # v/ω (sin(θ+a) − sin θ) suffers as ω → 0 (a straight line at ω = 0).
+    chord = v * dt * np.sinc(turn / (2.0 * np.pi))      # np.sinc(x) = sin(πx) / (πx)
+    mid = theta + 0.5 * turn
+    dx = chord * np.cos(mid)
+    dy = chord * np.sin(mid)
     q_next = q + np.stack([dx, dy], axis=1)
     return np.asarray(q_next, dtype=np.float64), wrap_all(theta_next)
 
