@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +19,7 @@ import zenoh
 from observer.recorder import Recorder, write_report, write_trajectory
 from observer.report import build_report
 from swarm import codec, keys, metrics, msgs
-from swarm.bus import Inbox, undeclare_all
+from swarm.bus import Inbox, direct, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.goals import check_goal
@@ -70,7 +69,7 @@ class ObserverNode:
         self.report: dict[str, Any] | None = None
 
     def _validator(self, kind: type[msgs.Pose] | type[msgs.Cmd]
-                   ) -> Callable[[zenoh.Sample], None]:
+                   ) -> zenoh.handlers.Callback[zenoh.Sample]:
         """A callback that validates (and counts) a pose or command in place: the observer
         keeps nothing of them, so they need not cross to the main thread."""
         def handler(sample: zenoh.Sample) -> None:
@@ -86,7 +85,7 @@ class ObserverNode:
             except ValueError as exc:
                 with self._lock:
                     self.drops.drop(Rejected("bad_key", str(exc)), key)
-        return handler
+        return direct(handler)
 
     def request_stop(self) -> None:
         self.stop_event.set()

@@ -18,7 +18,8 @@ import zenoh
 from swarm import codec, msgs
 from swarm.drops import DropCounter
 
-__all__ = ["Inbox", "StatsReporter", "add_bus_args", "config_from_args", "undeclare_all",
+__all__ = ["Inbox", "StatsReporter", "add_bus_args", "config_from_args", "direct",
+           "undeclare_all",
            "wait_until", "zenoh_config"]
 
 
@@ -106,6 +107,13 @@ class StatsReporter:
 Event = tuple[str, str, bytes]
 
 
+def direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback[zenoh.Sample]:
+    """A callback run on zenoh's receiving thread itself, not handed to a Python thread of
+    its own: one thread switch less per message (measured in BENCHMARKS.md). Only for
+    callbacks that copy and store, never block, and never call zenoh."""
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
 class Inbox:
     """The one queue between a node's zenoh callbacks and its loop.
 
@@ -116,11 +124,11 @@ class Inbox:
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[Event] = queue.SimpleQueue()
 
-    def handler(self, kind: str) -> Callable[[zenoh.Sample], None]:
+    def handler(self, kind: str) -> zenoh.handlers.Callback[zenoh.Sample]:
         """A subscriber callback queueing ``(kind, key, payload bytes)``."""
         def on_sample(sample: zenoh.Sample) -> None:
             self._q.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
-        return on_sample
+        return direct(on_sample)
 
     def liveliness(self, kind: str = "alive") -> Callable[[zenoh.Sample], None]:
         """A liveliness callback queueing ``(kind, key, b"1")`` on PUT, ``b"0"`` on DELETE."""

@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from swarm import codec, control, keys, msgs
-from swarm.bus import Inbox, StatsReporter, undeclare_all
+from swarm.bus import Inbox, StatsReporter, direct, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -89,7 +89,8 @@ class MemberNode:
         self._subs = [
             session.declare_subscriber(keys.odom(ns, agent_id), self._events.handler("odom")),
             session.declare_subscriber(keys.control(ns), self._events.handler("control")),
-            *(session.declare_subscriber(keys.pose(ns, j), self._on_pose) for j in self._nbrs),
+            *(session.declare_subscriber(keys.pose(ns, j), direct(self._on_pose))
+              for j in self._nbrs),
         ]
         # Presence of the communication set only: this agent watches nobody else.
         self._alive_subs = [

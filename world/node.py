@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 from swarm import codec, keys, msgs
-from swarm.bus import Inbox, StatsReporter, undeclare_all
+from swarm.bus import Inbox, StatsReporter, direct, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -85,7 +85,7 @@ class WorldNode:
                                                      express=True)
                            for i in range(n)]
         self._truth_pub = session.declare_publisher(keys.truth(ns), congestion_control=block)
-        self._subs = [session.declare_subscriber(keys.all_cmds(ns), self._on_cmd),
+        self._subs = [session.declare_subscriber(keys.all_cmds(ns), direct(self._on_cmd)),
                       session.declare_subscriber(keys.control(ns), self._events.handler("control"))]
         self._alive_sub = session.liveliness().declare_subscriber(
             keys.alive_of(ns, "agent"), self._events.liveliness(), history=True)
@@ -222,10 +222,10 @@ class WorldNode:
                          scan)
         self._odom_pubs[i].put(codec.encode(msg))
 
-    def _publish_truth(self, final: bool) -> None:
-        self._truth_pub.put(codec.encode(codec.truth(
-            self.tick, self.tick * self._dt, self.q, self.theta, self._u, self._sat,
-            self.alive, final=final)))
+    def _truth(self, final: bool) -> bytes:
+        """truth_k, encoded (hold the lock: it reads the commands callbacks write)."""
+        return codec.encode(codec.truth(self.tick, self.tick * self._dt, self.q, self.theta,
+                                        self._u, self._sat, self.alive, final=final))
 
     def run(self, *, start_timeout_s: float = 120.0, parent: ParentWatch | None = None) -> int:
         """Barrier, then the whole run, then serve until stopped. Returns the exit status."""
@@ -283,7 +283,8 @@ class WorldNode:
             held = ~self.alive | (self._cmd_tick != k)
             self._u[held] = 0.0                    # a robot without a token holds still
             self._sat[held] = False
-            self._publish_truth(final=k == ticks)
+            truth = self._truth(final=k == ticks)
+        self._truth_pub.put(truth)                 # outside the lock: put may block
         if k == ticks:
             self.tick += 1
             return False
@@ -304,7 +305,8 @@ class WorldNode:
             fresh = self.alive & (now - self._cmd_at <= self._cmd_timeout)
             self._u[~fresh] = 0.0                  # watchdog: stale command, robot stops
             self._sat[~fresh] = False
-            self._publish_truth(final=k == ticks)
+            truth = self._truth(final=k == ticks)
+        self._truth_pub.put(truth)                 # outside the lock: put may block
         if k == ticks:
             self.tick += 1
             return False
