@@ -13,7 +13,7 @@ import zenoh
 
 from swarm import codec, control
 from swarm.member import MemberNode
-from swarm.scenario import Scenario
+from swarm.scenario import AgentConfig
 
 
 class AgentNode(MemberNode):
@@ -21,17 +21,16 @@ class AgentNode(MemberNode):
     odometry, asks only its own sense key.
 
     Args:
-        scenario: the scenario (only this agent's part of it is used).
-        agent_id: this robot's id.
+        config: this agent's part of the scenario (``Scenario.member(i)``, or an agent
+            config file): its id, N_i, the potential, rates and kinematics.
         session: an open zenoh session (owned by the caller).
         mode: ``lockstep`` or ``realtime``.
         stale_s: realtime: odometry older than this [s] makes the command zero.
     """
 
-    def __init__(self, scenario: Scenario, agent_id: int, session: zenoh.Session,
+    def __init__(self, config: AgentConfig, session: zenoh.Session,
                  mode: Literal["lockstep", "realtime"], *, stale_s: float = 0.5) -> None:
-        super().__init__(scenario, agent_id, session, mode,
-                         neighbours=scenario.neighbours()[agent_id], stale_s=stale_s)
+        super().__init__(config, session, mode, stale_s=stale_s)
 
     def law(self, q_i: codec.FloatArray, neighbours: codec.FloatArray,
             offsets: codec.FloatArray) -> codec.FloatArray:

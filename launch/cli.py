@@ -5,6 +5,7 @@
     zswarm router [--listen ENDPOINT ...] [--config FILE]        a zenoh router
     zswarm agent|leader|world|observer SCENARIO ... --connect E  one process, by hand
     zswarm goal X Y [--epsilon E] --connect ENDPOINT             a new goal for the leader
+    zswarm scenario check|agent-config SCENARIO [--id I]         validate; one agent's part
 """
 
 from __future__ import annotations
@@ -270,6 +271,30 @@ def cmd_goal(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- zswarm scenario -------------------------------------------------------------------------
+def cmd_scenario(args: argparse.Namespace) -> int:
+    """``agent-config``: one member's own part of a scenario, as TOML on stdout; ``check``:
+    validate a scenario and print a summary."""
+    from swarm.scenario import load_scenario
+    scenario = load_scenario(args.scenario)
+    if args.namespace:
+        scenario = scenario.replace(namespace=args.namespace)
+    if args.action == "agent-config":
+        if args.agent_id is None:
+            raise ScenarioError(f"{scenario.source}: --id: required for agent-config")
+        if scenario.leader is not None and args.agent_id == scenario.leader.agent_id:
+            print(f"zswarm: note: agent {args.agent_id} is the scenario's leader; run it with "
+                  f"zswarm leader SCENARIO (it needs the [leader] table)", file=sys.stderr)
+        sys.stdout.write(scenario.member(args.agent_id).to_toml())
+        return 0
+    lead = scenario.leader
+    print(f"{scenario.source}: ok: {scenario.name}, {scenario.n} {scenario.kinematics} agents, "
+          f"{len(scenario.edges)} links, {scenario.run.mode}, dt {scenario.run.dt:g} s, "
+          f"{scenario.run.ticks} ticks" + (f", leader {lead.agent_id}" if lead else ""))
+    warn_stiffness(scenario)
+    return 0
+
+
 # ---- the parser ------------------------------------------------------------------------------
 def _delegate(package: str, argv: list[str]) -> int:
     if package == "observer" and os.environ.get("ZSWARM_RERUN_ANALYTICS") != "1":
@@ -312,6 +337,13 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--config", default=None, help="a router JSON5 config (zenohd format)")
     ro.add_argument("--log-level", default="INFO")
     ro.set_defaults(func=cmd_router)
+
+    sc = sub.add_parser("scenario", help="inspect a scenario: check, or one agent's config")
+    sc.add_argument("action", choices=["check", "agent-config"])
+    sc.add_argument("scenario")
+    sc.add_argument("--id", dest="agent_id", type=int, default=None)
+    sc.add_argument("--namespace", default=None)
+    sc.set_defaults(func=cmd_scenario)
 
     g = sub.add_parser("goal", help="give the leader a new goal at run time")
     g.add_argument("x", type=float)

@@ -33,7 +33,7 @@ class LeaderNode(MemberNode):
             raise NotImplementedError("the scenario has no [leader] table")
         self.spec = scenario.leader
         self.plan = GoalPlan.from_leader(self.spec)
-        super().__init__(scenario, self.spec.agent_id, session, mode, neighbours=[],
+        super().__init__(scenario.member(self.spec.agent_id), session, mode, neighbours=(),
                          role="leader", uses_scan=self.spec.avoid, stale_s=stale_s)
         log.info("leader %d: %s", self.agent_id,
                  "stationary" if self.plan.goal is None else

@@ -26,7 +26,7 @@ from swarm.bus import Inbox, StatsReporter, direct, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
-from swarm.scenario import Scenario
+from swarm.scenario import AgentConfig
 
 __all__ = ["MemberNode"]
 
@@ -45,27 +45,30 @@ class MemberNode:
     """The controller shell of swarm member ``agent_id``.
 
     Args:
-        scenario: the scenario (only this member's part of it is used).
-        agent_id: this robot's id.
+        config: this member's part of the scenario (id, N_i, potential, rates, kinematics).
         session: an open zenoh session (owned by the caller).
         mode: ``lockstep`` or ``realtime``.
-        neighbours: the ids whose poses this member's law uses (N_i for an agent).
+        neighbours: the ids whose poses this member's law uses (N_i for an agent; default
+            the config's).
         role: ``agent`` or ``leader``: the leader declares ``alive/leader/{i}`` too.
         uses_scan: whether the law needs the range scan (else no sense query is made).
         stale_s: realtime: odometry older than this [s] makes the command zero.
     """
 
-    def __init__(self, scenario: Scenario, agent_id: int, session: zenoh.Session,
-                 mode: Literal["lockstep", "realtime"], *, neighbours: list[int],
-                 role: keys.Role = "agent", uses_scan: bool = True,
-                 stale_s: float = 0.5) -> None:
+    def __init__(self, config: AgentConfig, session: zenoh.Session,
+                 mode: Literal["lockstep", "realtime"], *,
+                 neighbours: tuple[int, ...] | None = None, role: keys.Role = "agent",
+                 uses_scan: bool = True, stale_s: float = 0.5) -> None:
+        agent_id = config.agent_id
         self.agent_id, self.mode, self._session = agent_id, mode, session
         self.role = role
-        self.potential = scenario.potential
-        self._dt, self._max_speed = scenario.run.dt, scenario.run.max_speed
-        self._max_turn_rate, self.kinematics = scenario.run.max_turn_rate, scenario.kinematics
+        self.potential = config.potential
+        self._dt, self._max_speed = config.run.dt, config.run.max_speed
+        self._max_turn_rate, self.kinematics = config.run.max_turn_rate, config.kinematics
+        if neighbours is None:
+            neighbours = config.neighbours
         self._stale_s, self._uses_scan = stale_s, uses_scan
-        ns = self._ns = scenario.namespace
+        ns = self._ns = config.namespace
         self._nbrs = {j: _Neighbour() for j in neighbours}
         self.drops = DropCounter(f"{role} {agent_id}", log)
         self._events = Inbox()

@@ -17,9 +17,9 @@ import zenoh
 from swarm.bus import add_bus_args, config_from_args
 from swarm.errors import ScenarioError
 from swarm.lifecycle import ParentWatch, configure_logging, stop_on_signals
-from swarm.scenario import Scenario, load_scenario
+from swarm.scenario import AgentConfig, Scenario, load_scenario
 
-__all__ = ["Node", "add_process_args", "run_process", "scenario_from_args"]
+__all__ = ["Node", "add_process_args", "run_process", "scenario_from_args", "with_overrides"]
 
 log = logging.getLogger(__name__)
 
@@ -32,9 +32,13 @@ class Node(Protocol):
 N = TypeVar("N", bound=Node)
 
 
-def add_process_args(parser: argparse.ArgumentParser) -> None:
+def add_process_args(parser: argparse.ArgumentParser, *, scenario_optional: bool = False
+                     ) -> None:
     """The scenario path, bus flags, ``--mode`` and ``--log-level``."""
-    parser.add_argument("scenario", help="scenario TOML file")
+    if scenario_optional:
+        parser.add_argument("scenario", nargs="?", default=None, help="scenario TOML file")
+    else:
+        parser.add_argument("scenario", help="scenario TOML file")
     add_bus_args(parser)
     parser.add_argument("--mode", choices=["lockstep", "realtime"], default=None,
                         help="time model (default: the scenario's run.mode)")
@@ -49,7 +53,14 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     Raises:
         ScenarioError: a bad file or override.
     """
-    scenario = load_scenario(args.scenario)
+    return with_overrides(load_scenario(args.scenario), args)
+
+
+C = TypeVar("C", Scenario, AgentConfig)
+
+
+def with_overrides(scenario: C, args: argparse.Namespace) -> C:
+    """A scenario or agent config with the CLI overrides (namespace, mode, duration)."""
     if getattr(args, "namespace", None):
         scenario = scenario.replace(namespace=args.namespace)
     changes = {}
@@ -61,15 +72,16 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
 
 
 def run_process(args: argparse.Namespace, who: str,
-                make: Callable[[Scenario, zenoh.Session], N],
-                serve: Callable[[N, ParentWatch], int]) -> int:
+                make: Callable[[C, zenoh.Session], N],
+                serve: Callable[[N, ParentWatch], int],
+                load: Callable[[argparse.Namespace], C] = scenario_from_args) -> int:  # type: ignore[assignment]
     """Load, open a client session, build the node, serve it until done or signalled, close.
 
     The session is closed on every path (an open session hangs the interpreter at exit).
     """
     configure_logging(who, args.log_level)
     try:
-        scenario = scenario_from_args(args)
+        scenario = load(args)
     except ScenarioError as exc:
         print(f"zswarm: {exc}", file=sys.stderr)
         return 2

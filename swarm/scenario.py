@@ -23,7 +23,8 @@ from swarm import graph
 from swarm.errors import ScenarioError
 from swarm.potentials import Potential
 
-__all__ = ["Checks", "Leader", "RunConfig", "Scenario", "load_scenario", "parse_scenario"]
+__all__ = ["AgentConfig", "Checks", "Leader", "RunConfig", "Scenario", "load_agent_config",
+           "load_scenario", "parse_agent_config", "parse_scenario"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -93,6 +94,16 @@ class Scenario:
         """N_i of every agent."""
         return graph.neighbours(self.n, self.edges)
 
+    def member(self, agent_id: int) -> AgentConfig:
+        """Member ``agent_id``'s own part of the scenario: all a robot's controller needs."""
+        if not 0 <= agent_id < self.n:
+            raise ScenarioError(f"{self.source}: agent {agent_id} does not exist "
+                                f"(ids are 0..{self.n - 1})")
+        return AgentConfig(agent_id=agent_id, neighbours=tuple(self.neighbours()[agent_id]),
+                           potential=self.potential, namespace=self.namespace,
+                           kinematics=self.kinematics, run=self.run,
+                           source=f"{self.source} (agent {agent_id})")
+
     def replace(self, **changes: Any) -> Scenario:
         return dataclasses.replace(self, **changes)
 
@@ -101,6 +112,49 @@ class Scenario:
         run = dataclasses.replace(self.run, **changes)
         _check_run(run, self.source)
         return dataclasses.replace(self, run=run)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """One member's part of a scenario (``zswarm scenario agent-config``): its id, its
+    communication set N_i, the potential, the rates and the kinematics; nothing of the
+    others' positions or of the goal."""
+
+    agent_id: int
+    neighbours: tuple[int, ...]
+    potential: Potential
+    namespace: str = "zswarm"
+    kinematics: Literal["single_integrator", "unicycle"] = "single_integrator"
+    run: RunConfig = field(default_factory=RunConfig)
+    source: str = "<agent config>"
+
+    def replace(self, **changes: Any) -> AgentConfig:
+        return dataclasses.replace(self, **changes)
+
+    def with_run(self, **changes: Any) -> AgentConfig:
+        run = dataclasses.replace(self.run, **changes)
+        _check_run(run, self.source)
+        return dataclasses.replace(self, run=run)
+
+    def to_toml(self) -> str:
+        """The TOML that :func:`parse_agent_config` reads back to an equal config."""
+        pot = self.potential
+        gain = "k" if pot.kind == "log_barrier" else "h"
+        return "\n".join([
+            f"# zswarm agent config: {self.source}",
+            f"agent_id = {self.agent_id}",
+            f"namespace = {_toml_str(self.namespace)}",
+            f"kinematics = {_toml_str(self.kinematics)}",
+            f"neighbours = [{', '.join(map(str, self.neighbours))}]",
+            "", "[potential]", f"kind = {_toml_str(pot.kind)}", f"d = {pot.d!r}",
+            f"{gain} = {pot.gain!r}",
+            "", "[run]", f"mode = {_toml_str(self.run.mode)}", f"dt = {self.run.dt!r}",
+            f"duration = {self.run.duration!r}", f"max_speed = {self.run.max_speed!r}",
+            f"max_turn_rate = {self.run.max_turn_rate!r}", ""])
+
+
+def _toml_str(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
 class _Table:
@@ -385,17 +439,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     leader_t = top.table("leader")
     leader = _leader(leader_t, n) if leader_t is not None else None
 
-    run_t = top.table("run")
-    run = RunConfig()
-    if run_t is not None:
-        run = RunConfig(
-            mode=run_t.get("mode", _choice("lockstep", "realtime"), run.mode),
-            dt=run_t.get("dt", _positive, run.dt),
-            duration=run_t.get("duration", _positive, run.duration),
-            max_speed=run_t.get("max_speed", _nonneg, run.max_speed),
-            max_turn_rate=run_t.get("max_turn_rate", _nonneg, run.max_turn_rate),
-        )
-        run_t.done()
+    run = _run_table(top.table("run"))
     _check_run(run, source)
 
     checks_t = top.table("checks")
@@ -421,19 +465,81 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
                     leader=leader, run=run, checks=checks, source=source)
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file.
+def _run_table(run_t: _Table | None) -> RunConfig:
+    run = RunConfig()
+    if run_t is None:
+        return run
+    run = RunConfig(
+        mode=run_t.get("mode", _choice("lockstep", "realtime"), run.mode),
+        dt=run_t.get("dt", _positive, run.dt),
+        duration=run_t.get("duration", _positive, run.duration),
+        max_speed=run_t.get("max_speed", _nonneg, run.max_speed),
+        max_turn_rate=run_t.get("max_turn_rate", _nonneg, run.max_turn_rate),
+    )
+    run_t.done()
+    return run
+
+
+def parse_agent_config(data: Mapping[str, Any], source: str = "<agent config>") -> AgentConfig:
+    """An :class:`AgentConfig` from parsed TOML, validated as strictly as a scenario.
+
+    Raises:
+        ScenarioError: naming the first bad or unknown field.
+    """
+    top = _Table(data, "", source)
+    agent_id = top.get("agent_id", _int)
+    if agent_id < 0:
+        raise top.fail("agent_id", f"must be >= 0, got {agent_id}")
+    namespace = top.get("namespace", _str, "zswarm")
+    if not _NAMESPACE.fullmatch(namespace):
+        raise top.fail("namespace", f"must be key chunks of letters, digits, '_' or '-', "
+                                    f"separated by '/', got {namespace!r}")
+    kinematics = top.get("kinematics", _choice("single_integrator", "unicycle"),
+                         "single_integrator")
+
+    def ids(v: Any) -> tuple[int, ...]:
+        if not isinstance(v, list):
+            raise TypeError("must be a list of agent ids")
+        out = tuple(_int(x) for x in v)
+        if any(x < 0 or x == agent_id for x in out) or len(set(out)) != len(out):
+            raise ValueError(f"must be distinct ids >= 0 other than {agent_id}, got {v!r}")
+        return tuple(sorted(out))
+
+    neighbours = top.get("neighbours", ids)
+    pot_t = top.table("potential", required=True)
+    assert pot_t is not None
+    potential = _potential(pot_t)
+    run = _run_table(top.table("run"))
+    _check_run(run, source)
+    top.done()
+    return AgentConfig(agent_id, neighbours, potential, namespace, kinematics, run, source)
+
+
+def load_agent_config(path: str | Path) -> AgentConfig:
+    """Read and validate an agent config file.
 
     Raises:
         ScenarioError: unreadable file, bad TOML, or a bad field.
     """
+    return parse_agent_config(_read_toml(path), str(path))
+
+
+def _read_toml(path: str | Path) -> dict[str, Any]:
     source = str(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"{source}: cannot read: {exc.strerror}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-    return parse_scenario(data, source)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file.
+
+    Raises:
+        ScenarioError: unreadable file, bad TOML, or a bad field.
+    """
+    return parse_scenario(_read_toml(path), str(path))

@@ -202,13 +202,25 @@ def test_every_process_package_runs_as_a_module(package: str) -> None:
     assert "usage:" in r.stdout
 
 
+@pytest.mark.parametrize("from_configs", [False, True], ids=["scenario", "agent-config"])
 def test_processes_started_by_hand_in_any_order_run_to_a_verdict(
         zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,
-        fig1_batch: Path) -> None:
+        fig1_batch: Path, from_configs: bool) -> None:
     """Agents first, router last: clients keep retrying the router and the world's start
-    barrier holds until every agent and the observer are present."""
+    barrier holds until every agent and the observer are present. With agent configs, each
+    agent runs from its own part of the scenario alone (``zswarm agent --config``)."""
     common = ["--connect", endpoint, "--namespace", namespace, "--mode", "lockstep"]
-    agents = [zswarm.start("agent", FIG1, "--id", str(i), *common) for i in range(9)]
+    if from_configs:
+        agents = []
+        for i in range(9):
+            r = zswarm.run("scenario", "agent-config", FIG1, "--id", str(i))
+            assert r.returncode == 0, r.stderr
+            path = tmp_path / f"agent-{i}.toml"
+            path.write_text(r.stdout)
+            assert "positions" not in r.stdout          # an agent knows nobody's position
+            agents.append(zswarm.start("agent", "--config", str(path), *common))
+    else:
+        agents = [zswarm.start("agent", FIG1, "--id", str(i), *common) for i in range(9)]
     observer = zswarm.start("observer", FIG1, "--out", str(tmp_path / "hand"), *common)
     world = zswarm.start("world", FIG1, *common)
     router = zswarm.start("router", "--listen", endpoint)

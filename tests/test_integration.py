@@ -65,7 +65,7 @@ def test_lockstep_nodes_in_process_equal_the_batch_simulator(
         router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path) -> None:
     sc = _scenario(namespace)
     observer = ObserverNode(sc, _client(router, sessions), tmp_path, "lockstep")
-    agents = [AgentNode(sc, i, _client(router, sessions), "lockstep") for i in range(sc.n)]
+    agents = [AgentNode(sc.member(i), _client(router, sessions), "lockstep") for i in range(sc.n)]
     world = WorldNode(sc, _client(router, sessions), "lockstep", scan_in_odom=False)
     results: dict[str, int] = {}
     threads = [_serve(a, results, f"agent{i}") for i, a in enumerate(agents)]
@@ -127,7 +127,7 @@ def test_world_start_barrier_times_out_without_agents(
 def test_agent_commands_zero_on_stale_odometry(
         router: str, sessions: list[zenoh.Session], namespace: str) -> None:
     sc = _scenario(namespace, mode="realtime")
-    agent = AgentNode(sc, 0, _client(router, sessions), "realtime", stale_s=0.2)
+    agent = AgentNode(sc.member(0), _client(router, sessions), "realtime", stale_s=0.2)
     test = _client(router, sessions)
     cmds = test.declare_subscriber(keys.cmd(namespace, 0), zenoh.handlers.FifoChannel(4096))
     odom = test.declare_publisher(keys.odom(namespace, 0))

@@ -229,3 +229,33 @@ def test_scenario_load_reports_field_with_file_name(tmp_path: Path) -> None:
                     + "\n[extra]\nfoo = 1\n", encoding="utf-8")
     with pytest.raises(ScenarioError, match=r"x\.toml: extra: unknown key"):
         load_scenario(path)
+
+
+def test_agent_config_round_trips_through_toml() -> None:
+    import tomllib
+
+    from swarm.scenario import load_scenario, parse_agent_config
+
+    sc = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "fig3.toml")
+    for i in range(sc.n):
+        config = sc.member(i)
+        back = parse_agent_config(tomllib.loads(config.to_toml()), config.source)
+        assert back == config
+        assert back.neighbours == tuple(sc.neighbours()[i])
+        assert back.kinematics == "unicycle"
+
+
+@pytest.mark.parametrize(("edit", "field"), [
+    ({"agent_id": -1}, "agent_id"),
+    ({"neighbours": [3]}, "neighbours"),
+    ({"neighbours": [1, 1]}, "neighbours"),
+    ({"colour": "red"}, "colour"),
+    ({"run": {"dt": 0}}, "run.dt"),
+])
+def test_agent_config_errors_name_the_field(edit: dict, field: str) -> None:
+    from swarm.scenario import parse_agent_config
+
+    data = {"agent_id": 3, "neighbours": [1, 2],
+            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05}, **edit}
+    with pytest.raises(ScenarioError, match=f": {field}:"):
+        parse_agent_config(data, "a.toml")
