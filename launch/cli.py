@@ -166,8 +166,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         try:
             scenario_path = str(Path(args.scenario).resolve())
+            live = ["--rerun-serve", str(args.rerun_serve)] if args.rerun_serve else []
             observer = sup.start("observer", "observer", scenario_path, *common, "--out",
-                                 str(out.resolve()), "--timeout", str(args.timeout))
+                                 str(out.resolve()), "--timeout", str(args.timeout), *live)
             sup.start("world", "world", scenario_path, *common, "--sense", args.sense,
                       "--start-timeout", str(args.timeout))
             leader = scenario.leader.agent_id if scenario.leader is not None else -1
@@ -321,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how agents get their scan (see zswarm world --help)")
     r.add_argument("--timeout", type=float, default=600.0, metavar="S",
                    help="wall-time limit of the whole run [s]")
+    r.add_argument("--rerun-serve", type=int, default=None, metavar="PORT",
+                   help="also serve the recording live on 127.0.0.1:PORT (rerun viewer: "
+                        "rerun rerun+http://127.0.0.1:PORT/proxy)")
     r.add_argument("--progress", type=float, default=1.0, metavar="S",
                    help="progress line every S seconds")
     r.add_argument("--log-level", default="INFO")

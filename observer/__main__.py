@@ -26,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-every", type=int, default=0, metavar="N",
                    help="log every N-th tick to rerun (the .npz keeps all); default: "
                         "at most 50 Hz of simulated time")
+    p.add_argument("--rerun-serve", type=int, default=None, metavar="PORT",
+                   help="also serve the recording live to rerun viewers on 127.0.0.1:PORT "
+                        "(rerun rerun+http://127.0.0.1:PORT/proxy)")
     return p
 
 
@@ -34,7 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     return run_process(
         args, "observer",
         lambda scenario, session: ObserverNode(scenario, session, args.out, scenario.run.mode,
-                                               log_every=args.log_every),
+                                               log_every=args.log_every,
+                                               serve_port=args.rerun_serve),
         lambda node, parent: node.run(timeout_s=args.timeout, parent=parent))
 
 

@@ -40,10 +40,11 @@ class ObserverNode:
         mode: ``lockstep`` or ``realtime`` (which checks apply).
         log_every: log every n-th tick to rerun (the .npz keeps every tick); 0 picks the
             smallest n that keeps the recording at or below 50 Hz of simulated time.
+        serve_port: also serve the recording live on this loopback port (rerun gRPC).
     """
 
     def __init__(self, scenario: Scenario, session: zenoh.Session, out: Path, mode: str, *,
-                 log_every: int = 0) -> None:
+                 log_every: int = 0, serve_port: int | None = None) -> None:
         self.scenario, self.out, self.mode = scenario, out, mode
         ns = self._ns = scenario.namespace
         out.mkdir(parents=True, exist_ok=True)
@@ -55,7 +56,7 @@ class ObserverNode:
         self._final: msgs.Truth | None = None
         self._remote: dict[str, dict[str, int]] = {}
         self._log_every = log_every or max(1, round(0.02 / scenario.run.dt))
-        self._recorder = Recorder(scenario, out / "run.rrd")
+        self._recorder = Recorder(scenario, out / "run.rrd", serve_port=serve_port)
         self._subs = [
             session.declare_subscriber(keys.truth(ns), self._events.handler("truth")),
             session.declare_subscriber(keys.all_poses(ns), self._validator(msgs.Pose)),

@@ -40,18 +40,27 @@ def _blueprint(scenario: Scenario) -> rrb.Blueprint:
 
 
 class Recorder:
-    """A rerun recording of one run, written to ``path`` as it is logged.
+    """A rerun recording of one run, written to ``path`` as it is logged (and, with
+    ``serve_port``, also served live on ``rerun+http://127.0.0.1:PORT/proxy``).
 
     Static style is logged once; each tick logs positions, sensing discs, links and the
     three series on the ``sim_time`` (seconds) and ``tick`` timelines.
     """
 
-    def __init__(self, scenario: Scenario, path: Path, *, app_id: str = "zswarm") -> None:
+    def __init__(self, scenario: Scenario, path: Path, *, app_id: str = "zswarm",
+                 serve_port: int | None = None) -> None:
         self.scenario = scenario
         self.n, self.d = scenario.n, scenario.potential.d
         self._edges = scenario.edges.tolist()
         self._rec = rr.RecordingStream(app_id, recording_id=f"{scenario.name}")
-        self._rec.save(str(path), default_blueprint=_blueprint(scenario))
+        if serve_port is None:
+            self._rec.save(str(path), default_blueprint=_blueprint(scenario))
+        else:
+            # Tee: the file, and a gRPC server on loopback only that a viewer can connect to
+            # live (from another machine through an SSH tunnel; see deploy/README.md).
+            self._rec.set_sinks(rr.FileSink(str(path)),
+                                rr.GrpcServerSink("127.0.0.1", serve_port),
+                                default_blueprint=_blueprint(scenario))
         rec = self._rec
         lead = scenario.leader
         lid = lead.agent_id if lead is not None else -1

@@ -8,6 +8,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-from support import SCENARIOS, Zswarm, collect_lines, processes_with, wait_until
+from support import SCENARIOS, Zswarm, collect_lines, free_port, processes_with, wait_until
 
 from swarm import codec, keys, msgs
 from swarm.bus import zenoh_config
@@ -244,3 +245,23 @@ def test_run_timeout_stops_everything(zswarm: Zswarm, tmp_path: Path, namespace:
     assert "timed out" in r.stderr
     assert wait_until(lambda: not processes_with(namespace), timeout_s=10), \
         processes_with(namespace)
+
+
+def test_observer_serves_the_recording_live_on_loopback(zswarm: Zswarm, tmp_path: Path,
+                                                        namespace: str, endpoint: str) -> None:
+    port = free_port()
+    router = zswarm.start("router", "--listen", endpoint)
+    observer = zswarm.start("observer", FIG1, "--connect", endpoint, "--namespace", namespace,
+                            "--out", str(tmp_path / "live"), "--rerun-serve", str(port))
+
+    def listening() -> bool:
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            return s.connect_ex(("127.0.0.1", port)) == 0
+
+    assert wait_until(listening, timeout_s=30, poll_s=0.05)
+    os.kill(observer.pid, signal.SIGINT)
+    assert observer.wait(timeout=30) == 1       # stopped before any tick: not a pass
+    assert (tmp_path / "live" / "run.rrd").exists()
+    assert _report(tmp_path / "live")["complete"] is False
+    assert router.poll() is None
