@@ -393,6 +393,16 @@ def _leader(t: _Table, n: int) -> Leader:
     return leader
 
 
+def _namespace_and_kinematics(top: _Table) -> tuple[str, Any]:
+    namespace = top.get("namespace", _str, "zswarm")
+    if not _NAMESPACE.fullmatch(namespace):  # match() with $ accepts a trailing newline
+        raise top.fail("namespace", f"must be key chunks of letters, digits, '_' or '-', "
+                                    f"separated by '/', got {namespace!r}")
+    kinematics = top.get("kinematics", _choice("single_integrator", "unicycle"),
+                         "single_integrator")
+    return namespace, kinematics
+
+
 def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
     """A :class:`Scenario` from parsed TOML.
 
@@ -401,12 +411,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     """
     top = _Table(data, "", source)
     name = top.get("name", _str)
-    namespace = top.get("namespace", _str, "zswarm")
-    if not _NAMESPACE.fullmatch(namespace):  # match() with $ accepts a trailing newline
-        raise top.fail("namespace", f"must be key chunks of letters, digits, '_' or '-', "
-                                    f"separated by '/', got {namespace!r}")
-    kinematics = top.get("kinematics", _choice("single_integrator", "unicycle"),
-                         "single_integrator")
+    namespace, kinematics = _namespace_and_kinematics(top)
     seed = top.get("seed", _int, 0)
     if seed < 0:  # numpy's default_rng raises a bare ValueError on it
         raise top.fail("seed", f"must be >= 0, got {seed}")
@@ -490,12 +495,7 @@ def parse_agent_config(data: Mapping[str, Any], source: str = "<agent config>") 
     agent_id = top.get("agent_id", _int)
     if agent_id < 0:
         raise top.fail("agent_id", f"must be >= 0, got {agent_id}")
-    namespace = top.get("namespace", _str, "zswarm")
-    if not _NAMESPACE.fullmatch(namespace):
-        raise top.fail("namespace", f"must be key chunks of letters, digits, '_' or '-', "
-                                    f"separated by '/', got {namespace!r}")
-    kinematics = top.get("kinematics", _choice("single_integrator", "unicycle"),
-                         "single_integrator")
+    namespace, kinematics = _namespace_and_kinematics(top)
 
     def ids(v: Any) -> tuple[int, ...]:
         if not isinstance(v, list):

@@ -21,6 +21,7 @@ import time
 from typing import Literal
 
 import numpy as np
+import numpy.typing as npt
 import zenoh
 
 from swarm import codec, keys, msgs
@@ -279,19 +280,23 @@ class WorldNode:
                     self._publish_odom(int(i), grid)
                 sent = time.monotonic()
             self._drain(self._retransmit)
+        with self._lock:                           # a robot without a token holds still
+            still = ~self.alive | (self._cmd_tick != k)
+        return self._step(still, final=k == ticks)
+
+    def _step(self, still: npt.NDArray[np.bool_], *, final: bool) -> bool:
+        """Zero the commands of the ``still`` robots, publish truth_k, and unless ``final``
+        integrate one period. Returns whether the run goes on."""
         with self._lock:
-            held = ~self.alive | (self._cmd_tick != k)
-            self._u[held] = 0.0                    # a robot without a token holds still
-            self._sat[held] = False
-            truth = self._truth(final=k == ticks)
+            self._u[still] = 0.0
+            self._sat[still] = False
+            truth = self._truth(final=final)
         self._truth_pub.put(truth)                 # outside the lock: put may block
-        if k == ticks:
-            self.tick += 1
-            return False
         with self._lock:
-            self._integrate()
+            if not final:
+                self._integrate()
             self.tick += 1
-        return True
+        return not final
 
     def _realtime_tick(self, ticks: int, t0: float) -> bool:
         k = self.tick
@@ -301,18 +306,10 @@ class WorldNode:
             if self._should_stop():
                 return False
         self._drain(0.0)
-        with self._lock:
+        with self._lock:                           # watchdog: stale command, robot stops
             fresh = self.alive & (now - self._cmd_at <= self._cmd_timeout)
-            self._u[~fresh] = 0.0                  # watchdog: stale command, robot stops
-            self._sat[~fresh] = False
-            truth = self._truth(final=k == ticks)
-        self._truth_pub.put(truth)                 # outside the lock: put may block
-        if k == ticks:
-            self.tick += 1
+        if not self._step(~fresh, final=k == ticks):
             return False
-        with self._lock:
-            self._integrate()
-            self.tick += 1
         grid = self._snapshot()
         for i in np.flatnonzero(self.alive):
             self._publish_odom(int(i), grid)
