@@ -98,14 +98,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 # ---- zswarm router ---------------------------------------------------------------------------
 def cmd_router(args: argparse.Namespace) -> int:
     configure_logging("router", args.log_level)
+    stop = stop_on_signals()                       # before open: a signal is never missed
     listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
     try:
         cfg = zenoh_config("router", listen=listen, config_file=args.config)
-        session = zenoh.open(cfg)
     except zenoh.ZError as exc:
-        print(f"zswarm: router: {exc}", file=sys.stderr)
+        print(f"zswarm: router: bad config: {exc}", file=sys.stderr)
         return 2
-    stop = stop_on_signals()
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:                    # e.g. the port is taken
+        print(f"zswarm: router: cannot start: {exc}", file=sys.stderr)
+        return 3
     with session:
         log.info("router: listening on %s", ", ".join(listen) or "the config's endpoints")
         while not stop.wait(0.5):                  # wake now and then: signals run promptly

@@ -53,6 +53,7 @@ class Supervisor:
         # and the default two workers each cost context switches on every message (measured
         # in BENCHMARKS.md). A user's own ZENOH_RUNTIME wins.
         env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+        env["ZSWARM_LAUNCHER_PID"] = str(os.getpid())   # children exit if we vanish
         proc = subprocess.Popen([sys.executable, "-m", package, *args], stdout=out,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env=env)

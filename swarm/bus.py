@@ -34,21 +34,22 @@ def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
         listen: endpoints to listen on (routers).
         lease_ms: link lease [ms]; a frozen process is declared dead after it.
         multicast: multicast scouting (off: clients are told where the router is).
-        config_file: a JSON5 zenoh config to start from; the arguments above override it
-            where given.
+        config_file: a JSON5 zenoh config to start from: its multicast and lease settings
+            stand; mode, and connect/listen endpoints where given, override it.
 
     Raises:
         zenoh.ZError: a bad endpoint or config file.
     """
     c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    if not config_file:                            # a config file's own choices stand
+        c.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+        if lease_ms is not None:
+            c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     if connect or not config_file:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen or not config_file:
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if lease_ms is not None:
-        c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     if mode == "client":
         # Start in any order and survive a router restart: keep retrying the router in the
         # background instead of failing open().

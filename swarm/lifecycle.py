@@ -26,14 +26,17 @@ def stop_on_signals(on_stop: Callable[[], None] | None = None) -> threading.Even
 
 
 class ParentWatch:
-    """True once the process that started us is gone (we were re-parented), so a child of a
-    killed launcher exits instead of running on as an orphan."""
+    """True once the launcher that started us is gone, so a child of a killed ``zswarm run``
+    exits instead of running on as an orphan. Only for children of a launcher: a process
+    started by hand (a shell, nohup, systemd) passes ``parent_pid=None`` and never exits for
+    its parent.
+    """
 
-    def __init__(self) -> None:
-        self._ppid = os.getppid()
+    def __init__(self, parent_pid: int | None) -> None:
+        self._ppid = parent_pid
 
     def orphaned(self) -> bool:
-        return self._ppid != 1 and os.getppid() != self._ppid
+        return self._ppid is not None and os.getppid() != self._ppid
 
 
 def configure_logging(who: str, level: str = "INFO") -> None:

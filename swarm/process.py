@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+import threading
 from collections.abc import Callable
 from typing import Protocol, TypeVar
 
@@ -85,17 +87,18 @@ def run_process(args: argparse.Namespace, who: str,
     except ScenarioError as exc:
         print(f"zswarm: {exc}", file=sys.stderr)
         return 2
-    parent = ParentWatch()
+    # Set by zswarm run for its children only (see launch.supervise).
+    launcher = os.environ.get("ZSWARM_LAUNCHER_PID")
+    parent = ParentWatch(int(launcher) if launcher and launcher.isdigit() else None)
     try:
         config = config_from_args(args)
     except zenoh.ZError as exc:
         print(f"zswarm: bad zenoh config: {exc}", file=sys.stderr)
         return 2
-    try:
-        session = zenoh.open(config)
-    except zenoh.ZError as exc:
-        print(f"zswarm: {who}: cannot open a zenoh session: {exc}", file=sys.stderr)
-        return 3
+    stopping = stop_on_signals()
+    session = open_interruptibly(config, stopping, who)
+    if session is None:
+        return 130
     with session:
         try:
             node = make(scenario, session)
@@ -103,7 +106,42 @@ def run_process(args: argparse.Namespace, who: str,
             print(f"zswarm: {who}: {exc}", file=sys.stderr)
             return 2
         stop_on_signals(node.request_stop)
+        if stopping.is_set():
+            node.request_stop()
         try:
             return serve(node, parent)
         finally:
             node.close()
+
+
+def open_interruptibly(config: zenoh.Config, stop: threading.Event,
+                       who: str) -> zenoh.Session | None:
+    """``zenoh.open`` that a signal can interrupt: a client keeps retrying an absent router
+    inside open(), so it runs on a helper thread while this one waits for it or for ``stop``.
+
+    Returns:
+        The session, or None when stopped first (nothing was opened, so nothing to close).
+    """
+    result: list[zenoh.Session | BaseException] = []
+    opener = threading.Thread(target=lambda: result.append(_try_open(config)), daemon=True,
+                              name="zenoh-open")
+    opener.start()
+    waited = 0.0
+    while not result:
+        if stop.wait(0.1):
+            log.warning("%s: stopped before the router answered", who)
+            return None
+        waited += 0.1
+        if abs(waited - 5.0) < 0.05:
+            log.info("%s: waiting for the router", who)
+    outcome = result[0]
+    if isinstance(outcome, BaseException):
+        raise SystemExit(f"zswarm: {who}: cannot open a zenoh session: {outcome}")
+    return outcome
+
+
+def _try_open(config: zenoh.Config) -> zenoh.Session | BaseException:
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        return exc

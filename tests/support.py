@@ -83,13 +83,14 @@ class Zswarm:
                     stream.close()
 
 
-def collect_lines(proc: subprocess.Popen[str]) -> list[str]:
-    """A process's stdout lines, collected on a thread (the list fills as they come)."""
+def collect_lines(proc: subprocess.Popen[str], stream: str = "stdout") -> list[str]:
+    """A process's stdout (or stderr) lines, collected on a thread as they come."""
     seen: list[str] = []
+    pipe = proc.stdout if stream == "stdout" else proc.stderr
 
     def read() -> None:
-        assert proc.stdout is not None
-        seen.extend(proc.stdout)
+        assert pipe is not None
+        seen.extend(pipe)
 
     threading.Thread(target=read, daemon=True).start()
     return seen

@@ -265,3 +265,26 @@ def test_observer_serves_the_recording_live_on_loopback(zswarm: Zswarm, tmp_path
     assert (tmp_path / "live" / "run.rrd").exists()
     assert _report(tmp_path / "live")["complete"] is False
     assert router.poll() is None
+
+
+def test_a_client_waiting_for_an_absent_router_stops_on_sigint(
+        zswarm: Zswarm, namespace: str, endpoint: str) -> None:
+    agent = zswarm.start("agent", FIG1, "--id", "0", "--connect", endpoint,
+                         "--namespace", namespace, "--log-level", "INFO")
+    assert agent.stderr is not None
+    seen = collect_lines(agent, stream="stderr")
+    assert wait_until(lambda: any("waiting for the router" in s for s in seen), timeout_s=30)
+    os.kill(agent.pid, signal.SIGINT)
+    assert agent.wait(timeout=10) == 130
+
+
+def test_children_of_a_killed_launcher_exit(zswarm: Zswarm, tmp_path: Path,
+                                            namespace: str) -> None:
+    proc = zswarm.start("run", FIG1, "--mode", "realtime", "--duration", "120",
+                        "--out", str(tmp_path / "orphans"), "--namespace", namespace)
+    seen = collect_lines(proc)
+    assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
+    os.kill(proc.pid, signal.SIGKILL)                 # no chance to clean up
+    proc.wait(timeout=10)
+    assert wait_until(lambda: not processes_with(namespace), timeout_s=20), \
+        processes_with(namespace)
