@@ -19,6 +19,7 @@ from swarm import codec, msgs
 from swarm.drops import DropCounter
 
 __all__ = ["Inbox", "StatsReporter", "add_bus_args", "config_from_args", "direct",
+           "stream_congestion",
            "undeclare_all",
            "wait_until", "zenoh_config"]
 
@@ -106,6 +107,17 @@ class StatsReporter:
 
 
 Event = tuple[str, str, bytes]
+
+
+def stream_congestion(mode: str) -> zenoh.CongestionControl:
+    """Congestion control of the periodic streams (odom, pose, cmd).
+
+    lockstep: BLOCK, every message must arrive (a tick waits for it). realtime: DROP, the
+    next sample supersedes a lost one, and a BLOCK message queued for a cut-off host stalls
+    the router for every other host (seen in the LAN partition test: all robots' tokens
+    expired while one host was cut).
+    """
+    return zenoh.CongestionControl.BLOCK if mode == "lockstep" else zenoh.CongestionControl.DROP
 
 
 def direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback[zenoh.Sample]:

@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from swarm import codec, control, keys, msgs
-from swarm.bus import Inbox, StatsReporter, direct, undeclare_all
+from swarm.bus import Inbox, StatsReporter, direct, stream_congestion, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -82,12 +82,11 @@ class MemberNode:
         self.stop_event = threading.Event()
         self.ticks_done = 0
 
-        block = zenoh.CongestionControl.BLOCK
-        pose_cc = block if mode == "lockstep" else zenoh.CongestionControl.DROP
+        cc = stream_congestion(mode)
         self._pose_pub = session.declare_publisher(keys.pose(ns, agent_id),
-                                                   congestion_control=pose_cc, express=True)
-        self._cmd_pub = session.declare_publisher(keys.cmd(ns, agent_id), congestion_control=block,
-                                                   express=True)
+                                                   congestion_control=cc, express=True)
+        self._cmd_pub = session.declare_publisher(keys.cmd(ns, agent_id),
+                                                  congestion_control=cc, express=True)
         self._querier = session.declare_querier(keys.sense(ns, agent_id), timeout=_RETRY_S)
         self._subs = [
             session.declare_subscriber(keys.odom(ns, agent_id), self._events.handler("odom")),

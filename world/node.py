@@ -25,7 +25,7 @@ import numpy.typing as npt
 import zenoh
 
 from swarm import codec, keys, msgs
-from swarm.bus import Inbox, StatsReporter, direct, undeclare_all
+from swarm.bus import Inbox, StatsReporter, direct, stream_congestion, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
@@ -81,11 +81,13 @@ class WorldNode:
         self._grid = SpatialGrid(self.q.copy(), scenario.potential.d)
         self._grid_tick = 0
 
-        block = zenoh.CongestionControl.BLOCK
-        self._odom_pubs = [session.declare_publisher(keys.odom(ns, i), congestion_control=block,
+        self._odom_pubs = [session.declare_publisher(keys.odom(ns, i),
+                                                     congestion_control=stream_congestion(mode),
                                                      express=True)
                            for i in range(n)]
-        self._truth_pub = session.declare_publisher(keys.truth(ns), congestion_control=block)
+        # truth goes to the observer, which records every tick it gets: must-arrive
+        self._truth_pub = session.declare_publisher(
+            keys.truth(ns), congestion_control=zenoh.CongestionControl.BLOCK)
         self._subs = [session.declare_subscriber(keys.all_cmds(ns), direct(self._on_cmd)),
                       session.declare_subscriber(keys.control(ns), self._events.handler("control"))]
         self._alive_sub = session.liveliness().declare_subscriber(
