@@ -96,8 +96,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 # ---- zswarm router ---------------------------------------------------------------------------
+# zenoh closes a dead client's TCP link on an RX thread, with SO_LINGER 10 s: the close blocks
+# that thread until the unsent bytes reach the (unreachable) peer. With zenoh's default 2 RX
+# threads, two clients lost at once stop the router for everybody (LAN partition test).
+ROUTER_RUNTIME = "(rx: (worker_threads: 8))"
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     configure_logging("router", args.log_level)
+    os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME)     # read when zenoh starts
     stop = stop_on_signals()                       # before open: a signal is never missed
     listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
     try:
@@ -158,7 +165,10 @@ def cmd_run(args: argparse.Namespace) -> int:
               "--log-level", args.log_level]
     if args.duration is not None:
         common += ["--duration", str(args.duration)]
-    sup = Supervisor(out / "logs")
+    # The embedded router gets the router's RX threads; children keep the user's setting or
+    # the supervisor's default (one RX worker each).
+    sup = Supervisor(out / "logs", zenoh_runtime=os.environ.get("ZENOH_RUNTIME"))
+    os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME)
     print(f"zswarm run {scenario.name}: {n} agents, {mode}, dt {scenario.run.dt:g} s, "
           f"{scenario.run.ticks} ticks; router {endpoint}; logs in {out / 'logs'}")
     started = time.monotonic()

@@ -40,8 +40,9 @@ class Child:
 class Supervisor:
     """Starts ``python -m <package> ...`` children with output to ``log_dir/<name>.log``."""
 
-    def __init__(self, log_dir: Path) -> None:
+    def __init__(self, log_dir: Path, *, zenoh_runtime: str | None = None) -> None:
         self.log_dir = log_dir
+        self._zenoh_runtime = zenoh_runtime or ZENOH_RUNTIME
         log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
 
@@ -52,7 +53,7 @@ class Supervisor:
         # One zenoh RX worker per process: a swarm on a small machine runs a dozen sessions,
         # and the default two workers each cost context switches on every message (measured
         # in BENCHMARKS.md). A user's own ZENOH_RUNTIME wins.
-        env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+        env["ZENOH_RUNTIME"] = self._zenoh_runtime
         env["ZSWARM_LAUNCHER_PID"] = str(os.getpid())   # children exit if we vanish
         proc = subprocess.Popen([sys.executable, "-m", package, *args], stdout=out,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

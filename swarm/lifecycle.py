@@ -14,8 +14,15 @@ __all__ = ["ParentWatch", "configure_logging", "stop_on_signals"]
 def stop_on_signals(on_stop: Callable[[], None] | None = None) -> threading.Event:
     """An Event set on SIGINT or SIGTERM (and ``on_stop`` called), for a clean exit path."""
     stop = threading.Event()
+    fired: list[int] = []
 
     def handler(signum: int, _frame: object) -> None:
+        # Python runs a handler between bytecodes of the main thread, also inside this very
+        # handler: a second signal arriving during stop.set() would re-enter Event.set() and
+        # wait forever for the lock the first call holds. Act on the first signal only.
+        if fired:
+            return
+        fired.append(signum)
         stop.set()
         if on_stop is not None:
             on_stop()
