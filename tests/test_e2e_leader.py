@@ -87,23 +87,26 @@ def test_goal_changed_mid_run_is_reached_and_the_swarm_follows(
     lines = collect_lines(proc)
     assert wait_until(lambda: any("processes alive" in s for s in lines), timeout_s=60), lines
     _wait_ticking(endpoint, namespace)
-    r = zswarm.run("goal", "-1.0", "-2.5", "--epsilon", "0.02", "--connect", endpoint,
+    # Beyond the first goal, so the leader never drives through its followers whenever the
+    # goal arrives (the paper's leader law has no repulsion): min pair distance >= 0.17 m
+    # for arrival ticks 0..800 in the batch simulator; toward (-1, -2.5) it fell to 0.04 m.
+    r = zswarm.run("goal", "5.0", "3.5", "--epsilon", "0.02", "--connect", endpoint,
                    "--namespace", namespace)
     assert r.returncode == 0, r.stderr
     assert "sent to the leader" in r.stdout
     assert proc.wait(timeout=300) == 0, "".join(lines)
     report = _report(out)
-    assert report["goal"] == [-1.0, -2.5]
+    assert report["goal"] == [5.0, 3.5]
     assert report["runtime_goals"] == 1
     assert report["checks"]["leader_at_goal"]["passed"]
     assert report["checks"]["aggregated"]["passed"]
     traj = np.load(out / "trajectory.npz")
-    assert np.linalg.norm(traj["q"][-1, 8] - [-1.0, -2.5]) <= 0.02
+    assert np.linalg.norm(traj["q"][-1, 8] - [5.0, 3.5]) <= 0.02
     followers = np.delete(traj["q"][-1], 8, axis=0)
     # the followers came with it: their centre is nearer the new goal than the old one
     centre = followers.mean(axis=0)
-    assert np.linalg.norm(centre - [-1.0, -2.5]) < np.linalg.norm(centre - [3.0, 2.0])
-    assert "new goal (-1, -2.5)" in (out / "logs" / "leader-8.log").read_text()
+    assert np.linalg.norm(centre - [5.0, 3.5]) < np.linalg.norm(centre - [3.0, 2.0])
+    assert "new goal (5, 3.5)" in (out / "logs" / "leader-8.log").read_text()
 
 
 def test_goal_without_a_leader_gives_up(zswarm: Zswarm, namespace: str,
