@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -14,7 +15,7 @@ from pathlib import Path
 from swarm.bus import wait_until
 
 __all__ = ["ROOT", "SCENARIOS", "Zswarm", "collect_lines", "free_port", "processes_with",
-           "wait_until"]
+           "read_report", "wait_until"]
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -94,3 +95,8 @@ def collect_lines(proc: subprocess.Popen[str], stream: str = "stdout") -> list[s
 
     threading.Thread(target=read, daemon=True).start()
     return seen
+
+
+def read_report(out: Path) -> dict:  # type: ignore[type-arg]
+    """The ``report.json`` a run wrote to ``out``."""
+    return json.loads((out / "report.json").read_text())  # type: ignore[no-any-return]

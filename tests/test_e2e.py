@@ -4,7 +4,6 @@ simulator, robustness to bad messages, and that nothing is left running."""
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
@@ -16,7 +15,15 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-from support import SCENARIOS, Zswarm, collect_lines, free_port, processes_with, wait_until
+from support import (
+    SCENARIOS,
+    Zswarm,
+    collect_lines,
+    free_port,
+    processes_with,
+    read_report,
+    wait_until,
+)
 
 from swarm import codec, keys, msgs
 from swarm.bus import zenoh_config
@@ -24,10 +31,6 @@ from swarm.bus import zenoh_config
 pytestmark = pytest.mark.e2e
 
 FIG1 = str(SCENARIOS / "fig1.toml")
-
-
-def _report(out: Path) -> dict:
-    return json.loads((out / "report.json").read_text())
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +47,7 @@ def fig1_batch(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_simulate_writes_the_three_files_and_passes(fig1_batch: Path) -> None:
-    report = _report(fig1_batch)
+    report = read_report(fig1_batch)
     assert report["passed"] is True
     assert set(report["checks"]) == {"collision_free", "converged", "lyapunov_nonincreasing",
                                      "center_fixed", "size_bound"}
@@ -69,7 +72,7 @@ def test_run_lockstep_equals_simulate_and_passes(zswarm: Zswarm, tmp_path: Path,
     assert f"rerun {out / 'run.rrd'}" in r.stdout
     assert "min distance" in r.stdout      # live progress
     assert "max speed" in r.stdout
-    report = _report(out)
+    report = read_report(out)
     assert report["passed"]
     assert report["complete"]
     for name in ("collision_free", "converged", "lyapunov_nonincreasing", "center_fixed",
@@ -104,7 +107,7 @@ def test_run_realtime_converges_without_collision(zswarm: Zswarm, tmp_path: Path
     r = zswarm.run("run", FIG1, "--mode", "realtime", "--out", str(out),
                    "--namespace", namespace)
     assert r.returncode == 0, r.stdout + r.stderr
-    report = _report(out)
+    report = read_report(out)
     assert report["mode"] == "realtime"
     assert report["checks"]["collision_free"]["passed"]
     assert report["checks"]["converged"]["passed"]
@@ -140,7 +143,7 @@ def test_run_drops_and_counts_bad_messages_and_still_passes(zswarm: Zswarm, tmp_
     assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
     assert _inject_rogue_messages(endpoint, namespace) == ["garbage", "nan", "spoof"]
     assert proc.wait(timeout=120) == 0, "".join(seen)
-    report = _report(out)
+    report = read_report(out)
     assert report["passed"]
     expected = {"decode": 1, "nonfinite": 1, "id_mismatch": 1}
     assert report["dropped"]["observer/0"] == expected
@@ -159,7 +162,7 @@ def test_run_split_graph_each_component_keeps_its_centre(zswarm: Zswarm, tmp_pat
     r = zswarm.run("run", str(SCENARIOS / "split.toml"), "--out", str(out),
                    "--namespace", namespace)
     assert r.returncode == 0, r.stdout + r.stderr
-    report = _report(out)
+    report = read_report(out)
     assert len(report["components"]) == 2
     for comp in report["components"]:
         assert comp["center_drift"] <= 1e-9
@@ -263,7 +266,7 @@ def test_observer_serves_the_recording_live_on_loopback(zswarm: Zswarm, tmp_path
     os.kill(observer.pid, signal.SIGINT)
     assert observer.wait(timeout=30) == 1       # stopped before any tick: not a pass
     assert (tmp_path / "live" / "run.rrd").exists()
-    assert _report(tmp_path / "live")["complete"] is False
+    assert read_report(tmp_path / "live")["complete"] is False
     assert router.poll() is None
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -10,7 +9,7 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-from support import SCENARIOS, Zswarm, collect_lines, wait_until
+from support import SCENARIOS, Zswarm, collect_lines, read_report, wait_until
 
 from swarm import keys, msgs
 from swarm.bus import zenoh_config
@@ -18,10 +17,6 @@ from swarm.bus import zenoh_config
 pytestmark = pytest.mark.e2e
 
 FIG2 = str(SCENARIOS / "fig2.toml")
-
-
-def _report(out: Path) -> dict:
-    return json.loads((out / "report.json").read_text())
 
 
 def _wait_ticking(endpoint: str, ns: str) -> None:
@@ -51,7 +46,7 @@ def test_fig2_lockstep_equals_simulate_and_bad_goals_change_nothing(
         pub.put(msgspec.msgpack.encode(msgs.Goal(msgs.SCHEMA, -3.0, -3.0, -1.0)))
         truth.undeclare()
     assert proc.wait(timeout=240) == 0, "".join(lines)
-    report = _report(out)
+    report = read_report(out)
     assert report["passed"]
     assert report["leader"] == 8
     assert report["goal"] == [3.0, 2.0]                   # the leader kept its goal
@@ -73,7 +68,7 @@ def test_fig2_realtime_passes(zswarm: Zswarm, tmp_path: Path, namespace: str) ->
     r = zswarm.run("run", FIG2, "--mode", "realtime", "--out", str(out),
                    "--namespace", namespace)
     assert r.returncode == 0, r.stdout + r.stderr
-    report = _report(out)
+    report = read_report(out)
     assert report["mode"] == "realtime"
     assert report["checks"]["leader_at_goal"]["passed"]
     assert report["checks"]["aggregated"]["passed"]
@@ -95,7 +90,7 @@ def test_goal_changed_mid_run_is_reached_and_the_swarm_follows(
     assert r.returncode == 0, r.stderr
     assert "sent to the leader" in r.stdout
     assert proc.wait(timeout=300) == 0, "".join(lines)
-    report = _report(out)
+    report = read_report(out)
     assert report["goal"] == [5.0, 3.5]
     assert report["runtime_goals"] == 1
     assert report["checks"]["leader_at_goal"]["passed"]
@@ -124,7 +119,7 @@ def test_waypoint_scenario_passes(zswarm: Zswarm, tmp_path: Path, namespace: str
     r = zswarm.run("run", str(SCENARIOS / "waypoints.toml"), "--out", str(out),
                    "--namespace", namespace)
     assert r.returncode == 0, r.stdout + r.stderr
-    report = _report(out)
+    report = read_report(out)
     assert report["waypoints_reached"] == 2
     assert report["goal"] == [3.0, 1.5]
 
@@ -135,7 +130,7 @@ def test_stationary_leader_run_gathers_followers_around_it(
     r = zswarm.run("run", str(SCENARIOS / "stationary.toml"), "--out", str(out),
                    "--namespace", namespace)
     assert r.returncode == 0, r.stdout + r.stderr
-    report = _report(out)
+    report = read_report(out)
     assert report["checks"]["leader_fixed"]["value"] == 0.0
     assert report["checks"]["aggregated"]["passed"]
     traj = np.load(out / "trajectory.npz")

@@ -3,21 +3,16 @@ the exact-arc world, and the same numbers as the batch simulator."""
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import ROOT, SCENARIOS, Zswarm
+from support import ROOT, SCENARIOS, Zswarm, read_report
 
 pytestmark = pytest.mark.e2e
 
 FIG3 = str(SCENARIOS / "fig3.toml")
-
-
-def _report(out: Path) -> dict:
-    return json.loads((out / "report.json").read_text())
 
 
 def test_fig3_lockstep_equals_simulate_and_passes(zswarm: Zswarm, tmp_path: Path,
@@ -26,7 +21,7 @@ def test_fig3_lockstep_equals_simulate_and_passes(zswarm: Zswarm, tmp_path: Path
     assert zswarm.run("simulate", FIG3, "--out", str(batch)).returncode == 0
     r = zswarm.run("run", FIG3, "--out", str(out), "--namespace", namespace)
     assert r.returncode == 0, r.stdout + r.stderr
-    report = _report(out)
+    report = read_report(out)
     for name in ("collision_free", "converged", "lyapunov_nonincreasing", "size_bound"):
         assert report["checks"][name]["passed"], name
     run, sim = np.load(out / "trajectory.npz"), np.load(batch / "trajectory.npz")
@@ -46,7 +41,7 @@ def test_fig3_realtime_converges_without_collision(zswarm: Zswarm, tmp_path: Pat
     r = zswarm.run("run", FIG3, "--mode", "realtime", "--out", str(out),
                    "--namespace", namespace)
     assert r.returncode == 0, r.stdout + r.stderr
-    report = _report(out)
+    report = read_report(out)
     assert report["checks"]["collision_free"]["passed"]
     assert report["checks"]["converged"]["passed"]
 
@@ -58,7 +53,7 @@ def test_unicycle_leader_scenario_passes(zswarm: Zswarm, tmp_path: Path,
     assert zswarm.run("simulate", scenario, "--out", str(batch)).returncode == 0
     r = zswarm.run("run", scenario, "--out", str(out), "--namespace", namespace)
     assert r.returncode == 0, r.stdout + r.stderr
-    report = _report(out)
+    report = read_report(out)
     assert report["checks"]["leader_at_goal"]["passed"]
     assert report["checks"]["aggregated"]["passed"]
     run, sim = np.load(out / "trajectory.npz"), np.load(batch / "trajectory.npz")
