@@ -14,7 +14,7 @@ import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Self
 
 import numpy as np
 import numpy.typing as npt
@@ -68,8 +68,24 @@ class Leader:
     avoid: bool = False
 
 
+class _Overrides:
+    """``replace`` and validated ``with_run`` for the frozen configs (CLI overrides)."""
+
+    run: RunConfig
+    source: str
+
+    def replace(self, **changes: Any) -> Self:
+        return dataclasses.replace(self, **changes)  # type: ignore[type-var]
+
+    def with_run(self, **changes: Any) -> Self:
+        """A copy with ``[run]`` fields overridden, validated."""
+        run = dataclasses.replace(self.run, **changes)
+        _check_run(run, self.source)
+        return dataclasses.replace(self, run=run)  # type: ignore[type-var]
+
+
 @dataclass(frozen=True)
-class Scenario:
+class Scenario(_Overrides):
     """A validated scenario. ``positions`` (N, 2) [m], ``headings`` (N,) [rad], ``edges``
     (E, 2) normalized (i < j)."""
 
@@ -104,18 +120,10 @@ class Scenario:
                            kinematics=self.kinematics, run=self.run,
                            source=f"{self.source} (agent {agent_id})")
 
-    def replace(self, **changes: Any) -> Scenario:
-        return dataclasses.replace(self, **changes)
-
-    def with_run(self, **changes: Any) -> Scenario:
-        """A copy with ``[run]`` fields overridden (CLI overrides), validated."""
-        run = dataclasses.replace(self.run, **changes)
-        _check_run(run, self.source)
-        return dataclasses.replace(self, run=run)
 
 
 @dataclass(frozen=True)
-class AgentConfig:
+class AgentConfig(_Overrides):
     """One member's part of a scenario (``zswarm scenario agent-config``): its id, its
     communication set N_i, the potential, the rates and the kinematics; nothing of the
     others' positions or of the goal."""
@@ -127,14 +135,6 @@ class AgentConfig:
     kinematics: Literal["single_integrator", "unicycle"] = "single_integrator"
     run: RunConfig = field(default_factory=RunConfig)
     source: str = "<agent config>"
-
-    def replace(self, **changes: Any) -> AgentConfig:
-        return dataclasses.replace(self, **changes)
-
-    def with_run(self, **changes: Any) -> AgentConfig:
-        run = dataclasses.replace(self.run, **changes)
-        _check_run(run, self.source)
-        return dataclasses.replace(self, run=run)
 
     def to_toml(self) -> str:
         """The TOML that :func:`parse_agent_config` reads back to an equal config."""

@@ -14,8 +14,17 @@ from pathlib import Path
 
 from swarm.bus import wait_until
 
-__all__ = ["ROOT", "SCENARIOS", "Zswarm", "collect_lines", "free_port", "processes_with",
-           "read_report", "wait_until"]
+__all__ = [
+    "ROOT",
+    "SCENARIOS",
+    "Zswarm",
+    "collect_lines",
+    "free_port",
+    "lines_once_alive",
+    "processes_with",
+    "read_report",
+    "wait_until",
+]
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -100,3 +109,11 @@ def collect_lines(proc: subprocess.Popen[str], stream: str = "stdout") -> list[s
 def read_report(out: Path) -> dict:  # type: ignore[type-arg]
     """The ``report.json`` a run wrote to ``out``."""
     return json.loads((out / "report.json").read_text())  # type: ignore[no-any-return]
+
+
+def lines_once_alive(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> list[str]:
+    """Collects ``zswarm run``'s stdout and waits (bounded) for its "all N processes alive"
+    line: the run is past its start barrier. Returns the (still filling) lines."""
+    seen = collect_lines(proc)
+    assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s), seen
+    return seen

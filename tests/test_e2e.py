@@ -20,6 +20,7 @@ from support import (
     Zswarm,
     collect_lines,
     free_port,
+    lines_once_alive,
     processes_with,
     read_report,
     wait_until,
@@ -139,8 +140,7 @@ def test_run_drops_and_counts_bad_messages_and_still_passes(zswarm: Zswarm, tmp_
     out = tmp_path / "rogue"
     proc = zswarm.start("run", FIG1, "--out", str(out), "--namespace", namespace,
                         "--listen", endpoint)
-    seen = collect_lines(proc)
-    assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
+    seen = lines_once_alive(proc)
     assert _inject_rogue_messages(endpoint, namespace) == ["garbage", "nan", "spoof"]
     assert proc.wait(timeout=120) == 0, "".join(seen)
     report = read_report(out)
@@ -173,8 +173,7 @@ def test_sigint_to_run_leaves_no_process_behind(zswarm: Zswarm, tmp_path: Path,
                                                 namespace: str) -> None:
     proc = zswarm.start("run", FIG1, "--mode", "realtime", "--duration", "120",
                         "--out", str(tmp_path / "int"), "--namespace", namespace)
-    seen = collect_lines(proc)
-    assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
+    lines_once_alive(proc)
     children = processes_with(namespace)
     assert len(children) >= 12                 # launcher + world + observer + 9 agents
     os.kill(proc.pid, signal.SIGINT)
@@ -285,8 +284,7 @@ def test_children_of_a_killed_launcher_exit(zswarm: Zswarm, tmp_path: Path,
                                             namespace: str) -> None:
     proc = zswarm.start("run", FIG1, "--mode", "realtime", "--duration", "120",
                         "--out", str(tmp_path / "orphans"), "--namespace", namespace)
-    seen = collect_lines(proc)
-    assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s=60), seen
+    lines_once_alive(proc)
     os.kill(proc.pid, signal.SIGKILL)                 # no chance to clean up
     proc.wait(timeout=10)
     assert wait_until(lambda: not processes_with(namespace), timeout_s=20), \

@@ -9,7 +9,7 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-from support import SCENARIOS, Zswarm, collect_lines, read_report, wait_until
+from support import SCENARIOS, Zswarm, lines_once_alive, read_report, wait_until
 
 from swarm import keys, msgs
 from swarm.bus import zenoh_config
@@ -33,8 +33,7 @@ def test_fig2_lockstep_equals_simulate_and_bad_goals_change_nothing(
     out = tmp_path / "run"
     proc = zswarm.start("run", FIG2, "--out", str(out), "--namespace", namespace,
                         "--listen", endpoint)
-    lines = collect_lines(proc)
-    assert wait_until(lambda: any("processes alive" in s for s in lines), timeout_s=60), lines
+    lines = lines_once_alive(proc)
     with zenoh.open(zenoh_config("client", connect=[endpoint])) as s:
         truth = s.declare_subscriber(keys.truth(namespace), zenoh.handlers.RingChannel(1))
         assert wait_until(lambda: truth.try_recv() is not None, timeout_s=60)
@@ -79,8 +78,7 @@ def test_goal_changed_mid_run_is_reached_and_the_swarm_follows(
     out = tmp_path / "goal"
     proc = zswarm.start("run", FIG2, "--duration", "35", "--out", str(out),
                         "--namespace", namespace, "--listen", endpoint)
-    lines = collect_lines(proc)
-    assert wait_until(lambda: any("processes alive" in s for s in lines), timeout_s=60), lines
+    lines = lines_once_alive(proc)
     _wait_ticking(endpoint, namespace)
     # Beyond the first goal, so the leader never drives through its followers whenever the
     # goal arrives (the paper's leader law has no repulsion): min pair distance >= 0.17 m
