@@ -44,7 +44,7 @@ class Recorder:
     ``serve_port``, also served live on ``rerun+http://127.0.0.1:PORT/proxy``).
 
     Static style is logged once; each tick logs positions, sensing discs, links and the
-    three series on the ``sim_time`` (seconds) and ``tick`` timelines.
+    three series on the ``sim_time`` (seconds) and ``tick`` timelines, in batches of ticks.
     """
 
     def __init__(self, scenario: Scenario, path: Path, *, app_id: str = "zswarm",
@@ -90,45 +90,40 @@ class Recorder:
             rec.log("/metrics/min_distance/limit", rr.SeriesLines(colors=[[120, 0, 0]],
                                                                   names="limit"), static=True)
 
-    def log_tick(self, k: int, t: float, q: FloatArray, dmin: float, v: float,
-                 speed: float, *, theta: FloatArray | None = None) -> None:
-        """One tick: positions q (N, 2) [m], headings (unicycles) and the three metrics."""
-        rec = self._rec
-        rec.set_time("sim_time", duration=t)
-        rec.set_time("tick", sequence=k)
-        rec.log("/world/agents", rr.Points2D.from_fields(positions=q))
-        rec.log("/world/sensing", rr.Ellipses2D.from_fields(centers=q))
-        rec.log("/world/links", rr.LineStrips2D.from_fields(
-            strips=[[q[i], q[j]] for i, j in self._edges]))
-        if theta is not None:
-            rec.log("/world/headings", rr.Arrows2D.from_fields(
-                origins=q, vectors=self._heading_vectors(theta)))
-        rec.log("/metrics/min_distance", rr.Scalars(dmin))
-        rec.log("/metrics/V", rr.Scalars(v))
-        rec.log("/metrics/max_speed", rr.Scalars(speed))
-
-    def log_batch(self, traj: Trajectory, dmin: FloatArray, v: FloatArray,
-                  speed: FloatArray) -> None:
-        """A whole trajectory at once (the batch simulator), as columns."""
-        rec, n, k = self._rec, self.n, traj.ticks
-        times = [rr.TimeColumn("sim_time", duration=traj.t),
-                 rr.TimeColumn("tick", sequence=np.arange(k))]
-        rec.send_columns("/world/agents", indexes=times, columns=rr.Points2D.columns(
-            positions=traj.q.reshape(-1, 2)).partition([n] * k))
-        rec.send_columns("/world/sensing", indexes=times, columns=rr.Ellipses2D.columns(
-            centers=traj.q.reshape(-1, 2)).partition([n] * k))
+    def log_ticks(self, ticks: npt.NDArray[np.int64], t: FloatArray, q: FloatArray,
+                  dmin: FloatArray, v: FloatArray, speed: FloatArray, *,
+                  theta: FloatArray | None = None) -> None:
+        """K ticks at once, as columns: positions q (K, N, 2) [m] at times t (K,) [s],
+        headings theta (K, N) (unicycles) and the three metrics (K,). One call per batch
+        costs about what one row logged alone costs, so the observer logs in batches."""
+        rec, n, k = self._rec, self.n, len(ticks)
+        if k == 0:
+            return
+        times = [rr.TimeColumn("sim_time", duration=t),
+                 rr.TimeColumn("tick", sequence=ticks)]
+        flat = q.reshape(-1, 2)
+        rec.send_columns("/world/agents", indexes=times,
+                         columns=rr.Points2D.columns(positions=flat).partition([n] * k))
+        rec.send_columns("/world/sensing", indexes=times,
+                         columns=rr.Ellipses2D.columns(centers=flat).partition([n] * k))
         if self._edges:
             e = np.asarray(self._edges)
-            strips = np.stack([traj.q[:, e[:, 0]], traj.q[:, e[:, 1]]], axis=2)  # (K, E, 2, 2)
+            strips = np.stack([q[:, e[:, 0]], q[:, e[:, 1]]], axis=2)    # (K, E, 2, 2)
             rec.send_columns("/world/links", indexes=times, columns=rr.LineStrips2D.columns(
                 strips=list(strips.reshape(-1, 2, 2))).partition([len(e)] * k))
-        if traj.kinematics == "unicycle":
+        if theta is not None:
             rec.send_columns("/world/headings", indexes=times, columns=rr.Arrows2D.columns(
-                origins=traj.q.reshape(-1, 2),
-                vectors=self._heading_vectors(traj.theta.reshape(-1))).partition([n] * k))
+                origins=flat, vectors=self._heading_vectors(theta.reshape(-1))
+            ).partition([n] * k))
         for name, series in (("min_distance", dmin), ("V", v), ("max_speed", speed)):
             rec.send_columns(f"/metrics/{name}", indexes=times,
                              columns=rr.Scalars.columns(scalars=series))
+
+    def log_batch(self, traj: Trajectory, dmin: FloatArray, v: FloatArray,
+                  speed: FloatArray) -> None:
+        """A whole trajectory at once (the batch simulator)."""
+        self.log_ticks(np.arange(traj.ticks), traj.t, traj.q, dmin, v, speed,
+                       theta=traj.theta if traj.kinematics == "unicycle" else None)
 
     def log_goal(self, x: float, y: float, epsilon: float, *, static: bool = False) -> None:
         """The leader's final goal [m] (L-d of Fig. 2), with its ε circle."""

@@ -21,12 +21,12 @@ CENTER_DRIFT_LIMIT = 1e-9  # [m], Lemma 3 in lockstep
 
 def lyapunov_series(scenario: Scenario, traj: Trajectory) -> np.ndarray:
     """V at every recorded tick, (K,)."""
-    return np.array([metrics.lyapunov(q, scenario.edges, scenario.potential) for q in traj.q])
+    return metrics.lyapunov_series(traj.q, scenario.edges, scenario.potential)
 
 
 def min_distance_series(traj: Trajectory) -> np.ndarray:
     """Minimum pair distance at every recorded tick, (K,) [m]."""
-    return np.array([metrics.min_pair_distance(q) for q in traj.q])
+    return metrics.min_pair_distance_series(traj.q)
 
 
 def speed_series(traj: Trajectory) -> np.ndarray:

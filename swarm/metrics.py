@@ -9,18 +9,20 @@ import numpy.typing as npt
 from swarm.control import single_integrator_swarm
 from swarm.potentials import Potential
 
-__all__ = ["beta_max", "center", "equilibrium_residual", "lyapunov", "max_speed",
-           "min_pair_distance", "pair_betas", "size_bound", "speeds", "stiffness"]
+__all__ = ["beta_max", "center", "equilibrium_residual", "lyapunov", "lyapunov_series",
+           "max_speed", "min_pair_distance", "min_pair_distance_series", "pair_betas",
+           "size_bound", "speeds", "stiffness"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 
 def pair_betas(q: FloatArray) -> FloatArray:
-    """β_ij = ‖q_i − q_j‖² of every unordered pair i < j, (N (N−1) / 2,) [m²]."""
-    iu, ju = np.triu_indices(len(q), k=1)
-    diff = q[iu] - q[ju]
-    return np.asarray(np.einsum("ij,ij->i", diff, diff), dtype=np.float64)
+    """β_ij = ‖q_i − q_j‖² of every unordered pair i < j, (..., N (N−1) / 2) [m²] from
+    positions (..., N, 2)."""
+    iu, ju = np.triu_indices(q.shape[-2], k=1)
+    diff = q[..., iu, :] - q[..., ju, :]
+    return np.asarray(np.einsum("...ij,...ij->...i", diff, diff), dtype=np.float64)
 
 
 def min_pair_distance(q: FloatArray) -> float:
@@ -28,11 +30,27 @@ def min_pair_distance(q: FloatArray) -> float:
     return float(np.sqrt(pair_betas(q).min()))
 
 
+def min_pair_distance_series(q: FloatArray) -> FloatArray:
+    """min_{i<j} ‖q_i − q_j‖ of each configuration of q (K, N, 2), (K,) [m]."""
+    return np.asarray(np.sqrt(pair_betas(q).min(axis=-1)), dtype=np.float64)
+
+
 def lyapunov(q: FloatArray, edges: IntArray, potential: Potential) -> float:
     """V = Σ_i (γ_i + Σ_{j≠i} V_ij) = Σ_{(i,j)∈E} β_ij + 2 Σ_{i<j} V(β_ij)."""
     diff = q[edges[:, 0]] - q[edges[:, 1]] if len(edges) else np.zeros((0, 2))
     attraction = float(np.einsum("ij,ij->", diff, diff))
     return attraction + 2.0 * float(potential.value(pair_betas(q)).sum())
+
+
+def lyapunov_series(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:
+    """V of each configuration of q (K, N, 2), (K,)."""
+    if len(edges):
+        diff = q[:, edges[:, 0]] - q[:, edges[:, 1]]
+        attraction = np.einsum("kij,kij->k", diff, diff)
+    else:
+        attraction = np.zeros(len(q))
+    repulsion = potential.value(pair_betas(q)).sum(axis=-1)
+    return np.asarray(attraction + 2.0 * repulsion, dtype=np.float64)
 
 
 def center(q: FloatArray) -> FloatArray:

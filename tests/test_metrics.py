@@ -106,3 +106,16 @@ def test_metrics_stiffness_paper_scale_exceeds_fig1() -> None:
     assert paper_stiffness > 1e3 * fig1_stiffness
     assert dt * paper_stiffness > 1.0
     assert 1e6 < paper_stiffness < 1e7      # DESIGN §5: eigenvalues of order −5.7e6 1/s
+
+
+@pytest.mark.parametrize("potential", [LOG, PAPER_SCALE], ids=["log_barrier", "paper"])
+def test_metrics_series_equal_the_per_configuration_values(potential: Potential,
+                                                           rng: np.random.Generator) -> None:
+    edges = graph.ring(7)
+    qs = rng.uniform(-1.0, 1.0, (5, 7, 2)) * potential.d * 3
+    qs[2, 3] = qs[2, 4] + potential.d * 1e-3          # one close pair: repulsion counts
+    np.testing.assert_allclose(metrics.min_pair_distance_series(qs),
+                               [metrics.min_pair_distance(q) for q in qs], rtol=1e-15)
+    np.testing.assert_allclose(metrics.lyapunov_series(qs, edges, potential),
+                               [metrics.lyapunov(q, edges, potential) for q in qs], rtol=1e-12)
+    assert metrics.lyapunov_series(qs, np.zeros((0, 2), np.intp), potential).shape == (5,)

@@ -47,9 +47,11 @@ def test_recording_metrics_agree_with_logged_positions(tmp_path: Path, how: str)
     dmin, v, speed = min_distance_series(traj), lyapunov_series(sc, traj), speed_series(traj)
     if how == "batch":
         rec.log_batch(traj, dmin, v, speed)
-    else:
-        for k in range(traj.ticks):
-            rec.log_tick(k, traj.t[k], traj.q[k], dmin[k], v[k], speed[k])
+    else:                                          # as the observer sends them: in batches
+        for lo in range(0, traj.ticks, 7):
+            sl = slice(lo, lo + 7)
+            rec.log_ticks(np.arange(traj.ticks)[sl], traj.t[sl], traj.q[sl], dmin[sl], v[sl],
+                          speed[sl])
     rec.close()
 
     t, q = _positions(path, sc.n)
