@@ -184,7 +184,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             observer = sup.start("observer", "observer", scenario_path, *common, "--out",
                                  str(out.resolve()), "--timeout", str(args.timeout), *live)
             sup.start("world", "world", scenario_path, *common, "--sense", args.sense,
-                      "--start-timeout", str(args.timeout))
+                      "--start-timeout", str(args.timeout), *_world_state(out))
             leader = scenario.leader.agent_id if scenario.leader is not None else -1
             for i in range(n):
                 if i == leader:                  # the leader runs in place of agent i
@@ -208,6 +208,38 @@ def cmd_run(args: argparse.Namespace) -> int:
     return code
 
 
+def _world_state(out: Path) -> list[str]:
+    """The world persists its state in the run's folder (a restarted world resumes from it);
+    a previous run's state there is removed first."""
+    path = (out / "world-state.json").resolve()
+    path.unlink(missing_ok=True)
+    return ["--state", str(path)]
+
+
+def _restarted(args: argparse.Namespace, scenario: Scenario, sup: Any, child: Any,
+               stop: threading.Event) -> bool:
+    """``--restart on-failure``: start a child that failed again (the world and the observer
+    with ``--resume``). False when it is not to be restarted (then the run fails)."""
+    from launch.supervise import RestartPolicy
+    policy = RestartPolicy(args.restart, args.restart_limit)
+    delay = policy.delay(child)
+    if delay is None:
+        if args.restart == "on-failure" and child.restarts >= args.restart_limit:
+            print(f"zswarm: {child.name} {child.how_it_ended()}; not restarted: "
+                  f"--restart-limit {args.restart_limit} reached", file=sys.stderr)
+        return False
+    if child.name == "world" and scenario.run.mode != "realtime":
+        print(f"zswarm: world {child.how_it_ended()}; a lockstep world is not restarted "
+              f"(its agents do not go back to an earlier tick)", file=sys.stderr)
+        return False
+    print(f"zswarm: {child.name} {child.how_it_ended()}; restarting it in {delay:.1f} s "
+          f"(restart {child.restarts + 1} of at most {args.restart_limit})", file=sys.stderr)
+    if stop.wait(delay):
+        return False
+    sup.restart(child, *(["--resume"] if child.name in ("world", "observer") else []))
+    return True
+
+
 def _supervise(args: argparse.Namespace, scenario: Scenario, sup: Any, observer: Any,
                presence: _Presence, truth: Any, expected: list[str],
                stop: threading.Event, started: float) -> int:
@@ -217,10 +249,16 @@ def _supervise(args: argparse.Namespace, scenario: Scenario, sup: Any, observer:
     essential = {c.name for c in sup.children}
     while not stop.is_set():
         if not observer.alive():
-            return observer.proc.returncode if observer.proc.returncode in (0, 1) else 3
+            if observer.proc.returncode in (0, 1):          # the verdict
+                return int(observer.proc.returncode)
+            if _restarted(args, scenario, sup, observer, stop):
+                continue
+            return 3
         dead = sup.wait_any_exit(essential - {"observer"})
         if dead is not None:
-            print(f"zswarm: {dead.name} exited with status {dead.proc.returncode}; its log:\n"
+            if _restarted(args, scenario, sup, dead, stop):
+                continue
+            print(f"zswarm: {dead.name} {dead.how_it_ended()}; its log:\n"
                   f"{dead.tail()}", file=sys.stderr)
             return 3
         now = time.monotonic()
@@ -341,6 +379,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "rerun rerun+http://127.0.0.1:PORT/proxy)")
     r.add_argument("--progress", type=float, default=1.0, metavar="S",
                    help="progress line every S seconds")
+    r.add_argument("--restart", choices=["no", "on-failure"], default="no",
+                   help="on-failure: start a process that crashed again (an agent or the "
+                        "leader as it was, the world --resume from its state in realtime, "
+                        "the observer --resume from its journal); no: the run fails")
+    r.add_argument("--restart-limit", type=int, default=3, metavar="N",
+                   help="restart each process at most N times (then the run fails)")
     r.add_argument("--log-level", default="INFO")
     r.set_defaults(func=cmd_run)
 

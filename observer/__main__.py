@@ -12,8 +12,11 @@ from pathlib import Path
 if os.environ.get("ZSWARM_RERUN_ANALYTICS") != "1":
     os.environ.setdefault("CI", "1")
 
+from observer.journal import JournalError, check_journal, header_of
 from observer.node import ObserverNode
-from swarm.process import add_process_args, run_process
+from swarm.errors import ScenarioError
+from swarm.process import add_process_args, run_process, scenario_from_args
+from swarm.scenario import Scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,7 +32,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun-serve", type=int, default=None, metavar="PORT",
                    help="also serve the recording live to rerun viewers on 127.0.0.1:PORT "
                         "(rerun rerun+http://127.0.0.1:PORT/proxy)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on from OUT/observer.journal (a restarted observer of the same "
+                        "run; without it the journal is started afresh)")
     return p
+
+
+def load(args: argparse.Namespace) -> Scenario:
+    """The scenario; with ``--resume``, the journal in ``--out`` must be of this run.
+
+    Raises:
+        ScenarioError: a bad scenario, or a journal of another run.
+    """
+    scenario = scenario_from_args(args)
+    journal = args.out / "observer.journal"
+    if args.resume and journal.exists():
+        try:
+            check_journal(journal, header_of(scenario))
+        except JournalError as exc:
+            raise ScenarioError(f"--resume: {exc}") from None
+    return scenario
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,8 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         args, "observer",
         lambda scenario, session: ObserverNode(scenario, session, args.out, scenario.run.mode,
                                                log_every=args.log_every,
-                                               serve_port=args.rerun_serve),
-        lambda node, parent: node.run(timeout_s=args.timeout, parent=parent))
+                                               serve_port=args.rerun_serve,
+                                               resume=args.resume),
+        lambda node, parent: node.run(timeout_s=args.timeout, parent=parent), load)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,10 @@ __all__ = ["Inbox", "StatsReporter", "add_bus_args", "config_from_args", "direct
            "wait_until", "zenoh_config"]
 
 
+# A client's reconnection to its router [ms]: first retry, cap, growth factor.
+CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
 def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
                  listen: Sequence[str] = (), lease_ms: int | None = 1000,
                  multicast: bool = False, config_file: str | None = None) -> zenoh.Config:
@@ -47,6 +51,11 @@ def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
         c.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
         if lease_ms is not None:
             c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+        if mode == "client":
+            # Back within 0.1-1 s of a restarted router (zenoh's default retry starts at 1 s
+            # and doubles to 4 s: a router back after 1.3 s was rejoined 1.4 s later, with
+            # these 0.2 s; see FAULTS.md).
+            c.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     if connect or not config_file:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen or not config_file:
@@ -143,12 +152,14 @@ class Inbox:
             self._q.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
         return direct(on_sample)
 
-    def liveliness(self, kind: str = "alive") -> Callable[[zenoh.Sample], None]:
-        """A liveliness callback queueing ``(kind, key, b"1")`` on PUT, ``b"0"`` on DELETE."""
+    def liveliness(self, kind: str = "alive") -> zenoh.handlers.Callback[zenoh.Sample]:
+        """A liveliness callback queueing ``(kind, key, b"1")`` on PUT, ``b"0"`` on DELETE
+        (on zenoh's receiving thread: no Python thread per liveliness subscriber, and a
+        token's loss reaches the loop one thread switch sooner)."""
         def on_token(sample: zenoh.Sample) -> None:
             up = b"1" if sample.kind == zenoh.SampleKind.PUT else b"0"
             self._q.put((kind, str(sample.key_expr), up))
-        return on_token
+        return direct(on_token)
 
     def put(self, kind: str, key: str = "", payload: bytes = b"") -> None:
         self._q.put((kind, key, payload))

@@ -21,6 +21,7 @@ __all__ = [
     "cmd",
     "control",
     "goal",
+    "history",
     "odom",
     "pose",
     "sense",
@@ -66,6 +67,12 @@ def all_sense(ns: str) -> str:
 def truth(ns: str) -> str:
     """Ground truth of the whole swarm, written by the world, read by the observer."""
     return f"{ns}/world/truth"
+
+
+def history(ns: str) -> str:
+    """The world's recent ground truth, served on request (a queryable): an observer that
+    missed ticks (it restarted, or the router did) asks for them, ``from=K;to=L``."""
+    return f"{ns}/world/history"
 
 
 def goal(ns: str) -> str:

@@ -8,6 +8,11 @@ Subscribes to nothing else.
 Lockstep: odom_k → publish pose_k → wait for pose_k of every live neighbour → scan_k → cmd_k.
 A repeated odom_k (the world's retransmit) repeats pose_k and cmd_k, so a lost message only
 delays the tick. Realtime: every dt, with the latest data held; stale odometry → zero command.
+
+A neighbour whose token is gone, or (realtime) whose pose is older than ``stale_s``, is flagged
+stale (logged once when it goes stale and once when it is fresh again); its last pose stays in
+the law: the links are static (the paper's N_i), and the world holds a robot that has stopped
+talking where its last pose says (README "Faults and stale data").
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ _RETRY_S = 0.5          # lockstep: wait this long for a scan reply before retry
 class _Neighbour:
     pose: msgs.Pose | None = None
     alive: bool = True   # lockstep waits for a neighbour until its token is seen to go
+    at: float = -float("inf")     # monotonic time its last pose arrived [s]
+    stale: bool = False           # token gone, or (realtime) pose older than stale_s
 
 
 class MemberNode:
@@ -75,6 +82,7 @@ class MemberNode:
         self._lock = threading.Lock()              # neighbours, pending tick, drop counters
         self._odom: msgs.Odom | None = None
         self._odom_at = -float("inf")
+        self._odom_stale = False
         self._pending: int | None = None         # lockstep tick waiting for neighbours
         self._done_tick = -1
         self._last_pose: bytes | None = None
@@ -135,8 +143,9 @@ class MemberNode:
             return
         with self._lock:
             nb = self._nbrs[j]
-            if nb.pose is None or pose.tick >= nb.pose.tick:
-                nb.pose = pose
+            # realtime keeps the latest arrival: a resumed world's ticks may go back
+            if nb.pose is None or pose.tick >= nb.pose.tick or self.mode == "realtime":
+                nb.pose, nb.at = pose, time.monotonic()
             wake = self._ready_locked()
         if wake:                                   # only the pose that completes a tick wakes us
             self._events.put("ready", key)
@@ -179,8 +188,12 @@ class MemberNode:
                 with self._lock:
                     self._nbrs[j].alive = payload == b"1"
                 if payload != b"1":
+                    self._nbrs[j].stale = True
                     log.warning("%s %d: neighbour %d is gone; keeping its last pose (stale)",
                                 self.role, self.agent_id, j)
+                elif self._nbrs[j].stale:
+                    self._nbrs[j].stale = self.mode == "realtime"   # until a fresh pose
+                    log.warning("%s %d: neighbour %d is back", self.role, self.agent_id, j)
                 self._try_lockstep()
             return
         try:
@@ -241,11 +254,44 @@ class MemberNode:
         self._done_tick = k
         self.ticks_done += 1
 
+    def stale_neighbours(self) -> list[int]:
+        """Neighbours flagged stale now (token gone, or realtime pose older than stale_s)."""
+        return [j for j, nb in self._nbrs.items() if nb.stale]
+
+    def _watch_staleness(self, now: float) -> bool:
+        """Realtime: flag stale data, logging each change once. Returns whether the own
+        odometry is stale (then the command is zero)."""
+        age = now - self._odom_at
+        stale = age > self._stale_s
+        if stale != self._odom_stale:
+            self._odom_stale = stale
+            if stale:
+                log.warning("%s %d: odometry %.3f s old (> %.3f s); commanding zero "
+                            "(wall %.6f)", self.role, self.agent_id, age, self._stale_s,
+                            time.time())
+            else:
+                log.warning("%s %d: odometry fresh again (wall %.6f)", self.role,
+                            self.agent_id, time.time())
+        with self._lock:
+            changed = []
+            for j, nb in self._nbrs.items():
+                now_stale = not nb.alive or now - nb.at > self._stale_s
+                if now_stale != nb.stale and nb.pose is not None:
+                    nb.stale = now_stale
+                    changed.append((j, now_stale, now - nb.at))
+        for j, now_stale, pose_age in changed:
+            if now_stale:
+                log.warning("%s %d: neighbour %d's pose is %.2f s old; keeping it (stale)",
+                            self.role, self.agent_id, j, pose_age)
+            else:
+                log.warning("%s %d: neighbour %d is fresh again", self.role, self.agent_id, j)
+        return stale
+
     def _realtime_tick(self) -> None:
         odom = self._odom
         if odom is None:
             return                                 # not started: the world has not spoken
-        if time.monotonic() - self._odom_at > self._stale_s:
+        if self._watch_staleness(time.monotonic()):
             u, wz, saturated = np.zeros(2), 0.0, False   # stale odometry: stand still
         else:
             self._pose_pub.put(codec.encode(codec.pose(

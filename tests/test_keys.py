@@ -21,6 +21,7 @@ def _concrete(ns: str) -> dict[str, str]:
         "odom": keys.odom(ns, 3),
         "sense": keys.sense(ns, 3),
         "truth": keys.truth(ns),
+        "history": keys.history(ns),
         "goal": keys.goal(ns),
         "control": keys.control(ns),
         **{f"alive-{r}": keys.alive(ns, r, 3) for r in ROLES},

@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+from pathlib import Path
 
-from swarm.process import add_process_args, run_process
+from swarm.errors import ScenarioError
+from swarm.process import add_process_args, run_process, scenario_from_args
+from swarm.scenario import Scenario
 from world.node import WorldNode
+from world.state import StateError, WorldState, load
+
+log = logging.getLogger("world")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,17 +29,58 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 5 dt)")
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S",
                    help="give up if the start barrier is not met within S seconds")
+    p.add_argument("--state", type=Path, default=None, metavar="FILE",
+                   help="persist the world's state (tick, time, poses) to FILE, atomically, "
+                        "every 0.1 s and at stop")
+    p.add_argument("--resume", action="store_true",
+                   help="realtime: go on from the state in --state FILE (if it exists; "
+                        "otherwise start from the scenario) instead of the start barrier")
+    p.add_argument("--history", type=float, default=30.0, metavar="S",
+                   help="serve the last S seconds of truth on {ns}/world/history")
     return p
+
+
+def load_with_state(args: argparse.Namespace) -> tuple[Scenario, WorldState | None]:
+    """The scenario and, with ``--resume``, the state to go on from.
+
+    Raises:
+        ScenarioError: a bad scenario, ``--resume`` without ``--state`` or in lockstep, or a
+            state file that does not fit the scenario.
+    """
+    scenario = scenario_from_args(args)
+    if not args.resume:
+        return scenario, None
+    if args.state is None:
+        raise ScenarioError("--resume: needs --state FILE")
+    if scenario.run.mode != "realtime":
+        raise ScenarioError("--resume: realtime only (lockstep agents do not go back to an "
+                            "earlier tick)")
+    if not args.state.exists():
+        log.warning("world: no saved state at %s; starting from the scenario", args.state)
+        return scenario, None
+    try:
+        return scenario, load(args.state, scenario)
+    except StateError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    resume: list[WorldState | None] = []
+
+    def load_args(a: argparse.Namespace) -> Scenario:
+        scenario, state = load_with_state(a)
+        resume.append(state)
+        return scenario
+
     return run_process(
         args, "world",
         lambda scenario, session: WorldNode(
             scenario, session, scenario.run.mode, scan_in_odom=args.sense == "odom",
-            expect_observer=not args.no_observer, cmd_timeout_s=args.cmd_timeout),
-        lambda node, parent: node.run(start_timeout_s=args.start_timeout, parent=parent))
+            expect_observer=not args.no_observer, cmd_timeout_s=args.cmd_timeout,
+            state_path=args.state, resume=resume[0], history_s=args.history),
+        lambda node, parent: node.run(start_timeout_s=args.start_timeout, parent=parent),
+        load_args)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,11 @@ lockstep: for each k, odom_k to every live robot; wait for cmd_k of every live r
 A robot whose token is gone is not waited for and holds still.
 realtime: every dt of wall time, integrate from each robot's latest command (zero once older
 than ``cmd_timeout_s``: the motor driver's watchdog stops the robot), then publish.
+
+Faults (README "Faults and stale data"): the state is persisted (``state_path``, see
+``world.state``) and a world built with ``resume`` goes on from it; the last ``history_s`` of
+truth is served on ``{ns}/world/history`` for an observer that missed ticks; a robot's token
+going and coming back, and its commands going stale, are logged with the wall time.
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -32,8 +39,13 @@ from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
 from world.kinematics import single_integrator_step, unicycle_step
 from world.sensing import SpatialGrid
+from world.state import StateWriter, WorldState, snapshot
 
 log = logging.getLogger(__name__)
+
+SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
+                      # restarts its clock from now instead of bursting the missed ticks
+RESUME_WAIT_S = 5.0   # [s] a resumed world waits at most this long for its subscribers
 
 
 class BarrierTimeout(RuntimeError):
@@ -52,12 +64,17 @@ class WorldNode:
         expect_observer: hold the start until an observer's truth subscriber is present.
         cmd_timeout_s: realtime command watchdog [s].
         retransmit_s: lockstep: resend odom_k to robots silent this long [s].
+        state_path: persist the state there once running (atomically, every
+            ``world.state.STATE_PERIOD_S`` and at close); None: not persisted.
+        resume: a persisted state to go on from (realtime): its tick, time and poses.
+        history_s: keep this much of the latest truth for ``{ns}/world/history`` [s].
     """
 
     def __init__(self, scenario: Scenario, session: zenoh.Session,
                  mode: Literal["lockstep", "realtime"], *, scan_in_odom: bool = False,
                  expect_observer: bool = True, cmd_timeout_s: float | None = None,
-                 retransmit_s: float = 0.25) -> None:
+                 retransmit_s: float = 0.25, state_path: Path | None = None,
+                 resume: WorldState | None = None, history_s: float = 30.0) -> None:
         self.scenario, self.mode, self._session = scenario, mode, session
         ns = self._ns = scenario.namespace
         n = self.n = scenario.n
@@ -69,6 +86,19 @@ class WorldNode:
         self._cmd_timeout = cmd_timeout_s if cmd_timeout_s is not None else 5 * self._dt
         self._retransmit = retransmit_s
         self.tick = 0
+        self.resumed = resume is not None
+        if resume is not None:
+            self.q, self.theta = resume.arrays()
+            self.tick = resume.tick
+        self._history: deque[tuple[int, bytes]] = deque(
+            maxlen=max(1, round(history_s / self._dt)))
+        self._lost_at: dict[int, float] = {}       # robot -> wall time its token went
+        self._cmd_stale = np.zeros(n, dtype=bool)   # realtime watchdog holding the robot
+        self._stops = np.zeros(n, dtype=int)        # watchdog stops since the last line
+        self._stop_logged_at = np.full(n, -np.inf)  # monotonic time of that line [s]
+        self._stop_open = np.zeros(n, dtype=bool)   # a logged stop not yet over
+        self._stop_began = np.zeros((n, 2))         # (command age [s], wall time) at a stop
+        self._t0 = 0.0
         self.drops = DropCounter("world", log)
         self.stop_event = threading.Event()
         self.alive = np.zeros(n, dtype=bool)
@@ -100,6 +130,13 @@ class WorldNode:
         self._sense_thread = threading.Thread(target=self._serve_sense, name="sense",
                                               daemon=True)
         self._sense_thread.start()
+        self._history_q = session.declare_queryable(keys.history(ns),
+                                                    zenoh.handlers.FifoChannel(16))
+        self._history_thread = threading.Thread(target=self._serve_history, name="history",
+                                                daemon=True)
+        self._history_thread.start()
+        self._writer = (StateWriter(state_path, self._state) if state_path is not None
+                        else None)
         self._stats = StatsReporter(session, keys.stats(ns, "world"), "world", 0, self.drops)
         self._token = session.liveliness().declare_token(keys.alive(ns, "world"))
 
@@ -120,7 +157,9 @@ class WorldNode:
                 self.drops.drop(Rejected("bad_key", str(exc)), key)
             return
         with self._lock:
-            if c.tick < self._cmd_tick[i]:
+            # realtime takes the latest command, whatever its tick: after a resume from an
+            # earlier state the ticks go back, and a single publisher's samples arrive in order
+            if self.mode == "lockstep" and c.tick < self._cmd_tick[i]:
                 return
             self._cmd_tick[i], self._cmd_at[i] = c.tick, time.monotonic()
             # single integrator: (vx, vy) world frame; unicycle: (v, ω) body frame
@@ -150,6 +189,22 @@ class WorldNode:
                 scan = codec.scan(i, tick, tick * self._dt, grid.offsets(i))
                 query.reply(query.key_expr, codec.encode(scan))
 
+    def _serve_history(self) -> None:
+        """Replies to ``{ns}/world/history?from=K;to=L``: every truth held with K <= tick <= L,
+        in tick order (both bounds optional)."""
+        for query in self._history_q:              # ends when the queryable is undeclared
+            with query:
+                try:
+                    lo = int(query.parameters.get("from") or 0)
+                    hi = int(query.parameters.get("to") or -1)
+                except ValueError:
+                    query.reply_err(b"from and to must be integers")
+                    continue
+                with self._lock:
+                    held = [b for k, b in self._history if k >= lo and (hi < 0 or k <= hi)]
+                for payload in held:
+                    query.reply(query.key_expr, payload)
+
     def _snapshot(self) -> SpatialGrid:
         grid = SpatialGrid(self.q.copy(), self.scenario.potential.d)
         with self._lock:
@@ -178,9 +233,7 @@ class WorldNode:
             if 0 <= i < self.n:
                 with self._lock:
                     self.alive[i] = payload == b"1"
-                if not self.alive[i]:
-                    log.warning("world: robot %d lost its token at tick %d; holding it",
-                                i, self.tick)
+                self._presence_changed(i)
             return
         if kind == "complete":
             return
@@ -191,7 +244,83 @@ class WorldNode:
             with self._lock:
                 self.drops.drop(exc, key)
 
+    def _presence_changed(self, i: int) -> None:
+        """One line when robot i's token goes, and when it comes back (wall time in it, so the
+        detection latency can be measured against the moment of the fault). A robot back has
+        no command yet: the watchdog holds it until its first one."""
+        now = time.time()
+        if not self.alive[i]:
+            self._lost_at[i] = now
+            log.warning("world: robot %d lost its token at tick %d; holding it (wall %.6f)",
+                        i, self.tick, now)
+        elif i in self._lost_at:
+            with self._lock:
+                self._cmd_at[i] = -np.inf
+            log.warning("world: robot %d is back at tick %d after %.2f s; its odometry "
+                        "resumes (wall %.6f)", i, self.tick, now - self._lost_at.pop(i), now)
+
+    def _watch_commands(self, fresh: npt.NDArray[np.bool_], now: float) -> None:
+        """Log the watchdog's transitions: a live robot whose last command is older than
+        ``cmd_timeout`` is stopped. One line for a stop (with the age of the command and the
+        wall time when the stop began), and one when a logged stop ends. A loaded machine
+        makes a command late now and then: a stop within a second of the last line is logged
+        only once it has lasted another ``cmd_timeout`` (with the count of stops since)."""
+        with self._lock:
+            had = np.isfinite(self._cmd_at)
+            stale = self.alive & had & ~fresh
+            age = now - self._cmd_at
+        began = stale & ~self._cmd_stale
+        self._stops[began] += 1
+        self._stop_began[began, 0] = age[began]
+        self._stop_began[began, 1] = time.time()
+        for i in np.flatnonzero(stale & ~self._stop_open):
+            if (now - self._stop_logged_at[i] >= 1.0
+                    or age[i] >= 2 * self._cmd_timeout):
+                log.warning("world: robot %d's command was %.3f s old (> %.3f s) at wall %.6f; "
+                            "stopping it (%d stop(s) since the last such line)", i,
+                            self._stop_began[i, 0], self._cmd_timeout, self._stop_began[i, 1],
+                            self._stops[i])
+                self._stop_logged_at[i], self._stops[i] = now, 0
+                self._stop_open[i] = True
+        for i in np.flatnonzero(~stale & fresh & self._stop_open):
+            log.info("world: robot %d's commands are fresh again after %.3f s (wall %.6f)", i,
+                     now - self._stop_logged_at[i], time.time())
+            self._stop_open[i] = False
+        self._cmd_stale = stale
+
     # ---- the run --------------------------------------------------------------------------
+    def wait_resumed(self, timeout_s: float = RESUME_WAIT_S) -> None:
+        """The barrier of a resumed world: no waiting for every robot (a missing one is held,
+        as always, and joins when its token comes); asks the bus who is present, then waits at
+        most ``timeout_s`` for their odometry subscribers and the observer's truth subscriber,
+        so that the first ticks after the restart are not lost."""
+        ns = self._ns
+        present = set()
+        for reply in self._session.liveliness().get(keys.alive_of(ns, "agent"), timeout=2.0):
+            if reply.ok is not None:
+                try:
+                    present.add(keys.agent_id_of(ns, str(reply.ok.key_expr)))
+                except ValueError:
+                    continue
+        observer = any(r.ok is not None for r in self._session.liveliness().get(
+            keys.alive(ns, "observer"), timeout=2.0))
+        with self._lock:
+            for i in present:
+                if 0 <= i < self.n:
+                    self.alive[i] = True
+        self.observer_alive = self.observer_alive or observer
+        deadline = time.monotonic() + timeout_s
+        while not self.stop_event.is_set() and time.monotonic() < deadline:
+            self._drain(0.01)
+            odom_ok = all(self._odom_pubs[i].matching_status.matching
+                          for i in np.flatnonzero(self.alive))
+            truth_ok = not self.observer_alive or self._truth_pub.matching_status.matching
+            if odom_ok and truth_ok:
+                break
+        log.warning("world: resumed at tick %d (t = %.2f s) with robots %s present%s",
+                    self.tick, self.tick * self._dt, sorted(np.flatnonzero(self.alive).tolist()),
+                    "" if self.observer_alive else "; no observer")
+
     def wait_ready(self, timeout_s: float) -> None:
         """The start barrier.
 
@@ -234,11 +363,16 @@ class WorldNode:
         """Barrier, then the whole run, then serve until stopped. Returns the exit status."""
         self._parent = parent
         try:
-            self.wait_ready(start_timeout_s)
+            if self.resumed:
+                self.wait_resumed()
+            else:
+                self.wait_ready(start_timeout_s)
         except BarrierTimeout as exc:
             log.error("%s", exc)
             return 3
-        t0 = time.monotonic()
+        t0 = self._t0 = time.monotonic() - self.tick * self._dt
+        if self._writer is not None:
+            self._writer.start()
         ticks = self.scenario.run.ticks
         if self.mode == "realtime":
             grid = self._snapshot()
@@ -293,6 +427,7 @@ class WorldNode:
             self._u[still] = 0.0
             self._sat[still] = False
             truth = self._truth(final=final)
+            self._history.append((self.tick, truth))
         self._truth_pub.put(truth)                 # outside the lock: put may block
         with self._lock:
             if not final:
@@ -300,16 +435,26 @@ class WorldNode:
             self.tick += 1
         return not final
 
-    def _realtime_tick(self, ticks: int, t0: float) -> bool:
+    def _state(self) -> WorldState:
+        """The state of the coming tick (for the state writer's thread)."""
+        with self._lock:
+            return snapshot(self.scenario, self.tick, self.q, self.theta, self.alive)
+
+    def _realtime_tick(self, ticks: int, _t0: float) -> bool:
         k = self.tick
-        due = t0 + k * self._dt
+        due = self._t0 + k * self._dt
         while (now := time.monotonic()) < due:
             self._drain(due - now)
             if self._should_stop():
                 return False
+        if now - due > SLIP_S:                     # stopped or starved: no burst of ticks
+            log.warning("world: %.2f s behind the clock at tick %d; going on from now",
+                        now - due, k)
+            self._t0 += now - due
         self._drain(0.0)
         with self._lock:                           # watchdog: stale command, robot stops
             fresh = self.alive & (now - self._cmd_at <= self._cmd_timeout)
+        self._watch_commands(fresh, now)
         if not self._step(~fresh, final=k == ticks):
             return False
         grid = self._snapshot()
@@ -329,5 +474,8 @@ class WorldNode:
 
     def close(self) -> None:
         undeclare_all(self._token, *self._subs, self._alive_sub, self._observer_sub,
-                      self._sense)
+                      self._sense, self._history_q)
         self._sense_thread.join(timeout=2.0)
+        self._history_thread.join(timeout=2.0)
+        if self._writer is not None:
+            self._writer.close()                   # the last state, on disk
