@@ -17,6 +17,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -140,6 +141,9 @@ def wait_passed(proc: subprocess.Popen[str], out: Path, seen: list[str],
         pytest.fail("the run did not end within 90 s\n" + "".join(err))
     assert code == 0, "".join(seen) + "".join(err)
     report = read_report(out)
+    print(f"min distance {report['min_distance']:.3f} m, final max speed "
+          f"{report['final_max_speed']:.2g} m/s, dropped {report['dropped'] or 'none'}, "
+          f"recovery {report['recovery']}")
     assert report["passed"], report
     assert report["complete"], report["recovery"]
     assert report["checks"]["collision_free"]["passed"], report["checks"]
@@ -305,14 +309,16 @@ def test_router_killed_clients_reconnect_and_the_run_goes_on(
         zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str) -> None:
     """Every process by hand against a standalone router, which is killed and started again
     on the same port."""
-    def router() -> subprocess.Popen[str]:
+    def router() -> tuple[subprocess.Popen[str], float]:
+        """A router, once listening; and the wall time of its "listening" line."""
         r = zswarm.start("router", "--listen", endpoint)
         lines = collect_lines(r, "stderr")
         assert wait_until(lambda: any("router: listening" in x for x in lines), 30,
                           poll_s=0.01), lines
-        return r
+        line = next(x for x in lines if "router: listening" in x)
+        return r, datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
 
-    first = router()
+    first, _ = router()
     common = ["--connect", endpoint, "--namespace", namespace, "--mode", "realtime"]
     world = zswarm.start("world", FIG1, *common, "--state", str(tmp_path / "world.json"))
     world_log = collect_lines(world, "stderr")
@@ -327,8 +333,7 @@ def test_router_killed_clients_reconnect_and_the_run_goes_on(
         killed_at = time.time()
         os.killpg(first.pid, signal.SIGKILL)
         first.wait(timeout=10)
-        router()
-        restarted_at = time.time()
+        _, listening_at = router()
     try:
         assert observer.wait(timeout=90) == 0, "".join(observer_log[-30:])
         finished_at = time.time()
@@ -336,6 +341,8 @@ def test_router_killed_clients_reconnect_and_the_run_goes_on(
         zswarm.close()                             # SIGINT to the world, agents and router
     assert not processes_with(namespace)
     report = read_report(tmp_path / "run")
+    print(f"min distance {report['min_distance']:.3f} m, final max speed "
+          f"{report['final_max_speed']:.2g} m/s, dropped {report['dropped'] or 'none'}")
     assert report["passed"], report
     assert report["complete"], report["recovery"]
     assert report["recovery"]["ticks_recovered_from_history"] > 0
@@ -346,11 +353,13 @@ def test_router_killed_clients_reconnect_and_the_run_goes_on(
     assert len(lost) >= 9, "".join(world_log[-30:])
     assert len(back) >= 9, "".join(world_log[-30:])
     assert min(map(wall_of, lost)) - killed_at <= 0.1
-    gap_s = max(map(wall_of, back)) - restarted_at
-    print(f"router down {restarted_at - killed_at:.2f} s; every robot back {gap_s:.2f} s "
-          f"after it was; {report['recovery']['ticks_recovered_from_history']} ticks "
-          f"recovered from the world's history")
-    assert gap_s <= 2.0
+    down_s = listening_at - killed_at
+    held_s = max(map(wall_of, back)) - killed_at
+    print(f"router down {down_s:.2f} s (killed, started again, listening); every robot back "
+          f"{held_s:.2f} s after the kill; {report['recovery']['ticks_recovered_from_history']}"
+          f" ticks recovered from the world's history")
+    # clients retry every 0.1 s, doubling up to 1 s: back within about 1 s of the router
+    assert held_s <= down_s + 1.0 + SLACK_S
     traj = trajectory(tmp_path / "run")
     assert_continuous(traj)
     assert not traj["alive"].all()                 # every robot was held meanwhile
