@@ -78,6 +78,7 @@ class ObserverNode:
         self._last_live: int | None = None         # tick of the last truth of the stream
         self._first_wall: float | None = None      # wall time of the first truth [s]
         self._asked_at = -float("inf")
+        self._live_at = time.monotonic()           # when the last live truth came
         self._drops_journaled = 0
         self.resumes = self.recovered = self.superseded = 0
         self._top = -1                             # the highest tick held
@@ -216,7 +217,7 @@ class ObserverNode:
                 if not self._replaying:
                     log.warning("observer: the world went back to tick %d (restarted from its "
                                 "state?); %d later ticks superseded", msg.tick, len(gone))
-            self._last_live = msg.tick
+            self._last_live, self._live_at = msg.tick, time.monotonic()
         elif msg.tick in self._rows:
             return
         else:
@@ -263,24 +264,32 @@ class ObserverNode:
         return gaps
 
     def _ask_history(self, *, force: bool = False) -> None:
-        """Ask the world for the ticks missing (at most every ``HISTORY_RETRY_S``)."""
+        """Ask the world for the ticks missing (at most every ``HISTORY_RETRY_S``): gaps, and
+        while the live stream is quiet before the final tick, every tick after the last held
+        (the world may be done with ticks this observer never got: it was down)."""
         now = time.monotonic()
-        if len(self._rows) == self._top + 1 or (not force and
-                                                now - self._asked_at < HISTORY_RETRY_S):
+        quiet = self._final is None and now - self._live_at >= HISTORY_RETRY_S
+        if (len(self._rows) == self._top + 1 and not quiet) or (
+                not force and now - self._asked_at < HISTORY_RETRY_S):
             return                                 # nothing missing, or asked just now
         self._asked_at = now
-        gaps = self.missing()
+        gaps = self.missing() + ([(self._top + 1, -1)] if quiet else [])
         before = self.recovered
         for a, b in gaps:
-            selector = zenoh.Selector(keys.history(self._ns), f"from={a};to={b}")
+            selector = zenoh.Selector(keys.history(self._ns),
+                                      f"from={a};to={b}" if b >= 0 else f"from={a}")
             # every reply is on the same key: no consolidation, or only the last one is kept
             for reply in self._session.get(selector, timeout=2.0,
                                            consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is not None:
                     self._handle("history", str(reply.ok.key_expr),
                                  reply.ok.payload.to_bytes())
-        log.warning("observer: asked the world for ticks %s; recovered %d",
-                    ", ".join(f"{a}-{b}" for a, b in gaps), self.recovered - before)
+        got = self.recovered - before
+        if got or gaps[0][1] >= 0:                 # (a quiet world that has nothing: debug)
+            log.warning("observer: asked the world for ticks %s; recovered %d", ", ".join(
+                f"{a}-{b}" if b >= 0 else f"{a}-" for a, b in gaps), got)
+        else:
+            log.debug("observer: nothing new in the world's history after tick %d", self._top)
 
     def trajectory(self) -> Trajectory:
         """Everything received so far, in tick order."""

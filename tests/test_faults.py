@@ -292,6 +292,7 @@ def test_world_killed_resumes_from_its_persisted_state(zswarm: Zswarm, tmp_path:
     print(f"state {age_s * 1e3:.0f} ms old at the kill (tick {state.tick}); "
           f"{report['recovery']['ticks_superseded']} ticks superseded")
     assert age_s <= 1.0                             # persisted at least once a second
+    assert report["recovery"]["ticks_superseded"] >= 1  # its tick is published again
 
     traj = trajectory(out)
     assert_continuous(traj)
@@ -301,7 +302,7 @@ def test_world_killed_resumes_from_its_persisted_state(zswarm: Zswarm, tmp_path:
     assert traj["alive"].all()                       # the robots were never lost
     # and at stop the state is the run's last
     final = load_state(out / "world-state.json", SC.replace(namespace=namespace))
-    assert final.tick == SC.run.ticks + 1
+    assert final.tick == SC.run.ticks
     assert np.array_equal(final.arrays()[0], traj["q"][-1])
 
 

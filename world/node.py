@@ -99,6 +99,7 @@ class WorldNode:
         self._stop_open = np.zeros(n, dtype=bool)   # a logged stop not yet over
         self._stop_began = np.zeros((n, 2))         # (command age [s], wall time) at a stop
         self._t0 = 0.0
+        self._published: tuple[int, npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None
         self.drops = DropCounter("world", log)
         self.stop_event = threading.Event()
         self.alive = np.zeros(n, dtype=bool)
@@ -430,15 +431,19 @@ class WorldNode:
             self._history.append((self.tick, truth))
         self._truth_pub.put(truth)                 # outside the lock: put may block
         with self._lock:
+            self._published = (self.tick, self.q, self.theta)   # integrating makes new arrays
             if not final:
                 self._integrate()
             self.tick += 1
         return not final
 
     def _state(self) -> WorldState:
-        """The state of the coming tick (for the state writer's thread)."""
+        """The state to persist (on the state writer's thread): that of the last truth
+        published, not the one integrated since, so a resumed world publishes that tick
+        again; a truth still in the send queue of a killed world is not lost for good."""
         with self._lock:
-            return snapshot(self.scenario, self.tick, self.q, self.theta, self.alive)
+            tick, q, theta = self._published or (self.tick, self.q, self.theta)
+            return snapshot(self.scenario, tick, q, theta, self.alive)
 
     def _realtime_tick(self, ticks: int, _t0: float) -> bool:
         k = self.tick

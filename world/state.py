@@ -7,8 +7,10 @@ also after a power cut. :class:`StateWriter` writes on a thread of its own (an f
 3.3 ms on the 2-core VM, a third of a 10 ms tick), every ``period_s`` and at
 :meth:`StateWriter.close`, so the loop never waits for the disk.
 
-The state of tick k is what the world holds before it publishes truth_k: q_k, theta_k.
-Commands are not kept: a resumed world holds every robot until its next fresh command (the
+The state of tick k is what the world held when it published truth_k: q_k, theta_k; a world
+resumed from it publishes truth_k again (the dead world's truth_k may never have left its send
+queue; an observer that has it takes the new one: its command is the one applied). Commands
+are not kept: a resumed world holds every robot until its next fresh command (the
 watchdog's rule), so a command from before the crash is never replayed.
 """
 
