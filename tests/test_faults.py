@@ -259,6 +259,41 @@ def test_observer_killed_loses_nothing_and_resumes(zswarm: Zswarm, tmp_path: Pat
         SC.run.ticks}
 
 
+def test_observer_back_after_the_run_ended_recovers_it_from_the_world(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str) -> None:
+    """By hand, as under systemd: the observer killed at tick 120 and started again (with
+    --resume) only once the world has done every tick; the world's history has the rest."""
+    duration = "3"
+    common = ["--connect", endpoint, "--namespace", namespace, "--mode", "realtime",
+              "--duration", duration]
+    out = tmp_path / "run"
+    router = zswarm.start("router", "--listen", endpoint)
+    collect_lines(router, "stderr")
+    world = zswarm.start("world", FIG1, *common)
+    world_log = collect_lines(world, "stderr")
+    observer = zswarm.start("observer", FIG1, *common, "--out", str(out))
+    collect_lines(observer, "stderr")
+    for i in range(SC.n):
+        collect_lines(zswarm.start("agent", FIG1, "--id", str(i), *common), "stderr")
+    with tap(endpoint, namespace) as t:
+        t.wait_tick(FAULT_AT_TICK)
+        os.killpg(observer.pid, signal.SIGKILL)
+        assert wait_until(lambda: any("ticks in" in x for x in world_log), 60), world_log
+    again = zswarm.start("observer", FIG1, *common, "--out", str(out), "--resume")
+    again_log = collect_lines(again, "stderr")
+    assert again.wait(timeout=60) == 0, "".join(again_log)
+    report = read_report(out)
+    ticks = round(float(duration) / DT)
+    assert report["passed"], report
+    assert report["complete"], report["recovery"]
+    assert report["ticks"] == ticks + 1
+    rec = report["recovery"]
+    assert rec["observer_resumes"] == 1
+    assert FAULT_AT_TICK < ticks + 1 - rec["ticks_recovered_from_history"] < ticks // 2
+    print(f"observer back after the run's end: {rec['ticks_recovered_from_history']} of "
+          f"{ticks + 1} ticks recovered from the world's history")
+
+
 def rrd_ticks(path: Path) -> set[int]:
     """The ticks at which agent positions are in a recording."""
     import pyarrow as pa
