@@ -94,10 +94,9 @@ class WorldNode:
             maxlen=max(1, round(history_s / self._dt)))
         self._lost_at: dict[int, float] = {}       # robot -> wall time its token went
         self._cmd_stale = np.zeros(n, dtype=bool)   # realtime watchdog holding the robot
-        self._stops = np.zeros(n, dtype=int)        # watchdog stops since the last line
-        self._stop_logged_at = np.full(n, -np.inf)  # monotonic time of that line [s]
         self._stop_open = np.zeros(n, dtype=bool)   # a logged stop not yet over
         self._stop_began = np.zeros((n, 2))         # (command age [s], wall time) at a stop
+        self.watchdog_stops = self.brief_stops = self._brief_logged = 0
         self._t0 = 0.0
         self._published: tuple[int, npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None
         self.drops = DropCounter("world", log)
@@ -261,32 +260,38 @@ class WorldNode:
                         "resumes (wall %.6f)", i, self.tick, now - self._lost_at.pop(i), now)
 
     def _watch_commands(self, fresh: npt.NDArray[np.bool_], now: float) -> None:
-        """Log the watchdog's transitions: a live robot whose last command is older than
-        ``cmd_timeout`` is stopped. One line for a stop (with the age of the command and the
-        wall time when the stop began), and one when a logged stop ends. A loaded machine
-        makes a command late now and then: a stop within a second of the last line is logged
-        only once it has lasted another ``cmd_timeout`` (with the count of stops since)."""
+        """Log the watchdog's stops: a live robot whose last command is older than
+        ``cmd_timeout`` is stopped. The robots whose stop lasts past one tick get a line
+        (each with its command's age and the wall time when its stop began: one line for a
+        stall that stops them all), and another when their commands are fresh again. A stop
+        over by the next tick (a command a little late: a loaded machine makes them now and
+        then) is only counted, in the next line and in the run's summary."""
         with self._lock:
             had = np.isfinite(self._cmd_at)
-            stale = self.alive & had & ~fresh
+            alive = self.alive.copy()
+            stale = alive & had & ~fresh
             age = now - self._cmd_at
+        self._stop_open &= alive                   # a robot gone is held for that reason
         began = stale & ~self._cmd_stale
-        self._stops[began] += 1
+        self.watchdog_stops += int(began.sum())
         self._stop_began[began, 0] = age[began]
         self._stop_began[began, 1] = time.time()
-        for i in np.flatnonzero(stale & ~self._stop_open):
-            if (now - self._stop_logged_at[i] >= 1.0
-                    or age[i] >= 2 * self._cmd_timeout):
-                log.warning("world: robot %d's command was %.3f s old (> %.3f s) at wall %.6f; "
-                            "stopping it (%d stop(s) since the last such line)", i,
-                            self._stop_began[i, 0], self._cmd_timeout, self._stop_began[i, 1],
-                            self._stops[i])
-                self._stop_logged_at[i], self._stops[i] = now, 0
-                self._stop_open[i] = True
-        for i in np.flatnonzero(~stale & fresh & self._stop_open):
-            log.info("world: robot %d's commands are fresh again after %.3f s (wall %.6f)", i,
-                     now - self._stop_logged_at[i], time.time())
-            self._stop_open[i] = False
+        lasting = np.flatnonzero(stale & self._cmd_stale & ~self._stop_open)
+        if lasting.size:
+            log.warning("world: watchdog stopping %s (> %.3f s; %d brief stop(s) before)",
+                        ", ".join(f"robot {i} (command {self._stop_began[i, 0]:.3f} s old at "
+                                  f"wall {self._stop_began[i, 1]:.6f})" for i in lasting),
+                        self._cmd_timeout, self.brief_stops - self._brief_logged)
+            self._brief_logged = self.brief_stops
+            self._stop_open[lasting] = True
+        ended = self._cmd_stale & ~stale & alive
+        over = np.flatnonzero(ended & self._stop_open)
+        if over.size:
+            log.info("world: commands fresh again: %s (wall %.6f)", ", ".join(
+                f"robot {i} after {time.time() - self._stop_began[i, 1]:.3f} s" for i in over),
+                time.time())
+        self.brief_stops += int((ended & ~self._stop_open).sum())
+        self._stop_open &= ~ended
         self._cmd_stale = stale
 
     # ---- the run --------------------------------------------------------------------------
@@ -387,6 +392,9 @@ class WorldNode:
         wall = time.monotonic() - t0
         log.info("world: %d ticks in %.2f s (%.0f ticks/s)", self.tick, wall,
                  self.tick / wall if wall > 0 else 0.0)
+        if self.mode == "realtime":
+            log.info("world: the watchdog stopped a robot %d times, %d of them for one tick",
+                     self.watchdog_stops, self.brief_stops)
         while not self._should_stop():             # keep serving sense until told to stop
             self._drain(0.2)
             self._stats.poll()
