@@ -433,14 +433,15 @@ def test_stale_command_the_world_stops_that_robot(zswarm: Zswarm, tmp_path: Path
     stops = [(float(m[1]), float(m[2])) for x in lines_with(out / "logs" / "world.log",
                                                                "watchdog stopping")
              if (m := STOP_3.search(x)) and stopped_at - CMD_TIMEOUT_S < float(m[2]) < resumed_at]
-    assert len(stops) == 1, stops
+    assert stops
+    # (a command sent before the freeze but delivered late can end a stop: then another)
     age_s, began = stops[0]
     print(f"robot 3 stopped when its last command was {age_s * 1e3:.0f} ms old, "
           f"{(began - stopped_at) * 1e3:.0f} ms after its agent froze "
           f"(cmd_timeout {CMD_TIMEOUT_S * 1e3:.0f} ms)")
     if began > stopped_at:
         assert CMD_TIMEOUT_S <= age_s <= CMD_TIMEOUT_S + DT + SLACK_S
-    after = [(at, m) for at, m in truths if at >= stopped_at]
+    after = [(at, m) for at, m in truths if at >= max(stopped_at, stops[-1][1])]
     zero = next(at for at, m in after if m.u[6] == 0.0 and m.u[7] == 0.0)
     held = [m for at, m in after if zero <= at <= resumed_at]
     assert len(held) >= 5
