@@ -195,6 +195,7 @@ def test_agent_killed_is_held_seen_stale_and_restarted(zswarm: Zswarm, tmp_path:
     assert 0.0 <= detection_s <= 0.1
     back = lines_with(logs / "world.log", "robot 3 is back")
     assert len(back) == 1, back
+    print(f"robot 3 held {wall_of(back[0]) - wall_of(lost[0]):.2f} s until its agent was back")
     assert any("agent-3 was killed by SIGKILL; restarting it" in x for x in err), err
     assert "---- zswarm run: agent-3 was killed by SIGKILL; restart 1 ----" in (
         logs / "agent-3.log").read_text()
@@ -328,6 +329,8 @@ def test_world_killed_resumes_from_its_persisted_state(zswarm: Zswarm, tmp_path:
     report = wait_passed(proc, out, seen, err)
     resumed = lines_with(out / "logs" / "world.log", "world: resumed at tick")
     assert len(resumed) == 1, resumed
+    down_s = datetime.strptime(resumed[0][:23], "%Y-%m-%d %H:%M:%S,%f").timestamp() - killed_at
+    print(f"world ticking again {down_s:.2f} s after the kill")
     assert f"resumed at tick {state.tick} " in resumed[0]
     print(f"state {age_s * 1e3:.0f} ms old at the kill (tick {state.tick}); "
           f"{report['recovery']['ticks_superseded']} ticks superseded")
