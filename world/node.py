@@ -271,6 +271,8 @@ class WorldNode:
             alive = self.alive.copy()
             stale = alive & had & ~fresh
             age = now - self._cmd_at
+        if not stale.any() and not self._cmd_stale.any():
+            return                                 # the usual tick: nothing to say
         self._stop_open &= alive                   # a robot gone is held for that reason
         began = stale & ~self._cmd_stale
         self.watchdog_stops += int(began.sum())
