@@ -52,9 +52,9 @@ def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
         if lease_ms is not None:
             c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
         if mode == "client":
-            # Back within 0.1-1 s of a restarted router (zenoh's default retry starts at 1 s
-            # and doubles to 4 s: a router back after 1.3 s was rejoined 1.4 s later, with
-            # these 0.2 s; see FAULTS.md).
+            # Back within 0.1-1 s of a restarted router: zenoh's default retry starts at 1 s
+            # and doubles to 4 s (clients came back 1.4 s after a restarted router was up;
+            # 0.2 s with these; see FAULTS.md).
             c.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     if connect or not config_file:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
