@@ -121,7 +121,7 @@ class WorldNode:
         self._subs = [session.declare_subscriber(keys.all_cmds(ns), direct(self._on_cmd)),
                       session.declare_subscriber(keys.control(ns), self._events.handler("control"))]
         self._alive_sub = session.liveliness().declare_subscriber(
-            keys.alive_of(ns, "agent"), self._events.liveliness(), history=True)
+            keys.alive_of(ns, "agent"), direct(self._on_robot_token), history=True)
         self._observer_sub = session.liveliness().declare_subscriber(
             keys.alive(ns, "observer"), self._events.liveliness(), history=True)
         self.observer_alive = False
@@ -225,15 +225,9 @@ class WorldNode:
         if kind == "alive" and key == keys.alive(self._ns, "observer"):
             self.observer_alive = payload == b"1"
             return
-        if kind == "alive":
-            try:
-                i = keys.agent_id_of(self._ns, key)
-            except ValueError:
-                return
-            if 0 <= i < self.n:
-                with self._lock:
-                    self.alive[i] = payload == b"1"
-                self._presence_changed(i)
+        if kind == "robot":
+            up, wall = payload.split(b" ")
+            self._presence_changed(keys.agent_id_of(self._ns, key), up == b"1", float(wall))
             return
         if kind == "complete":
             return
@@ -244,20 +238,32 @@ class WorldNode:
             with self._lock:
                 self.drops.drop(exc, key)
 
-    def _presence_changed(self, i: int) -> None:
-        """One line when robot i's token goes, and when it comes back (wall time in it, so the
-        detection latency can be measured against the moment of the fault). A robot back has
-        no command yet: the watchdog holds it until its first one."""
-        now = time.time()
-        if not self.alive[i]:
-            self._lost_at[i] = now
+    def _on_robot_token(self, sample: zenoh.Sample) -> None:
+        """A robot's token came or went: the robot is held (or free) from this moment, on
+        zenoh's receiving thread, whatever the loop is doing; the loop logs it."""
+        key, up = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+        try:
+            i = keys.agent_id_of(self._ns, key)
+        except ValueError:
+            return
+        if not 0 <= i < self.n:
+            return
+        with self._lock:
+            if up and not self.alive[i]:
+                self._cmd_at[i] = -np.inf          # no command yet: held until its first
+            self.alive[i] = up
+        self._events.put("robot", key, f"{int(up)} {time.time():.6f}".encode())
+
+    def _presence_changed(self, i: int, up: bool, wall: float) -> None:
+        """One line when robot i's token goes, and when it comes back, with the wall time it
+        was seen (so the detection latency can be measured against the fault)."""
+        if not up:
+            self._lost_at[i] = wall
             log.warning("world: robot %d lost its token at tick %d; holding it (wall %.6f)",
-                        i, self.tick, now)
+                        i, self.tick, wall)
         elif i in self._lost_at:
-            with self._lock:
-                self._cmd_at[i] = -np.inf
             log.warning("world: robot %d is back at tick %d after %.2f s; its odometry "
-                        "resumes (wall %.6f)", i, self.tick, now - self._lost_at.pop(i), now)
+                        "resumes (wall %.6f)", i, self.tick, wall - self._lost_at.pop(i), wall)
 
     def _watch_commands(self, fresh: npt.NDArray[np.bool_], now: float) -> None:
         """Log the watchdog's stops: a live robot whose last command is older than
@@ -435,6 +441,7 @@ class WorldNode:
         """Zero the commands of the ``still`` robots, publish truth_k, and unless ``final``
         integrate one period. Returns whether the run goes on."""
         with self._lock:
+            still = still | ~self.alive            # (a token may have gone since)
             self._u[still] = 0.0
             self._sat[still] = False
             truth = self._truth(final=final)
