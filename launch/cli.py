@@ -19,6 +19,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -99,14 +100,27 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 # zenoh closes a dead client's TCP link on an RX thread, with SO_LINGER 10 s: the close blocks
 # that thread until the unsent bytes reach the (unreachable) peer. With zenoh's default 2 RX
 # threads, two clients lost at once stop the router for everybody (LAN partition test).
+# A router on loopback only cannot lose a client that way (the kernel closes a dead process's
+# socket at once) and 8 threads on 2 cores cost fig1 in lockstep about a fifth of its ticks/s
+# (BENCHMARKS.md), so it keeps zenoh's default of 2.
 ROUTER_RUNTIME = "(rx: (worker_threads: 8))"
+LOOPBACK_ROUTER_RUNTIME = "(rx: (worker_threads: 2))"
+OBSERVER_NICE = 10   # the observer yields the CPU to the control loop (BENCHMARKS.md)
+
+
+def router_runtime(listen: Sequence[str]) -> str:
+    """The ZENOH_RUNTIME of a router listening on ``listen`` (empty: a config file's)."""
+    hosts = [e.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]") for e in listen]
+    local = bool(hosts) and all(h == "localhost" or h == "::1" or h.startswith("127.")
+                                for h in hosts)
+    return LOOPBACK_ROUTER_RUNTIME if local else ROUTER_RUNTIME
 
 
 def cmd_router(args: argparse.Namespace) -> int:
     configure_logging("router", args.log_level)
-    os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME)     # read when zenoh starts
     stop = stop_on_signals()                       # before open: a signal is never missed
     listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
+    os.environ.setdefault("ZENOH_RUNTIME", router_runtime(listen))  # read when zenoh starts
     try:
         cfg = zenoh_config("router", listen=listen, config_file=args.config)
     except zenoh.ZError as exc:
@@ -168,7 +182,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     # The embedded router gets the router's RX threads; children keep the user's setting or
     # the supervisor's default (one RX worker each).
     sup = Supervisor(out / "logs", zenoh_runtime=os.environ.get("ZENOH_RUNTIME"))
-    os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME)
+    os.environ.setdefault("ZENOH_RUNTIME", router_runtime([endpoint]))
     print(f"zswarm run {scenario.name}: {n} agents, {mode}, dt {scenario.run.dt:g} s, "
           f"{scenario.run.ticks} ticks; router {endpoint}; logs in {out / 'logs'}")
     started = time.monotonic()
@@ -182,7 +196,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             scenario_path = str(Path(args.scenario).resolve())
             live = ["--rerun-serve", str(args.rerun_serve)] if args.rerun_serve else []
             observer = sup.start("observer", "observer", scenario_path, *common, "--out",
-                                 str(out.resolve()), "--timeout", str(args.timeout), *live)
+                                 str(out.resolve()), "--timeout", str(args.timeout),
+                                 "--nice", str(OBSERVER_NICE), *live)
             sup.start("world", "world", scenario_path, *common, "--sense", args.sense,
                       "--start-timeout", str(args.timeout))
             leader = scenario.leader.agent_id if scenario.leader is not None else -1

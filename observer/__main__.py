@@ -29,11 +29,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun-serve", type=int, default=None, metavar="PORT",
                    help="also serve the recording live to rerun viewers on 127.0.0.1:PORT "
                         "(rerun rerun+http://127.0.0.1:PORT/proxy)")
+    p.add_argument("--nice", type=int, default=0, metavar="N",
+                   help="lower this process's CPU priority by N (zswarm run passes 10: the "
+                        "observer is off the control loop's path, and on a loaded machine it "
+                        "should yield to the agents, the world and the router)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.nice:
+        os.nice(args.nice)
     return run_process(
         args, "observer",
         lambda scenario, session: ObserverNode(scenario, session, args.out, scenario.run.mode,

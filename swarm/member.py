@@ -7,7 +7,12 @@ Subscribes to nothing else.
 
 Lockstep: odom_k → publish pose_k → wait for pose_k of every live neighbour → scan_k → cmd_k.
 A repeated odom_k (the world's retransmit) repeats pose_k and cmd_k, so a lost message only
-delays the tick. Realtime: every dt, with the latest data held; stale odometry → zero command.
+delays the tick. When the scan rides in the odometry (or the law needs none) the whole tick runs
+in zenoh's callbacks: odom_k's callback publishes pose_k, and the callback of the neighbour pose
+that completes the tick computes and publishes cmd_k. Nothing there blocks (put only queues;
+lockstep traffic is a few messages a tick), and it saves two thread hand-offs per tick (fig1 in
+lockstep: BENCHMARKS.md). A sense query (``--sense query``) blocks, so that tick runs on the
+loop's thread. Realtime: every dt, with the latest data held; stale odometry → zero command.
 """
 
 from __future__ import annotations
@@ -73,9 +78,11 @@ class MemberNode:
         self.drops = DropCounter(f"{role} {agent_id}", log)
         self._events = Inbox()
         self._lock = threading.Lock()              # neighbours, pending tick, drop counters
+        self._tick_lock = threading.RLock()        # the lockstep tick (taken before _lock)
         self._odom: msgs.Odom | None = None
         self._odom_at = -float("inf")
         self._pending: int | None = None         # lockstep tick waiting for neighbours
+        self._inline = False                     # lockstep: this tick runs in callbacks
         self._done_tick = -1
         self._last_pose: bytes | None = None
         self._last_cmd: bytes | None = None
@@ -89,7 +96,7 @@ class MemberNode:
                                                   congestion_control=cc, express=True)
         self._querier = session.declare_querier(keys.sense(ns, agent_id), timeout=_RETRY_S)
         self._subs = [
-            session.declare_subscriber(keys.odom(ns, agent_id), self._events.handler("odom")),
+            session.declare_subscriber(keys.odom(ns, agent_id), direct(self._on_odom_sample)),
             session.declare_subscriber(keys.control(ns), self._events.handler("control")),
             *(session.declare_subscriber(keys.pose(ns, j), direct(self._on_pose))
               for j in self._nbrs),
@@ -138,8 +145,27 @@ class MemberNode:
             if nb.pose is None or pose.tick >= nb.pose.tick:
                 nb.pose = pose
             wake = self._ready_locked()
-        if wake:                                   # only the pose that completes a tick wakes us
-            self._events.put("ready", key)
+        if wake:                                   # only the pose that completes a tick acts
+            if self._inline:
+                self._try_lockstep()
+            else:
+                self._events.put("ready", key)
+
+    def _on_odom_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            odom = codec.decode(sample.payload.to_bytes(), msgs.Odom, agent_id=self.agent_id)
+        except Rejected as exc:
+            with self._lock:
+                self.drops.drop(exc, key)
+            return
+        if self.mode == "realtime":
+            with self._lock:
+                self._odom, self._odom_at = odom, time.monotonic()
+        elif odom.scan is not None or not self._uses_scan:
+            self._on_odom(odom)                    # the whole tick on this thread
+        else:                                      # the tick's sense query blocks: the loop
+            self._events.put("odom", key, sample.payload.to_bytes())
 
     def request_stop(self) -> None:
         """Thread- and signal-safe: ask the loop to exit."""
@@ -196,20 +222,21 @@ class MemberNode:
                 self.drops.drop(exc, key)
 
     def _on_odom(self, odom: msgs.Odom) -> None:
-        self._odom, self._odom_at = odom, time.monotonic()
-        if self.mode != "lockstep":
-            return
-        if odom.tick <= self._done_tick:           # the world retransmits: repeat ourselves
-            if odom.tick == self._done_tick and self._last_pose and self._last_cmd:
-                self._pose_pub.put(self._last_pose)
-                self._cmd_pub.put(self._last_cmd)
-            return
-        with self._lock:
-            self._pending = odom.tick
-        self._last_pose = codec.encode(codec.pose(self.agent_id, odom.tick, odom.time,
-                                                  np.array([odom.x, odom.y]), odom.theta))
-        self._pose_pub.put(self._last_pose)
-        self._try_lockstep()
+        """Lockstep: odom_k arrived (a callback's thread when inline, else the loop's)."""
+        with self._tick_lock:
+            self._odom, self._odom_at = odom, time.monotonic()
+            self._inline = odom.scan is not None or not self._uses_scan
+            if odom.tick <= self._done_tick:       # the world retransmits: repeat ourselves
+                if odom.tick == self._done_tick and self._last_pose and self._last_cmd:
+                    self._pose_pub.put(self._last_pose)
+                    self._cmd_pub.put(self._last_cmd)
+                return
+            with self._lock:
+                self._pending = odom.tick
+            self._last_pose = codec.encode(codec.pose(self.agent_id, odom.tick, odom.time,
+                                                      np.array([odom.x, odom.y]), odom.theta))
+            self._pose_pub.put(self._last_pose)
+            self._try_lockstep()
 
     def _ready_locked(self) -> bool:
         """Lockstep: the pending tick has pose_k of every live neighbour (hold the lock)."""
@@ -220,32 +247,35 @@ class MemberNode:
                    for nb in self._nbrs.values())
 
     def _try_lockstep(self) -> None:
-        if self.mode != "lockstep" or self._odom is None:
+        """Publish cmd_k if the pending tick has everything it needs."""
+        if self.mode != "lockstep":
             return
-        with self._lock:
-            if not self._ready_locked():
-                return
-            k = self._pending
-        odom = self._odom
-        assert k is not None
-        assert odom.tick == k
-        offsets = self._scan(odom)
-        if offsets is None:
-            return                                 # the world will retransmit odom_k
-        u, wz, saturated = self._command(odom, offsets)
-        self._last_cmd = codec.encode(codec.cmd(self.agent_id, k, odom.time, u, wz=wz,
-                                                saturated=saturated))
-        self._cmd_pub.put(self._last_cmd)
-        with self._lock:
-            self._pending = None
-        self._done_tick = k
-        self.ticks_done += 1
+        with self._tick_lock:
+            odom = self._odom
+            with self._lock:
+                if odom is None or not self._ready_locked():
+                    return
+                k = self._pending
+            assert k is not None
+            assert odom.tick == k
+            offsets = self._scan(odom)
+            if offsets is None:
+                return                             # the world will retransmit odom_k
+            u, wz, saturated = self._command(odom, offsets)
+            self._last_cmd = codec.encode(codec.cmd(self.agent_id, k, odom.time, u, wz=wz,
+                                                    saturated=saturated))
+            self._cmd_pub.put(self._last_cmd)
+            with self._lock:
+                self._pending = None
+            self._done_tick = k
+            self.ticks_done += 1
 
     def _realtime_tick(self) -> None:
-        odom = self._odom
+        with self._lock:                           # the odometry callback writes both
+            odom, odom_at = self._odom, self._odom_at
         if odom is None:
             return                                 # not started: the world has not spoken
-        if time.monotonic() - self._odom_at > self._stale_s:
+        if time.monotonic() - odom_at > self._stale_s:
             u, wz, saturated = np.zeros(2), 0.0, False   # stale odometry: stand still
         else:
             self._pose_pub.put(codec.encode(codec.pose(

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from support import SCENARIOS, Zswarm
 
-from launch.cli import warn_stiffness
+from launch.cli import LOOPBACK_ROUTER_RUNTIME, ROUTER_RUNTIME, router_runtime, warn_stiffness
 from swarm.scenario import load_scenario, parse_scenario
 
 # The paper's Fig. 1 parameters: d^2 = 1e-5, h = 1, a = (4/27) 1e-15, agents micrometres apart.
@@ -67,3 +67,15 @@ def test_simulate_refuses_bad_scenarios_naming_the_field(zswarm: Zswarm, tmp_pat
     assert len(r.stderr.strip().splitlines()) == 1
     assert f": {field}:" in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("listen", "expected"), [
+    (["tcp/127.0.0.1:7447"], LOOPBACK_ROUTER_RUNTIME),
+    (["tcp/localhost:7447", "tcp/[::1]:7448"], LOOPBACK_ROUTER_RUNTIME),
+    (["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7448"], ROUTER_RUNTIME),
+    (["tcp/10.77.0.1:7447"], ROUTER_RUNTIME),
+    ([], ROUTER_RUNTIME),                           # a config file's endpoints: unknown
+])
+def test_router_threads_many_only_when_it_may_lose_a_lan_client(listen: list[str],
+                                                                 expected: str) -> None:
+    assert router_runtime(listen) == expected

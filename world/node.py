@@ -81,9 +81,10 @@ class WorldNode:
         self._grid = SpatialGrid(self.q.copy(), scenario.potential.d)
         self._grid_tick = 0
 
+        # Not express: a tick's odometry (and truth) leave in one burst that zenoh batches into
+        # a few writes, which the router reads at once (fig1 lockstep: BENCHMARKS.md).
         self._odom_pubs = [session.declare_publisher(keys.odom(ns, i),
-                                                     congestion_control=stream_congestion(mode),
-                                                     express=True)
+                                                     congestion_control=stream_congestion(mode))
                            for i in range(n)]
         # truth goes to the observer, which records every tick it gets: must-arrive
         self._truth_pub = session.declare_publisher(
