@@ -192,3 +192,66 @@ def test_world_watchdog_stops_a_robot_whose_commands_stop(
         world.close()
         del tokens
     assert results == {"world": 0}
+
+
+def test_world_lockstep_retransmits_and_stops_waiting_for_a_robot_that_leaves(
+        router: str, sessions: list[zenoh.Session], namespace: str) -> None:
+    """Robots played by the test: robot 0 ignores the first odom_0 (the world must resend it
+    after retransmit_s), robots 1 and 2 answer every tick; at tick 5 robot 2's token goes
+    and it stops answering: the world must go on without it, holding it still."""
+    sc = _scenario(namespace, duration=0.2)            # 20 ticks
+    world = WorldNode(sc, _client(router, sessions), "lockstep", expect_observer=False,
+                      retransmit_s=0.2)
+    test = _client(router, sessions)
+    tokens = [test.liveliness().declare_token(keys.alive(namespace, "agent", i))
+              for i in range(sc.n)]
+    cmd_pubs = [test.declare_publisher(keys.cmd(namespace, i),
+                                       congestion_control=zenoh.CongestionControl.BLOCK)
+                for i in range(sc.n)]
+    truths = test.declare_subscriber(keys.truth(namespace), zenoh.handlers.FifoChannel(4096))
+    seen: dict[int, list[int]] = {i: [] for i in range(sc.n)}
+    lock = threading.Lock()
+
+    def answer(i: int) -> zenoh.handlers.Callback[zenoh.Sample]:
+        def on_odom(sample: zenoh.Sample) -> None:
+            o = codec.decode(sample.payload.to_bytes(), msgs.Odom, agent_id=i)
+            with lock:
+                seen[i].append(o.tick)
+                first = i == 0 and seen[0] == [0]
+            if first or (i == 2 and o.tick >= 5):
+                return                              # ignored / gone
+            cmd_pubs[i].put(codec.encode(codec.cmd(i, o.tick, o.time, np.array([0.1, 0.0]))))
+        return zenoh.handlers.Callback(on_odom)
+
+    odom_subs = [test.declare_subscriber(keys.odom(namespace, i), answer(i))
+                 for i in range(sc.n)]
+    results: dict[str, int] = {}
+    thread = _serve(world, results, "world")
+    rows: list[msgs.Truth] = []
+    try:
+        def until_tick(k: int) -> bool:
+            while (s := truths.try_recv()) is not None:
+                rows.append(codec.decode(s.payload.to_bytes(), msgs.Truth))
+            return any(r.tick >= k for r in rows)
+
+        assert wait_until(lambda: until_tick(4), timeout_s=10)
+        tokens[2].undeclare()                       # robot 2 leaves at about tick 5
+        assert wait_until(lambda: until_tick(sc.run.ticks), timeout_s=10)
+    finally:
+        world.request_stop()
+        thread.join(timeout=5)
+        for sub in odom_subs:
+            sub.undeclare()
+        world.close()
+    assert results == {"world": 0}
+    with lock:
+        assert seen[0][:2] == [0, 0]                # odom_0 resent to the robot that was silent
+        assert seen[1][:2] == [0, 1]                # and not to the one that answered
+    by_tick = {r.tick: r for r in rows}
+    assert sorted(by_tick) == list(range(sc.run.ticks + 1))
+    last = by_tick[sc.run.ticks]
+    assert last.alive.tolist() == [True, True, False]
+    q = {k: codec.truth_arrays(r)[0] for k, r in by_tick.items()}
+    gone = min(k for k, r in by_tick.items() if not r.alive[2])
+    np.testing.assert_array_equal(q[sc.run.ticks][2], q[gone][2])     # robot 2 held still
+    assert q[sc.run.ticks][0, 0] > q[0][0, 0]                           # the others moved

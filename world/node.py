@@ -8,7 +8,9 @@ odometry publisher and the truth publisher have a matching subscriber.
 
 lockstep: for each k, odom_k to every live robot; wait for cmd_k of every live robot
 (retransmitting odom_k every ``retransmit_s`` to those missing); truth_k; integrate dt.
-A robot whose token is gone is not waited for and holds still.
+A robot whose token is gone is not waited for and holds still. The command that completes a
+tick steps the world and sends the next odometry from its own callback (puts only queue), so
+a tick costs no hand-off to the loop's thread; the loop retransmits and follows liveliness.
 realtime: every dt of wall time, integrate from each robot's latest command (zero once older
 than ``cmd_timeout_s``: the motor driver's watchdog stops the robot), then publish.
 """
@@ -78,6 +80,11 @@ class WorldNode:
         self._cmd_tick = np.full(n, -1)
         self._cmd_at = np.full(n, -np.inf)
         self._lock = threading.Lock()
+        self._tick_lock = threading.RLock()       # lockstep: stepping (taken before _lock)
+        self._finished = threading.Event()        # lockstep: the final tick is out
+        self._sent_at = 0.0                       # lockstep: when odom_k last went out
+        self._started = False                     # lockstep: past the barrier
+        self._ticks = scenario.run.ticks
         self._grid = SpatialGrid(self.q.copy(), scenario.potential.d)
         self._grid_tick = 0
 
@@ -129,8 +136,8 @@ class WorldNode:
             self._sat[i] = c.saturated
             complete = self.mode == "lockstep" and not (
                 self.alive & (self._cmd_tick < self.tick)).any()
-        if complete:
-            self._events.put("complete", key)
+        if complete and self._started:
+            self._advance()
 
     def request_stop(self) -> None:
         self.stop_event.set()
@@ -182,8 +189,8 @@ class WorldNode:
                 if not self.alive[i]:
                     log.warning("world: robot %d lost its token at tick %d; holding it",
                                 i, self.tick)
-            return
-        if kind == "complete":
+                    if self.mode == "lockstep" and self._started:
+                        self._advance()            # it is no longer waited for
             return
         try:
             if kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
@@ -245,9 +252,10 @@ class WorldNode:
             grid = self._snapshot()
             for i in np.flatnonzero(self.alive):
                 self._publish_odom(int(i), grid)
-        runner = self._lockstep_tick if self.mode == "lockstep" else self._realtime_tick
-        while self.tick <= ticks and not self._should_stop():
-            if not runner(ticks, t0):
+        if self.mode == "lockstep":
+            self._run_lockstep(ticks)
+        while self.mode == "realtime" and self.tick <= ticks and not self._should_stop():
+            if not self._realtime_tick(ticks, t0):
                 break
             self._stats.poll()
         wall = time.monotonic() - t0
@@ -265,27 +273,49 @@ class WorldNode:
             return True
         return self.stop_event.is_set()
 
-    def _lockstep_tick(self, ticks: int, _t0: float) -> bool:
-        grid = self._snapshot()
-        k = self.tick
-        for i in np.flatnonzero(self.alive):
-            self._publish_odom(int(i), grid)
-        sent = time.monotonic()
-        while True:
+    def _run_lockstep(self, ticks: int) -> None:
+        """Until the final tick is out (or stop): the ticks themselves advance in
+        :meth:`_advance`; this loop retransmits odom_k to silent robots and follows tokens."""
+        self._ticks = ticks
+        with self._tick_lock:
+            self._started = True
+            self._send_odom(self._snapshot())
+            self._advance()                        # no robot alive: nothing to wait for
+        while not self._finished.is_set() and not self._should_stop():
+            self._drain(self._retransmit / 2)
+            with self._tick_lock:
+                if self._finished.is_set():
+                    break
+                if time.monotonic() - self._sent_at > self._retransmit:
+                    with self._lock:
+                        waiting = np.flatnonzero(self.alive & (self._cmd_tick < self.tick))
+                    self._send_odom(self._grid, waiting)
             with self._lock:
-                waiting = np.flatnonzero(self.alive & (self._cmd_tick < k))
-            if waiting.size == 0:
-                break
-            if self._should_stop():
-                return False
-            if time.monotonic() - sent > self._retransmit:
-                for i in waiting:
-                    self._publish_odom(int(i), grid)
-                sent = time.monotonic()
-            self._drain(self._retransmit)
-        with self._lock:                           # a robot without a token holds still
-            still = ~self.alive | (self._cmd_tick != k)
-        return self._step(still, final=k == ticks)
+                self._stats.poll()
+
+    def _send_odom(self, grid: SpatialGrid, robots: npt.NDArray[np.intp] | None = None) -> None:
+        """odom_k to ``robots`` (default: every live one)."""
+        if robots is None:
+            with self._lock:
+                robots = np.flatnonzero(self.alive)
+        for i in robots:
+            self._publish_odom(int(i), grid)
+        self._sent_at = time.monotonic()
+
+    def _advance(self) -> None:
+        """Lockstep: while tick k has the command of every live robot, publish truth_k,
+        integrate, and send odom_{k+1} (a callback's thread or the loop's)."""
+        with self._tick_lock:
+            while not self._finished.is_set() and not self.stop_event.is_set():
+                k = self.tick
+                with self._lock:
+                    if (self.alive & (self._cmd_tick < k)).any():
+                        return
+                    still = ~self.alive | (self._cmd_tick != k)   # no token: holds still
+                if not self._step(still, final=k == self._ticks):
+                    self._finished.set()
+                    return
+                self._send_odom(self._snapshot())
 
     def _step(self, still: npt.NDArray[np.bool_], *, final: bool) -> bool:
         """Zero the commands of the ``still`` robots, publish truth_k, and unless ``final``
