@@ -250,7 +250,7 @@ def test_world_lockstep_retransmits_and_stops_waiting_for_a_robot_that_leaves(
     by_tick = {r.tick: r for r in rows}
     assert sorted(by_tick) == list(range(sc.run.ticks + 1))
     last = by_tick[sc.run.ticks]
-    assert last.alive.tolist() == [True, True, False]
+    assert list(last.alive) == [True, True, False]
     q = {k: codec.truth_arrays(r)[0] for k, r in by_tick.items()}
     gone = min(k for k, r in by_tick.items() if not r.alive[2])
     np.testing.assert_array_equal(q[sc.run.ticks][2], q[gone][2])     # robot 2 held still
