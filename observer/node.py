@@ -102,6 +102,8 @@ class ObserverNode:
                 self._on_truth(codec.decode(payload, msgs.Truth))
             elif kind == "stats":
                 st = codec.decode(payload, msgs.Stats)
+                if key != keys.stats(self._ns, st.role, st.agent_id):  # its own key only
+                    raise Rejected("id_mismatch", f"Stats of {st.role}/{st.agent_id} on {key}")
                 self._remote[f"{st.role}/{st.agent_id}"] = dict(st.dropped)
             elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
                 self.stop_event.set()

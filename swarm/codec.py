@@ -1,8 +1,9 @@
 """Typed msgpack codec of the wire messages, and the numpy <-> message crossing.
 
 One reused Encoder, one typed Decoder per message type. Decoding checks what msgspec does not:
-every float is finite, the schema matches, and the id agrees with the key it came on. A bad
-payload raises :class:`swarm.errors.Rejected`; callers count and drop it.
+every float is finite, every id, tick and count is in [0, 2**63), the schema matches, and the
+id agrees with the key it came on. A bad payload raises :class:`swarm.errors.Rejected`;
+callers count and drop it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from swarm import msgs
 from swarm.errors import Rejected
 
 __all__ = [
+    "INT_MAX",
     "FloatArray",
     "cmd",
     "decode",
@@ -32,6 +34,11 @@ __all__ = [
 
 FloatArray = npt.NDArray[np.float64]
 M = TypeVar("M", bound=msgspec.Struct)
+
+# Ids, ticks and counts are never negative, and numpy holds them as int64: msgpack carries
+# integers up to 2**64 - 1, and one above this bound raised OverflowError in the world's
+# command callback (uncounted) instead of being dropped.
+INT_MAX = 2**63 - 1
 
 _ENCODER = msgspec.msgpack.Encoder()
 _DECODERS: dict[type[Any], msgspec.msgpack.Decoder[Any]] = {}
@@ -56,15 +63,19 @@ def _decoder(kind: type[M]) -> msgspec.msgpack.Decoder[M]:
     return dec
 
 
-def _check_finite(msg: msgspec.Struct) -> None:
-    for name in msg.__struct_fields__:
+def _check_values(msg: msgspec.Struct) -> None:
+    for name in msg.__struct_fields__[1:]:         # after schema (checked as the version)
         value = getattr(msg, name)
         if isinstance(value, float) and not math.isfinite(value):
             raise Rejected("nonfinite", f"{type(msg).__name__}.{name} = {value}")
+        if type(value) is int and not 0 <= value <= INT_MAX:    # bool is not int here
+            raise Rejected("range", f"{type(msg).__name__}.{name} = {value}")
     for name in _FLOAT_LISTS.get(type(msg), ()):
         values = getattr(msg, name)
         if values is not None and not all(math.isfinite(v) for v in values):
             raise Rejected("nonfinite", f"{type(msg).__name__}.{name} has a non-finite value")
+    if isinstance(msg, msgs.Stats) and not all(0 <= c <= INT_MAX for c in msg.dropped.values()):
+        raise Rejected("range", "Stats.dropped has a count out of range")
 
 
 def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
@@ -77,8 +88,8 @@ def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
 
     Raises:
         Rejected: undecodable (``decode``), wrong schema (``version``), a non-finite number
-            (``nonfinite``), an id other than the key's (``id_mismatch``), or inconsistent
-            lengths (``shape``).
+            (``nonfinite``), an id, tick or count outside [0, 2**63) (``range``), an id other
+            than the key's (``id_mismatch``), or inconsistent lengths (``shape``).
     """
     try:
         msg = _decoder(kind).decode(payload)
@@ -86,7 +97,7 @@ def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
         raise Rejected("decode", f"{kind.__name__}: {exc}") from None
     if getattr(msg, "schema", None) != msgs.SCHEMA:
         raise Rejected("version", f"{kind.__name__} schema {getattr(msg, 'schema', None)}")
-    _check_finite(msg)
+    _check_values(msg)
     msg_id = getattr(msg, "agent_id", agent_id)
     if agent_id is not None and msg_id != agent_id:
         raise Rejected("id_mismatch", f"{kind.__name__} says agent {msg_id}, key {agent_id}")

@@ -22,7 +22,9 @@ class Rejected(ZswarmError):
     """A wire payload was refused.
 
     Attributes:
-        reason: a short counter name: ``decode``, ``nonfinite``, ``id_mismatch``, ``version``.
+        reason: a short counter name: ``decode``, ``nonfinite``, ``range``, ``id_mismatch``,
+            ``version``, ``shape``; nodes add their own (``unknown_id``, ``bad_key``,
+            ``bad_goal``).
     """
 
     def __init__(self, reason: str, detail: str) -> None:

@@ -138,12 +138,19 @@ class WorldNode:
     # ---- sensing --------------------------------------------------------------------------
     def _serve_sense(self) -> None:
         for query in self._sense:                  # ends when the queryable is undeclared
-            with query:
+            with query:                            # no reply to a bad query: counted
+                key = str(query.key_expr)
                 try:
-                    i = keys.agent_id_of(self._ns, str(query.key_expr))
-                except ValueError:
+                    i = keys.agent_id_of(self._ns, key)
+                    if not 0 <= i < self.n:
+                        raise Rejected("unknown_id", f"no robot {i}")
+                except Rejected as exc:
+                    with self._lock:
+                        self.drops.drop(exc, key)
                     continue
-                if not 0 <= i < self.n:
+                except ValueError as exc:
+                    with self._lock:
+                        self.drops.drop(Rejected("bad_key", str(exc)), key)
                     continue
                 with self._lock:
                     grid, tick = self._grid, self._grid_tick
