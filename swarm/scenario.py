@@ -29,6 +29,10 @@ __all__ = ["AgentConfig", "Checks", "Leader", "RunConfig", "Scenario", "load_age
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
+# Far beyond any run (a day at 1 kHz); the batch simulator and the observer hold every tick,
+# so a duration of 1e300 s must be refused here, not fail there with a traceback.
+MAX_TICKS = 10**8
+
 _NAMESPACE = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
 
 
@@ -277,6 +281,9 @@ def _check_run(run: RunConfig, source: str) -> None:
             raise ScenarioError(f"{source}: run.{key}: must be > 0, got {v!r}")
     if run.dt > run.duration:
         raise ScenarioError(f"{source}: run.dt: must not exceed run.duration ({run.duration})")
+    if run.duration / run.dt > MAX_TICKS:
+        raise ScenarioError(f"{source}: run.duration: {run.duration:g} s at dt {run.dt:g} s is "
+                            f"{run.duration / run.dt:.3g} ticks, more than {MAX_TICKS:.0e}")
     for key in ("max_speed", "max_turn_rate"):
         v = getattr(run, key)
         if not (math.isfinite(v) and v >= 0):
@@ -291,6 +298,7 @@ def _graph(t: _Table, n: int, rng: np.random.Generator) -> IntArray:
         if not isinstance(raw, list):
             raise t.fail("edges", "must be a list of [i, j] pairs")
         pairs = []
+        seen: dict[tuple[int, int], int] = {}
         for k, e in enumerate(raw):
             where = f"edges[{k}]"
             if (not isinstance(e, list) or len(e) != 2
@@ -302,6 +310,10 @@ def _graph(t: _Table, n: int, rng: np.random.Generator) -> IntArray:
                                     f"which does not exist (ids are 0..{n - 1})")
             if i == j:
                 raise t.fail(where, f"links agent {i} to itself")
+            link = (min(i, j), max(i, j))          # undirected: [1, 0] is the link [0, 1]
+            if link in seen:
+                raise t.fail(where, f"repeats the link of graph.edges[{seen[link]}]")
+            seen[link] = k
             pairs.append((i, j))
         t.done()
         return graph.normalize(pairs)
@@ -530,6 +542,8 @@ def _read_toml(path: str | Path) -> dict[str, Any]:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"{source}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{source}: not UTF-8 text (byte {exc.start})") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -58,16 +58,18 @@ class Zswarm:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen[str]] = []
 
-    def start(self, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
-        proc = subprocess.Popen([sys.executable, "-m", "launch", *args], cwd=ROOT,
+    def start(self, *args: str, env: dict[str, str] | None = None,
+              cwd: Path = ROOT) -> subprocess.Popen[str]:
+        proc = subprocess.Popen([sys.executable, "-m", "launch", *args], cwd=cwd,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 start_new_session=True, env={**os.environ, "CI": "1",
                                                              **(env or {})})
         self.procs.append(proc)
         return proc
 
-    def run(self, *args: str, timeout_s: float = 240.0) -> subprocess.CompletedProcess[str]:
-        proc = self.start(*args)
+    def run(self, *args: str, timeout_s: float = 240.0,
+            cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
+        proc = self.start(*args, cwd=cwd)
         try:
             out, err = proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:

@@ -99,6 +99,8 @@ ERROR_CASES: list[tuple[str, Any, str]] = [
     ("graph.edges", [[0, 1], [1, 3]], "graph.edges[1]"),
     ("graph.edges", [[0, 1], [-1, 2]], "graph.edges[1]"),
     ("graph.edges", [[0, 1], [2, 2]], "graph.edges[1]"),
+    ("graph.edges", [[0, 1], [1, 2], [1, 0]], "graph.edges[2]"),     # undirected duplicate
+    ("run.duration", 1e300, "run.duration"),    # 1e302 ticks
     ("graph.edges", [[0, 1], [1]], "graph.edges[1]"),
     ("graph.edges", [[0, 1.0]], "graph.edges[0]"),
     ("graph.edges", "0-1", "graph.edges"),
@@ -107,6 +109,7 @@ ERROR_CASES: list[tuple[str, Any, str]] = [
     ("graph.weights", 1, "graph.weights"),
     ("agents.positions", [[0.0, 0.0], [1.0, 0.5], [0.0, 0.0]], "agents.positions"),
     ("agents.positions", [[0.0, 0.0]], "agents.positions"),
+    ("agents.positions", [[0.0, 0.0], [float("nan"), 0.5], [2.0, 0.0]], "agents.positions"),
     ("agents.positions", [[0.0, 0.0], [1.0], [2.0, 0.0]], "agents.positions"),
     ("agents.headings", [0.0], "agents.headings"),
     ("agents.count", 3, "agents.positions"),    # both positions and count
