@@ -196,6 +196,9 @@ class MemberNode:
                 self.drops.drop(exc, key)
 
     def _on_odom(self, odom: msgs.Odom) -> None:
+        in_hand = max(self._done_tick, -1 if self._pending is None else self._pending)
+        if self.mode == "lockstep" and odom.tick < in_hand:
+            return          # older than the tick in hand: not the world's (a second source)
         self._odom, self._odom_at = odom, time.monotonic()
         if self.mode != "lockstep":
             return

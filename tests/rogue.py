@@ -11,7 +11,8 @@
 
     python tests/rogue.py --connect E --namespace NS --agents N --spoof KIND --seconds S
         sends *valid* messages on keys other processes own (what access control prevents),
-        for the measurements of FAULTS.md; prints what it sent.
+        or a storm of 5 000 unawaited bad sense queries (query-storm), for the measurements
+        of FAULTS-badinput.md; prints what it sent.
 
 Loopback only: the endpoint comes from the test, which runs the router on 127.0.0.1.
 """
@@ -230,6 +231,11 @@ def spoof(session: zenoh.Session, ns: str, n: int, kind: str, seconds: float) ->
         time.sleep(seconds)
         token.undeclare()
         return {"spoof": kind, "sent": 1}
+    if kind == "query-storm":             # invalid queries, not awaited one by one
+        pending = [session.get(f"{ns}/sense/99", timeout=10.0) for _ in range(5000)]
+        answered = sum(1 for h in pending for rep in h if rep.ok is not None)
+        return {"spoof": kind, "sent": len(pending), "answered": answered,
+                "elapsed_s": round(time.monotonic() - t0, 3)}
     if kind == "sense":                   # a rogue sense server: a phantom robot 0.3 m east
         def serve(q: zenoh.Query) -> None:
             with q:

@@ -857,3 +857,30 @@ def test_fuzz_rejects_through_real_subscriptions_are_all_counted(
             observer.close()
             observer._recorder.close()
             world.close()
+
+
+@pytest.mark.integration
+def test_lockstep_member_ignores_a_valid_odom_older_than_its_tick(
+        client: zenoh.Session, namespace: str, samples: Samples) -> None:
+    """A second odometry source (a spoofer, a stray bridge) sends a valid odom of an older
+    tick while this member waits for its neighbours: it used to replace the odom in hand, and
+    the tick's `assert odom.tick == k` killed the agent (seen in the spoof measurements)."""
+    agent = AgentNode(_scenario(namespace).member(1), client, "lockstep")   # N_1 = {0, 2}
+    scan = np.zeros((0, 2))                        # carried: no sense query on the tick
+    try:
+        def odom(tick: int, x: float) -> bytes:
+            return codec.encode(codec.odom(1, tick, tick * 0.01, np.array([x, 0.1]), 0.0,
+                                           scan))
+
+        agent._handle("odom", keys.odom(namespace, 1), odom(5, 0.8))      # tick 5 pending
+        agent._handle("odom", keys.odom(namespace, 1), odom(3, 9.0))      # older: ignored
+        assert agent._odom is not None
+        assert (agent._odom.tick, agent._odom.x) == (5, 0.8)
+        for j in (0, 2):
+            agent._on_pose(samples.make(keys.pose(namespace, j),
+                                        codec.encode(codec.pose(j, 5, 0.05, np.zeros(2)))))
+        agent._handle("ready", "", b"")
+        assert agent.ticks_done == 1               # tick 5 done, from the odom of tick 5
+        assert agent.drops.counts == {}
+    finally:
+        agent.close()
