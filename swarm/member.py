@@ -224,6 +224,9 @@ class MemberNode:
     def _on_odom(self, odom: msgs.Odom) -> None:
         """Lockstep: odom_k arrived (a callback's thread when inline, else the loop's)."""
         with self._tick_lock:
+            in_hand = max(self._done_tick, -1 if self._pending is None else self._pending)
+            if odom.tick < in_hand:
+                return      # older than the tick in hand: not the world's (a second source)
             self._odom, self._odom_at = odom, time.monotonic()
             self._inline = odom.scan is not None or not self._uses_scan
             if odom.tick <= self._done_tick:       # the world retransmits: repeat ourselves
