@@ -6,6 +6,7 @@
     zswarm agent|leader|world|observer SCENARIO ... --connect E  one process, by hand
     zswarm goal X Y [--epsilon E] --connect ENDPOINT             a new goal for the leader
     zswarm scenario check|agent-config SCENARIO [--id I]         validate; one agent's part
+    zswarm secure SCENARIO --out DIR --endpoint ENDPOINT [--tls|--mtls]   credentials, ACL
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -30,6 +31,9 @@ from swarm.bus import wait_until, zenoh_config
 from swarm.errors import ScenarioError
 from swarm.lifecycle import configure_logging, stop_on_signals
 from swarm.scenario import Scenario
+
+if TYPE_CHECKING:
+    from launch.secure import SecureDir
 
 log = logging.getLogger("zswarm")
 
@@ -132,7 +136,10 @@ def cmd_router(args: argparse.Namespace) -> int:
         print(f"zswarm: router: cannot start: {exc}", file=sys.stderr)
         return 3
     with session:
-        log.info("router: listening on %s", ", ".join(listen) or "the config's endpoints")
+        endpoints = listen or json.loads(cfg.get_json("listen/endpoints")) or []
+        acl = json.loads(cfg.get_json("access_control/enabled"))
+        log.info("router: listening on %s%s", ", ".join(endpoints) or "no endpoint",
+                 " (access control on)" if acl else "")
         while not stop.wait(0.5):                  # wake now and then: signals run promptly
             pass
         log.info("router: stopping")
@@ -171,12 +178,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = _load(args)
     warn_stiffness(scenario)
     mode, ns, n = scenario.run.mode, scenario.namespace, scenario.n
+    secured = _secure_dir(args, scenario)
     out: Path = args.out or Path("runs") / scenario.name
     out.mkdir(parents=True, exist_ok=True)
     stop = stop_on_signals()
-    endpoint = args.listen or f"tcp/127.0.0.1:{free_port()}"
-    common = ["--connect", endpoint, "--namespace", ns, "--mode", mode,
-              "--log-level", args.log_level]
+    endpoint = (secured.endpoint if secured else args.listen
+                or f"tcp/127.0.0.1:{free_port()}")
+    common = ["--namespace", ns, "--mode", mode, "--log-level", args.log_level]
+
+    def bus(name: str) -> list[str]:            # how child ``name`` reaches the router
+        if secured is None:
+            return ["--connect", endpoint]
+        return ["--zenoh-config", str(secured.clients[name])]
     if args.duration is not None:
         common += ["--duration", str(args.duration)]
     # The embedded router gets the router's RX threads; children keep the user's setting or
@@ -187,7 +200,9 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"{scenario.run.ticks} ticks; router {endpoint}; logs in {out / 'logs'}")
     started = time.monotonic()
     code = 3
-    with zenoh.open(zenoh_config("router", listen=[endpoint])) as hub:
+    hub_config = (zenoh_config("router", config_file=str(secured.router)) if secured
+                  else zenoh_config("router", listen=[endpoint]))
+    with zenoh.open(hub_config) as hub:
         presence = _Presence(hub, ns)
         truth = hub.declare_subscriber(keys.truth(ns), zenoh.handlers.RingChannel(1))
         control = hub.declare_publisher(keys.control(ns),
@@ -195,17 +210,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         try:
             scenario_path = str(Path(args.scenario).resolve())
             live = ["--rerun-serve", str(args.rerun_serve)] if args.rerun_serve else []
-            observer = sup.start("observer", "observer", scenario_path, *common, "--out",
-                                 str(out.resolve()), "--timeout", str(args.timeout),
-                                 "--nice", str(OBSERVER_NICE), *live)
-            sup.start("world", "world", scenario_path, *common, "--sense", args.sense,
-                      "--start-timeout", str(args.timeout))
+            observer = sup.start("observer", "observer", scenario_path, *common,
+                                 *bus("observer"), "--out", str(out.resolve()), "--timeout",
+                                 str(args.timeout), "--nice", str(OBSERVER_NICE), *live)
+            sup.start("world", "world", scenario_path, *common, *bus("world"), "--sense",
+                      args.sense, "--start-timeout", str(args.timeout))
             leader = scenario.leader.agent_id if scenario.leader is not None else -1
             for i in range(n):
                 if i == leader:                  # the leader runs in place of agent i
-                    sup.start(f"leader-{i}", "leader", scenario_path, *common, "--id", str(i))
+                    sup.start(f"leader-{i}", "leader", scenario_path, *common,
+                              *bus(f"agent-{i}"), "--id", str(i))
                 else:
-                    sup.start(f"agent-{i}", "agent", scenario_path, *common, "--id", str(i))
+                    sup.start(f"agent-{i}", "agent", scenario_path, *common,
+                              *bus(f"agent-{i}"), "--id", str(i))
             expected = ([keys.alive(ns, "world"), keys.alive(ns, "observer")]
                         + [keys.alive(ns, "agent", i) for i in range(n)]
                         + ([keys.alive(ns, "leader", leader)] if leader >= 0 else []))
@@ -264,6 +281,46 @@ def _supervise(args: argparse.Namespace, scenario: Scenario, sup: Any, observer:
         stop.wait(0.05)
     print("zswarm: interrupted; stopping every process", file=sys.stderr)
     return 130
+
+
+def _secure_dir(args: argparse.Namespace, scenario: Scenario) -> SecureDir | None:
+    """``zswarm run --secure DIR``: the checked folder, or None without --secure."""
+    if args.secure is None:
+        return None
+    from launch.secure import SecureError, open_secure_dir
+    if args.listen:
+        raise ScenarioError(f"--listen and --secure: the router listens where "
+                            f"{args.secure}/router.json5 says (zswarm secure --endpoint)")
+    try:
+        return open_secure_dir(args.secure, scenario)
+    except SecureError as exc:
+        raise ScenarioError(str(exc)) from None
+
+
+# ---- zswarm secure ---------------------------------------------------------------------------
+def cmd_secure(args: argparse.Namespace) -> int:
+    """Write the credentials, ACL (and certificates) of a swarm to ``--out DIR``."""
+    from launch import secure
+    scenario = _load(args)
+    try:
+        listen = secure.parse_endpoint(args.endpoint)
+        connect = secure.parse_endpoint(args.connect, "--connect") if args.connect else None
+        if args.days < 1:
+            raise secure.SecureError(f"--days {args.days}: must be at least 1")
+        written = secure.write_secure_dir(args.out, scenario, listen, connect=connect,
+                                          tls=args.tls, mtls=args.mtls, force=args.force,
+                                          install_dir=args.install_dir, days=args.days)
+    except secure.SecureError as exc:
+        print(f"zswarm: secure: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {len(written)} files to {args.out} (mode 0600, folder 0700):")
+    print(f"  router host: router.json5, {secure.CREDENTIALS}"
+          f"    zswarm router --config {args.out / 'router.json5'}")
+    print("  one file per process, on its own host: world.json5, observer.json5, "
+          f"operator.json5 (zswarm goal), agent-0..{scenario.n - 1}.json5"
+          f"    --zenoh-config FILE")
+    print(f"  one machine: zswarm run {args.scenario} --secure {args.out}")
+    return 0
 
 
 # ---- zswarm goal ----------------------------------------------------------------------------
@@ -347,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
     r.add_argument("--listen", default=None, metavar="ENDPOINT",
                    help="where the embedded router listens (default: a free loopback port)")
+    r.add_argument("--secure", type=Path, default=None, metavar="DIR",
+                   help="run under the access control of DIR (zswarm secure): the router "
+                        "from DIR/router.json5, each process with its own credentials")
     r.add_argument("--sense", choices=["odom", "query"], default="odom",
                    help="how agents get their scan (see zswarm world --help)")
     r.add_argument("--timeout", type=float, default=600.0, metavar="S",
@@ -377,6 +437,28 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--id", dest="agent_id", type=int, default=None)
     sc.add_argument("--namespace", default=None)
     sc.set_defaults(func=cmd_scenario)
+
+    se = sub.add_parser("secure", help="credentials, access control (and TLS) for a "
+                                       "scenario's processes, as zenoh config files")
+    se.add_argument("scenario")
+    se.add_argument("--out", type=Path, required=True, metavar="DIR")
+    se.add_argument("--endpoint", required=True, metavar="ENDPOINT",
+                    help="where the router listens, e.g. tcp/192.168.1.10:7447")
+    se.add_argument("--connect", default=None, metavar="ENDPOINT",
+                    help="where clients reach the router (default: --endpoint; needed when "
+                         "it is 0.0.0.0); with TLS its host goes in the router certificate")
+    se.add_argument("--namespace", default=None, help="key namespace (default: the scenario's)")
+    se.add_argument("--tls", action="store_true", help="TLS links: a CA, a router "
+                    "certificate, endpoints tls/...")
+    se.add_argument("--mtls", action="store_true", help="TLS and a certificate per client, "
+                    "required by the router and bound to the client's name in the ACL")
+    se.add_argument("--days", type=int, default=365, help="certificate validity [days]")
+    se.add_argument("--install-dir", default=None, metavar="PATH",
+                    help="the folder the router host keeps the files in (router.json5 "
+                         "names its credentials file by absolute path; default DIR)")
+    se.add_argument("--force", action="store_true",
+                    help="replace DIR if an earlier zswarm secure wrote it")
+    se.set_defaults(func=cmd_secure, mode=None, duration=None)
 
     g = sub.add_parser("goal", help="give the leader a new goal at run time")
     g.add_argument("x", type=float)

@@ -15,6 +15,7 @@ __all__ = [
     "alive_of",
     "all_alive",
     "all_cmds",
+    "all_keys",
     "all_poses",
     "all_sense",
     "all_stats",
@@ -94,6 +95,11 @@ def stats(ns: str, role: Role, agent_id: int = 0) -> str:
 
 def all_stats(ns: str) -> str:
     return f"{ns}/stats/**"
+
+
+def all_keys(ns: str) -> str:
+    """Every key of the namespace (what the observer may read; access rules)."""
+    return f"{ns}/**"
 
 
 def alive_of(ns: str, role: Role) -> str:

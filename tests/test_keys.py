@@ -35,6 +35,7 @@ def _patterns(ns: str) -> dict[str, str]:
         "all_sense": keys.all_sense(ns),
         "all_alive": keys.all_alive(ns),
         "all_stats": keys.all_stats(ns),
+        "all_keys": keys.all_keys(ns),
         **{f"alive_of-{r}": keys.alive_of(ns, r) for r in ROLES},
     }
 
@@ -76,6 +77,7 @@ def test_keys_patterns_include_concrete_keys(ns: str, agent_id: int) -> None:
         *[(keys.all_alive(ns), keys.alive(ns, r, agent_id)) for r in ROLES],
         *[(keys.alive_of(ns, r), keys.alive(ns, r, agent_id)) for r in ROLES],
         *[(keys.all_stats(ns), keys.stats(ns, r, agent_id)) for r in ROLES],
+        *[(keys.all_keys(ns), key) for key in _concrete(ns).values()],
     ]
     for pattern, key in cases:
         assert zenoh.KeyExpr(pattern).includes(zenoh.KeyExpr(key)), (pattern, key)
