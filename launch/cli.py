@@ -202,7 +202,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     code = 3
     hub_config = (zenoh_config("router", config_file=str(secured.router)) if secured
                   else zenoh_config("router", listen=[endpoint]))
-    with zenoh.open(hub_config) as hub:
+    try:
+        hub = zenoh.open(hub_config)
+    except zenoh.ZError as exc:                    # e.g. the port is taken
+        print(f"zswarm: run: cannot start the router on {endpoint}: "
+              f"{str(exc).split(' at /')[0]}", file=sys.stderr)
+        return 3
+    with hub:
         presence = _Presence(hub, ns)
         truth = hub.declare_subscriber(keys.truth(ns), zenoh.handlers.RingChannel(1))
         control = hub.declare_publisher(keys.control(ns),

@@ -133,7 +133,8 @@ def open_interruptibly(config: zenoh.Config, stop: threading.Event,
             return None
         waited += 0.1
         if abs(waited - 5.0) < 0.05:
-            log.info("%s: waiting for the router", who)
+            log.info("%s: waiting for the router (unreachable, or refusing this process's "
+                     "credentials or certificate)", who)
     outcome = result[0]
     if isinstance(outcome, BaseException):
         raise SystemExit(f"zswarm: {who}: cannot open a zenoh session: {outcome}")

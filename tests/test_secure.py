@@ -8,6 +8,7 @@ import base64
 import contextlib
 import json
 import os
+import re
 import shutil
 import stat
 import subprocess
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from support import SCENARIOS, Zswarm, read_report, wait_until
+from support import ROOT, SCENARIOS, Zswarm, read_report, wait_until
 
 from launch import secure
 from launch.cli import main
@@ -266,6 +267,23 @@ def test_cli_bad_usage_is_one_line_and_exit_2(tmp_path: Path,
     assert "--listen and --secure" in capsys.readouterr().err
     assert main(["run", str(SCENARIOS / "split.toml"), "--secure", str(out)]) == 2
     assert "its access rules are not those of" in capsys.readouterr().err
+
+
+@pytest.mark.e2e
+def test_a_secure_run_whose_port_is_taken_fails_in_one_line(zswarm: Zswarm,
+                                                            tmp_path: Path) -> None:
+    import socket
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        out = _generate(tmp_path, endpoint, "ns")
+        run = zswarm.run("run", str(SCENARIOS / "fig1.toml"), "--secure", str(out),
+                         "--namespace", "ns", "--out", str(tmp_path / "run"), timeout_s=60)
+    assert run.returncode == 3
+    assert f"cannot start the router on {endpoint}: " in run.stderr
+    assert "Address already in use" in run.stderr
+    assert run.stderr.count("\n") == 1, run.stderr
 
 
 # ---- the router enforcing it: real sessions on loopback -------------------------------------
@@ -625,3 +643,29 @@ def test_secure_files_are_not_world_readable_even_with_a_lax_umask(tmp_path: Pat
         os.umask(old)
     assert stat.S_IMODE(out.stat().st_mode) == 0o700
     assert {stat.S_IMODE(f.stat().st_mode) for f in out.iterdir()} == {0o600}
+
+
+# ---- the systemd drop-ins of deploy/secure/ -------------------------------------------------
+def _exec_starts(path: Path) -> list[str]:
+    return [line.split("=", 1)[1] for line in path.read_text().splitlines()
+            if line.startswith("ExecStart=")]
+
+
+@pytest.mark.parametrize(("drop_in", "unit", "name"), [
+    ("router.conf", "zswarm-router.service", "router"),
+    ("world.conf", "zswarm-world.service", "world"),
+    ("observer.conf", "zswarm-observer.service", "observer"),
+    ("agent.conf", "zswarm-agent@.service", "agent-%i"),
+])
+def test_systemd_drop_ins_run_the_units_command_with_the_process_own_file(
+        drop_in: str, unit: str, name: str) -> None:
+    """Each drop-in clears the unit's ExecStart and runs the very same command with only its
+    config file changed to the one zswarm secure wrote for that process."""
+    (base,) = _exec_starts(ROOT / "deploy" / unit)
+    lines = _exec_starts(ROOT / "deploy" / "secure" / drop_in)
+    assert lines[0] == ""
+    assert len(lines) == 2
+    flag = "--config" if name == "router" else "--zenoh-config"
+    assert lines[1] == re.sub(rf"{flag} \S+", f"{flag} /etc/zswarm/secure/{name}.json5", base)
+    written = {p.name for p in secure.principals(_scenario())} | {"router"}
+    assert name.replace("%i", "3") in written
