@@ -455,7 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "it is 0.0.0.0); with TLS its host goes in the router certificate")
     se.add_argument("--namespace", default=None, help="key namespace (default: the scenario's)")
     se.add_argument("--tls", action="store_true", help="TLS links: a CA, a router "
-                    "certificate, endpoints tls/...")
+                    "certificate, endpoints tls/... (implied by a tls/ endpoint)")
     se.add_argument("--mtls", action="store_true", help="TLS and a certificate per client, "
                     "required by the router and bound to the client's name in the ACL")
     se.add_argument("--days", type=int, default=365, help="certificate validity [days]")
