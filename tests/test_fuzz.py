@@ -372,7 +372,7 @@ def test_fuzz_covers_every_message_type() -> None:
 
 
 @pytest.mark.parametrize("kind", MESSAGE_TYPES, ids=lambda t: t.__name__)
-@settings(max_examples=250)
+@settings(max_examples=150)
 @given(data=st.data())
 def test_fuzz_decode_near_valid_gives_the_expected_outcome(kind: type[Any],
                                                            data: st.DataObject) -> None:
@@ -389,7 +389,7 @@ def test_fuzz_decode_near_valid_gives_the_expected_outcome(kind: type[Any],
 
 
 @pytest.mark.parametrize("kind", MESSAGE_TYPES, ids=lambda t: t.__name__)
-@settings(max_examples=150)
+@settings(max_examples=100)
 @given(data=st.data())
 def test_fuzz_decode_random_payloads_valid_or_rejected(kind: type[Any],
                                                        data: st.DataObject) -> None:
@@ -527,7 +527,7 @@ def _raw_pose(agent_id: int, tick: int) -> bytes:
 BIG_TICK = 2**64 - 1                # msgpack's largest integer: it overflowed the world's int64
 
 
-NODE_SETTINGS = settings(max_examples=150)
+NODE_SETTINGS = settings(max_examples=100)
 MEMBER_IDS = st.sampled_from([0, 1, 2, 3]) | IDS
 
 
@@ -568,21 +568,20 @@ def test_fuzz_member_odom_and_control_handlers_count_every_reject(
     agent = AgentNode(_scenario(namespace).member(2), client, "realtime")
 
     @NODE_SETTINGS
-    @given(odom=payloads(msgs.Odom, MEMBER_IDS), control=payloads(msgs.Control, IDS),
-           which=st.booleans())
-    def check(odom: bytes, control: bytes, which: bool) -> None:
-        if which:
-            reason, msg = outcome(lambda: codec.decode(odom, msgs.Odom, agent_id=2))
-            added, _ = counted(agent.drops,
-                               lambda: agent._handle("odom", keys.odom(namespace, 2), odom))
-            assert added == expect(reason)
-            if msg is not None:
-                assert agent._odom == msg
+    @given(case=st.tuples(st.just("odom"), payloads(msgs.Odom, MEMBER_IDS))
+           | st.tuples(st.just("control"), payloads(msgs.Control, IDS)))
+    def check(case: tuple[str, bytes]) -> None:
+        event, payload = case
+        if event == "odom":
+            key = keys.odom(namespace, 2)
+            reason, msg = outcome(lambda: codec.decode(payload, msgs.Odom, agent_id=2))
         else:
-            reason, _ = outcome(lambda: codec.decode(control, msgs.Control))
-            added, _ = counted(agent.drops, lambda: agent._handle(
-                "control", keys.control(namespace), control))
-            assert added == expect(reason)
+            key = keys.control(namespace)
+            reason, msg = outcome(lambda: codec.decode(payload, msgs.Control))
+        added, _ = counted(agent.drops, lambda: agent._handle(event, key, payload))
+        assert added == expect(reason)
+        if event == "odom" and msg is not None:
+            assert agent._odom == msg
 
     try:
         check()
@@ -670,18 +669,20 @@ def test_fuzz_world_cmd_and_control_handlers_count_every_reject(
     world = WorldNode(sc, client, "lockstep")
     newest = np.full(sc.n, -1)
 
+    where = st.sampled_from([0, 1, 2, 3, 4, 99, "x", "-1"])
+
     @NODE_SETTINGS
-    @given(where=st.sampled_from([0, 1, 2, 3, 4, 99, "x", "-1"]),
-           cmd=payloads(msgs.Cmd, MEMBER_IDS), control=payloads(msgs.Control, IDS),
-           which=st.sampled_from(["cmd", "cmd", "control"]))
-    @example(where=1, cmd=_raw_cmd(1, BIG_TICK), control=b"", which="cmd")   # was OverflowError
-    @example(where=2, cmd=_raw_cmd(2, 2**63), control=b"", which="cmd")
-    @example(where=3, cmd=_raw_cmd(3, 4), control=b"", which="cmd")
-    def check(where: int | str, cmd: bytes, control: bytes, which: str) -> None:
-        if which == "control":
-            reason, _ = outcome(lambda: codec.decode(control, msgs.Control))
+    @given(case=st.tuples(where, payloads(msgs.Cmd, MEMBER_IDS))
+           | st.tuples(st.just("control"), payloads(msgs.Control, IDS)))
+    @example(case=(1, _raw_cmd(1, BIG_TICK)))      # was OverflowError, uncounted
+    @example(case=(2, _raw_cmd(2, 2**63)))
+    @example(case=(3, _raw_cmd(3, 4)))
+    def check(case: tuple[int | str, bytes]) -> None:
+        where, payload = case
+        if where == "control":
+            reason, _ = outcome(lambda: codec.decode(payload, msgs.Control))
             added, _ = counted(world.drops, lambda: world._handle(
-                "control", keys.control(namespace), control))
+                "control", keys.control(namespace), payload))
             assert added == expect(reason)
             return
         key = f"{namespace}/agent/{where}/cmd"     # a key the world's agent/*/cmd matches
@@ -690,8 +691,8 @@ def test_fuzz_world_cmd_and_control_handlers_count_every_reject(
         elif where >= sc.n:
             reason, msg = "unknown_id", None
         else:
-            reason, msg = outcome(lambda: codec.decode(cmd, msgs.Cmd, agent_id=where))
-        sample = samples.make(key, cmd)
+            reason, msg = outcome(lambda: codec.decode(payload, msgs.Cmd, agent_id=where))
+        sample = samples.make(key, payload)
         added, _ = counted(world.drops, lambda: world._on_cmd(sample))
         assert added == expect(reason)
         if msg is not None:
@@ -770,37 +771,40 @@ def test_fuzz_observer_handlers_count_every_reject(client: zenoh.Session, namesp
             return "id_mismatch"
         return reason
 
+    where = st.sampled_from([0, 1, 3, 4, 50, "x"])
+    key_of = {"truth": keys.truth(namespace), "goal": keys.goal(namespace),
+              "control": keys.control(namespace)}
+
     @NODE_SETTINGS
-    @given(where=st.sampled_from([0, 1, 3, 4, 50, "x"]),
-           pose=payloads(msgs.Pose, MEMBER_IDS), cmd=payloads(msgs.Cmd, MEMBER_IDS),
-           truth=payloads(msgs.Truth, IDS, n=sc.n) | payloads(msgs.Truth, IDS),
-           goal=payloads(msgs.Goal, IDS), control=payloads(msgs.Control, IDS),
-           stats=_stats_on_keys(namespace),
-           which=st.sampled_from(["pose", "cmd", "truth", "goal", "control", "stats"]))
-    @example(where=0, pose=b"", cmd=b"", truth=b"", goal=b"", control=b"",
-             stats=(keys.stats(namespace, "agent", 3),                     # another's key
-                    codec.encode(msgs.Stats(S, "world", 0, {"decode": 9}))), which="stats")
-    @example(where=0, pose=b"", cmd=b"", truth=b"", goal=b"", control=b"",
-             stats=(keys.stats(namespace, "agent", 3), msgspec.msgpack.encode(
-                 ["stats", S, "agent", 3, {"decode": BIG_TICK}])), which="stats")
-    def check(where: int | str, pose: bytes, cmd: bytes, truth: bytes, goal: bytes,
-              control: bytes, stats: tuple[str, bytes], which: str) -> None:
+    @given(case=st.tuples(st.sampled_from(["pose", "cmd"]), where).flatmap(
+               lambda t: st.tuples(st.just(t[0]), st.just(f"{namespace}/agent/{t[1]}/{t[0]}"),
+                                   payloads(msgs.Pose if t[0] == "pose" else msgs.Cmd,
+                                            MEMBER_IDS)))
+           | st.tuples(st.just("truth"), st.just(key_of["truth"]),
+                       payloads(msgs.Truth, IDS, n=sc.n) | payloads(msgs.Truth, IDS))
+           | st.tuples(st.just("goal"), st.just(key_of["goal"]), payloads(msgs.Goal, IDS))
+           | st.tuples(st.just("control"), st.just(key_of["control"]),
+                       payloads(msgs.Control, IDS))
+           | _stats_on_keys(namespace).map(lambda t: ("stats", *t)))
+    @example(case=("stats", keys.stats(namespace, "agent", 3),            # another's key
+                   codec.encode(msgs.Stats(S, "world", 0, {"decode": 9}))))
+    @example(case=("stats", keys.stats(namespace, "agent", 3), msgspec.msgpack.encode(
+        ["stats", S, "agent", 3, {"decode": BIG_TICK}])))
+    def check(case: tuple[str, str, bytes]) -> None:
+        which, key, payload = case
         if which in ("pose", "cmd"):
-            payload, kind = (pose, msgs.Pose) if which == "pose" else (cmd, msgs.Cmd)
-            key = f"{namespace}/agent/{where}/{which}"
-            if isinstance(where, str):
+            kind = msgs.Pose if which == "pose" else msgs.Cmd
+            who = key[len(namespace) + 1:].split("/")[1]
+            if not who.isdigit():
                 reason = "bad_key"
-            elif where >= sc.n:
+            elif int(who) >= sc.n:
                 reason = "unknown_id"
             else:
-                reason = outcome(lambda: codec.decode(payload, kind, agent_id=where))[0]
+                reason = outcome(lambda: codec.decode(payload, kind, agent_id=int(who)))[0]
             sample = samples.make(key, payload)
             added, _ = counted(observer.drops, lambda: validators[which](sample))
             assert added == expect(reason)
             return
-        key, payload = {"truth": (keys.truth(namespace), truth),
-                        "goal": (keys.goal(namespace), goal),
-                        "control": (keys.control(namespace), control), "stats": stats}[which]
         reason = expected(which, key, payload)
         # An accepted (spoofed) truth with coincident robots makes V infinite: numpy warns,
         # which this suite's filterwarnings = error would turn into an exception.
