@@ -319,6 +319,13 @@ class MemberNode:
                 log.warning("%s %d: neighbour %d is fresh again", self.role, self.agent_id, j)
         return stale
 
+    def _heard_every_neighbour(self) -> bool:
+        """Realtime start: every live neighbour's pose has arrived once. Until then the
+        member holds still: a law over part of N_i is not the paper's, and it let V rise at
+        tick 1 (robot 8 moved on agent 3's pose alone)."""
+        with self._lock:
+            return all(nb.pose is not None or not nb.alive for nb in self._nbrs.values())
+
     def _realtime_tick(self) -> None:
         with self._lock:                           # the odometry callback writes both
             odom = self._odom
@@ -332,6 +339,8 @@ class MemberNode:
             offsets = self._scan(odom)
             if offsets is None:
                 u, wz, saturated = np.zeros(2), 0.0, False   # blind: no range data, stop
+            elif not self._heard_every_neighbour():
+                u, wz, saturated = np.zeros(2), 0.0, False   # the law needs all of N_i
             else:
                 u, wz, saturated = self._command(odom, offsets)
         self._cmd_pub.put(codec.encode(codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz,

@@ -124,13 +124,16 @@ def test_world_start_barrier_times_out_without_agents(
         world.close()
 
 
-def test_agent_commands_zero_on_stale_odometry(
+def test_agent_holds_until_it_hears_its_neighbours_and_on_stale_odometry(
         router: str, sessions: list[zenoh.Session], namespace: str) -> None:
+    """Realtime: zero until the pose of every neighbour (agent 1, on the path 0-1-2) has
+    arrived once; then it moves; then zero again once its odometry stops."""
     sc = _scenario(namespace, mode="realtime")
     agent = AgentNode(sc.member(0), _client(router, sessions), "realtime", stale_s=0.2)
     test = _client(router, sessions)
     cmds = test.declare_subscriber(keys.cmd(namespace, 0), zenoh.handlers.FifoChannel(4096))
     odom = test.declare_publisher(keys.odom(namespace, 0))
+    pose1 = test.declare_publisher(keys.pose(namespace, 1))
     world_scan = np.array([[0.8, 0.1]])
     results: dict[str, int] = {}
     thread = _serve(agent, results, "agent")
@@ -139,19 +142,31 @@ def test_agent_commands_zero_on_stale_odometry(
         msg = codec.encode(codec.odom(0, 0, 0.0, sc.positions[0], 0.0, world_scan))
         got: list[msgs.Cmd] = []
 
-        def moving() -> bool:
-            odom.put(msg)
+        def commands() -> list[msgs.Cmd]:
             while (s := cmds.try_recv()) is not None:
                 got.append(codec.decode(s.payload.to_bytes(), msgs.Cmd, agent_id=0))
-            return any(c.vx != 0.0 for c in got)
+            return got
+
+        def commanding(n: int) -> bool:
+            odom.put(msg)
+            return len(commands()) >= n
+
+        assert wait_until(lambda: commanding(5), timeout_s=5, poll_s=0.01)
+        assert all(c.vx == c.vy == 0.0 for c in got)          # N_i not heard yet: holds
+        got.clear()
+        assert wait_until(lambda: pose1.matching_status.matching, timeout_s=5)
+        pose1.put(codec.encode(codec.pose(1, 0, 0.0, sc.positions[1], 0.0)))
+
+        def moving() -> bool:
+            odom.put(msg)
+            return any(c.vx != 0.0 for c in commands())
 
         assert wait_until(moving, timeout_s=5, poll_s=0.01)   # fresh odometry: it moves
         got.clear()
 
         def stopped() -> bool:                     # no more odometry: it must stop
-            while (s := cmds.try_recv()) is not None:
-                got.append(codec.decode(s.payload.to_bytes(), msgs.Cmd, agent_id=0))
-            return len(got) >= 3 and all(c.vx == c.vy == 0.0 for c in got[-3:])
+            cs = commands()
+            return len(cs) >= 3 and all(c.vx == c.vy == 0.0 for c in cs[-3:])
 
         assert wait_until(stopped, timeout_s=5)
     finally:
