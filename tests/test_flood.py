@@ -1,7 +1,7 @@
 """Bad input during a run (issue 6): a rogue client (tests/rogue.py, its own process) floods
 every key of the wire table of a fig1 run with invalid payloads, in a bounded loop on loopback.
 Every process stays up, the run passes (lockstep: equal to the batch simulator, so nothing got
-through; realtime: every check but the scheduling-bound per-tick V, see below), and
+through), and
 report.json counts every payload under the process that read it and the reason it was refused
 for."""
 
@@ -109,14 +109,8 @@ def test_flood_of_bad_input_is_dropped_counted_and_the_run_passes(
         assert report["passed"]
         assert np.abs(traj["q"] - simulate(sc).q).max() <= 1e-9
         return
-    # Realtime: every payload is dropped, so every check of the swarm's outcome passes.
-    # Not asserted: V's per-tick rise (limit 1e-3 V0), a property of scheduling on
-    # this 2-core machine, not of the messages: one robot acting before it has heard all of
-    # N_i at tick 1, or every command held for 6+ ticks when the machine stalls, trips it, and
-    # both were seen without any rogue (held commands of up to 41 ticks; FAULTS-badinput.md).
-    failed = {name for name, c in report["checks"].items() if not c["passed"]}
-    assert failed <= {"lyapunov_nonincreasing"}, report["checks"]
-    assert code == (1 if failed else 0), "".join(seen)
-    if failed:
-        print(f"realtime V rose {report['checks']['lyapunov_nonincreasing']['value']:.3g} in a "
-              f"tick, limit {report['checks']['lyapunov_nonincreasing']['limit']:.3g}")
+    # Realtime: every payload is dropped, so the run passes every check, V's per-tick trend
+    # included (it failed at tick 1 now and then, rogue or not, until members held still
+    # until they had heard all of N_i: FAULTS.md).
+    assert code == 0, "".join(seen)
+    assert report["passed"], report["checks"]
