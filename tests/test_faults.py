@@ -481,7 +481,10 @@ def test_stale_odometry_the_agents_command_zero(zswarm: Zswarm, tmp_path: Path,
         ages.append(float(AGE.search(zero[0])[1]))
         from_signal.append(wall_of(zero[0]) - stopped_at)
         assert lines_with(log, "odometry fresh again")
-        sent = [c for at, c in cmds if c.agent_id == i and stopped_at < at < resumed_at]
+        # the commands of the freeze: sent after it began, on the odometry in hand then (a
+        # zero command can reach the tap after SIGCONT on a busy machine; its tick tells)
+        frozen = max(c.tick for at, c in cmds if c.agent_id == i and at < resumed_at)
+        sent = [c for at, c in cmds if c.agent_id == i and at > stopped_at and c.tick <= frozen]
         assert any(c.vx == 0.0 and c.vy == 0.0 for c in sent), i      # exactly zero
         assert sent[0].vx != 0.0                                        # the law until then
     print(f"agents commanded zero when their odometry was {min(ages) * 1e3:.0f}-"

@@ -539,7 +539,7 @@ def test_fuzz_member_pose_callback_counts_every_reject(client: zenoh.Session, na
 
     @NODE_SETTINGS
     @given(j=st.sampled_from([0, 2]), payload=payloads(msgs.Pose, MEMBER_IDS))
-    @example(j=0, payload=_raw_pose(0, BIG_TICK))  # would hold this pose for ever
+    @example(j=0, payload=_raw_pose(0, BIG_TICK))  # out of range: refused
     @example(j=2, payload=_raw_pose(2, -1))
     @example(j=0, payload=_raw_pose(0, 5))
     def check(j: int, payload: bytes) -> None:
@@ -549,10 +549,12 @@ def test_fuzz_member_pose_callback_counts_every_reject(client: zenoh.Session, na
         added, _ = counted(agent.drops, lambda: agent._on_pose(sample))
         assert added == expect(reason)
         if msg is not None:
+            # realtime keeps the latest arrival, whatever its tick: a resumed world's ticks
+            # go back (lockstep keeps the newest tick)
             seen[j] = max(seen[j], msg.tick)
             held = agent._nbrs[j].pose
             assert held is not None
-            assert held.tick == seen[j]               # the newest pose is kept
+            assert held == msg
 
     try:
         check()
