@@ -133,6 +133,8 @@ class ObserverNode:
                 self._on_truth(codec.decode(payload, msgs.Truth), payload, live=kind == "truth")
             elif kind == "stats":
                 st = codec.decode(payload, msgs.Stats)
+                if key != keys.stats(self._ns, st.role, st.agent_id):  # its own key only
+                    raise Rejected("id_mismatch", f"Stats of {st.role}/{st.agent_id} on {key}")
                 self._remote[f"{st.role}/{st.agent_id}"] = dict(st.dropped)
                 self._record(Kind.STATS, payload)
             elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
