@@ -109,9 +109,9 @@ def principals(scenario: Scenario) -> list[Principal]:
     Agents read the poses and watch the presence of their communication set N_i only (the
     paper's static links; what ``AgentNode`` subscribes to), their own odometry and the run
     control, and ask only their own sense key. The leader reads no pose (law (11) needs none)
-    and the goal. The world writes every odometry and the truth and serves sensing; the
-    observer reads everything; the operator writes the goal and the run control (an
-    emergency stop) and sees who is present.
+    and the goal. The world writes every odometry and the truth and serves sensing and its
+    history; the observer reads everything and asks the history; the operator writes the goal
+    and the run control (an emergency stop) and sees who is present.
     """
     ns, n = scenario.namespace, scenario.n
     leader = scenario.leader.agent_id if scenario.leader is not None else -1
@@ -124,13 +124,14 @@ def principals(scenario: Scenario) -> list[Principal]:
             Grant("token", (keys.alive(ns, "world"),)),
             Grant("subscribe", (keys.all_cmds(ns), keys.control(ns))),
             Grant("watch", (keys.alive_of(ns, "agent"), keys.alive(ns, "observer"))),
-            Grant("serve", (keys.all_sense(ns),)),
+            Grant("serve", (keys.all_sense(ns), keys.history(ns))),
         )),
         Principal("observer", (
             Grant("publish", (keys.stats(ns, "observer"),)),
             Grant("token", (keys.alive(ns, "observer"),)),
             Grant("subscribe", (keys.all_keys(ns),)),
             Grant("watch", (keys.all_alive(ns),)),
+            Grant("ask", (keys.history(ns),)),         # ticks it missed (FAULTS.md)
         )),
         Principal("operator", (
             Grant("publish", (keys.goal(ns), keys.control(ns))),

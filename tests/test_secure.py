@@ -362,6 +362,27 @@ def test_no_principal_can_declare_another_ones_liveliness_token(tmp_path: Path, 
 
 
 @pytest.mark.integration
+def test_only_the_observer_may_ask_the_worlds_history(tmp_path: Path, endpoint: str,
+                                                      namespace: str) -> None:
+    """The observer fetches the ticks it missed from {ns}/world/history; nobody else may."""
+    ns = namespace
+    out = _generate(tmp_path, endpoint, ns)
+    with _swarm_bus(out) as (_hub, stack):
+        world, observer, a3 = (_as(stack, out, n) for n in ("world", "observer", "agent-3"))
+        qbl = world.declare_queryable(keys.history(ns),
+                                      lambda q: q.reply(q.key_expr, b"truth"))
+
+        def ask(s: zenoh.Session) -> list[bytes]:
+            return [r.ok.payload.to_bytes() for r in s.get(
+                keys.history(ns), timeout=2.0,
+                consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+
+        assert wait_until(lambda: ask(observer) == [b"truth"], 10.0)
+        assert ask(a3) == []
+        qbl.undeclare()
+
+
+@pytest.mark.integration
 def test_agent_3_asking_agent_5s_sense_key_gets_nothing(tmp_path: Path, endpoint: str,
                                                         namespace: str) -> None:
     """And a queryable of agent 3 on agent 5's sense key never answers agent 5."""
