@@ -25,8 +25,8 @@ import zenoh
 
 from observer.journal import Frame, Journal, Kind, header_of
 from observer.recorder import Recorder, write_report, write_trajectory
-from observer.report import build_report
-from swarm import codec, keys, metrics, msgs
+from observer.report import build_report, lyapunov_series, min_distance_series, speed_series
+from swarm import codec, keys, msgs
 from swarm.bus import Inbox, direct, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
@@ -245,15 +245,11 @@ class ObserverNode:
         rows, self._unlogged = self._unlogged, []
         if not rows:
             return
-        sc, n = self.scenario, self.scenario.n
-        q = np.array([r.q for r in rows]).reshape(len(rows), n, 2)
-        u = np.array([r.u for r in rows]).reshape(len(rows), n, 2)
-        theta = np.array([r.theta for r in rows]) if sc.kinematics == "unicycle" else None
-        self._recorder.log_ticks(np.array([r.tick for r in rows]),
-                                 np.array([r.time for r in rows]), q,
-                                 metrics.min_pair_distance_series(q),
-                                 metrics.lyapunov_series(q, sc.edges, sc.potential),
-                                 metrics.speeds(u, sc.kinematics).max(axis=-1), theta=theta)
+        traj = self._trajectory_of(rows)
+        self._recorder.log_ticks(np.array([r.tick for r in rows]), traj.t, traj.q,
+                                 min_distance_series(traj),
+                                 lyapunov_series(self.scenario, traj), speed_series(traj),
+                                 theta=traj.theta if traj.kinematics == "unicycle" else None)
 
     def missing(self) -> list[tuple[int, int]]:
         """Ranges [a, b] of ticks not held, below the last one held."""
@@ -295,7 +291,10 @@ class ObserverNode:
 
     def trajectory(self) -> Trajectory:
         """Everything received so far, in tick order."""
-        rows = [self._rows[k] for k in sorted(self._rows)]
+        return self._trajectory_of([self._rows[k] for k in sorted(self._rows)])
+
+    def _trajectory_of(self, rows: list[msgs.Truth]) -> Trajectory:
+        """Truth rows as a Trajectory (in the order given)."""
         n = self.scenario.n
         if not rows:
             z = np.zeros((0, n, 2))
