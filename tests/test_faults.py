@@ -412,6 +412,16 @@ def test_router_killed_clients_reconnect_and_the_run_goes_on(
 
 
 # ---- stale data ------------------------------------------------------------------------------
+def freeze(pid: int, seconds: float) -> tuple[float, float]:
+    """SIGSTOP ``pid`` for ``seconds`` (the fault's length, not a readiness wait), then
+    SIGCONT; the wall times [s] of both."""
+    stopped_at = time.time()
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    os.kill(pid, signal.SIGCONT)
+    return stopped_at, time.time()
+
+
 def test_stale_command_the_world_stops_that_robot(zswarm: Zswarm, tmp_path: Path,
                                                   namespace: str, endpoint: str) -> None:
     """Agent 3 frozen (SIGSTOP) for 0.4 s, less than the 1 s lease: its token stays, its
@@ -421,12 +431,7 @@ def test_stale_command_the_world_stops_that_robot(zswarm: Zswarm, tmp_path: Path
     proc, seen, err = run_realtime(zswarm, out, namespace, endpoint)
     with tap(endpoint, namespace) as t:
         t.wait_tick(FAULT_AT_TICK)
-        pid = pid_of(namespace, "agent", 3)
-        stopped_at = time.time()
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(0.4)
-        os.kill(pid, signal.SIGCONT)
-        resumed_at = time.time()
+        stopped_at, resumed_at = freeze(pid_of(namespace, "agent", 3), 0.4)
         t.wait_tick(t.tick() + 50)
         truths = list(t.truths)
     wait_passed(proc, out, seen, err)
@@ -462,12 +467,7 @@ def test_stale_odometry_the_agents_command_zero(zswarm: Zswarm, tmp_path: Path,
     proc, seen, err = run_realtime(zswarm, out, namespace, endpoint)
     with tap(endpoint, namespace) as t:
         t.wait_tick(FAULT_AT_TICK)
-        pid = pid_of(namespace, "world")
-        stopped_at = time.time()
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(0.7)
-        os.kill(pid, signal.SIGCONT)
-        resumed_at = time.time()
+        stopped_at, resumed_at = freeze(pid_of(namespace, "world"), 0.7)
         t.wait_tick(t.tick() + 50)
         cmds = list(t.cmds)
     wait_passed(proc, out, seen, err)

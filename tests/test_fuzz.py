@@ -472,12 +472,16 @@ class Samples:
 
     def make(self, key: str, payload: bytes) -> zenoh.Sample:
         self.session.put(key, payload)
-        deadline = time.monotonic() + 5.0
-        while (sample := self._sub.try_recv()) is None:
-            assert time.monotonic() < deadline, f"no sample on {key}"
-            time.sleep(0.0005)
-        assert str(sample.key_expr) == key
-        return sample
+        got: list[zenoh.Sample] = []
+
+        def received() -> bool:
+            if (sample := self._sub.try_recv()) is not None:
+                got.append(sample)
+            return bool(got)
+
+        assert wait_until(received, timeout_s=5.0, poll_s=0.0005), f"no sample on {key}"
+        assert str(got[0].key_expr) == key
+        return got[0]
 
     def close(self) -> None:
         self.session.close()
