@@ -408,7 +408,7 @@ class WorldNode:
             for i in np.flatnonzero(self.alive):
                 self._publish_odom(int(i), grid)
         if self.mode == "lockstep":
-            self._run_lockstep(ticks)
+            self._run_lockstep()
         while self.mode == "realtime" and self.tick <= ticks and not self._should_stop():
             if not self._realtime_tick(ticks, t0):
                 break
@@ -431,10 +431,9 @@ class WorldNode:
             return True
         return self.stop_event.is_set()
 
-    def _run_lockstep(self, ticks: int) -> None:
+    def _run_lockstep(self) -> None:
         """Until the final tick is out (or stop): the ticks themselves advance in
         :meth:`_advance`; this loop retransmits odom_k to silent robots and follows tokens."""
-        self._ticks = ticks
         with self._tick_lock:
             self._started = True
             self._send_odom(self._snapshot())
