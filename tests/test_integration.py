@@ -61,12 +61,17 @@ def _serve(node: object, results: dict[str, int], name: str) -> threading.Thread
     return t
 
 
+# inline_burst_max 0: every tick too big to send from the command callback, so each is
+# stepped on the world's loop thread (the path of a large swarm): the same numbers.
+@pytest.mark.parametrize("inline_burst_max", [None, 0], ids=["inline", "loop-thread"])
 def test_lockstep_nodes_in_process_equal_the_batch_simulator(
-        router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path) -> None:
+        router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path,
+        inline_burst_max: int | None) -> None:
     sc = _scenario(namespace)
     observer = ObserverNode(sc, _client(router, sessions), tmp_path, "lockstep")
     agents = [AgentNode(sc.member(i), _client(router, sessions), "lockstep") for i in range(sc.n)]
-    world = WorldNode(sc, _client(router, sessions), "lockstep", scan_in_odom=False)
+    extra = {} if inline_burst_max is None else {"inline_burst_max": inline_burst_max}
+    world = WorldNode(sc, _client(router, sessions), "lockstep", scan_in_odom=False, **extra)
     results: dict[str, int] = {}
     threads = [_serve(a, results, f"agent{i}") for i, a in enumerate(agents)]
     threads.append(_serve(world, results, "world"))
@@ -92,6 +97,8 @@ def test_lockstep_nodes_in_process_equal_the_batch_simulator(
     assert traj.q.shape == batch.q.shape
     assert np.abs(traj.q - batch.q).max() <= 1e-12
     assert all(a.ticks_done == sc.run.ticks + 1 for a in agents)
+    # each tick's commands (ticks + 1 of them) completed on the loop's thread, or none
+    assert world.loop_steps == (0 if inline_burst_max is None else sc.run.ticks + 1)
     assert (tmp_path / "trajectory.npz").exists()
     assert (tmp_path / "report.json").exists()
 

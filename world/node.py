@@ -11,6 +11,8 @@ lockstep: for each k, odom_k to every live robot; wait for cmd_k of every live r
 A robot whose token is gone is not waited for and holds still. The command that completes a
 tick steps the world and sends the next odometry from its own callback (puts only queue), so
 a tick costs no hand-off to the loop's thread; the loop retransmits and follows liveliness.
+A tick whose messages would not fit in zenoh's send queue is stepped on the loop's thread
+instead (``INLINE_BURST_MAX``).
 realtime: every dt of wall time, integrate from each robot's latest command (zero once older
 than ``cmd_timeout_s``: the motor driver's watchdog stops the robot), then publish.
 
@@ -48,6 +50,13 @@ log = logging.getLogger(__name__)
 SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
                       # restarts its clock from now instead of bursting the missed ticks
 RESUME_WAIT_S = 5.0   # [s] a resumed world waits at most this long for its subscribers
+# [bytes] lockstep: a tick whose odometry and truth took more than this is stepped on the
+# loop's thread. The command callback runs on a zenoh worker, which also sends
+# (swarm.bus.CLIENT_RUNTIME): what the callback queues leaves once it returns. A burst beyond
+# the send queue (2 batches of 64 KB) would block the callback on a queue that only zenoh's
+# workers drain. A quarter of it leaves room for a batch still in flight; fig1 takes about
+# 1.2 KB a tick.
+INLINE_BURST_MAX = 32 * 1024
 
 
 class BarrierTimeout(RuntimeError):
@@ -76,7 +85,8 @@ class WorldNode:
                  mode: Literal["lockstep", "realtime"], *, scan_in_odom: bool = False,
                  expect_observer: bool = True, cmd_timeout_s: float | None = None,
                  retransmit_s: float = 0.25, state_path: Path | None = None,
-                 resume: WorldState | None = None, history_s: float = 30.0) -> None:
+                 resume: WorldState | None = None, history_s: float = 30.0,
+                 inline_burst_max: int = INLINE_BURST_MAX) -> None:
         self.scenario, self.mode, self._session = scenario, mode, session
         ns = self._ns = scenario.namespace
         n = self.n = scenario.n
@@ -114,6 +124,9 @@ class WorldNode:
         self._finished = threading.Event()        # lockstep: the final tick is out
         self._sent_at = 0.0                       # lockstep: when odom_k last went out
         self._started = False                     # lockstep: past the barrier
+        self._inline_burst_max = inline_burst_max
+        self._burst = 0                           # lockstep: bytes the tick in hand sent
+        self.loop_steps = 0                       # lockstep: ticks stepped on the loop's thread
         self._ticks = scenario.run.ticks
         self._grid = SpatialGrid(self.q.copy(), scenario.potential.d)
         self._grid_tick = 0
@@ -176,7 +189,10 @@ class WorldNode:
             complete = self.mode == "lockstep" and not (
                 self.alive & (self._cmd_tick < self.tick)).any()
         if complete and self._started:
-            self._advance()
+            if self._burst <= self._inline_burst_max:
+                self._advance()
+            else:                                  # too much to queue on zenoh's thread
+                self._events.put("advance")
 
     def request_stop(self) -> None:
         self.stop_event.set()
@@ -236,6 +252,10 @@ class WorldNode:
 
     def _handle(self, kind: str, key: str, payload: bytes) -> None:
         if kind == "stop":
+            return
+        if kind == "advance":
+            self.loop_steps += 1
+            self._advance()
             return
         if kind == "alive" and key == keys.alive(self._ns, "observer"):
             self.observer_alive = payload == b"1"
@@ -381,7 +401,9 @@ class WorldNode:
         scan = grid.offsets(i) if self._scan_in_odom else None
         msg = codec.odom(i, self.tick, self.tick * self._dt, self.q[i], float(self.theta[i]),
                          scan)
-        self._odom_pubs[i].put(codec.encode(msg))
+        payload = codec.encode(msg)
+        self._burst += len(payload)
+        self._odom_pubs[i].put(payload)
 
     def _truth(self, final: bool) -> bytes:
         """truth_k, encoded (hold the lock: it reads the commands callbacks write)."""
@@ -469,6 +491,7 @@ class WorldNode:
                     if (self.alive & (self._cmd_tick < k)).any():
                         return
                     still = ~self.alive | (self._cmd_tick != k)   # no token: holds still
+                self._burst = 0
                 if not self._step(still, final=k == self._ticks):
                     self._finished.set()
                     return
@@ -483,6 +506,7 @@ class WorldNode:
             self._sat[still] = False
             truth = self._truth(final=final)
             self._history.append((self.tick, truth))
+            self._burst += len(truth)
         self._truth_pub.put(truth)                 # outside the lock: put may block
         with self._lock:
             self._published = (self.tick, self.q, self.theta)   # integrating makes new arrays
