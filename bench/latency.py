@@ -12,8 +12,9 @@ This process hosts the router (a router-mode session on ``tcp/127.0.0.1:<free po
 
 Each pair sends ``warmup + count`` samples at ``rate`` Hz; the first ``warmup`` are not
 counted. Latency = receive time after decoding - send time before encoding (``time.time_ns``,
-one clock: same host). Rounds alternate the order of the pairs. The clients run with the
-launcher's ``ZENOH_RUNTIME`` (one RX worker), as agents do; the router has zenoh's default.
+one clock: same host). Rounds alternate the order of the pairs. The clients run with
+``swarm.bus.CLIENT_RUNTIME`` (one zenoh worker thread), as agents do; the router has zenoh's
+default.
 
 A third row, ``sleep loop (no zenoh)``, is the publisher's pacing loop alone in a process:
 how late each wake-up is against its schedule. That is the machine's own scheduling noise, a
@@ -41,9 +42,9 @@ KINDS = {"pose+codec": "codec", "raw 64 B": "raw", "sleep loop (no zenoh)": "sle
 
 def _spawn(role: str, endpoint: str, ns: str, payload: str, count: int, warmup: int,
            rate: float, timeout_s: float) -> tuple[subprocess.Popen[bytes], c.LineReader]:
-    from launch.supervise import ZENOH_RUNTIME
+    from swarm.bus import CLIENT_RUNTIME
 
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "ZENOH_RUNTIME": ZENOH_RUNTIME}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "ZENOH_RUNTIME": CLIENT_RUNTIME}
     cmd = [sys.executable, str(PEER), "--role", role, "--connect", endpoint, "--namespace", ns,
            "--payload", payload, "--count", str(count), "--warmup", str(warmup),
            "--rate", str(rate), "--timeout", str(timeout_s)]

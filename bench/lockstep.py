@@ -8,11 +8,15 @@ Distributed ticks/s is the world's own figure, from the line
 ``world: N ticks in S s (X ticks/s)`` of ``<out>/logs/world.log`` (N / S: the time from the
 start barrier to the last tick, so process start-up is excluded). Variants:
 
-* ``default``: ``--sense odom`` (the scan rides in the odometry), the launcher's
-  ``ZENOH_RUNTIME`` default ``(rx: (worker_threads: 1))`` in every child;
+* ``default``: ``--sense odom`` (the scan rides in the odometry); every child on
+  ``swarm.bus.CLIENT_RUNTIME`` (one zenoh worker thread, the other runtimes handed over to it);
 * ``sense-query``: ``--sense query`` (each agent queries ``{ns}/sense/{i}`` every tick);
-* ``rx-workers-2``: ``ZENOH_RUNTIME="(rx: (worker_threads: 2))"`` (zenoh's default) in the
-  launcher's environment, which its children inherit (the launcher only sets it if unset).
+* ``own-tx-thread``: ``ZENOH_RUNTIME="(rx: (worker_threads: 1))"``, the setting before
+  CLIENT_RUNTIME: one RX worker, and zenoh's own thread for each other runtime (TX, accept,
+  app, net). Set in the launcher's environment, so it reaches the embedded router too (a
+  user's ZENOH_RUNTIME wins everywhere), which otherwise has 2 RX workers;
+* ``rx-workers-2``: ``ZENOH_RUNTIME="(rx: (worker_threads: 2))"`` (zenoh's default),
+  likewise everywhere.
 
 Runs of the variants are interleaved (round robin) so slow drift of the machine spreads over
 all of them. Each run also reports the CPU time other processes used meanwhile (machine busy
@@ -44,6 +48,7 @@ WORLD_LINE = re.compile(r"world: (\d+) ticks in ([0-9.]+) s \(([0-9.]+) ticks/s\
 VARIANTS: dict[str, dict[str, Any]] = {
     "default": {"sense": "odom", "env": {}},
     "sense-query": {"sense": "query", "env": {}},
+    "own-tx-thread": {"sense": "odom", "env": {"ZENOH_RUNTIME": "(rx: (worker_threads: 1))"}},
     "rx-workers-2": {"sense": "odom", "env": {"ZENOH_RUNTIME": "(rx: (worker_threads: 2))"}},
 }
 

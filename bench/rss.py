@@ -140,7 +140,7 @@ def role_of(pid: int) -> str:
 
 def measure(duration: float, settle_s: float, timeout_s: float,
             log: bool = True) -> dict[str, Any]:
-    from launch.supervise import ZENOH_RUNTIME
+    from swarm.bus import CLIENT_RUNTIME
 
     ns = c.unique_ns("rss")
     tmp = Path(tempfile.mkdtemp(prefix="zswarm-bench-rss-"))
@@ -166,7 +166,7 @@ def measure(duration: float, settle_s: float, timeout_s: float,
         res["alive_line"] = alive
         for name, code in BASELINES.items():
             src = code.format(endpoint=endpoint, ns=ns, hold=timeout_s)
-            benv = {**env, "ZENOH_RUNTIME": ZENOH_RUNTIME}
+            benv = {**env, "ZENOH_RUNTIME": CLIENT_RUNTIME}
             baselines[name] = subprocess.Popen([sys.executable, "-c", src],
                                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                                stderr=subprocess.DEVNULL,

@@ -193,7 +193,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         common += ["--duration", str(args.duration)]
     # The embedded router gets the router's RX threads; children keep the user's setting or
-    # the supervisor's default (one RX worker each).
+    # choose their own (swarm.bus.CLIENT_RUNTIME).
     sup = Supervisor(out / "logs", zenoh_runtime=os.environ.get("ZENOH_RUNTIME"))
     os.environ.setdefault("ZENOH_RUNTIME", router_runtime([endpoint]))
     print(f"zswarm run {scenario.name}: {n} agents, {mode}, dt {scenario.run.dt:g} s, "

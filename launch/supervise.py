@@ -17,8 +17,6 @@ from typing import IO
 
 log = logging.getLogger(__name__)
 
-ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
-
 
 @dataclass
 class Child:
@@ -75,7 +73,7 @@ class Supervisor:
 
     def __init__(self, log_dir: Path, *, zenoh_runtime: str | None = None) -> None:
         self.log_dir = log_dir
-        self._zenoh_runtime = zenoh_runtime or ZENOH_RUNTIME
+        self._zenoh_runtime = zenoh_runtime        # the user's ZENOH_RUNTIME, if any
         log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
 
@@ -103,10 +101,11 @@ class Supervisor:
     def _spawn(self, out: IO[bytes], package: str,
                args: tuple[str, ...] | list[str]) -> subprocess.Popen[bytes]:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        # One zenoh RX worker per process: a swarm on a small machine runs a dozen sessions,
-        # and the default two workers each cost context switches on every message (measured
-        # in BENCHMARKS.md). A user's own ZENOH_RUNTIME wins.
-        env["ZENOH_RUNTIME"] = self._zenoh_runtime
+        # Each child picks its zenoh threads (swarm.bus.CLIENT_RUNTIME) unless the user set
+        # ZENOH_RUNTIME; never the launcher's own router setting.
+        env.pop("ZENOH_RUNTIME", None)
+        if self._zenoh_runtime:
+            env["ZENOH_RUNTIME"] = self._zenoh_runtime
         env["ZSWARM_LAUNCHER_PID"] = str(os.getpid())   # children exit if we vanish
         proc = subprocess.Popen([sys.executable, "-m", package, *args], stdout=out,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import time
 from collections.abc import Callable, Sequence
@@ -18,10 +19,32 @@ import zenoh
 from swarm import codec, msgs
 from swarm.drops import DropCounter
 
-__all__ = ["Inbox", "StatsReporter", "add_bus_args", "config_from_args", "direct",
-           "stream_congestion",
-           "undeclare_all",
-           "wait_until", "zenoh_config"]
+__all__ = ["CLIENT_RUNTIME", "Inbox", "StatsReporter", "add_bus_args", "config_from_args",
+           "direct", "stream_congestion", "undeclare_all", "use_client_runtime", "wait_until",
+           "zenoh_config"]
+
+
+# zenoh's threads in a client process (ZENOH_RUNTIME, read once, when zenoh first starts a
+# task): every runtime (tx, accept, app, net) handed over to the RX workers. By default each
+# runtime has its own threads, so every put wakes the TX thread (an eventfd write and a
+# context switch) and a message takes two thread switches to leave the process; with a dozen
+# processes on 2 cores that was most of a lockstep tick (fig1: 1.4x the ticks/s with this,
+# BENCHMARKS.md). A put from a callback is now sent by the same thread once the callback
+# returns. Two workers, not one: with one, a flood of 1 MB payloads kept the only worker
+# reading and the TX task starved until zenoh closed the link 5 s later (tests/test_flood.py,
+# realtime); the second worker sends meanwhile (one worker was 1.09x faster in fig1).
+# What this asks of callers: a callback never waits for zenoh, and a put from a callback fits
+# in the TX queue (the world: INLINE_BURST_MAX). Not for routers: a router's RX tasks block on
+# full TX queues of slow clients under BLOCK congestion control, and with its TX on the same
+# workers they never drain (every robot's token was lost within seconds).
+CLIENT_RUNTIME = ("(rx: (worker_threads: 2), tx: (handover: rx), acc: (handover: rx), "
+                  "app: (handover: rx), net: (handover: rx))")
+
+
+def use_client_runtime() -> None:
+    """Give this process :data:`CLIENT_RUNTIME` unless ZENOH_RUNTIME is set (the user's
+    wins). Call it before the first zenoh session opens."""
+    os.environ.setdefault("ZENOH_RUNTIME", CLIENT_RUNTIME)
 
 
 # A client's reconnection to its router [ms]: first retry, cap, growth factor.

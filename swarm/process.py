@@ -16,7 +16,7 @@ from typing import Protocol, TypeVar
 
 import zenoh
 
-from swarm.bus import add_bus_args, config_from_args
+from swarm.bus import add_bus_args, config_from_args, use_client_runtime
 from swarm.errors import ScenarioError
 from swarm.lifecycle import ParentWatch, configure_logging, stop_on_signals
 from swarm.scenario import AgentConfig, Scenario, load_scenario
@@ -96,6 +96,7 @@ def run_process(args: argparse.Namespace, who: str,
         print(f"zswarm: bad zenoh config: {exc}", file=sys.stderr)
         return 2
     stopping = stop_on_signals()
+    use_client_runtime()
     session = open_interruptibly(config, stopping, who)
     if session is None:
         return 130

@@ -1,12 +1,15 @@
-"""The launcher's own checks: the stiffness warning, and refusals with exit status 2."""
+"""The launcher's own checks: the stiffness warning, refusals with exit status 2, and the
+zenoh threads of the router and of the processes it starts."""
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
 from pathlib import Path
 
 import pytest
-from support import SCENARIOS, Zswarm
+from support import SCENARIOS, Zswarm, lines_once_alive, processes_with
 
 from launch.cli import LOOPBACK_ROUTER_RUNTIME, ROUTER_RUNTIME, router_runtime, warn_stiffness
 from swarm.scenario import load_scenario, parse_scenario
@@ -79,3 +82,44 @@ def test_simulate_refuses_bad_scenarios_naming_the_field(zswarm: Zswarm, tmp_pat
 def test_router_threads_many_only_when_it_may_lose_a_lan_client(listen: list[str],
                                                                  expected: str) -> None:
     assert router_runtime(listen) == expected
+
+
+def _thread_names(pid: int) -> list[str]:
+    names = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            names.append((task / "comm").read_text().strip())
+    return names
+
+
+def _role(pid: int) -> str:
+    argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    return "launcher" if argv[1:4] == ["-m", "launch", "run"] else argv[2]
+
+
+@pytest.mark.parametrize("user_runtime", [None, "(rx: (worker_threads: 1))"],
+                         ids=["default", "user's"])
+def test_children_send_from_their_rx_workers_and_the_router_does_not(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, user_runtime: str | None) -> None:
+    """swarm.bus.CLIENT_RUNTIME: each child's zenoh runs on its RX workers alone (no TX,
+    accept, app or net thread); the embedded router keeps its own TX thread (handing it over
+    lost every token); a user's ZENOH_RUNTIME reaches every process instead."""
+    env = {} if user_runtime is None else {"ZENOH_RUNTIME": user_runtime}
+    proc = zswarm.start("run", str(SCENARIOS / "fig1.toml"), "--mode", "lockstep",
+                        "--duration", "100", "--out", str(tmp_path / "run"),
+                        "--namespace", namespace, env=env)
+    lines_once_alive(proc)
+    threads = {pid: _thread_names(pid) for pid in processes_with(namespace)}
+    roles = {pid: _role(pid) for pid in threads}
+    assert sorted(roles.values()) == ["agent"] * 9 + ["launcher", "observer", "world"]
+    other = ("tx-", "acc-", "app-", "net-")
+    for pid, names in threads.items():
+        mine = [n for n in names if n.startswith(other)]
+        if roles[pid] == "launcher" or user_runtime is not None:
+            assert "tx-0" in mine, (roles[pid], names)
+        else:
+            assert mine == [], (roles[pid], names)
+            assert "rx-0" in names, (roles[pid], names)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=30) == 130
+    assert processes_with(namespace) == []
