@@ -88,20 +88,17 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     v_rise = float(np.max(np.diff(v))) if len(v) > 1 else 0.0
     v_limit = rtol * max(1.0, abs(float(v[0])))
 
-    if scenario.kinematics == "unicycle":
-        # Theorem 5: the unicycles reach the single-integrator equilibria (L + 2 R₂) q = 0;
-        # v = ‖f‖² and ω do not measure that, the residual ‖f_i‖ does (the leader's own
-        # arrival is leader_at_goal's to judge).
-        resid = metrics.equilibrium_residual(q_end, edges, pot)
-        members = [j for j in range(n) if scenario.leader is None
-                   or j != scenario.leader.agent_id]
-        final_speed = float(resid[members].max())
-        converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
-                           scenario.checks.converged_speed, measure="max |f_i| at the end")
-    else:
-        final_speed = float(speed[-1])
-        converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
-                           scenario.checks.converged_speed, measure="max |u_i| at the end")
+    # Theorems 1 and 5: the swarm reaches an equilibrium (L + 2 R₂) q = 0. Judged on the final
+    # positions by the law's residual ‖f_i‖, not on the commands sent: a robot held still (its
+    # token gone) commands nothing, and a lockstep run whose robots all lost their tokens at
+    # tick 0 "converged" with max |u| = 0 without moving. For a single integrator ‖f_i‖ is
+    # ‖u_i‖ of a live robot, unsaturated; for a unicycle, v = ‖f‖² and ω do not measure it.
+    # The leader's own arrival is leader_at_goal's to judge.
+    resid = metrics.equilibrium_residual(q_end, edges, pot)
+    members = [j for j in range(n) if scenario.leader is None or j != scenario.leader.agent_id]
+    final_speed = float(resid[members].max())
+    converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
+                       scenario.checks.converged_speed, measure="max |f_i| at the end")
     checks: dict[str, dict[str, Any]] = {
         "collision_free": _check(dmin.min() > scenario.checks.min_distance, dmin.min(),
                                  scenario.checks.min_distance),
