@@ -32,6 +32,6 @@ class AgentNode(MemberNode):
                  mode: Literal["lockstep", "realtime"], *, stale_s: float = 0.5) -> None:
         super().__init__(config, session, mode, stale_s=stale_s)
 
-    def law(self, q_i: codec.FloatArray, neighbours: codec.FloatArray,
-            offsets: codec.FloatArray) -> codec.FloatArray:
+    def law(self, q_i: codec.FloatArray, neighbours: control.Rows,
+            offsets: control.Rows) -> codec.FloatArray:
         return control.single_integrator(q_i, neighbours, offsets, self.potential)

@@ -13,7 +13,7 @@ from typing import Literal
 
 import zenoh
 
-from swarm import codec, keys, msgs
+from swarm import codec, control, keys, msgs
 from swarm.goals import GoalPlan, check_goal, leader_command
 from swarm.member import MemberNode
 from swarm.scenario import Scenario
@@ -54,8 +54,8 @@ class LeaderNode(MemberNode):
         log.info("leader %d: new goal (%g, %g), epsilon %g", self.agent_id, goal.x, goal.y,
                  goal.epsilon)
 
-    def law(self, q_i: codec.FloatArray, neighbours: codec.FloatArray,
-            offsets: codec.FloatArray) -> codec.FloatArray:
+    def law(self, q_i: codec.FloatArray, neighbours: control.Rows,
+            offsets: control.Rows) -> codec.FloatArray:
         before = self.plan.index
         u = leader_command(self.plan, q_i, offsets, self.potential, avoid=self.spec.avoid)
         if self.plan.index != before:

@@ -9,6 +9,7 @@ callers count and drop it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, TypeVar
 
 import msgspec
@@ -25,6 +26,7 @@ __all__ = [
     "decode",
     "encode",
     "odom",
+    "offset_rows",
     "offsets_array",
     "pose",
     "scan",
@@ -126,9 +128,15 @@ def cmd(agent_id: int, tick: int, time: float, u: FloatArray, *, wz: float = 0.0
 
 
 def odom(agent_id: int, tick: int, time: float, p: FloatArray, theta: float,
-         scan_offsets: FloatArray | None = None) -> msgs.Odom:
-    """An Odom from a position ``p`` (2,), optionally with the tick's scan (S, 2)."""
-    flat = None if scan_offsets is None else scan_offsets.ravel().tolist()
+         scan_offsets: FloatArray | Sequence[tuple[float, float]] | None = None) -> msgs.Odom:
+    """An Odom from a position ``p`` (2,), optionally with the tick's scan (S, 2): an array
+    or (x, y) rows."""
+    if scan_offsets is None:
+        flat = None
+    elif isinstance(scan_offsets, np.ndarray):
+        flat = scan_offsets.ravel().tolist()
+    else:
+        flat = [float(c) for row in scan_offsets for c in row]
     return msgs.Odom(msgs.SCHEMA, agent_id, tick, float(time), float(p[0]), float(p[1]),
                      float(theta), flat)
 
@@ -141,6 +149,11 @@ def scan(agent_id: int, tick: int, time: float, offsets: FloatArray) -> msgs.Sca
 def offsets_array(flat: list[float]) -> FloatArray:
     """(S, 2) offsets from a flat list."""
     return np.asarray(flat, dtype=np.float64).reshape(-1, 2)
+
+
+def offset_rows(flat: list[float]) -> list[tuple[float, float]]:
+    """The (x, y) rows of a flat offsets list (the per-agent law takes rows, not arrays)."""
+    return list(zip(flat[0::2], flat[1::2], strict=True))
 
 
 def truth(tick: int, time: float, q: FloatArray, theta: FloatArray, u: FloatArray,

@@ -7,6 +7,7 @@ Law (5): u_i = −2 Σ_{j∈M_i} ρ_ij (q_i − q_j) − Σ_{j∈N_i} (q_i − q
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -28,32 +29,52 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
+Point = FloatArray | Sequence[float]                  # (2,)
+Rows = FloatArray | Sequence[Sequence[float]]         # (K, 2)
 IntArray = npt.NDArray[np.intp]
 
 
-def single_integrator(q_i: FloatArray, neighbours: FloatArray, offsets: FloatArray,
+def single_integrator(q_i: Point, neighbours: Rows, offsets: Rows,
                       potential: Potential) -> FloatArray:
-    """Law (5) for one agent, from its own data only.
+    """Law (5) for one agent, from its own data only, in plain floats (a handful of
+    neighbours and bodies: numpy's cost per call, paid by each agent every tick, outweighed
+    the arithmetic; fig1 lockstep BENCHMARKS.md).
 
     Args:
         q_i: own position (2,) [m].
-        neighbours: positions of the communication set N_i, (M, 2) [m].
-        offsets: sensed offsets q_j − q_i of the bodies within d, (S, 2) [m].
+        neighbours: positions of the communication set N_i, (M, 2) [m] (an array or rows).
+        offsets: sensed offsets q_j − q_i of the bodies within d, (S, 2) [m] (likewise).
         potential: the repulsive potential.
 
     Returns:
         u_i (2,) [m/s], world frame.
     """
-    attraction = (neighbours - q_i).sum(axis=0)                  # −Σ (q_i − q_j)
-    return np.asarray(repulsion(offsets, potential) + attraction, dtype=np.float64)
+    qx, qy = float(q_i[0]), float(q_i[1])
+    ax = ay = 0.0
+    for x, y in _rows(neighbours):                             # −Σ (q_i − q_j)
+        ax += x - qx
+        ay += y - qy
+    rx, ry = _repulsion(offsets, potential)
+    return np.array([rx + ax, ry + ay])
 
 
-def repulsion(offsets: FloatArray, potential: Potential) -> FloatArray:
+def repulsion(offsets: Rows, potential: Potential) -> FloatArray:
     """The repulsive term of law (5), −2 Σ_{j∈M_i} ρ_ij (q_i − q_j), from sensed offsets
     q_j − q_i (S, 2) [m]; (2,) [m/s]."""
-    beta = np.einsum("ij,ij->i", offsets, offsets)
-    rho = potential.rho(beta)
-    return np.asarray(2.0 * (rho[:, None] * offsets).sum(axis=0), dtype=np.float64)
+    return np.array(_repulsion(offsets, potential))
+
+
+def _repulsion(offsets: Rows, potential: Potential) -> tuple[float, float]:
+    rx = ry = 0.0
+    for ox, oy in _rows(offsets):
+        rho = potential.rho_one(ox * ox + oy * oy)
+        rx += rho * ox
+        ry += rho * oy
+    return 2.0 * rx, 2.0 * ry
+
+
+def _rows(a: Rows) -> Sequence[Sequence[float]]:
+    return a.tolist() if isinstance(a, np.ndarray) else a
 
 
 def leader(q_i: FloatArray, q_goal: FloatArray, epsilon: float) -> FloatArray:

@@ -125,10 +125,10 @@ class MemberNode:
                 keys.alive(ns, role, agent_id)))
 
     # ---- what a member's law adds ---------------------------------------------------------
-    def law(self, q_i: codec.FloatArray, neighbours: codec.FloatArray,
-            offsets: codec.FloatArray) -> codec.FloatArray:
+    def law(self, q_i: codec.FloatArray, neighbours: control.Rows,
+            offsets: control.Rows) -> codec.FloatArray:
         """u_i (2,) [m/s] before saturation, from own position, neighbour positions (M, 2)
-        and sensed offsets (S, 2)."""
+        and sensed offsets (S, 2) (rows: lists of (x, y), not arrays)."""
         raise NotImplementedError
 
     def subscribe(self, session: zenoh.Session) -> list[zenoh.Subscriber[None]]:
@@ -347,12 +347,13 @@ class MemberNode:
                                                  saturated=saturated)))
         self.ticks_done += 1
 
-    def _scan(self, odom: msgs.Odom) -> codec.FloatArray | None:
-        """This tick's offsets (S, 2): from the odometry if carried, else a sense query."""
+    def _scan(self, odom: msgs.Odom) -> control.Rows | None:
+        """This tick's offsets (S, 2) as rows: from the odometry if carried, else a sense
+        query."""
         if not self._uses_scan:
-            return np.zeros((0, 2))
+            return []
         if odom.scan is not None:
-            return codec.offsets_array(odom.scan)
+            return codec.offset_rows(odom.scan)
         for reply in self._querier.get(parameters=f"tick={odom.tick}"):
             if reply.ok is None:
                 continue
@@ -365,17 +366,16 @@ class MemberNode:
                 continue
             if self.mode == "lockstep" and scan.tick != odom.tick:
                 continue
-            return codec.offsets_array(scan.offsets)
+            return codec.offset_rows(scan.offsets)
         return None
 
     def _command(self, odom: msgs.Odom,
-                 offsets: codec.FloatArray) -> tuple[codec.FloatArray, float, bool]:
-        q_i = np.array([odom.x, odom.y])
+                 offsets: control.Rows) -> tuple[codec.FloatArray, float, bool]:
         with self._lock:
-            known = [nb.pose for nb in self._nbrs.values() if nb.pose is not None]
-        nbr_q = np.array([[p.x, p.y] for p in known]).reshape(-1, 2)
-        return control.robot_command(self.law(q_i, nbr_q, offsets), odom.theta,
-                                     self.kinematics, self._max_speed, self._max_turn_rate)
+            nbr_q = [(nb.pose.x, nb.pose.y) for nb in self._nbrs.values() if nb.pose is not None]
+        return control.robot_command(self.law(np.array([odom.x, odom.y]), nbr_q, offsets),
+                                     odom.theta, self.kinematics, self._max_speed,
+                                     self._max_turn_rate)
 
     def close(self) -> None:
         """Undeclare everything; the caller closes the session."""

@@ -11,8 +11,9 @@ Both satisfy the paper's requirements 1)-4): a function of β, V → ∞ as β �
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -21,6 +22,16 @@ __all__ = ["FloatArray", "Potential", "log_barrier_rho", "log_barrier_value", "p
            "paper_rho", "paper_value"]
 
 FloatArray = npt.NDArray[np.float64]
+F = TypeVar("F", float, FloatArray)
+
+
+# ρ inside the cut-off, one formula for an array (rho) and for one pair (Potential.rho_one).
+def _log_barrier_rho_inside(b: F, d2: float, k: float) -> F:
+    return k * (1.0 / d2 - 1.0 / b)
+
+
+def _paper_rho_inside(b: F, d2: float, a: float) -> F:
+    return -a * (d2 - 3.0 * b) / (b * b * (d2 - b) ** 3)
 
 
 def log_barrier_value(beta: FloatArray, d: float, k: float) -> FloatArray:
@@ -41,7 +52,7 @@ def log_barrier_rho(beta: FloatArray, d: float, k: float) -> FloatArray:
     inside = beta < d2
     b = np.where(inside, beta, d2)
     with np.errstate(divide="ignore"):
-        r = k * (1.0 / d2 - 1.0 / b)
+        r = _log_barrier_rho_inside(b, d2, k)
     return np.where(inside, r, 0.0)
 
 
@@ -70,7 +81,7 @@ def paper_rho(beta: FloatArray, d: float, h: float) -> FloatArray:
     inside = beta < cut
     b = np.where(inside, beta, cut)
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = -paper_a(d, h) * (d2 - 3.0 * b) / (b * b * (d2 - b) ** 3)
+        r = _paper_rho_inside(b, d2, paper_a(d, h))
     return np.where(inside, r, 0.0)
 
 
@@ -99,6 +110,18 @@ class Potential:
         if self.kind == "log_barrier":
             return log_barrier_rho(beta, self.d, self.gain)
         return paper_rho(beta, self.d, self.gain)
+
+    def rho_one(self, beta: float) -> float:
+        """ρ(β) of one pair, in plain floats (the per-agent law's: numpy's cost per call on
+        a handful of pairs outweighed the arithmetic). −inf at β = 0, as :meth:`rho`."""
+        d2 = self.d * self.d
+        if self.kind == "log_barrier":
+            if beta >= d2:
+                return 0.0
+            return _log_barrier_rho_inside(beta, d2, self.gain) if beta > 0.0 else -math.inf
+        if beta >= d2 / 3.0:
+            return 0.0
+        return _paper_rho_inside(beta, d2, paper_a(self.d, self.gain)) if beta > 0.0 else -math.inf
 
     def rho_prime(self, beta: FloatArray, rel_step: float = 1e-6) -> FloatArray:
         """∂ρ/∂β by a central difference (used only for the stiffness estimate)."""
