@@ -398,7 +398,7 @@ class WorldNode:
                          "" if truth_ok else " and the observer")
 
     def _publish_odom(self, i: int, grid: SpatialGrid) -> None:
-        scan = grid.offsets(i) if self._scan_in_odom else None
+        scan = grid.offset_rows(i) if self._scan_in_odom else None
         msg = codec.odom(i, self.tick, self.tick * self._dt, self.q[i], float(self.theta[i]),
                          scan)
         payload = codec.encode(msg)

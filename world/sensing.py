@@ -23,6 +23,9 @@ class SpatialGrid:
         self._members: dict[tuple[int, int], list[int]] = {}
         for i, c in enumerate(self._cell_of):
             self._members.setdefault(c, []).append(i)
+        # Queries in plain floats: a cell holds a handful of bodies, and numpy's cost per call
+        # (six calls a query) was most of the world's share of a lockstep tick (BENCHMARKS.md).
+        self._pts: list[list[float]] = q.tolist()
 
     def _candidates(self, i: int) -> list[int]:
         cx, cy = self._cell_of[i]
@@ -32,18 +35,31 @@ class SpatialGrid:
                 out.extend(self._members.get((cx + dx, cy + dy), ()))
         return out
 
+    def _near(self, i: int) -> tuple[list[int], list[tuple[float, float]]]:
+        """(j, and q_j − q_i) of every j ≠ i within d, ascending j."""
+        xi, yi = self._pts[i]
+        near: list[int] = []
+        rows: list[tuple[float, float]] = []
+        for j in sorted(self._candidates(i)):
+            x, y = self._pts[j]
+            dx, dy = x - xi, y - yi
+            if j != i and dx * dx + dy * dy <= self._d2:
+                near.append(j)
+                rows.append((dx, dy))
+        return near, rows
+
     def near(self, i: int) -> IntArray:
         """Indices j ≠ i with ‖q_j − q_i‖ ≤ d, ascending."""
-        cand = np.array(sorted(j for j in self._candidates(i) if j != i), dtype=np.intp)
-        if cand.size == 0:
-            return cand
-        off = self.q[cand] - self.q[i]
-        return cand[np.einsum("ij,ij->i", off, off) <= self._d2]
+        return np.array(self._near(i)[0], dtype=np.intp)
 
     def offsets(self, i: int) -> FloatArray:
         """The scan of agent i: offsets q_j − q_i (S, 2) [m] of every body within d, ordered
         by index (anonymous: no ids leave the world)."""
-        return np.asarray(self.q[self.near(i)] - self.q[i], dtype=np.float64)
+        return np.array(self._near(i)[1], dtype=np.float64).reshape(-1, 2)
+
+    def offset_rows(self, i: int) -> list[tuple[float, float]]:
+        """:meth:`offsets` as (x, y) rows, for a message."""
+        return self._near(i)[1]
 
     def pairs(self) -> IntArray:
         """Every ordered pair (i, j), i ≠ j, within d, (P, 2)."""
