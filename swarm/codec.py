@@ -27,7 +27,6 @@ __all__ = [
     "encode",
     "odom",
     "offset_rows",
-    "offsets_array",
     "pose",
     "scan",
     "truth",
@@ -144,11 +143,6 @@ def odom(agent_id: int, tick: int, time: float, p: FloatArray, theta: float,
 def scan(agent_id: int, tick: int, time: float, offsets: FloatArray) -> msgs.Scan:
     """A Scan from offsets (S, 2) [m]."""
     return msgs.Scan(msgs.SCHEMA, agent_id, tick, float(time), offsets.ravel().tolist())
-
-
-def offsets_array(flat: list[float]) -> FloatArray:
-    """(S, 2) offsets from a flat list."""
-    return np.asarray(flat, dtype=np.float64).reshape(-1, 2)
 
 
 def offset_rows(flat: list[float]) -> list[tuple[float, float]]:

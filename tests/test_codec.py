@@ -98,10 +98,13 @@ def test_codec_helpers_from_numpy_round_trip() -> None:
     assert (cmd.vx, cmd.vy, cmd.wz, cmd.saturated) == (0.1, 0.2, 0.5, True)
     offs = np.array([[0.1, 0.2], [-0.3, 0.4]])
     scan = codec.decode(codec.encode(codec.scan(1, 2, 0.02, offs)), msgs.Scan)
-    assert np.array_equal(codec.offsets_array(scan.offsets), offs)
+    rows = [(0.1, 0.2), (-0.3, 0.4)]
+    assert codec.offset_rows(scan.offsets) == rows
     odom = codec.decode(codec.encode(codec.odom(1, 2, 0.02, p, 0.1, offs)), msgs.Odom)
     assert odom.scan is not None
-    assert np.array_equal(codec.offsets_array(odom.scan), offs)
+    assert codec.offset_rows(odom.scan) == rows
+    by_rows = codec.decode(codec.encode(codec.odom(1, 2, 0.02, p, 0.1, rows)), msgs.Odom)
+    assert by_rows.scan == odom.scan                  # rows or an array: the same message
     assert codec.odom(1, 2, 0.02, p, 0.1).scan is None
     q = np.array([[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]])
     u = -q

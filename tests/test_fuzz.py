@@ -656,7 +656,7 @@ def test_fuzz_member_sense_reply_path_counts_every_reject(router: str, client: z
             assert added == expect(reason)
             if scan is not None and scan.tick == 7:
                 assert offsets is not None
-                assert np.array_equal(offsets, codec.offsets_array(scan.offsets))
+                assert offsets == codec.offset_rows(scan.offsets)   # exactly the reply's
             else:
                 assert offsets is None             # nothing usable: the world retransmits
 

@@ -115,7 +115,7 @@ def test_world_serves_the_range_scan_of_the_asking_robot(
         scan = codec.decode(replies[0].ok.payload.to_bytes(), msgs.Scan, agent_id=1)
         expected = SpatialGrid(sc.positions, sc.potential.d).offsets(1)
         assert scan.tick == 0
-        np.testing.assert_array_equal(codec.offsets_array(scan.offsets), expected)
+        assert codec.offset_rows(scan.offsets) == [tuple(r) for r in expected.tolist()]
         assert len(expected) == 2                  # both others are within d of agent 1
     finally:
         world.close()
