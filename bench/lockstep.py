@@ -16,7 +16,10 @@ start barrier to the last tick, so process start-up is excluded). Variants:
   app, net). Set in the launcher's environment, so it reaches the embedded router too (a
   user's ZENOH_RUNTIME wins everywhere), which otherwise has 2 RX workers;
 * ``rx-workers-2``: ``ZENOH_RUNTIME="(rx: (worker_threads: 2))"`` (zenoh's default),
-  likewise everywhere.
+  likewise everywhere;
+* ``--tree DIR`` adds a variant ``tree DIR``: the default run from another source tree (a
+  ``git worktree`` of an earlier commit), started as ``python -m launch`` in DIR so that its
+  packages shadow this tree's: before/after comparisons in the same minutes.
 
 Runs of the variants are interleaved (round robin) so slow drift of the machine spreads over
 all of them. Each run also reports the CPU time other processes used meanwhile (machine busy
@@ -61,7 +64,9 @@ def run_distributed(variant: str, timeout_s: float, keep: bool = False) -> dict[
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     env.update(spec["env"])
     env["PYTHONUNBUFFERED"] = "1"
-    cmd = [*c.zswarm_cmd(), "run", str(c.SCENARIO), "--mode", "lockstep", "--out", str(tmp),
+    cwd = spec.get("cwd", c.ROOT)
+    launcher = c.zswarm_cmd() if cwd == c.ROOT else [sys.executable, "-m", "launch"]
+    cmd = [*launcher, "run", str(c.SCENARIO), "--mode", "lockstep", "--out", str(tmp),
            "--namespace", ns, "--sense", spec["sense"], "--timeout", str(timeout_s),
            "--progress", "5"]
     result: dict[str, Any] = {"variant": variant, "namespace": ns, "out": str(tmp)}
@@ -71,7 +76,7 @@ def run_distributed(variant: str, timeout_s: float, keep: bool = False) -> dict[
     with (tmp / "launcher.out").open("wb") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True, env=env,
-                                cwd=c.ROOT)
+                                cwd=cwd)
         try:
             proc.wait(timeout=timeout_s + 30)
         except subprocess.TimeoutExpired:
@@ -218,12 +223,18 @@ def main(argv: list[str] | None = None) -> int:
                         "the machine is disturbed: dropped and re-run")
     p.add_argument("--extra-runs", type=int, default=3,
                    help="at most this many re-runs of disturbed runs")
+    p.add_argument("--tree", type=Path, action="append", default=[],
+                   help="also run the default from this source tree (repeatable)")
     p.add_argument("--keep", action="store_true", help="keep each run's output folder")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     args = p.parse_args(argv)
     gate = ({"load_at_start": c.load_now(), "waited_s": 0.0} if args.no_load_wait
             else c.wait_for_quiet())
-    res = measure(args.repeats, args.timeout, args.variants.split(","), args.keep,
+    variants = args.variants.split(",")
+    for tree in args.tree:
+        VARIANTS[f"tree {tree}"] = {"sense": "odom", "env": {}, "cwd": tree.resolve()}
+        variants.append(f"tree {tree}")
+    res = measure(args.repeats, args.timeout, variants, args.keep,
                   max_others=args.max_others, extra_runs=args.extra_runs)
     res["load"] = gate
     ticks = next(iter(res["summary"].values()))["ticks"]
