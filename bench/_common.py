@@ -105,7 +105,7 @@ def unique_ns(prefix: str) -> str:
 def zswarm_cmd() -> list[str]:
     """The ``zswarm`` console script of this interpreter's venv (same Python)."""
     exe = Path(sys.executable).parent / "zswarm"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "launch"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "zswarm"]
 
 
 # ---- processes --------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 Layering: ``swarm`` imports numpy, msgspec and zenoh only, never a sibling package.
 ``agent``, ``leader``, ``world`` and ``observer`` import ``swarm`` and never each other;
-``launch`` is the composition root and may import everything. ``tests/test_layering.py``
+``zswarm`` is the composition root and may import everything. ``tests/test_layering.py``
 enforces this.
 
 Modules: ``msgs`` and ``codec`` (wire messages), ``keys`` (every key expression), ``potentials``

@@ -87,7 +87,7 @@ def run_process(args: argparse.Namespace, who: str,
     except ScenarioError as exc:
         print(f"zswarm: {exc}", file=sys.stderr)
         return 2
-    # Set by zswarm run for its children only (see launch.supervise).
+    # Set by zswarm run for its children only (see zswarm.supervise).
     launcher = os.environ.get("ZSWARM_LAUNCHER_PID")
     parent = ParentWatch(int(launcher) if launcher and launcher.isdigit() else None)
     try:

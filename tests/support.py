@@ -60,7 +60,7 @@ class Zswarm:
 
     def start(self, *args: str, env: dict[str, str] | None = None,
               cwd: Path = ROOT) -> subprocess.Popen[str]:
-        proc = subprocess.Popen([sys.executable, "-m", "launch", *args], cwd=cwd,
+        proc = subprocess.Popen([sys.executable, "-m", "zswarm", *args], cwd=cwd,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 start_new_session=True, env={**os.environ, "CI": "1",
                                                              **(env or {})})

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from support import SCENARIOS, Zswarm, lines_once_alive, processes_with
 
-from launch.cli import LOOPBACK_ROUTER_RUNTIME, ROUTER_RUNTIME, router_runtime, warn_stiffness
+from zswarm.cli import LOOPBACK_ROUTER_RUNTIME, ROUTER_RUNTIME, router_runtime, warn_stiffness
 from swarm.scenario import load_scenario, parse_scenario
 
 # The paper's Fig. 1 parameters: d^2 = 1e-5, h = 1, a = (4/27) 1e-15, agents micrometres apart.
@@ -94,7 +94,7 @@ def _thread_names(pid: int) -> list[str]:
 
 def _role(pid: int) -> str:
     argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
-    return "launcher" if argv[1:4] == ["-m", "launch", "run"] else argv[2]
+    return "launcher" if argv[1:4] == ["-m", "zswarm", "run"] else argv[2]
 
 
 @pytest.mark.parametrize("user_runtime", [None, "(rx: (worker_threads: 1))"],

@@ -21,7 +21,7 @@ import pytest
 import zenoh
 from support import ROOT, Zswarm, wait_until
 
-from launch.cli import build_parser
+from zswarm.cli import build_parser
 from swarm import keys
 from swarm.bus import config_from_args, zenoh_config
 

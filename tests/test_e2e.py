@@ -197,12 +197,32 @@ def test_run_refuses_a_bad_scenario_before_starting(zswarm: Zswarm, tmp_path: Pa
     assert not (tmp_path / "never").exists()
 
 
-@pytest.mark.parametrize("package", ["agent", "world", "observer", "launch"])
+@pytest.mark.parametrize("package", ["agent", "world", "observer", "zswarm"])
 def test_every_process_package_runs_as_a_module(package: str) -> None:
     r = subprocess.run([os.sys.executable, "-m", package, "--help"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "usage:" in r.stdout
+
+
+def test_zswarm_runs_with_a_package_named_launch_first_on_the_path(
+        tmp_path: Path, namespace: str) -> None:
+    """Where ROS 2 is sourced, its own ``launch`` package is on PYTHONPATH: the ``zswarm``
+    console script (and every process it starts) must not import it."""
+    shadow = tmp_path / "ros" / "launch"
+    shadow.mkdir(parents=True)
+    (shadow / "__init__.py").write_text("raise ImportError('this is ROS 2 launch')\n")
+    exe = Path(os.sys.executable).with_name("zswarm")
+    assert exe.exists(), exe
+    env = {**os.environ, "CI": "1", "PYTHONPATH": str(tmp_path / "ros")}
+    out = tmp_path / "run"
+    r = subprocess.run([str(exe), "run", FIG1, "--duration", "0.5", "--out", str(out),
+                        "--namespace", namespace], capture_output=True, text=True,
+                       timeout=120, env=env)
+    report = read_report(out)              # half a second: not converged yet, but complete
+    assert r.returncode == (0 if report["passed"] else 1), r.stdout + r.stderr
+    assert report["complete"] and report["ticks"] == 51, report
+    assert "verdict:" in r.stdout
 
 
 @pytest.mark.parametrize("from_configs", [False, True], ids=["scenario", "agent-config"])

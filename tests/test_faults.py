@@ -114,7 +114,7 @@ def pid_of(ns: str, package: str, agent_id: int | None = None) -> int:
             argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
         except OSError:
             continue
-        if argv[1:3] != ["-m", package] and argv[1:4] != ["-m", "launch", package]:
+        if argv[1:3] != ["-m", package] and argv[1:4] != ["-m", "zswarm", package]:
             continue
         if agent_id is None or ("--id" in argv and argv[argv.index("--id") + 1]
                                 == str(agent_id)):

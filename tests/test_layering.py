@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ["swarm", "agent", "leader", "world", "observer", "launch"]
+PACKAGES = ["swarm", "agent", "leader", "world", "observer", "zswarm"]
 PROCESS_PACKAGES = {"agent", "leader", "world", "observer"}
 SWARM_THIRD_PARTY = {"numpy", "msgspec", "zenoh"}
 
@@ -55,7 +55,7 @@ def _violations(rule: str) -> list[str]:
 def _forbidden(rule: str, package: str, name: str) -> bool:
     if rule == "process":
         return package in PROCESS_PACKAGES and name != package and (
-            name in PROCESS_PACKAGES or name == "launch")
+            name in PROCESS_PACKAGES or name == "zswarm")
     if rule == "swarm-leaf":
         return package == "swarm" and name in set(PACKAGES) - {"swarm"}
     if rule == "rerun":
@@ -70,7 +70,7 @@ def _forbidden(rule: str, package: str, name: str) -> bool:
 
 
 def test_layering_scan_finds_the_packages() -> None:
-    for package in ["swarm", "agent", "world", "observer", "launch"]:
+    for package in ["swarm", "agent", "world", "observer", "zswarm"]:
         assert any(p == package for p, _ in MODULES.values()), package
     assert "swarm/control.py" in MODULES
     assert "numpy" in MODULES["swarm/control.py"][1]
@@ -92,12 +92,12 @@ def test_layering_scanner_sees_every_import_form() -> None:
 
 @pytest.mark.parametrize(("rule", "package", "name", "forbidden"), [
     ("process", "agent", "world", True),
-    ("process", "world", "launch", True),
+    ("process", "world", "zswarm", True),
     ("process", "observer", "observer", False),
-    ("process", "launch", "world", False),      # launch is the composition root
+    ("process", "zswarm", "world", False),      # zswarm is the composition root
     ("swarm-leaf", "swarm", "agent", True),
     ("swarm-leaf", "swarm", "swarm", False),
-    ("rerun", "launch", "rerun", True),
+    ("rerun", "zswarm", "rerun", True),
     ("rerun", "observer", "rerun", False),
     ("agent-deps", "agent", "scipy", True),
     ("swarm-deps", "swarm", "scipy", True),
@@ -109,7 +109,7 @@ def test_layering_rules_classify(rule: str, package: str, name: str, forbidden: 
     assert _forbidden(rule, package, name) is forbidden
 
 
-def test_layering_process_packages_never_import_each_other_or_launch() -> None:
+def test_layering_process_packages_never_import_each_other_or_zswarm() -> None:
     assert _violations("process") == []
 
 

@@ -118,7 +118,7 @@ class LanRun:
     def _start(self, name: str, host: int, *args: str, env: dict[str, str] | None = None
                ) -> None:
         self.procs[name] = self.bed.spawn(
-            host, sys.executable, "-m", "launch", *args, log=self.logs / f"{name}.log",
+            host, sys.executable, "-m", "zswarm", *args, log=self.logs / f"{name}.log",
             timeout_s=self.duration + 40, cwd=ROOT, env={"PYTHONUNBUFFERED": "1", **(env or {})})
 
     def start(self) -> Tap:

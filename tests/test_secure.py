@@ -19,8 +19,8 @@ import pytest
 import zenoh
 from support import ROOT, SCENARIOS, Zswarm, read_report, wait_until
 
-from launch import secure
-from launch.cli import main
+from zswarm import secure
+from zswarm.cli import main
 from swarm import keys
 from swarm.bus import zenoh_config
 from swarm.scenario import Scenario, load_scenario

@@ -33,7 +33,7 @@ from swarm.lifecycle import configure_logging, stop_on_signals
 from swarm.scenario import Scenario
 
 if TYPE_CHECKING:
-    from launch.secure import SecureDir
+    from zswarm.secure import SecureDir
 
 log = logging.getLogger("zswarm")
 
@@ -172,7 +172,7 @@ class _Presence:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from launch.supervise import Supervisor
+    from zswarm.supervise import Supervisor
 
     configure_logging("launch", args.log_level)
     scenario = _load(args)
@@ -258,7 +258,7 @@ def _restarted(args: argparse.Namespace, scenario: Scenario, sup: Any, child: An
                stop: threading.Event) -> bool:
     """``--restart on-failure``: start a child that failed again (the world and the observer
     with ``--resume``). False when it is not to be restarted (then the run fails)."""
-    from launch.supervise import RestartPolicy
+    from zswarm.supervise import RestartPolicy
     policy = RestartPolicy(args.restart, args.restart_limit)
     delay = policy.delay(child)
     if delay is None:
@@ -331,7 +331,7 @@ def _secure_dir(args: argparse.Namespace, scenario: Scenario) -> SecureDir | Non
     """``zswarm run --secure DIR``: the checked folder, or None without --secure."""
     if args.secure is None:
         return None
-    from launch.secure import SecureError, open_secure_dir
+    from zswarm.secure import SecureError, open_secure_dir
     if args.listen:
         raise ScenarioError(f"--listen and --secure: the router listens where "
                             f"{args.secure}/router.json5 says (zswarm secure --endpoint)")
@@ -344,7 +344,7 @@ def _secure_dir(args: argparse.Namespace, scenario: Scenario) -> SecureDir | Non
 # ---- zswarm secure ---------------------------------------------------------------------------
 def cmd_secure(args: argparse.Namespace) -> int:
     """Write the credentials, ACL (and certificates) of a swarm to ``--out DIR``."""
-    from launch import secure
+    from zswarm import secure
     scenario = _load(args)
     try:
         listen = secure.parse_endpoint(args.endpoint)
