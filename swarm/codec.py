@@ -104,7 +104,8 @@ def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
         raise Rejected("id_mismatch", f"{kind.__name__} says agent {msg_id}, key {agent_id}")
     if isinstance(msg, msgs.Truth):
         n = len(msg.theta)
-        if not (len(msg.q) == len(msg.u) == 2 * n and len(msg.saturated) == len(msg.alive) == n):
+        if not (len(msg.q) == len(msg.u) == 2 * n and len(msg.saturated) == len(msg.alive) == n
+                and len(msg.stale) in (0, n)):
             raise Rejected("shape", "Truth arrays disagree in length")
     if (isinstance(msg, msgs.Scan) and len(msg.offsets) % 2) or (
         isinstance(msg, msgs.Odom) and msg.scan is not None and len(msg.scan) % 2
@@ -152,11 +153,13 @@ def offset_rows(flat: list[float]) -> list[tuple[float, float]]:
 
 def truth(tick: int, time: float, q: FloatArray, theta: FloatArray, u: FloatArray,
           saturated: npt.NDArray[np.bool_], alive: npt.NDArray[np.bool_], *,
-          final: bool = False) -> msgs.Truth:
-    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated and alive (N,)."""
+          final: bool = False, stale: npt.NDArray[np.bool_] | None = None) -> msgs.Truth:
+    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated, alive and stale (N,)
+    (``stale`` None or all false: sent empty)."""
+    held = [] if stale is None or not stale.any() else [bool(s) for s in stale]
     return msgs.Truth(msgs.SCHEMA, tick, float(time), q.ravel().tolist(), theta.tolist(),
                       u.ravel().tolist(), [bool(s) for s in saturated],
-                      [bool(a) for a in alive], final)
+                      [bool(a) for a in alive], final, held)
 
 
 def truth_arrays(msg: msgs.Truth) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -80,7 +80,9 @@ class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth")
     """Ground truth at one tick: state q_k and the commands u_k applied from it.
 
     ``q`` and ``u`` are flat ``(2N,)``; ``theta`` is ``(N,)``; ``alive`` and ``saturated`` are
-    per robot. ``final`` marks the last tick of the run.
+    per robot. ``final`` marks the last tick of the run. ``stale`` (per robot, or empty:
+    none) marks a robot the world holds because its pose is too old (a robot bridge whose
+    robot stopped reporting); its ``q`` is the last pose seen.
     """
 
     schema: int
@@ -92,6 +94,7 @@ class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth")
     saturated: list[bool]
     alive: list[bool]
     final: bool = False
+    stale: list[bool] = []
 
 
 class Goal(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="goal"):

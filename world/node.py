@@ -1,7 +1,9 @@
-"""WorldNode: the simulated physical world on zenoh.
+"""WorldNode: the world's contract on zenoh, over a plant (``world.plant``).
 
-Integrates each robot's kinematics from its latest command, publishes each robot's odometry
-to that robot only, serves range sensing on ``{ns}/sense/{i}``, and publishes ground truth.
+Drives the plant (the simulator, or a bridge to real robots) from each robot's latest
+command, publishes each robot's odometry to that robot only, serves range sensing on
+``{ns}/sense/{i}`` from the observed poses, and publishes ground truth. Agents, leader and
+observer cannot tell one plant from another.
 
 Start barrier: nothing moves until every expected agent's liveliness token is present, every
 odometry publisher and the truth publisher have a matching subscriber.
@@ -13,8 +15,11 @@ tick steps the world and sends the next odometry from its own callback (puts onl
 a tick costs no hand-off to the loop's thread; the loop retransmits and follows liveliness.
 A tick whose messages would not fit in zenoh's send queue is stepped on the loop's thread
 instead (``INLINE_BURST_MAX``).
-realtime: every dt of wall time, integrate from each robot's latest command (zero once older
-than ``cmd_timeout_s``: the motor driver's watchdog stops the robot), then publish.
+realtime: every dt of wall time, apply each robot's latest command (zero once older than
+``cmd_timeout_s``: the motor driver's watchdog stops the robot, and zero for a robot whose
+pose the plant reports stale), let the plant advance where it steps, then publish. A plant
+that cannot step (real robots) runs in realtime only. Every robot is commanded zero when the
+run ends and at close.
 
 Faults (README "Faults and stale data"): the state is persisted (``state_path``, see
 ``world.state``) and a world built with ``resume`` goes on from it; the last ``history_s`` of
@@ -38,10 +43,10 @@ import zenoh
 from swarm import codec, keys, msgs
 from swarm.bus import Inbox, StatsReporter, direct, stream_congestion, undeclare_all
 from swarm.drops import DropCounter
-from swarm.errors import Rejected
+from swarm.errors import Rejected, ScenarioError
 from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
-from world.kinematics import single_integrator_step, unicycle_step
+from world.plant import Plant, SimPlant
 from world.sensing import SpatialGrid
 from world.state import StateWriter, WorldState, snapshot
 
@@ -79,6 +84,11 @@ class WorldNode:
             ``world.state.STATE_PERIOD_S`` and at close); None: not persisted.
         resume: a persisted state to go on from (realtime): its tick, time and poses.
         history_s: keep this much of the latest truth for ``{ns}/world/history`` [s].
+        plant: the robots (default: the simulator of ``scenario``, from ``resume``'s poses
+            if given); the node closes it.
+
+    Raises:
+        ScenarioError: lockstep with a plant that cannot step on demand.
     """
 
     def __init__(self, scenario: Scenario, session: zenoh.Session,
@@ -86,12 +96,13 @@ class WorldNode:
                  expect_observer: bool = True, cmd_timeout_s: float | None = None,
                  retransmit_s: float = 0.25, state_path: Path | None = None,
                  resume: WorldState | None = None, history_s: float = 30.0,
-                 inline_burst_max: int = INLINE_BURST_MAX) -> None:
+                 inline_burst_max: int = INLINE_BURST_MAX, plant: Plant | None = None) -> None:
+        if plant is not None and mode == "lockstep" and not plant.steps:
+            raise ScenarioError("--mode lockstep: these robots cannot be stepped on demand; "
+                                "a bridge to real robots runs in realtime only")
         self.scenario, self.mode, self._session = scenario, mode, session
         ns = self._ns = scenario.namespace
         n = self.n = scenario.n
-        self.q = scenario.positions.copy()
-        self.theta = scenario.headings.copy()
         self._unicycle = scenario.kinematics == "unicycle"
         self._dt = scenario.run.dt
         self._scan_in_odom, self._expect_observer = scan_in_odom, expect_observer
@@ -100,8 +111,14 @@ class WorldNode:
         self.tick = 0
         self.resumed = resume is not None
         if resume is not None:
-            self.q, self.theta = resume.arrays()
             self.tick = resume.tick
+        if plant is None:
+            plant = SimPlant.of(scenario, *(resume.arrays() if resume is not None else ()))
+        self._plant = plant
+        seen = plant.observe()
+        self.q, self.theta, self.pose_fresh = seen.q, seen.theta, seen.fresh
+        self._stale_since = np.full(n, np.nan)     # wall time a robot's pose went stale
+        self.pose_stale_events = 0
         self._history: deque[tuple[int, bytes]] = deque(
             maxlen=max(1, round(history_s / self._dt)))
         self._lost_at: dict[int, float] = {}       # robot -> wall time its token went
@@ -366,6 +383,7 @@ class WorldNode:
             truth_ok = not self.observer_alive or self._truth_pub.matching_status.matching
             if odom_ok and truth_ok:
                 break
+        self._observe()
         log.warning("world: resumed at tick %d (t = %.2f s) with robots %s present%s",
                     self.tick, self.tick * self._dt, sorted(np.flatnonzero(self.alive).tolist()),
                     "" if self.observer_alive else "; no observer")
@@ -383,19 +401,23 @@ class WorldNode:
             odom_ok = all(p.matching_status.matching for p in self._odom_pubs)
             truth_ok = not self._expect_observer or (
                 self.observer_alive and self._truth_pub.matching_status.matching)
-            if self.alive.all() and odom_ok and truth_ok:
+            no_pose = self._plant.missing()
+            if self.alive.all() and odom_ok and truth_ok and not no_pose:
+                self._observe()
                 log.info("world: all %d robots and the observer present; starting", self.n)
                 return
             now = time.monotonic()
+            poses = f", robots without a pose {no_pose}" if no_pose else ""
             if now >= deadline:
                 missing = [i for i in range(self.n) if not self.alive[i]]
                 raise BarrierTimeout(f"world: start barrier timed out: agents missing "
-                                     f"{missing}, observer {'ok' if truth_ok else 'missing'}")
+                                     f"{missing}, observer {'ok' if truth_ok else 'missing'}"
+                                     f"{poses}")
             if now - last_report > 5.0:
                 last_report = now
-                log.info("world: waiting for agents %s%s",
+                log.info("world: waiting for agents %s%s%s",
                          [i for i in range(self.n) if not self.alive[i]],
-                         "" if truth_ok else " and the observer")
+                         "" if truth_ok else " and the observer", poses)
 
     def _publish_odom(self, i: int, grid: SpatialGrid) -> None:
         scan = grid.offset_rows(i) if self._scan_in_odom else None
@@ -408,7 +430,8 @@ class WorldNode:
     def _truth(self, final: bool) -> bytes:
         """truth_k, encoded (hold the lock: it reads the commands callbacks write)."""
         return codec.encode(codec.truth(self.tick, self.tick * self._dt, self.q, self.theta,
-                                        self._u, self._sat, self.alive, final=final))
+                                        self._u, self._sat, self.alive, final=final,
+                                        stale=~self.pose_fresh))
 
     def run(self, *, start_timeout_s: float = 120.0, parent: ParentWatch | None = None) -> int:
         """Barrier, then the whole run, then serve until stopped. Returns the exit status."""
@@ -438,6 +461,7 @@ class WorldNode:
         wall = time.monotonic() - t0
         log.info("world: %d ticks in %.2f s (%.0f ticks/s)", self.tick, wall,
                  self.tick / wall if wall > 0 else 0.0)
+        self._plant.stop_all()                     # the run is over: every robot to zero
         if self.mode == "realtime":
             log.info("world: the watchdog stopped a robot %d times, %d of them for one tick",
                      self.watchdog_stops, self.brief_stops)
@@ -498,22 +522,52 @@ class WorldNode:
                 self._send_odom(self._snapshot())
 
     def _step(self, still: npt.NDArray[np.bool_], *, final: bool) -> bool:
-        """Zero the commands of the ``still`` robots, publish truth_k, and unless ``final``
-        integrate one period. Returns whether the run goes on."""
+        """Zero the commands of the ``still`` robots (and of those whose pose is stale),
+        publish truth_k, and unless ``final`` apply the commands and let the plant advance
+        one period; then observe. Returns whether the run goes on."""
         with self._lock:
-            still = still | ~self.alive            # (a token may have gone since)
+            still = still | ~self.alive | ~self.pose_fresh   # (a token may have gone since)
             self._u[still] = 0.0
             self._sat[still] = False
             truth = self._truth(final=final)
             self._history.append((self.tick, truth))
             self._burst += len(truth)
+            u = self._u.copy()
         self._truth_pub.put(truth)                 # outside the lock: put may block
+        if final:
+            self._plant.stop_all()
+        else:
+            self._plant.apply(u)
+            if self._plant.steps:
+                self._plant.advance(self._dt)
         with self._lock:
-            self._published = (self.tick, self.q, self.theta)   # integrating makes new arrays
-            if not final:
-                self._integrate()
+            self._published = (self.tick, self.q, self.theta)   # observing makes new arrays
             self.tick += 1
+        if not final:
+            self._observe()
         return not final
+
+    def _observe(self) -> None:
+        """The plant's poses become q_k; a robot whose pose went stale (or fresh again) gets
+        one log line with the wall time."""
+        seen = self._plant.observe()
+        with self._lock:
+            self.q, self.theta = seen.q, seen.theta
+            changed = seen.fresh != self.pose_fresh
+            self.pose_fresh = seen.fresh
+        if not changed.any():
+            return
+        now = time.time()
+        for i in np.flatnonzero(changed):
+            if not seen.fresh[i]:
+                self._stale_since[i] = now
+                self.pose_stale_events += 1
+                log.warning("world: robot %d's pose is stale at tick %d; holding it (commanded "
+                            "zero) at its last pose (%.3f, %.3f) (wall %.6f)", i, self.tick,
+                            seen.q[i, 0], seen.q[i, 1], now)
+            else:
+                log.warning("world: robot %d's pose is fresh again at tick %d after %.2f s "
+                            "(wall %.6f)", i, self.tick, now - self._stale_since[i], now)
 
     def _state(self) -> WorldState:
         """The state to persist (on the state writer's thread): that of the last truth
@@ -545,17 +599,11 @@ class WorldNode:
             self._publish_odom(int(i), grid)
         return True
 
-    def _integrate(self) -> None:
-        """One period dt of every robot's kinematics from its held command (hold the lock)."""
-        run = self.scenario.run
-        if self._unicycle:
-            self.q, self.theta = unicycle_step(self.q, self.theta, self._u[:, 0],
-                                               self._u[:, 1], self._dt, run.max_speed,
-                                               run.max_turn_rate)
-        else:
-            self.q = single_integrator_step(self.q, self._u, self._dt, run.max_speed)
-
     def close(self) -> None:
+        try:
+            self._plant.stop_all()                 # on every way out, before anything else
+        finally:
+            self._plant.close()
         undeclare_all(self._token, *self._subs, self._alive_sub, self._observer_sub,
                       self._sense, self._history_q)
         self._sense_thread.join(timeout=2.0)

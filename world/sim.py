@@ -17,7 +17,7 @@ from swarm.control import robot_command, saturate_all, single_integrator, single
 from swarm.goals import GoalPlan, leader_command
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
-from world.kinematics import single_integrator_step, unicycle_step
+from world.plant import SimPlant
 from world.sensing import SpatialGrid
 
 FloatArray = npt.NDArray[np.float64]
@@ -67,35 +67,28 @@ def unicycle_command(scenario: Scenario, q: FloatArray, theta: FloatArray,
 
 
 def simulate(scenario: Scenario) -> Trajectory:
-    """Run ``scenario`` for run.ticks periods.
-
-    Raises:
-        NotImplementedError: kinematics this simulator does not run yet.
-    """
+    """Run ``scenario`` for run.ticks periods, on the world's own plant (:class:`SimPlant`)."""
     run = scenario.run
     k_end, n = run.ticks, scenario.n
     q = np.empty((k_end + 1, n, 2))
     u = np.empty((k_end + 1, n, 2))
     sat = np.empty((k_end + 1, n), dtype=bool)
-    q[0] = scenario.positions
-    start = time.perf_counter()
     theta = np.empty((k_end + 1, n))
-    theta[0] = scenario.headings
+    start = time.perf_counter()
+    plant = SimPlant.of(scenario)
     plan = GoalPlan.from_leader(scenario.leader) if scenario.leader is not None else None
     unicycle = scenario.kinematics == "unicycle"
     for k in range(k_end + 1):
+        seen = plant.observe()
+        q[k], theta[k] = seen.q, seen.theta
         if unicycle:
             u[k], sat[k] = unicycle_command(scenario, q[k], theta[k], plan)
         else:
             u[k], sat[k] = swarm_command(scenario, q[k], plan)
         if k == k_end:
             break
-        if unicycle:
-            q[k + 1], theta[k + 1] = unicycle_step(q[k], theta[k], u[k, :, 0], u[k, :, 1],
-                                                   run.dt, run.max_speed, run.max_turn_rate)
-        else:
-            q[k + 1] = single_integrator_step(q[k], u[k], run.dt, run.max_speed)
-            theta[k + 1] = theta[k]
+        plant.apply(u[k])
+        plant.advance(run.dt)
     wall = time.perf_counter() - start
     t = np.arange(k_end + 1) * run.dt
     leader = scenario.leader.agent_id if scenario.leader is not None else -1
