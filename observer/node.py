@@ -309,7 +309,8 @@ class ObserverNode:
             edges=self.scenario.edges,
             leader=self.scenario.leader.agent_id if self.scenario.leader is not None else -1,
             alive=np.array([r.alive for r in rows], dtype=bool),
-            kinematics=self.scenario.kinematics)
+            kinematics=self.scenario.kinematics,
+            stale=np.array([r.stale or [False] * n for r in rows], dtype=bool))
 
     def run(self, *, timeout_s: float = 600.0, parent: ParentWatch | None = None) -> int:
         """Collect until the final tick (or stop, or ``timeout_s``), then write the files.

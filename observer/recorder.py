@@ -149,12 +149,12 @@ class Recorder:
 
 
 def write_trajectory(path: Path, traj: Trajectory) -> None:
-    """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive)."""
+    """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive, stale)."""
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, t=traj.t, q=traj.q, theta=traj.theta, u=traj.u,
                         edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
                         leader=np.int64(traj.leader), saturated=traj.saturated,
-                        alive=traj.alive)
+                        alive=traj.alive, stale=traj.stale)
     tmp.replace(path)
 
 

@@ -93,10 +93,14 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     # token gone) commands nothing, and a lockstep run whose robots all lost their tokens at
     # tick 0 "converged" with max |u| = 0 without moving. For a single integrator ‖f_i‖ is
     # ‖u_i‖ of a live robot, unsaturated; for a unicycle, v = ‖f‖² and ω do not measure it.
-    # The leader's own arrival is leader_at_goal's to judge.
+    # The leader's own arrival is leader_at_goal's to judge. A robot held at the end because
+    # its pose went stale (a bridge's robot that stopped reporting) is a fixed body for the
+    # others, which still descend V in their own coordinates: they are judged, it is not.
     resid = metrics.equilibrium_residual(q_end, edges, pot)
-    members = [j for j in range(n) if scenario.leader is None or j != scenario.leader.agent_id]
-    final_speed = float(resid[members].max())
+    held = [int(j) for j in np.flatnonzero(traj.stale[-1])]
+    members = [j for j in range(n) if (scenario.leader is None or j != scenario.leader.agent_id)
+               and j not in held]
+    final_speed = float(resid[members].max()) if members else 0.0
     converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
                        scenario.checks.converged_speed, measure="max |f_i| at the end")
     checks: dict[str, dict[str, Any]] = {
@@ -140,6 +144,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "sim_time": float(traj.t[-1]),
         "wall_s": float(wall_s),
         "components": comp_rows,
+        "held_at_end": held,
         **leader_info,
         "dropped": dropped or {},
         "dropped_total": int(sum(sum(d.values()) for d in (dropped or {}).values())),

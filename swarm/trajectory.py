@@ -15,7 +15,8 @@ FloatArray = npt.NDArray[np.float64]
 @dataclass
 class Trajectory:
     """t (K,) [s], q (K, N, 2) [m], theta (K, N) [rad], u (K, N, 2) the commands (vx, vy) or
-    (v, ω), saturated (K, N), alive (K, N), edges (E, 2), leader id or −1, wall time [s]."""
+    (v, ω), saturated (K, N), alive (K, N), edges (E, 2), leader id or −1, wall time [s];
+    stale (K, N): the robot was held because its pose was too old (a bridge's robot)."""
 
     t: FloatArray
     q: FloatArray
@@ -27,10 +28,13 @@ class Trajectory:
     wall_s: float = 0.0
     alive: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
     kinematics: str = "single_integrator"
+    stale: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
 
     def __post_init__(self) -> None:
         if self.alive.size == 0:
             self.alive = np.ones(self.saturated.shape, dtype=bool)
+        if self.stale.size == 0:
+            self.stale = np.zeros(self.saturated.shape, dtype=bool)
 
     @property
     def ticks(self) -> int:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from observer.report import build_report, speed_series
+from swarm import metrics
 from swarm.scenario import load_scenario
 from world.sim import simulate
 
@@ -39,3 +40,24 @@ def test_a_swarm_held_still_from_the_start_has_not_converged() -> None:
     assert not report["checks"]["converged"]["passed"]
     assert report["checks"]["converged"]["value"] > 100 * sc.checks.converged_speed
     assert not report["passed"]
+
+
+def test_a_robot_held_for_a_stale_pose_at_the_end_is_not_judged_converged_the_others_are() -> None:
+    """A bridge's robot that stopped reporting is held at its last pose: a fixed body for the
+    others. The check judges the others' residual and names the held one."""
+    sc = load_scenario(FIG1)
+    ran = simulate(sc)
+    moved = ran.q.copy()
+    moved[-1, 3] += (0.3, 0.0)                 # robot 3 away from its equilibrium place
+    resid = metrics.equilibrium_residual(moved[-1], sc.edges, sc.potential)
+    others = [j for j in range(sc.n) if j != 3]
+    assert resid[3] > resid[others].max()
+    report = build_report(sc, dataclasses.replace(ran, q=moved), "realtime", wall_s=0.0)
+    assert report["held_at_end"] == []
+    assert report["checks"]["converged"]["value"] == resid.max()
+    stale = np.zeros_like(ran.alive)
+    stale[-1, 3] = True
+    report = build_report(sc, dataclasses.replace(ran, q=moved, stale=stale), "realtime",
+                          wall_s=0.0)
+    assert report["held_at_end"] == [3]
+    assert report["checks"]["converged"]["value"] == resid[others].max()
