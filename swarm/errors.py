@@ -2,12 +2,13 @@
 
     ZswarmError
     ├── ScenarioError      a scenario file or override is invalid (CLI exit status 2)
+    ├── UsageError         options that cannot be honoured here (CLI exit status 2)
     └── Rejected           a wire message was refused (counted and dropped, never fatal)
 """
 
 from __future__ import annotations
 
-__all__ = ["Rejected", "ScenarioError", "ZswarmError"]
+__all__ = ["Rejected", "ScenarioError", "UsageError", "ZswarmError"]
 
 
 class ZswarmError(Exception):
@@ -16,6 +17,11 @@ class ZswarmError(Exception):
 
 class ScenarioError(ZswarmError, ValueError):
     """A scenario is invalid. The message is one line naming the file and the field."""
+
+
+class UsageError(ZswarmError):
+    """A command cannot run as asked (e.g. lockstep with robots that cannot be stepped, or a
+    missing optional extra). The message is one line saying what to do."""
 
 
 class Rejected(ZswarmError):

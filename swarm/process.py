@@ -17,7 +17,7 @@ from typing import Protocol, TypeVar
 import zenoh
 
 from swarm.bus import add_bus_args, config_from_args, use_client_runtime
-from swarm.errors import ScenarioError
+from swarm.errors import ScenarioError, UsageError
 from swarm.lifecycle import ParentWatch, configure_logging, stop_on_signals
 from swarm.scenario import AgentConfig, Scenario, load_scenario
 
@@ -84,7 +84,7 @@ def run_process(args: argparse.Namespace, who: str,
     configure_logging(who, args.log_level)
     try:
         scenario = load(args)
-    except ScenarioError as exc:
+    except (ScenarioError, UsageError) as exc:
         print(f"zswarm: {exc}", file=sys.stderr)
         return 2
     # Set by zswarm run for its children only (see zswarm.supervise).

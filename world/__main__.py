@@ -6,18 +6,20 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 from swarm.errors import ScenarioError
 from swarm.process import add_process_args, run_process, scenario_from_args
 from swarm.scenario import Scenario
 from world.node import WorldNode
+from world.plant import Plant
 from world.state import StateError, WorldState, load
 
 log = logging.getLogger("world")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="zswarm world", description="Run the simulated world.")
+def add_world_args(p: argparse.ArgumentParser) -> None:
+    """The flags of the world's contract, shared by the simulated world and every bridge."""
     add_process_args(p)
     p.add_argument("--sense", choices=["odom", "query"], default="odom",
                    help="odom: carry each robot's scan in its odometry (fast; the sense "
@@ -37,6 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "otherwise start from the scenario) instead of the start barrier")
     p.add_argument("--history", type=float, default=30.0, metavar="S",
                    help="serve the last S seconds of truth on {ns}/world/history")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="zswarm world", description="Run the simulated world.")
+    add_world_args(p)
     return p
 
 
@@ -64,23 +71,41 @@ def load_with_state(args: argparse.Namespace) -> tuple[Scenario, WorldState | No
         raise ScenarioError(str(exc)) from None
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def serve_world(args: argparse.Namespace, who: str, *,
+                plant_of: Any = None, check: Any = None) -> int:
+    """Load, then run a WorldNode over the plant ``plant_of(scenario)`` (default: the
+    simulator) until the run ends or a signal; ``check(scenario)`` may refuse the scenario
+    (raising ScenarioError or UsageError) before anything starts."""
     resume: list[WorldState | None] = []
 
     def load_args(a: argparse.Namespace) -> Scenario:
         scenario, state = load_with_state(a)
+        if check is not None:
+            check(scenario)
         resume.append(state)
         return scenario
 
+    def make(scenario: Scenario, session: Any) -> WorldNode:
+        plant: Plant | None = plant_of(scenario) if plant_of is not None else None
+        try:
+            return WorldNode(
+                scenario, session, scenario.run.mode, scan_in_odom=args.sense == "odom",
+                expect_observer=not args.no_observer, cmd_timeout_s=args.cmd_timeout,
+                state_path=args.state, resume=resume[0], history_s=args.history, plant=plant)
+        except BaseException:
+            if plant is not None:
+                plant.stop_all()
+                plant.close()
+            raise
+
     return run_process(
-        args, "world",
-        lambda scenario, session: WorldNode(
-            scenario, session, scenario.run.mode, scan_in_odom=args.sense == "odom",
-            expect_observer=not args.no_observer, cmd_timeout_s=args.cmd_timeout,
-            state_path=args.state, resume=resume[0], history_s=args.history),
+        args, who, make,
         lambda node, parent: node.run(start_timeout_s=args.start_timeout, parent=parent),
         load_args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return serve_world(build_parser().parse_args(argv), "world")
 
 
 if __name__ == "__main__":

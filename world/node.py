@@ -43,7 +43,7 @@ import zenoh
 from swarm import codec, keys, msgs
 from swarm.bus import Inbox, StatsReporter, direct, stream_congestion, undeclare_all
 from swarm.drops import DropCounter
-from swarm.errors import Rejected, ScenarioError
+from swarm.errors import Rejected, UsageError
 from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
 from world.plant import Plant, SimPlant
@@ -88,7 +88,7 @@ class WorldNode:
             if given); the node closes it.
 
     Raises:
-        ScenarioError: lockstep with a plant that cannot step on demand.
+        UsageError: lockstep with a plant that cannot step on demand.
     """
 
     def __init__(self, scenario: Scenario, session: zenoh.Session,
@@ -98,7 +98,7 @@ class WorldNode:
                  resume: WorldState | None = None, history_s: float = 30.0,
                  inline_burst_max: int = INLINE_BURST_MAX, plant: Plant | None = None) -> None:
         if plant is not None and mode == "lockstep" and not plant.steps:
-            raise ScenarioError("--mode lockstep: these robots cannot be stepped on demand; "
+            raise UsageError("--mode lockstep: these robots cannot be stepped on demand; "
                                 "a bridge to real robots runs in realtime only")
         self.scenario, self.mode, self._session = scenario, mode, session
         ns = self._ns = scenario.namespace

@@ -4,6 +4,8 @@
     zswarm simulate SCENARIO --out DIR                           the batch simulator
     zswarm router [--listen ENDPOINT ...] [--config FILE]        a zenoh router
     zswarm agent|leader|world|observer SCENARIO ... --connect E  one process, by hand
+    zswarm bridge ros2 SCENARIO --connect E [options]            the world, real robots
+    zswarm robots ros2 SCENARIO [options]                        ROS 2 robots to rehearse
     zswarm goal X Y [--epsilon E] --connect ENDPOINT             a new goal for the leader
     zswarm scenario check|agent-config SCENARIO [--id I]         validate; one agent's part
     zswarm secure SCENARIO --out DIR --endpoint ENDPOINT [--tls|--mtls]   credentials, ACL
@@ -28,7 +30,7 @@ import zenoh
 
 from swarm import codec, keys, metrics, msgs
 from swarm.bus import wait_until, zenoh_config
-from swarm.errors import ScenarioError
+from swarm.errors import ScenarioError, UsageError
 from swarm.lifecycle import configure_logging, stop_on_signals
 from swarm.scenario import Scenario
 
@@ -176,6 +178,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     configure_logging("launch", args.log_level)
     scenario = _load(args)
+    world_package, world_args = _world_of(args, scenario)
     warn_stiffness(scenario)
     mode, ns, n = scenario.run.mode, scenario.namespace, scenario.n
     secured = _secure_dir(args, scenario)
@@ -219,8 +222,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             observer = sup.start("observer", "observer", scenario_path, *common,
                                  *bus("observer"), "--out", str(out.resolve()), "--timeout",
                                  str(args.timeout), "--nice", str(OBSERVER_NICE), *live)
-            sup.start("world", "world", scenario_path, *common, *bus("world"), "--sense",
-                      args.sense, "--start-timeout", str(args.timeout), *_world_state(out))
+            sup.start("world", world_package, *world_args, scenario_path, *common,
+                      *bus("world"), "--sense", args.sense, "--start-timeout",
+                      str(args.timeout), *_world_state(out))
             leader = scenario.leader.agent_id if scenario.leader is not None else -1
             for i in range(n):
                 if i == leader:                  # the leader runs in place of agent i
@@ -244,6 +248,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     if code in (0, 1) and report_path.exists():
         _print_verdict(json.loads(report_path.read_text()), out)
     return code
+
+
+def _world_of(args: argparse.Namespace, scenario: Scenario) -> tuple[str, list[str]]:
+    """The world process of ``--world``: the package to run and its leading arguments.
+
+    Raises:
+        UsageError: a bridge in lockstep, bad bridge options, or no rclpy (before anything
+            starts).
+    """
+    if args.world == "sim":
+        return "world", []
+    from world import bridge
+    bridge.bridge_options(args)
+    bridge.refuse_lockstep(scenario)
+    bridge.require_rclpy("run --world ros2")
+    return "world.bridge", ["ros2", *bridge.bridge_argv(args)]
 
 
 def _world_state(out: Path) -> list[str]:
@@ -430,6 +450,9 @@ def cmd_scenario(args: argparse.Namespace) -> int:
 def _delegate(package: str, argv: list[str]) -> int:
     if package == "observer" and os.environ.get("ZSWARM_RERUN_ANALYTICS") != "1":
         os.environ.setdefault("CI", "1")
+    if package in ("bridge", "robots"):            # the ROS 2 side of the world
+        from world import bridge
+        return int(bridge.main(argv) if package == "bridge" else bridge.robots_main(argv))
     import importlib
     module = importlib.import_module(f"{package}.__main__")
     return int(module.main(argv))
@@ -451,6 +474,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--secure", type=Path, default=None, metavar="DIR",
                    help="run under the access control of DIR (zswarm secure): the router "
                         "from DIR/router.json5, each process with its own credentials")
+    r.add_argument("--world", choices=["sim", "ros2"], default="sim",
+                   help="sim: the simulated world; ros2: zswarm bridge ros2 in its place, "
+                        "with the user's robots on ROS 2 (realtime only; the options below)")
+    from world.bridge import add_bridge_args
+    add_bridge_args(r)
     r.add_argument("--sense", choices=["odom", "query"], default="odom",
                    help="how agents get their scan (see zswarm world --help)")
     r.add_argument("--timeout", type=float, default=600.0, metavar="S",
@@ -525,17 +553,23 @@ def build_parser() -> argparse.ArgumentParser:
         d = sub.add_parser(name, help=f"run one {name} process (see zswarm {name} --help)",
                            add_help=False)
         d.set_defaults(delegate=name)
+    sub.add_parser("bridge", add_help=False,
+                   help="the world's contract with real robots: zswarm bridge ros2 SCENARIO "
+                        "--connect E (see zswarm bridge ros2 --help)")
+    sub.add_parser("robots", add_help=False,
+                   help="ROS 2 robots for rehearsal: zswarm robots ros2 SCENARIO (see "
+                        "zswarm robots ros2 --help)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("agent", "leader", "world", "observer"):
+    if argv and argv[0] in ("agent", "leader", "world", "observer", "bridge", "robots"):
         return _delegate(argv[0], argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except ScenarioError as exc:
+    except (ScenarioError, UsageError) as exc:
         print(f"zswarm: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,351 @@
+"""Robots on ROS 2: the bridge's plant (:class:`Ros2Plant`), and what the rehearsal robots
+(``world.ros2_robots``) share with it. The only modules that import rclpy.
+
+Topics, per robot i (templates with ``{i}``):
+
+- commands out: ``geometry_msgs/msg/Twist`` or ``TwistStamped`` on ``/robot{i}/cmd_vel``,
+  reliable. Single integrators: the world-frame velocity rotated into the body frame with the
+  observed heading (linear.x, linear.y). Unicycles: linear.x = v, angular.z = ω.
+- poses in: ``nav_msgs/msg/Odometry`` on ``/robot{i}/odom``, in the robot's own odom frame,
+  mapped into the world frame from the robot's start pose in the scenario; or
+  ``geometry_msgs/msg/PoseStamped`` already in the world frame (motion capture). Subscribed
+  best effort, which matches reliable and best-effort (sensor-data) publishers alike.
+
+rclpy runs in a context of its own with its signal handlers off (the process's own handlers
+stop the run and command zero), and its executor spins on a thread of its own: callbacks only
+store the latest pose; the world's loop observes, applies and stops.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
+from nav_msgs.msg import Odometry
+from rclpy.duration import Duration
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from swarm.scenario import Scenario
+from world.plant import FloatArray, Observation
+
+if TYPE_CHECKING:
+    from world.bridge import BridgeOptions
+
+log = logging.getLogger(__name__)
+
+CMD_MESSAGES: dict[str, Any] = {"twist": Twist, "twist_stamped": TwistStamped}
+POSE_MESSAGES: dict[str, Any] = {"odom": Odometry, "pose": PoseStamped}
+ROS_TYPE_NAMES = {Twist: "geometry_msgs/msg/Twist", TwistStamped: "geometry_msgs/msg/TwistStamped",
+                  Odometry: "nav_msgs/msg/Odometry", PoseStamped: "geometry_msgs/msg/PoseStamped"}
+
+# Commands must arrive: reliable, as base drivers and ros2_control subscribe.
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+# Poses: best effort volatile is requested, so reliable and sensor-data publishers both match.
+POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+SENSOR_QOS = POSE_QOS                              # what odometry publishers usually offer
+ZERO_ACK_S = 0.5   # [s] a zero command waits at most this long for the robot's acknowledgement
+GRAPH_CHECK_S = 1.0  # [s] between two looks at who publishes and subscribes on our topics
+
+
+def topic(template: str, i: int) -> str:
+    """A robot's topic from a template such as ``/robot{i}/cmd_vel``."""
+    return template.format(i=i)
+
+
+def yaw_of(x: float, y: float, z: float, w: float) -> float:
+    """The yaw [rad] of a quaternion (rotation about z; the plane's heading)."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def quaternion_of_yaw(yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by ``yaw`` [rad] about z."""
+    return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+
+
+def wrap(a: float) -> float:
+    """An angle [rad] in (−π, π]."""
+    a = math.fmod(a + math.pi, 2.0 * math.pi)
+    return (a + 2.0 * math.pi if a <= 0.0 else a) - math.pi
+
+
+def compose(start: tuple[float, float, float], x: float, y: float, yaw: float
+            ) -> tuple[float, float, float]:
+    """The world pose of a pose (x, y, yaw) given in a frame whose origin is ``start`` (x0,
+    y0, θ0) in the world: p_w = p0 + R(θ0) p, θ_w = θ0 + yaw."""
+    x0, y0, t0 = start
+    c, s = math.cos(t0), math.sin(t0)
+    return x0 + c * x - s * y, y0 + s * x + c * y, wrap(t0 + yaw)
+
+
+def twist_of(u: tuple[float, float], theta: float, *, unicycle: bool, max_speed: float,
+             max_turn_rate: float) -> tuple[float, float, float]:
+    """A command (vx, vy) world frame, or (v, ω), as body-frame (linear.x, linear.y,
+    angular.z), clamped to ``max_speed`` and ``max_turn_rate`` (0: no limit)."""
+    if unicycle:
+        v, w = u
+        if max_speed > 0:
+            v = min(max(v, -max_speed), max_speed)
+        if max_turn_rate > 0:
+            w = min(max(w, -max_turn_rate), max_turn_rate)
+        return v, 0.0, w
+    vx, vy = u
+    speed = math.hypot(vx, vy)
+    if max_speed > 0 and speed > max_speed:        # scale: keeps the direction (V still falls)
+        vx, vy = vx * max_speed / speed, vy * max_speed / speed
+    c, s = math.cos(theta), math.sin(theta)
+    return c * vx + s * vy, -s * vx + c * vy, 0.0
+
+
+def fill_twist(msg: Any, lin_x: float, lin_y: float, ang_z: float, node: Node,
+               frame_id: str) -> Any:
+    """Write a (Twist or TwistStamped) message's velocity; stamp a TwistStamped."""
+    if isinstance(msg, TwistStamped):
+        msg.header.stamp = node.get_clock().now().to_msg()
+        msg.header.frame_id = frame_id
+        twist = msg.twist
+    else:
+        twist = msg
+    twist.linear.x, twist.linear.y, twist.angular.z = float(lin_x), float(lin_y), float(ang_z)
+    return msg
+
+
+def velocity_of(msg: Any) -> tuple[float, float, float]:
+    """(linear.x, linear.y, angular.z) of a Twist or TwistStamped."""
+    twist = msg.twist if isinstance(msg, TwistStamped) else msg
+    return float(twist.linear.x), float(twist.linear.y), float(twist.angular.z)
+
+
+class RosContext:
+    """rclpy in a context of its own, its signal handlers off, an executor spinning on a
+    thread of its own (``spin``) or on the caller's (``spin_once``)."""
+
+    def __init__(self) -> None:
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self._closing = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.nodes: list[Node] = []
+
+    def node(self, name: str) -> Node:
+        # No parameter services and no rosout: six services and a publisher per node that
+        # every spin of the executor would otherwise wait on.
+        n = rclpy.create_node(name, context=self.context, start_parameter_services=False,
+                              enable_rosout=False)
+        self.executor.add_node(n)
+        self.nodes.append(n)
+        return n
+
+    def spin_in_background(self, also: Callable[[], None] | None = None,
+                           every_s: float = 1.0) -> None:
+        """Spin on a thread; call ``also`` there every ``every_s``."""
+        def spin() -> None:
+            last = 0.0
+            while not self._closing.is_set():
+                self.executor.spin_once(timeout_sec=0.05)
+                if also is not None and time.monotonic() - last >= every_s:
+                    last = time.monotonic()
+                    also()
+        self._thread = threading.Thread(target=spin, name="rclpy", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._closing.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        for n in self.nodes:
+            self.executor.remove_node(n)
+            n.destroy_node()
+        self.executor.shutdown(timeout_sec=1.0)
+        rclpy.shutdown(context=self.context)
+
+
+def incompatible_qos_logger(what: str, name: str) -> Callable[[Any], None]:
+    """An event callback logging one line per new incompatibility on topic ``name``."""
+    def on_event(event: Any) -> None:
+        policy = getattr(event.last_policy_kind, "name", event.last_policy_kind)
+        log.error("ROS 2: %s: %s with an incompatible QoS (policy %s, %d so far): nothing "
+                  "passes between them", name, what, policy, event.total_count)
+    return on_event
+
+
+class Ros2Plant:
+    """The robots of ``scenario`` on ROS 2 (see the module docstring); realtime only.
+
+    Before a robot's first pose, :meth:`observe` gives its start pose from the scenario,
+    stale. ``dry_run``: reads the robots but creates no command publisher at all.
+    """
+
+    steps = False
+
+    def __init__(self, scenario: Scenario, options: BridgeOptions) -> None:
+        self.options = options
+        n = self.n = scenario.n
+        self._unicycle = scenario.kinematics == "unicycle"
+        self._max_speed, self._max_turn_rate = scenario.run.max_speed, scenario.run.max_turn_rate
+        self._start = [(float(p[0]), float(p[1]), float(t))
+                       for p, t in zip(scenario.positions, scenario.headings, strict=True)]
+        self._lock = threading.Lock()
+        self._q = scenario.positions.copy()
+        self._theta = scenario.headings.copy()
+        self._at = np.full(n, -np.inf)              # monotonic time of each robot's last pose
+        self._poses = np.zeros(n, dtype=np.int64)
+        self.commands_sent = 0
+        self.commands_withheld = 0                 # dry run
+        self._last_dry_log = 0.0
+        self._reported: set[str] = set()
+        self._ros = RosContext()
+        node = self._node = self._ros.node("zswarm_bridge")
+        cmd_msg = CMD_MESSAGES[options.cmd_type]
+        pose_msg = POSE_MESSAGES[options.pose_source]
+        self._cmd_topics = [topic(options.cmd_topic, i) for i in range(n)]
+        self._pose_topics = [topic(options.pose_template, i) for i in range(n)]
+        self._cmd_msg, self._pose_msg = cmd_msg, pose_msg
+        self._subs = [
+            node.create_subscription(
+                pose_msg, self._pose_topics[i], self._on_pose_of(i), POSE_QOS,
+                event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible_qos_logger(
+                    "a pose publisher", self._pose_topics[i])))
+            for i in range(n)]
+        self._pubs = [] if options.dry_run else [
+            node.create_publisher(
+                cmd_msg, self._cmd_topics[i], COMMAND_QOS,
+                event_callbacks=PublisherEventCallbacks(incompatible_qos=incompatible_qos_logger(
+                    "a command subscriber", self._cmd_topics[i])))
+            for i in range(n)]
+        self._cmds = [cmd_msg() for _ in range(n)]
+        for i in range(n):
+            log.info("bridge: robot %d: commands %s on %s%s; poses %s on %s (%s)", i,
+                     ROS_TYPE_NAMES[cmd_msg], self._cmd_topics[i],
+                     " (dry run: not published)" if options.dry_run else "",
+                     ROS_TYPE_NAMES[pose_msg], self._pose_topics[i],
+                     "its odom frame, from its start pose" if options.pose_source == "odom"
+                     else "world frame")
+        self._ros.spin_in_background(self._check_graph, GRAPH_CHECK_S)
+
+    # ---- poses (the executor's thread) ----------------------------------------------------
+    def _on_pose_of(self, i: int) -> Callable[[Any], None]:
+        start = self._start[i]
+        odom = self.options.pose_source == "odom"
+
+        def on_pose(msg: Any) -> None:
+            p = msg.pose.pose if odom else msg.pose
+            x, y = float(p.position.x), float(p.position.y)
+            yaw = yaw_of(p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w)
+            if not all(map(math.isfinite, (x, y, yaw))):
+                log.warning("bridge: robot %d: dropped a pose with a non-finite value", i)
+                return
+            xw, yw, tw = compose(start, x, y, yaw) if odom else (x, y, yaw)
+            with self._lock:
+                first = self._poses[i] == 0
+                self._q[i] = (xw, yw)
+                self._theta[i] = tw
+                self._at[i] = time.monotonic()
+                self._poses[i] += 1
+            if first:
+                self._check_frame(i, (x, y, yaw), (xw, yw, tw))
+        return on_pose
+
+    def _check_frame(self, i: int, raw: tuple[float, float, float],
+                     world: tuple[float, float, float]) -> None:
+        """The first pose of robot i against where the scenario starts it (the frames
+        check of the first-run checklist)."""
+        x0, y0, t0 = self._start[i]
+        off = math.hypot(world[0] - x0, world[1] - y0)
+        log.info("bridge: robot %d: first pose (%.3f, %.3f, %.3f rad) in the world; the "
+                 "scenario starts it at (%.3f, %.3f, %.3f rad): %.3f m off", i, *world,
+                 x0, y0, t0, off)
+        if off <= self.options.frame_tolerance_m:
+            return
+        if self.options.pose_source == "odom":
+            log.warning("bridge: robot %d: its odometry starts at (%.3f, %.3f), not at its "
+                        "origin: reset its odometry and place it where the scenario says",
+                        i, raw[0], raw[1])
+        else:
+            log.warning("bridge: robot %d is %.3f m from where the scenario starts it: check "
+                        "the motion-capture frame, or place the robot", i, off)
+
+    def _check_graph(self) -> None:
+        """One line for each topic of ours that the other side offers with another type."""
+        for topics, msg, offers in ((self._pose_topics, self._pose_msg,
+                                     self._node.get_publishers_info_by_topic),
+                                    (self._cmd_topics, self._cmd_msg,
+                                     self._node.get_subscriptions_info_by_topic)):
+            want = ROS_TYPE_NAMES[msg]
+            for name in topics:
+                for info in offers(name):
+                    key = f"{name} {info.topic_type}"
+                    if info.topic_type != want and key not in self._reported:
+                        self._reported.add(key)
+                        log.error("ROS 2: %s: %s/%s uses %s, the bridge %s: they do not "
+                                  "connect (see --cmd-type and --pose-source)", name,
+                                  info.node_namespace.rstrip("/"), info.node_name,
+                                  info.topic_type, want)
+
+    # ---- the plant ------------------------------------------------------------------------
+    def observe(self) -> Observation:
+        now = time.monotonic()
+        with self._lock:
+            return Observation(self._q.copy(), self._theta.copy(),
+                               now - self._at <= self.options.pose_timeout_s)
+
+    def missing(self) -> list[int]:
+        with self._lock:
+            return [int(i) for i in np.flatnonzero(self._poses == 0)]
+
+    def apply(self, u: FloatArray) -> None:
+        with self._lock:
+            theta = self._theta.copy()
+        rows = u.tolist()
+        for i in range(self.n):
+            lx, ly, az = twist_of((rows[i][0], rows[i][1]), float(theta[i]),
+                                  unicycle=self._unicycle, max_speed=self._max_speed,
+                                  max_turn_rate=self._max_turn_rate)
+            self._send(i, lx, ly, az)
+        self._dry_log(rows)
+
+    def _send(self, i: int, lx: float, ly: float, az: float) -> None:
+        if self.options.dry_run:
+            self.commands_withheld += 1
+            return
+        self._pubs[i].publish(fill_twist(self._cmds[i], lx, ly, az, self._node,
+                                         self.options.cmd_frame))
+        self.commands_sent += 1
+
+    def _dry_log(self, rows: list[list[float]]) -> None:
+        now = time.monotonic()
+        if not self.options.dry_run or now - self._last_dry_log < 1.0:
+            return
+        self._last_dry_log = now
+        log.info("bridge: dry run, not published: %s", "; ".join(
+            f"robot {i} ({r[0]:+.3f}, {r[1]:+.3f})" for i, r in enumerate(rows)))
+
+    def stop_all(self) -> None:
+        """Zero to every robot, each waiting (bounded) for its reliable subscribers' acks."""
+        if self.options.dry_run:
+            log.info("bridge: dry run: would command every robot to zero")
+            return
+        for i in range(self.n):
+            self._send(i, 0.0, 0.0, 0.0)
+        deadline = time.monotonic() + ZERO_ACK_S  # one wait for all (a gone robot never acks)
+        acked = sum(pub.wait_for_all_acked(Duration(nanoseconds=int(
+            max(0.0, deadline - time.monotonic()) * 1e9))) for pub in self._pubs)
+        log.info("bridge: every robot commanded zero (%d of %d acknowledged)", acked, self.n)
+
+    def close(self) -> None:
+        self._ros.close()

@@ -1,0 +1,236 @@
+"""ROS 2 robots for rehearsal (``zswarm robots ros2``): nodes that behave like real bases.
+
+Each robot is a node of its own (``robot{i}``): it takes its cmd_vel (Twist or TwistStamped),
+stops by itself when no command came for ``cmd_timeout_s`` (as base drivers do), integrates
+its kinematics at ``rate_hz`` and publishes ``nav_msgs/msg/Odometry`` in its own odom frame,
+starting at the origin (and, with ``pose_source="pose"``, ``geometry_msgs/msg/PoseStamped`` in
+the world frame, as a motion-capture system would). Options add command latency, pose noise
+and velocity limits. One process runs any number of robots (``--ids``), all on one executor:
+a process per robot would cost an interpreter, a DDS participant and its threads each.
+
+Single integrators are holonomic bases (linear.x, linear.y and angular.z in the body frame);
+unicycles are differential drives (linear.x, angular.z; the exact arc for a held command).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+
+from swarm.scenario import Scenario
+from world.kinematics import unicycle_step
+from world.ros2 import (
+    CMD_MESSAGES,
+    COMMAND_QOS,
+    POSE_QOS,
+    RosContext,
+    compose,
+    quaternion_of_yaw,
+    topic,
+    velocity_of,
+    wrap,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RobotOptions:
+    """How the rehearsal robots behave (``zswarm robots ros2 --help``)."""
+
+    cmd_type: str = "twist"
+    cmd_topic: str = "/robot{i}/cmd_vel"
+    odom_topic: str = "/robot{i}/odom"
+    pose_topic: str | None = None                  # also publish PoseStamped there
+    rate_hz: float = 50.0
+    cmd_timeout_s: float = 0.5
+    latency_s: float = 0.0
+    pose_noise_m: float = 0.0
+    heading_noise_rad: float = 0.0
+    max_speed: float = 0.0                         # [m/s], 0: no limit
+    max_turn_rate: float = 0.0                     # [rad/s], 0: no limit
+    reliable_odom: bool = False                    # default: sensor-data QoS (best effort)
+    world_frame: str = "world"
+    seed: int = 0
+
+
+class Robot:
+    """One base: its node, its command, its pose in its odom frame (x, y, yaw).
+
+    The motion is exact for piecewise-constant commands: a command takes effect when it
+    arrives (``latency_s`` later with that option), and the pose is integrated up to that
+    moment under the previous one, as a real base's motors respond between two odometry
+    samples. Odometry is sampled at the process's rate.
+    """
+
+    def __init__(self, ros: RosContext, i: int, start: tuple[float, float, float],
+                 holonomic: bool, options: RobotOptions, rng: np.random.Generator) -> None:
+        self.i, self.start, self._holonomic, self._opt, self._rng = i, start, holonomic, options, rng
+        self.node = ros.node(f"robot{i}")
+        self.pose = (0.0, 0.0, 0.0)                # odom frame: the origin at the start
+        self.cmd = (0.0, 0.0, 0.0)                 # what the motors do now
+        self.last_cmd: tuple[float, float, float] | None = None   # last command received
+        self.commands = 0
+        self.last_cmd_wall = 0.0
+        self.timeouts = 0
+        self._cmd_at = -math.inf                   # monotonic time the command took effect
+        self._moved_at = time.monotonic()          # the pose is integrated up to here
+        self._pending: deque[tuple[float, tuple[float, float, float]]] = deque()
+        self._stopped_for_timeout = True
+        self._lock = threading.Lock()
+        self._sub = self.node.create_subscription(
+            CMD_MESSAGES[options.cmd_type], topic(options.cmd_topic, i), self._on_cmd,
+            COMMAND_QOS)
+        odom_qos = COMMAND_QOS if options.reliable_odom else POSE_QOS
+        self._odom_pub = self.node.create_publisher(Odometry, topic(options.odom_topic, i),
+                                                    odom_qos)
+        self._pose_pub = (self.node.create_publisher(PoseStamped, topic(options.pose_topic, i),
+                                                     odom_qos)
+                          if options.pose_topic is not None else None)
+        self._odom = Odometry()
+        self._odom.header.frame_id = f"robot{i}/odom"
+        self._odom.child_frame_id = f"robot{i}/base_link"
+        self._world_pose = PoseStamped()
+        self._world_pose.header.frame_id = options.world_frame
+
+    def _on_cmd(self, msg: Any) -> None:
+        v = velocity_of(msg)
+        now = time.monotonic()
+        with self._lock:
+            self.last_cmd, self.commands, self.last_cmd_wall = v, self.commands + 1, time.time()
+            self._pending.append((now + self._opt.latency_s, v))
+        if self._opt.latency_s == 0:
+            self._take_commands(now)
+
+    def _take_commands(self, now: float) -> None:
+        """Every command due by ``now`` takes effect at its time; then the driver's watchdog."""
+        with self._lock:
+            due = []
+            while self._pending and self._pending[0][0] <= now:
+                due.append(self._pending.popleft())
+        for at, cmd in due:
+            self._move_to(at)
+            self.cmd, self._cmd_at, self._stopped_for_timeout = cmd, at, False
+        stop_at = self._cmd_at + self._opt.cmd_timeout_s
+        if not self._stopped_for_timeout and now > stop_at:
+            self._move_to(stop_at)
+            self.cmd = (0.0, 0.0, 0.0)             # the driver's own watchdog
+            self._stopped_for_timeout = True
+            self.timeouts += 1
+            log.info("robots: robot %d: no command for %.2f s; stopped", self.i,
+                     self._opt.cmd_timeout_s)
+
+    def _limited(self) -> tuple[float, float, float]:
+        vx, vy, wz = self.cmd
+        if not self._holonomic:
+            vy = 0.0                               # a differential drive cannot strafe
+        o = self._opt
+        speed = math.hypot(vx, vy)
+        if o.max_speed > 0 and speed > o.max_speed:
+            vx, vy = vx * o.max_speed / speed, vy * o.max_speed / speed
+        if o.max_turn_rate > 0:
+            wz = min(max(wz, -o.max_turn_rate), o.max_turn_rate)
+        return vx, vy, wz
+
+    def _move_to(self, t: float) -> None:
+        """Integrate the pose under the current command up to monotonic time ``t``."""
+        dt = t - self._moved_at
+        if dt <= 0:
+            return
+        self._moved_at = t
+        vx, vy, wz = self._limited()
+        x, y, yaw = self.pose
+        if self._holonomic:
+            mid = yaw + 0.5 * wz * dt
+            c, s = math.cos(mid), math.sin(mid)
+            self.pose = (x + (c * vx - s * vy) * dt, y + (s * vx + c * vy) * dt,
+                         wrap(yaw + wz * dt))
+        else:
+            q, th = unicycle_step(np.array([[x, y]]), np.array([yaw]), np.array([vx]),
+                                  np.array([wz]), dt, 0.0, 0.0)
+            self.pose = (float(q[0, 0]), float(q[0, 1]), float(th[0]))
+
+    def tick(self, now: float) -> None:
+        """One odometry sample at monotonic time ``now``."""
+        self._take_commands(now)
+        self._move_to(now)
+        self._publish(*self._limited())
+
+    def _publish(self, vx: float, vy: float, wz: float) -> None:
+        o = self._opt
+        x, y, yaw = self.pose
+        if o.pose_noise_m > 0:
+            x, y = x + self._rng.normal(0, o.pose_noise_m), y + self._rng.normal(0, o.pose_noise_m)
+        if o.heading_noise_rad > 0:
+            yaw = wrap(yaw + self._rng.normal(0, o.heading_noise_rad))
+        stamp = self.node.get_clock().now().to_msg()
+        m = self._odom
+        m.header.stamp = stamp
+        p = m.pose.pose
+        p.position.x, p.position.y = x, y
+        (p.orientation.x, p.orientation.y, p.orientation.z,
+         p.orientation.w) = quaternion_of_yaw(yaw)
+        m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.angular.z = vx, vy, wz
+        self._odom_pub.publish(m)
+        if self._pose_pub is not None:
+            xw, yw, tw = compose(self.start, x, y, yaw)
+            w = self._world_pose
+            w.header.stamp = stamp
+            w.pose.position.x, w.pose.position.y = xw, yw
+            (w.pose.orientation.x, w.pose.orientation.y, w.pose.orientation.z,
+             w.pose.orientation.w) = quaternion_of_yaw(tw)
+            self._pose_pub.publish(w)
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            last = list(self.last_cmd) if self.last_cmd is not None else None
+            return {"last_command": last, "commands": self.commands,
+                    "last_command_wall": self.last_cmd_wall, "timeouts": self.timeouts,
+                    "pose_odom": list(self.pose),
+                    "pose_world": list(compose(self.start, *self.pose))}
+
+
+def run_robots(scenario: Scenario, ids: list[int], options: RobotOptions,
+               stop: threading.Event, report: Path | None = None) -> int:
+    """Run robots ``ids`` of ``scenario`` until ``stop``; write ``report`` (JSON: per robot
+    its last command received, counts, final pose) at the end. Returns 0."""
+    ros = RosContext()
+    holonomic = scenario.kinematics != "unicycle"
+    rng = np.random.default_rng(options.seed)
+    robots = [Robot(ros, i, (float(scenario.positions[i, 0]), float(scenario.positions[i, 1]),
+                             float(scenario.headings[i])), holonomic, options, rng)
+              for i in ids]
+    # One timer for the process's robots: every timer is one more entity that each spin of
+    # the executor waits on and one more wake-up.
+    period = 1.0 / options.rate_hz
+    robots[0].node.create_timer(period, lambda: [r.tick(time.monotonic()) for r in robots])
+    log.info("robots: %d %s robots (%s) on %s, odometry at %g Hz%s", len(robots),
+             "holonomic" if holonomic else "differential-drive", ", ".join(map(str, ids)),
+             options.cmd_type, options.rate_hz,
+             f", world poses on {options.pose_topic}" if options.pose_topic else "")
+    try:
+        while not stop.is_set():
+            ros.executor.spin_once(timeout_sec=0.1)
+    finally:
+        out = {str(r.i): r.summary() for r in robots}
+        for r in robots:
+            s = out[str(r.i)]
+            log.info("robots: robot %d: last command received %s after %d commands", r.i,
+                     s["last_command"], s["commands"])
+        if report is not None:
+            tmp = report.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"robots": out}, indent=2) + "\n")
+            tmp.replace(report)
+        ros.close()
+    return 0
