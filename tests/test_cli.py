@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from support import SCENARIOS, Zswarm, lines_once_alive, processes_with
 
-from zswarm.cli import LOOPBACK_ROUTER_RUNTIME, ROUTER_RUNTIME, router_runtime, warn_stiffness
 from swarm.scenario import load_scenario, parse_scenario
+from zswarm.cli import LOOPBACK_ROUTER_RUNTIME, ROUTER_RUNTIME, router_runtime, warn_stiffness
 
 # The paper's Fig. 1 parameters: d^2 = 1e-5, h = 1, a = (4/27) 1e-15, agents micrometres apart.
 PAPER_SCALE = {

@@ -21,9 +21,9 @@ import pytest
 import zenoh
 from support import ROOT, Zswarm, wait_until
 
-from zswarm.cli import build_parser
 from swarm import keys
 from swarm.bus import config_from_args, zenoh_config
+from zswarm.cli import build_parser
 
 DEPLOY = ROOT / "deploy"
 ROUTER_JSON5 = DEPLOY / "router.json5"

@@ -19,11 +19,11 @@ import pytest
 import zenoh
 from support import ROOT, SCENARIOS, Zswarm, read_report, wait_until
 
-from zswarm import secure
-from zswarm.cli import main
 from swarm import keys
 from swarm.bus import zenoh_config
 from swarm.scenario import Scenario, load_scenario
+from zswarm import secure
+from zswarm.cli import main
 
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None,
                                    reason="TLS certificates are made with openssl")

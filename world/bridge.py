@@ -21,6 +21,7 @@ from swarm.lifecycle import configure_logging, stop_on_signals
 from swarm.scenario import Scenario, load_scenario
 from world.__main__ import add_world_args, serve_world
 
+
 @dataclass(frozen=True)
 class BridgeOptions:
     """How the bridge reaches the robots (``zswarm bridge ros2 --help``)."""

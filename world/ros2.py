@@ -33,10 +33,17 @@ from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_policy_name_from_kind,
+)
 from rclpy.signals import SignalHandlerOptions
 
 from swarm.scenario import Scenario
+from world import cdr
 from world.plant import FloatArray, Observation
 
 if TYPE_CHECKING:
@@ -59,6 +66,8 @@ POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                       durability=DurabilityPolicy.VOLATILE)
 SENSOR_QOS = POSE_QOS                              # what odometry publishers usually offer
 ZERO_ACK_S = 0.5   # [s] a zero command waits at most this long for the robot's acknowledgement
+NO_EVENTS_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
+NO_EVENTS_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 GRAPH_CHECK_S = 1.0  # [s] between two looks at who publishes and subscribes on our topics
 
 
@@ -111,33 +120,39 @@ def twist_of(u: tuple[float, float], theta: float, *, unicycle: bool, max_speed:
     return c * vx + s * vy, -s * vx + c * vy, 0.0
 
 
-def fill_twist(msg: Any, lin_x: float, lin_y: float, ang_z: float, node: Node,
-               frame_id: str) -> Any:
-    """Write a (Twist or TwistStamped) message's velocity; stamp a TwistStamped."""
-    if isinstance(msg, TwistStamped):
-        msg.header.stamp = node.get_clock().now().to_msg()
-        msg.header.frame_id = frame_id
-        twist = msg.twist
-    else:
-        twist = msg
-    twist.linear.x, twist.linear.y, twist.angular.z = float(lin_x), float(lin_y), float(ang_z)
-    return msg
+# The messages cross as CDR bytes (world.cdr): a raw subscription, publish(bytes).
+DECODE_POSE = {"odom": cdr.pose_of_odometry, "pose": cdr.pose_of_pose_stamped}
+DECODE_CMD = {"twist": cdr.velocity_of_twist, "twist_stamped": cdr.velocity_of_twist_stamped}
 
 
-def velocity_of(msg: Any) -> tuple[float, float, float]:
-    """(linear.x, linear.y, angular.z) of a Twist or TwistStamped."""
-    twist = msg.twist if isinstance(msg, TwistStamped) else msg
-    return float(twist.linear.x), float(twist.linear.y), float(twist.angular.z)
+def stamp_now() -> tuple[int, int]:
+    """(sec, nanosec) of the system clock, ROS time's default source."""
+    sec, ns = divmod(time.time_ns(), 1_000_000_000)
+    return sec, ns
+
+
+def make_executor(context: rclpy.Context, events: bool = True) -> Any:
+    """rclpy's EventsExecutor where this rclpy has it (Jazzy and later; its wake-ups are
+    handled in C++), else the SingleThreadedExecutor, which walks every entity of the wait
+    set in Python on each wake-up (BENCHMARKS.md: the cost per message received)."""
+    if events:
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            pass
+        else:
+            return EventsExecutor(context=context)
+    return SingleThreadedExecutor(context=context)
 
 
 class RosContext:
     """rclpy in a context of its own, its signal handlers off, an executor spinning on a
     thread of its own (``spin``) or on the caller's (``spin_once``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, events: bool = True) -> None:
         self.context = rclpy.Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor = make_executor(self.context, events)
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self.nodes: list[Node] = []
@@ -178,7 +193,7 @@ class RosContext:
 def incompatible_qos_logger(what: str, name: str) -> Callable[[Any], None]:
     """An event callback logging one line per new incompatibility on topic ``name``."""
     def on_event(event: Any) -> None:
-        policy = getattr(event.last_policy_kind, "name", event.last_policy_kind)
+        policy = qos_policy_name_from_kind(event.last_policy_kind)
         log.error("ROS 2: %s: %s with an incompatible QoS (policy %s, %d so far): nothing "
                   "passes between them", name, what, policy, event.total_count)
     return on_event
@@ -216,19 +231,24 @@ class Ros2Plant:
         self._cmd_topics = [topic(options.cmd_topic, i) for i in range(n)]
         self._pose_topics = [topic(options.pose_template, i) for i in range(n)]
         self._cmd_msg, self._pose_msg = cmd_msg, pose_msg
+        # Every event handler is one more entity each spin of the executor walks through in
+        # Python. A best-effort volatile subscription with default deadline and liveliness
+        # matches every publisher's QoS, so the pose subscriptions get none (a publisher of
+        # another type is told by _check_graph); the command publishers get only the one
+        # that tells a subscriber the bridge's QoS cannot reach.
         self._subs = [
-            node.create_subscription(
-                pose_msg, self._pose_topics[i], self._on_pose_of(i), POSE_QOS,
-                event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible_qos_logger(
-                    "a pose publisher", self._pose_topics[i])))
+            node.create_subscription(pose_msg, self._pose_topics[i], self._on_pose_of(i),
+                                     POSE_QOS, event_callbacks=NO_EVENTS_SUB, raw=True)
             for i in range(n)]
         self._pubs = [] if options.dry_run else [
             node.create_publisher(
                 cmd_msg, self._cmd_topics[i], COMMAND_QOS,
-                event_callbacks=PublisherEventCallbacks(incompatible_qos=incompatible_qos_logger(
-                    "a command subscriber", self._cmd_topics[i])))
+                event_callbacks=PublisherEventCallbacks(
+                    incompatible_qos=incompatible_qos_logger("a command subscriber",
+                                                             self._cmd_topics[i]),
+                    use_default_callbacks=False))
             for i in range(n)]
-        self._cmds = [cmd_msg() for _ in range(n)]
+        self.bad_poses = 0
         for i in range(n):
             log.info("bridge: robot %d: commands %s on %s%s; poses %s on %s (%s)", i,
                      ROS_TYPE_NAMES[cmd_msg], self._cmd_topics[i],
@@ -239,16 +259,20 @@ class Ros2Plant:
         self._ros.spin_in_background(self._check_graph, GRAPH_CHECK_S)
 
     # ---- poses (the executor's thread) ----------------------------------------------------
-    def _on_pose_of(self, i: int) -> Callable[[Any], None]:
+    def _on_pose_of(self, i: int) -> Callable[[bytes], None]:
         start = self._start[i]
         odom = self.options.pose_source == "odom"
+        decode = DECODE_POSE[self.options.pose_source]
 
-        def on_pose(msg: Any) -> None:
-            p = msg.pose.pose if odom else msg.pose
-            x, y = float(p.position.x), float(p.position.y)
-            yaw = yaw_of(p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w)
+        def on_pose(raw: bytes) -> None:
+            try:
+                x, y, _z, qx, qy, qz, qw = decode(raw)
+            except cdr.CdrError as exc:
+                self._bad_pose(i, str(exc))
+                return
+            yaw = yaw_of(qx, qy, qz, qw)
             if not all(map(math.isfinite, (x, y, yaw))):
-                log.warning("bridge: robot %d: dropped a pose with a non-finite value", i)
+                self._bad_pose(i, "a non-finite value")
                 return
             xw, yw, tw = compose(start, x, y, yaw) if odom else (x, y, yaw)
             with self._lock:
@@ -260,6 +284,13 @@ class Ros2Plant:
             if first:
                 self._check_frame(i, (x, y, yaw), (xw, yw, tw))
         return on_pose
+
+    def _bad_pose(self, i: int, why: str) -> None:
+        """A pose that cannot be used: dropped, counted, logged (the first, then every 100th)."""
+        self.bad_poses += 1
+        if self.bad_poses == 1 or self.bad_poses % 100 == 0:
+            log.warning("bridge: robot %d: dropped a pose on %s: %s (%d dropped so far)", i,
+                        self._pose_topics[i], why, self.bad_poses)
 
     def _check_frame(self, i: int, raw: tuple[float, float, float],
                      world: tuple[float, float, float]) -> None:
@@ -323,8 +354,11 @@ class Ros2Plant:
         if self.options.dry_run:
             self.commands_withheld += 1
             return
-        self._pubs[i].publish(fill_twist(self._cmds[i], lx, ly, az, self._node,
-                                         self.options.cmd_frame))
+        if self.options.cmd_type == "twist":
+            self._pubs[i].publish(cdr.twist(lx, ly, az))
+        else:
+            self._pubs[i].publish(cdr.twist_stamped(*stamp_now(), self.options.cmd_frame, lx,
+                                                    ly, az))
         self.commands_sent += 1
 
     def _dry_log(self, rows: list[list[float]]) -> None:
@@ -336,16 +370,24 @@ class Ros2Plant:
             f"robot {i} ({r[0]:+.3f}, {r[1]:+.3f})" for i, r in enumerate(rows)))
 
     def stop_all(self) -> None:
-        """Zero to every robot, each waiting (bounded) for its reliable subscribers' acks."""
+        """Zero to every robot (published synchronously: it has left when this returns)."""
         if self.options.dry_run:
             log.info("bridge: dry run: would command every robot to zero")
             return
         for i in range(self.n):
             self._send(i, 0.0, 0.0, 0.0)
-        deadline = time.monotonic() + ZERO_ACK_S  # one wait for all (a gone robot never acks)
-        acked = sum(pub.wait_for_all_acked(Duration(nanoseconds=int(
-            max(0.0, deadline - time.monotonic()) * 1e9))) for pub in self._pubs)
-        log.info("bridge: every robot commanded zero (%d of %d acknowledged)", acked, self.n)
+        log.info("bridge: every robot commanded zero")
 
     def close(self) -> None:
-        self._ros.close()
+        """Zero once more, wait (bounded) until each robot's driver has acknowledged it, so
+        that a lost sample is still retransmitted, then leave ROS."""
+        try:
+            self.stop_all()
+            deadline = time.monotonic() + ZERO_ACK_S   # one wait for all: a gone robot never
+            unacked = [i for i, pub in enumerate(self._pubs) if not pub.wait_for_all_acked(
+                Duration(nanoseconds=int(max(0.0, deadline - time.monotonic()) * 1e9)))]
+            if unacked:
+                log.warning("bridge: the last zero command was not acknowledged within %g s "
+                            "by robots %s (gone, or slow to answer)", ZERO_ACK_S, unacked)
+        finally:
+            self._ros.close()

@@ -29,16 +29,20 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 
 from swarm.scenario import Scenario
+from world import cdr
 from world.kinematics import unicycle_step
 from world.ros2 import (
     CMD_MESSAGES,
     COMMAND_QOS,
+    DECODE_CMD,
+    NO_EVENTS_PUB,
+    NO_EVENTS_SUB,
     POSE_QOS,
     RosContext,
     compose,
     quaternion_of_yaw,
+    stamp_now,
     topic,
-    velocity_of,
     wrap,
 )
 
@@ -76,7 +80,8 @@ class Robot:
 
     def __init__(self, ros: RosContext, i: int, start: tuple[float, float, float],
                  holonomic: bool, options: RobotOptions, rng: np.random.Generator) -> None:
-        self.i, self.start, self._holonomic, self._opt, self._rng = i, start, holonomic, options, rng
+        self.i, self.start, self._holonomic = i, start, holonomic
+        self._opt, self._rng = options, rng
         self.node = ros.node(f"robot{i}")
         self.pose = (0.0, 0.0, 0.0)                # odom frame: the origin at the start
         self.cmd = (0.0, 0.0, 0.0)                 # what the motors do now
@@ -91,21 +96,28 @@ class Robot:
         self._lock = threading.Lock()
         self._sub = self.node.create_subscription(
             CMD_MESSAGES[options.cmd_type], topic(options.cmd_topic, i), self._on_cmd,
-            COMMAND_QOS)
+            COMMAND_QOS, event_callbacks=NO_EVENTS_SUB, raw=True)
+        self._decode = DECODE_CMD[options.cmd_type]
         odom_qos = COMMAND_QOS if options.reliable_odom else POSE_QOS
         self._odom_pub = self.node.create_publisher(Odometry, topic(options.odom_topic, i),
-                                                    odom_qos)
+                                                    odom_qos, event_callbacks=NO_EVENTS_PUB)
         self._pose_pub = (self.node.create_publisher(PoseStamped, topic(options.pose_topic, i),
-                                                     odom_qos)
+                                                     odom_qos, event_callbacks=NO_EVENTS_PUB)
                           if options.pose_topic is not None else None)
-        self._odom = Odometry()
-        self._odom.header.frame_id = f"robot{i}/odom"
-        self._odom.child_frame_id = f"robot{i}/base_link"
-        self._world_pose = PoseStamped()
-        self._world_pose.header.frame_id = options.world_frame
+        self._odom_frame, self._base_frame = f"robot{i}/odom", f"robot{i}/base_link"
+        self.bad_commands = 0
 
-    def _on_cmd(self, msg: Any) -> None:
-        v = velocity_of(msg)
+    def _on_cmd(self, raw: bytes) -> None:
+        try:
+            v = self._decode(raw)
+        except cdr.CdrError as exc:
+            self.bad_commands += 1
+            log.warning("robots: robot %d: dropped a command: %s", self.i, exc)
+            return
+        if not all(map(math.isfinite, v)):
+            self.bad_commands += 1
+            log.warning("robots: robot %d: dropped a command with a non-finite value", self.i)
+            return
         now = time.monotonic()
         with self._lock:
             self.last_cmd, self.commands, self.last_cmd_wall = v, self.commands + 1, time.time()
@@ -174,29 +186,21 @@ class Robot:
             x, y = x + self._rng.normal(0, o.pose_noise_m), y + self._rng.normal(0, o.pose_noise_m)
         if o.heading_noise_rad > 0:
             yaw = wrap(yaw + self._rng.normal(0, o.heading_noise_rad))
-        stamp = self.node.get_clock().now().to_msg()
-        m = self._odom
-        m.header.stamp = stamp
-        p = m.pose.pose
-        p.position.x, p.position.y = x, y
-        (p.orientation.x, p.orientation.y, p.orientation.z,
-         p.orientation.w) = quaternion_of_yaw(yaw)
-        m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.angular.z = vx, vy, wz
-        self._odom_pub.publish(m)
+        sec, ns = stamp_now()
+        _, _, qz, qw = quaternion_of_yaw(yaw)
+        self._odom_pub.publish(cdr.odometry(sec, ns, self._odom_frame, self._base_frame, x, y,
+                                            qz, qw, vx, vy, wz))
         if self._pose_pub is not None:
             xw, yw, tw = compose(self.start, x, y, yaw)
-            w = self._world_pose
-            w.header.stamp = stamp
-            w.pose.position.x, w.pose.position.y = xw, yw
-            (w.pose.orientation.x, w.pose.orientation.y, w.pose.orientation.z,
-             w.pose.orientation.w) = quaternion_of_yaw(tw)
-            self._pose_pub.publish(w)
+            _, _, qz, qw = quaternion_of_yaw(tw)
+            self._pose_pub.publish(cdr.pose_stamped(sec, ns, o.world_frame, xw, yw, qz, qw))
 
     def summary(self) -> dict[str, Any]:
         with self._lock:
             last = list(self.last_cmd) if self.last_cmd is not None else None
             return {"last_command": last, "commands": self.commands,
                     "last_command_wall": self.last_cmd_wall, "timeouts": self.timeouts,
+                    "bad_commands": self.bad_commands,
                     "pose_odom": list(self.pose),
                     "pose_world": list(compose(self.start, *self.pose))}
 
