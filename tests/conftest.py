@@ -30,6 +30,10 @@ def rng(request: pytest.FixtureRequest) -> np.random.Generator:
 
 # ---- fixtures of the integration and end-to-end tests --------------------------------------
 import os  # noqa: E402
+
+# Whatever starts ROS 2 in a test keeps its DDS traffic on this machine (the bridge tests also
+# give each test a domain of its own).
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 from collections.abc import Iterator  # noqa: E402
 
 from support import Zswarm, free_port  # noqa: E402

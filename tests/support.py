@@ -10,19 +10,28 @@ import socket
 import subprocess
 import sys
 import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
-from swarm.bus import wait_until
+import zenoh
+
+from swarm import codec, keys, msgs
+from swarm.bus import wait_until, zenoh_config
 
 __all__ = [
     "ROOT",
     "SCENARIOS",
+    "Tap",
     "Zswarm",
     "collect_lines",
     "free_port",
     "lines_once_alive",
+    "pid_of",
     "processes_with",
     "read_report",
+    "tap",
     "wait_until",
 ]
 
@@ -67,9 +76,9 @@ class Zswarm:
         self.procs.append(proc)
         return proc
 
-    def run(self, *args: str, timeout_s: float = 240.0,
-            cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
-        proc = self.start(*args, cwd=cwd)
+    def run(self, *args: str, timeout_s: float = 240.0, cwd: Path = ROOT,
+            env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+        proc = self.start(*args, cwd=cwd, env=env)
         try:
             out, err = proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -119,3 +128,72 @@ def lines_once_alive(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> li
     seen = collect_lines(proc)
     assert wait_until(lambda: any("processes alive" in s for s in seen), timeout_s), seen
     return seen
+
+
+class Tap:
+    """A zenoh client of the run's router: records (arrival wall time, message) of every
+    truth, command and odometry."""
+
+    def __init__(self, endpoint: str, ns: str) -> None:
+        self.truths: list[tuple[float, msgs.Truth]] = []
+        self.cmds: list[tuple[float, msgs.Cmd]] = []
+        self.odoms: list[tuple[float, msgs.Odom]] = []
+        self._lock = threading.Lock()
+        self._session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+        self._subs = [self._session.declare_subscriber(keys.truth(ns), self._on_truth),
+                      self._session.declare_subscriber(keys.all_cmds(ns), self._on_cmd),
+                      self._session.declare_subscriber(f"{ns}/agent/*/odom", self._on_odom)]
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        m = codec.decode(sample.payload.to_bytes(), msgs.Truth)
+        with self._lock:
+            self.truths.append((time.time(), m))
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        m = codec.decode(sample.payload.to_bytes(), msgs.Cmd)
+        with self._lock:
+            self.cmds.append((time.time(), m))
+
+    def _on_odom(self, sample: zenoh.Sample) -> None:
+        m = codec.decode(sample.payload.to_bytes(), msgs.Odom)
+        with self._lock:
+            self.odoms.append((time.time(), m))
+
+    def tick(self) -> int:
+        with self._lock:
+            return self.truths[-1][1].tick if self.truths else -1
+
+    def wait_tick(self, tick: int, timeout_s: float = 60.0) -> None:
+        assert wait_until(lambda: self.tick() >= tick, timeout_s, poll_s=0.002), \
+            f"tick {tick} not reached (last {self.tick()})"
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._session.close()
+
+
+@contextmanager
+def tap(endpoint: str, ns: str) -> Iterator[Tap]:
+    t = Tap(endpoint, ns)
+    try:
+        yield t
+    finally:
+        t.close()
+
+
+def pid_of(ns: str, package: str, agent_id: int | None = None) -> int:
+    """The pid of this test's ``python -m <package>`` process (agent/leader: of that id)."""
+    found = []
+    for pid in processes_with(ns):
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+        except OSError:
+            continue
+        if argv[1:3] != ["-m", package] and argv[1:4] != ["-m", "zswarm", package]:
+            continue
+        if agent_id is None or ("--id" in argv and argv[argv.index("--id") + 1]
+                                == str(agent_id)):
+            found.append(pid)
+    assert len(found) == 1, (package, agent_id, found)
+    return found[0]

@@ -23,6 +23,7 @@ from support import ROOT, Zswarm, wait_until
 
 from swarm import keys
 from swarm.bus import config_from_args, zenoh_config
+from world import bridge
 from zswarm.cli import build_parser
 
 DEPLOY = ROOT / "deploy"
@@ -30,7 +31,7 @@ ROUTER_JSON5 = DEPLOY / "router.json5"
 ENV_FILE = DEPLOY / "zswarm.env"
 README = DEPLOY / "README.md"
 UNITS = ["zswarm-router.service", "zswarm-world.service", "zswarm-observer.service",
-         "zswarm-agent@.service"]
+         "zswarm-agent@.service", "zswarm-bridge.service"]
 REQUIRED_VARS = {"ZSWARM_ENDPOINT", "ZSWARM_SCENARIO", "ZSWARM_NAMESPACE", "ZSWARM_MODE",
                  "ZSWARM_OUT", "ZSWARM_BIN", "ZSWARM_ZENOH_CONFIG"}
 
@@ -201,6 +202,8 @@ def parse_zswarm(argv: list[str]) -> argparse.Namespace:
     try:
         if command in ("agent", "leader", "world", "observer"):
             return importlib.import_module(f"{command}.__main__").build_parser().parse_args(rest)
+        if command == "bridge":
+            return bridge.build_parser().parse_args(rest)
         return build_parser().parse_args(argv)
     except SystemExit as exc:
         raise AssertionError(f"zswarm refuses {shlex.join(argv)}") from exc
@@ -224,7 +227,7 @@ def test_env_file_sources_in_a_shell_to_the_same_values() -> None:
                        env={"PATH": os.environ.get("PATH", "/usr/bin:/bin")})
     assert r.returncode == 0, r.stderr
     sourced = dict(item.split("=", 1) for item in r.stdout.split("\0") if "=" in item)
-    assert {k: v for k, v in sourced.items() if k.startswith("ZSWARM_")} == env_file()
+    assert {k: v for k, v in sourced.items() if k in env_file()} == env_file()
 
 
 @pytest.mark.parametrize("name", UNITS)
@@ -240,7 +243,8 @@ def test_unit_file_is_well_formed(name: str) -> None:
     assert "network-online.target" in u["Unit"]["Wants"].split()
     assert u["Install"]["WantedBy"] == "multi-user.target"
     assert svc["Restart"] == ("no" if name in ("zswarm-observer.service",
-                                               "zswarm-world.service") else "on-failure")
+                                               "zswarm-world.service",
+                                               "zswarm-bridge.service") else "on-failure")
     exec_start = svc["ExecStart"]
     assert exec_start.startswith("/"), "systemd needs a literal absolute program path"
     used = set(re.findall(r"\$\{?([A-Za-z_]\w*)\}?", exec_start))
@@ -249,11 +253,14 @@ def test_unit_file_is_well_formed(name: str) -> None:
 
 def test_world_restarts_only_when_its_barrier_expired() -> None:
     assert unit("zswarm-world.service")["Service"]["RestartForceExitStatus"] == "3"
+    assert unit("zswarm-bridge.service")["Service"]["RestartForceExitStatus"] == "3"
+    assert "zswarm-world.service" in unit("zswarm-bridge.service")["Unit"]["Conflicts"]
 
 
 @pytest.mark.parametrize(("name", "command"), [
     ("zswarm-router.service", "router"), ("zswarm-world.service", "world"),
-    ("zswarm-observer.service", "observer"), ("zswarm-agent@.service", "agent")])
+    ("zswarm-observer.service", "observer"), ("zswarm-agent@.service", "agent"),
+    ("zswarm-bridge.service", "bridge")])
 def test_unit_command_lines_parse_with_zswarm(name: str, command: str) -> None:
     env = env_file()
     argv = expand_exec(unit(name)["Service"]["ExecStart"], env, instance="3")
@@ -266,7 +273,13 @@ def test_unit_command_lines_parse_with_zswarm(name: str, command: str) -> None:
         return
     assert args.scenario == env["ZSWARM_SCENARIO"]
     assert args.connect == [env["ZSWARM_ENDPOINT"]]
-    assert args.mode == env["ZSWARM_MODE"]
+    if command == "bridge":                         # real robots: realtime whatever the env
+        assert args.robots == "ros2"
+        assert args.mode == "realtime"
+        assert args.dry_run                         # the shipped settings: a dry run first
+        assert bridge.bridge_options(args).cmd_topic == "/robot{i}/cmd_vel"
+    else:
+        assert args.mode == env["ZSWARM_MODE"]
     assert args.namespace == env["ZSWARM_NAMESPACE"]
     assert args.zenoh_config == env["ZSWARM_ZENOH_CONFIG"]
     config_from_args(args)                          # an empty --zenoh-config means none

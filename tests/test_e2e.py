@@ -221,7 +221,8 @@ def test_zswarm_runs_with_a_package_named_launch_first_on_the_path(
                        timeout=120, env=env)
     report = read_report(out)              # half a second: not converged yet, but complete
     assert r.returncode == (0 if report["passed"] else 1), r.stdout + r.stderr
-    assert report["complete"] and report["ticks"] == 51, report
+    assert report["complete"], report
+    assert report["ticks"] == 51
     assert "verdict:" in r.stdout
 
 

@@ -13,29 +13,26 @@ import os
 import re
 import signal
 import subprocess
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 from support import (
     SCENARIOS,
     Zswarm,
     collect_lines,
     lines_once_alive,
+    pid_of,
     processes_with,
     read_report,
+    tap,
     wait_until,
 )
 
 from observer.journal import Kind, read_journal
-from swarm import codec, keys, msgs
-from swarm.bus import zenoh_config
+from swarm import codec, msgs
 from swarm.scenario import load_scenario
 from world.state import load as load_state
 
@@ -52,75 +49,6 @@ AGE = re.compile(r" (\d+\.\d+) s old")
 STOP_3 = re.compile(r"robot 3 \(command (\d+\.\d+) s old at wall (\d+\.\d+)\)")
 SLACK_S = 0.1                   # a process's tick may run this late on a loaded 2-core host
                                 # (other tests' swarms alongside: load 15 seen)
-
-
-class Tap:
-    """A zenoh client of the run's router: records (arrival wall time, message) of every
-    truth, command and odometry."""
-
-    def __init__(self, endpoint: str, ns: str) -> None:
-        self.truths: list[tuple[float, msgs.Truth]] = []
-        self.cmds: list[tuple[float, msgs.Cmd]] = []
-        self.odoms: list[tuple[float, msgs.Odom]] = []
-        self._lock = threading.Lock()
-        self._session = zenoh.open(zenoh_config("client", connect=[endpoint]))
-        self._subs = [self._session.declare_subscriber(keys.truth(ns), self._on_truth),
-                      self._session.declare_subscriber(keys.all_cmds(ns), self._on_cmd),
-                      self._session.declare_subscriber(f"{ns}/agent/*/odom", self._on_odom)]
-
-    def _on_truth(self, sample: zenoh.Sample) -> None:
-        m = codec.decode(sample.payload.to_bytes(), msgs.Truth)
-        with self._lock:
-            self.truths.append((time.time(), m))
-
-    def _on_cmd(self, sample: zenoh.Sample) -> None:
-        m = codec.decode(sample.payload.to_bytes(), msgs.Cmd)
-        with self._lock:
-            self.cmds.append((time.time(), m))
-
-    def _on_odom(self, sample: zenoh.Sample) -> None:
-        m = codec.decode(sample.payload.to_bytes(), msgs.Odom)
-        with self._lock:
-            self.odoms.append((time.time(), m))
-
-    def tick(self) -> int:
-        with self._lock:
-            return self.truths[-1][1].tick if self.truths else -1
-
-    def wait_tick(self, tick: int, timeout_s: float = 60.0) -> None:
-        assert wait_until(lambda: self.tick() >= tick, timeout_s, poll_s=0.002), \
-            f"tick {tick} not reached (last {self.tick()})"
-
-    def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-        self._session.close()
-
-
-@contextmanager
-def tap(endpoint: str, ns: str) -> Iterator[Tap]:
-    t = Tap(endpoint, ns)
-    try:
-        yield t
-    finally:
-        t.close()
-
-
-def pid_of(ns: str, package: str, agent_id: int | None = None) -> int:
-    """The pid of this test's ``python -m <package>`` process (agent/leader: of that id)."""
-    found = []
-    for pid in processes_with(ns):
-        try:
-            argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
-        except OSError:
-            continue
-        if argv[1:3] != ["-m", package] and argv[1:4] != ["-m", "zswarm", package]:
-            continue
-        if agent_id is None or ("--id" in argv and argv[argv.index("--id") + 1]
-                                == str(agent_id)):
-            found.append(pid)
-    assert len(found) == 1, (package, agent_id, found)
-    return found[0]
 
 
 def run_realtime(zswarm: Zswarm, out: Path, ns: str, endpoint: str,

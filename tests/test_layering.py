@@ -125,5 +125,20 @@ def test_layering_agent_imports_neither_rerun_nor_scipy() -> None:
     assert _violations("agent-deps") == []
 
 
+ROS2_NAMES = {"rclpy", "geometry_msgs", "nav_msgs", "std_msgs", "builtin_interfaces"}
+ROS2_MODULES = {"world/ros2.py", "world/ros2_robots.py"}
+
+
+def test_layering_only_the_ros2_modules_import_rclpy() -> None:
+    """The agents, world, observer and router never load the ROS 2 extra; the bridge and the
+    rehearsal robots do, and their CLI (world/bridge.py) only checks that it is there."""
+    assert set(MODULES) >= ROS2_MODULES
+    bad = [f"{rel} imports {name}" for rel, (_, names) in MODULES.items()
+           for name in sorted(names & ROS2_NAMES)
+           if rel not in ROS2_MODULES and not (rel == "world/bridge.py" and name == "rclpy")]
+    assert bad == []
+    assert "rclpy" in MODULES["world/ros2.py"][1]
+
+
 def test_layering_swarm_imports_only_stdlib_numpy_msgspec_zenoh() -> None:
     assert _violations("swarm-deps") == []

@@ -312,21 +312,22 @@ class Ros2Plant:
                         "the motion-capture frame, or place the robot", i, off)
 
     def _check_graph(self) -> None:
-        """One line for each topic of ours that the other side offers with another type."""
-        for topics, msg, offers in ((self._pose_topics, self._pose_msg,
-                                     self._node.get_publishers_info_by_topic),
-                                    (self._cmd_topics, self._cmd_msg,
-                                     self._node.get_subscriptions_info_by_topic)):
+        """One line for each node on our topics that uses another message type."""
+        for topics, msg, offers, they, we in (
+                (self._pose_topics, self._pose_msg, self._node.get_publishers_info_by_topic,
+                 "publishes", "reads"),
+                (self._cmd_topics, self._cmd_msg, self._node.get_subscriptions_info_by_topic,
+                 "takes", "sends")):
             want = ROS_TYPE_NAMES[msg]
             for name in topics:
                 for info in offers(name):
                     key = f"{name} {info.topic_type}"
                     if info.topic_type != want and key not in self._reported:
                         self._reported.add(key)
-                        log.error("ROS 2: %s: %s/%s uses %s, the bridge %s: they do not "
+                        log.error("ROS 2: %s: node %s/%s %s %s, the bridge %s %s: they do not "
                                   "connect (see --cmd-type and --pose-source)", name,
-                                  info.node_namespace.rstrip("/"), info.node_name,
-                                  info.topic_type, want)
+                                  info.node_namespace.rstrip("/"), info.node_name, they,
+                                  info.topic_type, we, want)
 
     # ---- the plant ------------------------------------------------------------------------
     def observe(self) -> Observation:

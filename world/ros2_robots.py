@@ -137,11 +137,12 @@ class Robot:
         stop_at = self._cmd_at + self._opt.cmd_timeout_s
         if not self._stopped_for_timeout and now > stop_at:
             self._move_to(stop_at)
-            self.cmd = (0.0, 0.0, 0.0)             # the driver's own watchdog
             self._stopped_for_timeout = True
-            self.timeouts += 1
-            log.info("robots: robot %d: no command for %.2f s; stopped", self.i,
-                     self._opt.cmd_timeout_s)
+            if any(self.cmd):                      # (a robot told zero is stopped already)
+                self.cmd = (0.0, 0.0, 0.0)         # the driver's own watchdog
+                self.timeouts += 1
+                log.info("robots: robot %d: no command for %.2f s; stopped", self.i,
+                         self._opt.cmd_timeout_s)
 
     def _limited(self) -> tuple[float, float, float]:
         vx, vy, wz = self.cmd

@@ -1,0 +1,328 @@
+"""``zswarm bridge ros2`` end to end: agents, observer and router on zenoh, the bridge in the
+world's place, and ROS 2 robots (``zswarm robots ros2``) over real DDS kept on this machine
+(``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a domain of the test's own).
+
+The robots report, at their exit, the last command each received (``--report``): that is how
+the tests see what the bridge left them with.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from support import (
+    ROOT,
+    SCENARIOS,
+    Zswarm,
+    collect_lines,
+    free_port,
+    lines_once_alive,
+    pid_of,
+    read_report,
+    tap,
+    wait_until,
+)
+
+from swarm.scenario import load_scenario
+
+pytestmark = [pytest.mark.e2e, pytest.mark.ros2]
+
+FIG1 = str(SCENARIOS / "fig1.toml")
+FIG3 = str(SCENARIOS / "fig3.toml")
+POSE_TIMEOUT_S = 0.5            # the bridge's default
+# How close a run through ROS 2 ends to the simulated realtime run of the same scenario
+# (BENCHMARKS.md has the values measured). Both settle on the same equilibrium shape; the
+# asynchrony of realtime moves the whole swarm a little, so the shape (every pair distance)
+# is held tight and the centroid loosely.
+SHAPE_TOL_M = {"fig1": 1e-3, "fig3": 0.02}
+CENTROID_TOL_M = {"fig1": 0.05, "fig3": 0.1}
+
+
+@pytest.fixture
+def ros_env(request: pytest.FixtureRequest) -> dict[str, str]:
+    """DDS on loopback only, in a domain of this test alone."""
+    domain = 1 + zlib.crc32(request.node.nodeid.encode()) % 100
+    return {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain)}
+
+
+def start_robots(zswarm: Zswarm, scenario: str, report: Path, env: dict[str, str],
+                 *extra: str) -> subprocess.Popen[str]:
+    return zswarm.start("robots", "ros2", scenario, "--report", str(report), *extra, env=env)
+
+
+def stop(proc: subprocess.Popen[str], sig: int = signal.SIGINT) -> int:
+    """Signal a process group started by Zswarm and wait (bounded) for its exit status."""
+    os.killpg(proc.pid, sig)
+    return proc.wait(timeout=30)
+
+
+def robots_report(path: Path) -> dict[str, dict[str, Any]]:
+    assert wait_until(path.exists, 10.0), path
+    return json.loads(path.read_text())["robots"]  # type: ignore[no-any-return]
+
+
+def shape_and_centroid(a: Path, b: Path) -> tuple[float, float]:
+    """How far run a's final positions are from run b's: the largest difference of a pair
+    distance [m], and of the centroid [m]."""
+    qa, qb = (np.load(p / "trajectory.npz")["q"][-1] for p in (a, b))
+    dist = [np.linalg.norm(q[:, None] - q[None], axis=-1) for q in (qa, qb)]
+    return (float(np.abs(dist[0] - dist[1]).max()),
+            float(np.linalg.norm(qa.mean(axis=0) - qb.mean(axis=0))))
+
+
+def assert_passed(r: subprocess.CompletedProcess[str], out: Path) -> dict[str, Any]:
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = read_report(out)
+    assert report["passed"], report["checks"]
+    assert report["complete"], report
+    assert report["mode"] == "realtime"
+    return report  # type: ignore[no-any-return]
+
+
+# ---- the paper's figures through ROS 2 -----------------------------------------------------
+@pytest.mark.parametrize(("scenario", "options"), [
+    (FIG1, ()),                                        # Twist, Odometry best effort
+    (FIG3, ("--cmd-type", "twist_stamped", "--pose-source", "pose")),  # TwistStamped, mocap
+], ids=["fig1-twist-odom", "fig3-twist_stamped-pose"])
+def test_a_figure_through_the_bridge_passes_and_ends_where_the_simulated_run_does(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, ros_env: dict[str, str],
+        scenario: str, options: tuple[str, ...]) -> None:
+    name = Path(scenario).stem
+    robots_json = tmp_path / "robots.json"
+    robot_opts = [*options, "--reliable-odom"] if "pose" in options else list(options)
+    robots = start_robots(zswarm, scenario, robots_json, ros_env, *robot_opts)
+    bridged, simulated = tmp_path / "bridge", tmp_path / "sim"
+    # fig3 is light (6 robots at 20 Hz): both runs at once; fig1 (9 at 100 Hz) one by one
+    sim_proc = None
+    if name == "fig3":
+        sim_proc = zswarm.start("run", scenario, "--mode", "realtime", "--out", str(simulated),
+                                "--namespace", namespace + "s")
+    r = zswarm.run("run", scenario, "--mode", "realtime", "--world", "ros2", *options,
+                   "--out", str(bridged), "--namespace", namespace, env=ros_env)
+    assert stop(robots) == 0
+    report = assert_passed(r, bridged)
+    if sim_proc is None:
+        s = zswarm.run("run", scenario, "--mode", "realtime", "--out", str(simulated),
+                       "--namespace", namespace + "s")
+    else:
+        out, err = sim_proc.communicate(timeout=240)
+        s = subprocess.CompletedProcess(sim_proc.args, sim_proc.returncode, out, err)
+    sim = assert_passed(s, simulated)
+    shape, centroid = shape_and_centroid(bridged, simulated)
+    print(f"{name} through ROS 2 against the simulated realtime run: shape {shape:.2e} m, "
+          f"centroid {centroid:.3f} m, min distance {report['min_distance']:.4f} against "
+          f"{sim['min_distance']:.4f} m")
+    assert shape <= SHAPE_TOL_M[name]
+    assert centroid <= CENTROID_TOL_M[name]
+    assert report["held_at_end"] == []
+    # the robots were driven, and the bridge left each one commanded zero
+    for i, rob in robots_report(robots_json).items():
+        assert rob["commands"] > 100, (i, rob)
+        assert rob["last_command"] == [0.0, 0.0, 0.0], (i, rob)
+        assert rob["bad_commands"] == 0, (i, rob)
+    world_log = (bridged / "logs" / "world.log").read_text()
+    assert "pose is stale" not in world_log
+    assert "0.000 m off" in world_log                  # the frames check saw each start
+
+
+# ---- a robot lost ---------------------------------------------------------------------------
+def test_a_ros2_robot_killed_mid_run_is_held_and_the_others_still_converge(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,
+        ros_env: dict[str, str]) -> None:
+    """Robot 3's ROS 2 process is killed at t = 1.2 s: its pose stops. The bridge holds it
+    (commanded zero, flagged stale in truth) once its pose is older than --pose-timeout; the
+    others end collision-free and converged around it."""
+    others = ",".join(str(i) for i in range(9) if i != 3)
+    start_robots(zswarm, FIG1, tmp_path / "others.json", ros_env, "--ids", others)
+    lone = start_robots(zswarm, FIG1, tmp_path / "robot3.json", ros_env, "--ids", "3")
+    out = tmp_path / "run"
+    # 15 s, not 8: with robot 3 fixed the others settle more slowly (max |f| 0.0056 m/s at
+    # 8 s, against the limit 0.001)
+    proc = zswarm.start("run", FIG1, "--mode", "realtime", "--world", "ros2", "--duration",
+                        "15", "--out", str(out), "--namespace", namespace, "--listen",
+                        endpoint, env=ros_env)
+    seen = lines_once_alive(proc)
+    with tap(endpoint, namespace) as t:
+        t.wait_tick(120)
+        killed_at = time.time()
+        os.killpg(lone.pid, signal.SIGKILL)
+    code = proc.wait(timeout=120)
+    assert code == 0, "".join(seen) + proc.stderr.read()  # type: ignore[union-attr]
+    report = read_report(out)
+    assert report["passed"], report["checks"]
+    assert report["checks"]["collision_free"]["passed"]
+    assert report["checks"]["converged"]["passed"]
+    assert report["held_at_end"] == [3]
+
+    stale_lines = [x for x in (out / "logs" / "world.log").read_text().splitlines()
+                   if "robot 3's pose is stale" in x]
+    assert len(stale_lines) == 1, stale_lines
+    wall = float(stale_lines[0].rsplit("wall ", 1)[1].rstrip(")"))
+    print(f"bridge held robot 3 {wall - killed_at:.3f} s after its process was killed")
+    # its last pose left up to one odometry period (20 ms) before the kill
+    assert POSE_TIMEOUT_S - 0.05 <= wall - killed_at <= POSE_TIMEOUT_S + 0.5
+
+    with np.load(out / "trajectory.npz") as z:
+        stale, u, q, alive = z["stale"], z["u"], z["q"], z["alive"]
+    held = np.flatnonzero(stale[:, 3])
+    assert held.size > 0
+    assert np.array_equal(held, np.arange(held[0], len(stale)))       # held to the end
+    assert (u[held, 3] == 0).all()
+    assert (q[held, 3] == q[held[0], 3]).all()                       # its last pose
+    assert not stale[:, [0, 1, 2, 4, 5, 6, 7, 8]].any()
+    assert alive.all()                                               # its agent lived on
+
+
+# ---- stopping -------------------------------------------------------------------------------
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_to_the_bridge_leaves_every_robot_commanded_zero(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,
+        ros_env: dict[str, str], sig: int) -> None:
+    robots_json = tmp_path / "robots.json"
+    robots = start_robots(zswarm, FIG1, robots_json, ros_env)
+    proc = zswarm.start("run", FIG1, "--mode", "realtime", "--world", "ros2", "--out",
+                        str(tmp_path / "run"), "--namespace", namespace, "--listen", endpoint,
+                        env=ros_env)
+    lines_once_alive(proc)
+    with tap(endpoint, namespace) as t:
+        t.wait_tick(60)                                # moving fast (fig1 at t = 0.6 s)
+        moving = max(math.hypot(c.vx, c.vy) for _, c in t.cmds[-9:])
+        os.kill(pid_of(namespace, "world.bridge"), sig)
+    assert moving > 0.1, moving
+    proc.wait(timeout=60)                              # the run fails: its world is gone
+    assert "world exited with status" in proc.stderr.read()  # type: ignore[union-attr]
+    assert stop(robots) == 0
+    for i, rob in robots_report(robots_json).items():
+        assert rob["commands"] > 10, (i, rob)
+        assert rob["last_command"] == [0.0, 0.0, 0.0], (i, rob)
+    log = (tmp_path / "run" / "logs" / "world.log").read_text()
+    assert "every robot commanded zero" in log
+
+
+def test_dry_run_serves_the_contract_and_publishes_no_command(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, ros_env: dict[str, str]) -> None:
+    """The robots' own cmd_vel subscribers are the test subscribers: none receives anything,
+    while every tick reaches the observer and the robots stay where they are."""
+    robots_json = tmp_path / "robots.json"
+    robots = start_robots(zswarm, FIG1, robots_json, ros_env)
+    out = tmp_path / "run"
+    r = zswarm.run("run", FIG1, "--mode", "realtime", "--world", "ros2", "--dry-run",
+                   "--duration", "1", "--out", str(out), "--namespace", namespace, env=ros_env)
+    assert stop(robots) == 0
+    assert r.returncode == 1, r.stdout + r.stderr     # nothing moved: not converged
+    report = read_report(out)
+    assert report["complete"]
+    assert report["ticks"] == 101
+    with np.load(out / "trajectory.npz") as z:
+        q, u = z["q"], z["u"]
+    assert np.abs(q - q[0]).max() < 1e-9               # the robots never moved
+    assert np.abs(u).max() > 0.1                       # the agents did command
+    for i, rob in robots_report(robots_json).items():
+        assert rob["commands"] == 0, (i, rob)
+        assert rob["last_command"] is None, (i, rob)
+    log = (out / "logs" / "world.log").read_text()
+    assert "dry run, not published" in log
+    assert "dry run: would command every robot to zero" in log
+
+
+# ---- what the bridge says -------------------------------------------------------------------
+def test_the_bridge_names_type_and_qos_mismatches_misplaced_robots_and_missing_ones(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,
+        ros_env: dict[str, str]) -> None:
+    """Robots 0-7 speak TwistStamped to a bridge sending Twist and start 0.5 m off in x (with
+    motion-capture poses); a subscriber on /robot8/cmd_vel asks for a durability no volatile
+    publisher offers; robot 8 never reports a pose. Each gets one line; the barrier names 8."""
+    shifted = tmp_path / "shifted.toml"
+    sc = load_scenario(FIG1)
+    text = Path(FIG1).read_text()
+    for p in sc.positions:
+        text = text.replace(f"[{p[0]}, {p[1]}]", f"[{p[0] + 0.5}, {p[1]}]", 1)
+    shifted.write_text(text)
+    assert np.allclose(load_scenario(shifted).positions - sc.positions, [0.5, 0.0])
+    zswarm.start("robots", "ros2", str(shifted), "--ids", "0,1,2,3,4,5,6,7", "--cmd-type",
+                 "twist_stamped", "--pose-source", "pose", env=ros_env)
+    peer = subprocess.Popen([sys.executable, str(ROOT / "tests" / "ros_peer.py"),
+                             "transient-local-sub", "/robot8/cmd_vel"], text=True,
+                            stdout=subprocess.PIPE, env={**os.environ, **ros_env},
+                            start_new_session=True)
+    try:
+        assert peer.stdout is not None
+        assert peer.stdout.readline().strip() == "ready"
+        router = zswarm.start("router", "--listen", endpoint)
+        bridge = zswarm.start("bridge", "ros2", FIG1, "--mode", "realtime", "--connect",
+                              endpoint, "--namespace", namespace, "--pose-source", "pose",
+                              "--no-observer", "--start-timeout", "8", env=ros_env)
+        err = collect_lines(bridge, "stderr")
+        assert bridge.wait(timeout=60) == 3
+    finally:
+        stop(peer)
+        assert peer.stdout is not None
+        peer.stdout.close()
+    stop(router)
+    text = "".join(err)
+    assert "/robot0/cmd_vel: node /robot0 takes geometry_msgs/msg/TwistStamped, the bridge " \
+           "sends geometry_msgs/msg/Twist" in text
+    assert "robot 0 is 0.500 m from where the scenario starts it" in text
+    assert "/robot8/cmd_vel: a command subscriber with an incompatible QoS (policy " \
+           "DURABILITY" in text
+    assert "start barrier timed out" in text
+    assert "robots without a pose [8]" in text
+
+
+def test_lockstep_with_the_bridge_is_refused_before_anything_starts(
+        zswarm: Zswarm, tmp_path: Path, ros_env: dict[str, str]) -> None:
+    r = zswarm.run("bridge", "ros2", FIG1, "--connect", f"tcp/127.0.0.1:{free_port()}",
+                   env=ros_env)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "realtime only" in lines[0]
+    out = tmp_path / "never"
+    r = zswarm.run("run", FIG1, "--world", "ros2", "--out", str(out), env=ros_env)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "realtime only" in r.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", [
+    ("bridge", "ros2", FIG1, "--mode", "realtime", "--connect", "tcp/127.0.0.1:1"),
+    ("robots", "ros2", FIG1),
+    ("run", FIG1, "--mode", "realtime", "--world", "ros2", "--out", "{never}"),
+], ids=["bridge", "robots", "run"])
+def test_without_rclpy_the_ros2_commands_exit_2_with_the_install_hint(
+        zswarm: Zswarm, tmp_path: Path, command: tuple[str, ...]) -> None:
+    """rclpy hidden by a package of that name that cannot be imported, first on the path."""
+    fake = tmp_path / "hide" / "rclpy"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError('no rclpy here')\n")
+    never = tmp_path / "never"
+    args = [a.format(never=never) for a in command]
+    r = zswarm.run(*args, env={"PYTHONPATH": str(tmp_path / "hide")})
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "pip install 'zswarm[ros2]'" in lines[0]
+    assert not never.exists()
+
+
+def test_bad_bridge_options_are_refused_in_one_line(zswarm: Zswarm) -> None:
+    for args, what in ((("--cmd-topic", "/cmd_vel"), "must contain {i}"),
+                       (("--pose-topic", "/robot{j}/odom"), "not a template"),
+                       (("--pose-timeout", "0"), "--pose-timeout")):
+        r = zswarm.run("bridge", "ros2", FIG1, "--mode", "realtime", "--connect",
+                       "tcp/127.0.0.1:1", *args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert what in r.stderr, (args, r.stderr)
