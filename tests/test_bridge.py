@@ -41,12 +41,13 @@ pytestmark = [pytest.mark.e2e, pytest.mark.ros2]
 FIG1 = str(SCENARIOS / "fig1.toml")
 FIG3 = str(SCENARIOS / "fig3.toml")
 POSE_TIMEOUT_S = 0.5            # the bridge's default
-# How close a run through ROS 2 ends to the simulated realtime run of the same scenario
-# (BENCHMARKS.md has the values measured). Both settle on the same equilibrium shape; the
-# asynchrony of realtime moves the whole swarm a little, so the shape (every pair distance)
-# is held tight and the centroid loosely.
-SHAPE_TOL_M = {"fig1": 1e-3, "fig3": 0.02}
-CENTROID_TOL_M = {"fig1": 0.05, "fig3": 0.1}
+# How close a run through ROS 2 ends to the simulated realtime run of the same scenario. Both
+# settle on the same equilibrium shape; the asynchrony of realtime moves the whole swarm a
+# little (unicycles most), so the shape (every pair distance) is held tight and the centroid
+# loosely. Seen: fig1 shape 4e-7 to 1e-6 m, centroid 0.004-0.010 m; fig3 shape 8e-4 to 1.2e-3
+# m, centroid 0.032-0.052 m (two simulated realtime fig3 runs differ by as much).
+SHAPE_TOL_M = {"fig1": 1e-3, "fig3": 0.01}
+CENTROID_TOL_M = {"fig1": 0.05, "fig3": 0.15}
 
 
 @pytest.fixture
