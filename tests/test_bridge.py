@@ -45,7 +45,8 @@ POSE_TIMEOUT_S = 0.5            # the bridge's default
 # settle on the same equilibrium shape; the asynchrony of realtime moves the whole swarm a
 # little (unicycles most), so the shape (every pair distance) is held tight and the centroid
 # loosely. Seen: fig1 shape 4e-7 to 1e-6 m, centroid 0.004-0.010 m; fig3 shape 8e-4 to 1.2e-3
-# m, centroid 0.032-0.052 m (two simulated realtime fig3 runs differ by as much).
+# m, centroid 0.032-0.052 m (a simulated realtime fig3 run ended 0.024 m from the batch
+# run's centroid, a bridged one 0.047 m).
 SHAPE_TOL_M = {"fig1": 1e-3, "fig3": 0.01}
 CENTROID_TOL_M = {"fig1": 0.05, "fig3": 0.15}
 
