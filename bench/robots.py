@@ -90,8 +90,8 @@ def variant(split: bool, seconds: float) -> tuple[float, float, float]:
         return 100 * (c1 - c0) / (t1 - t0), pss, threads
     finally:
         for p in (*procs, commander):
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGINT)
+            if p.poll() is None:                  # the commander has no handler: TERM
+                os.killpg(p.pid, signal.SIGINT if p is not commander else signal.SIGTERM)
         for p in (*procs, commander):
             p.wait(timeout=20)
         if commander.stdout is not None:
