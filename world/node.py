@@ -565,7 +565,7 @@ class WorldNode:
                 log.warning("world: robot %d's pose is stale at tick %d; holding it (commanded "
                             "zero) at its last pose (%.3f, %.3f) (wall %.6f)", i, self.tick,
                             seen.q[i, 0], seen.q[i, 1], now)
-            else:
+            elif not np.isnan(self._stale_since[i]):   # (not a first pose)
                 log.warning("world: robot %d's pose is fresh again at tick %d after %.2f s "
                             "(wall %.6f)", i, self.tick, now - self._stale_since[i], now)
 

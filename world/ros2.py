@@ -69,7 +69,7 @@ POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                       reliability=ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.VOLATILE)
 SENSOR_QOS = POSE_QOS                              # what odometry publishers usually offer
-ZERO_ACK_S = 0.5   # [s] a zero command waits at most this long for the robot's acknowledgement
+ZERO_ACK_S = 1.0   # [s] the last zero waits at most this long for the robots' acknowledgement
 NO_EVENTS_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 NO_EVENTS_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 GRAPH_CHECK_S = 1.0  # [s] between two looks at who publishes and subscribes on our topics
@@ -391,8 +391,9 @@ class Ros2Plant:
             deadline = time.monotonic() + ZERO_ACK_S   # one wait for all: a gone robot never
             unacked = [i for i, pub in enumerate(self._pubs) if not pub.wait_for_all_acked(
                 Duration(nanoseconds=int(max(0.0, deadline - time.monotonic()) * 1e9)))]
-            if unacked:
-                log.warning("bridge: the last zero command was not acknowledged within %g s "
-                            "by robots %s (gone, or slow to answer)", ZERO_ACK_S, unacked)
+            if unacked:                            # sent all the same (synchronously)
+                log.info("bridge: the last zero command not yet acknowledged after %g s by "
+                         "robots %s (gone, or acknowledging on DDS's heartbeat)", ZERO_ACK_S,
+                         unacked)
         finally:
             self._ros.close()
