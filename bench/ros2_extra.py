@@ -9,7 +9,9 @@ never import it. Per round and venv:
 
 * start: wall time from ``python -m agent SCENARIO --id 0 --connect tcp/127.0.0.1:PORT``
   (against a router) until its liveliness token is seen (interpreter, imports, session);
-* RSS and Pss of that agent, read once its token is seen.
+* RSS and Pss of that agent, read once its token is seen;
+* the interpreter alone (``python -c pass``) and with the agent's imports (``import zenoh,
+  numpy, msgspec``), wall time.
 """
 
 from __future__ import annotations
@@ -70,6 +72,12 @@ def one(venv: Path, endpoint: str, session: zenoh.Session) -> tuple[float, float
     return start, rss, pss
 
 
+def wall(venv: Path, code: str) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([str(venv / "bin" / "python"), "-c", code], check=True, timeout=60)
+    return time.perf_counter() - t0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--with", dest="with_", type=Path, required=True, metavar="VENV")
@@ -82,11 +90,14 @@ def main() -> int:
                               cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)
     results: dict[str, list[tuple[float, float, float]]] = {"with": [], "without": []}
+    bare: dict[str, list[tuple[float, float]]] = {"with": [], "without": []}
     try:
         with zenoh.open(zenoh_config("client", connect=[endpoint])) as session:
             for _ in range(args.rounds):                  # interleaved: drift hits both
                 for name, venv in (("without", args.without), ("with", args.with_)):
                     results[name].append(one(venv, endpoint, session))
+                    bare[name].append((wall(venv, "pass"),
+                                       wall(venv, "import zenoh, numpy, msgspec")))
     finally:
         os.killpg(router.pid, signal.SIGINT)
         router.wait(timeout=15)
@@ -96,8 +107,12 @@ def main() -> int:
         rows.append([name, f"{median(x[0] for x in r) * 1e3:.0f}",
                      f"{min(x[0] for x in r) * 1e3:.0f}", f"{median(x[1] for x in r):.1f}",
                      f"{median(x[2] for x in r):.1f}"])
-    print(table(["venv", "start to token, median [ms]", "min [ms]", "RSS [MiB]",
-                 "Pss [MiB]"], rows))
+    for row, name in zip(rows, ("without", "with"), strict=True):
+        row += [f"{median(b[0] for b in bare[name]) * 1e3:.0f}",
+                f"{median(b[1] for b in bare[name]) * 1e3:.0f}"]
+    print(table(["venv", "agent start to token, median [ms]", "min [ms]", "RSS [MiB]",
+                 "Pss [MiB]", "python -c pass [ms]", "+ import zenoh, numpy, msgspec [ms]"],
+                rows))
     w, wo = (median(x[0] for x in results[k]) for k in ("with", "without"))
     print(f"start with the extra / without: {w / wo:.2f}x")
     return 0
