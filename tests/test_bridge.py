@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 from support import (
     ROOT,
     SCENARIOS,
@@ -34,6 +35,8 @@ from support import (
     wait_until,
 )
 
+from swarm import codec, keys, msgs
+from swarm.bus import zenoh_config
 from swarm.scenario import load_scenario
 
 pytestmark = [pytest.mark.e2e, pytest.mark.ros2]
@@ -187,10 +190,10 @@ def test_a_ros2_robot_killed_mid_run_is_held_and_the_others_still_converge(
 
 
 # ---- stopping -------------------------------------------------------------------------------
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_a_signal_to_the_bridge_leaves_every_robot_commanded_zero(
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "run/control stop"])
+def test_a_stop_of_the_bridge_leaves_every_robot_commanded_zero(
         zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,
-        ros_env: dict[str, str], sig: int) -> None:
+        ros_env: dict[str, str], how: str) -> None:
     robots_json = tmp_path / "robots.json"
     robots = start_robots(zswarm, FIG1, robots_json, ros_env)
     proc = zswarm.start("run", FIG1, "--mode", "realtime", "--world", "ros2", "--out",
@@ -200,10 +203,19 @@ def test_a_signal_to_the_bridge_leaves_every_robot_commanded_zero(
     with tap(endpoint, namespace) as t:
         t.wait_tick(60)                                # moving fast (fig1 at t = 0.6 s)
         moving = max(math.hypot(c.vx, c.vy) for _, c in t.cmds[-9:])
-        os.kill(pid_of(namespace, "world.bridge"), sig)
+        if how == "run/control stop":                  # what zswarm run sends every process
+            with zenoh.open(zenoh_config("client", connect=[endpoint])) as s:
+                pub = s.declare_publisher(keys.control(namespace),
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
+                assert wait_until(lambda: pub.matching_status.matching, 5.0)
+                pub.put(codec.encode(msgs.Control(msgs.SCHEMA, "stop")))
+                pub.undeclare()
+        else:
+            os.kill(pid_of(namespace, "world.bridge"), getattr(signal, how))
     assert moving > 0.1, moving
     proc.wait(timeout=60)                              # the run fails: its world is gone
-    assert "world exited with status" in proc.stderr.read()  # type: ignore[union-attr]
+    if how != "run/control stop":                      # (there every process stops at once)
+        assert "world exited with status" in proc.stderr.read()  # type: ignore[union-attr]
     assert stop(robots) == 0
     for i, rob in robots_report(robots_json).items():
         assert rob["commands"] > 10, (i, rob)
@@ -274,12 +286,12 @@ def test_the_bridge_names_type_and_qos_mismatches_misplaced_robots_and_missing_o
     stop(router)
     text = "".join(err)
     assert "/robot0/cmd_vel: node /robot0 takes geometry_msgs/msg/TwistStamped, the bridge " \
-           "sends geometry_msgs/msg/Twist" in text
-    assert "robot 0 is 0.500 m from where the scenario starts it" in text
+           "sends geometry_msgs/msg/Twist" in text, text
+    assert "robot 0 is 0.500 m from where the scenario starts it" in text, text
     assert "/robot8/cmd_vel: a command subscriber with an incompatible QoS (policy " \
-           "DURABILITY" in text
-    assert "start barrier timed out" in text
-    assert "robots without a pose [8]" in text
+           "DURABILITY" in text, text
+    assert "start barrier timed out" in text, text
+    assert "robots without a pose [8]" in text, text
 
 
 def test_lockstep_with_the_bridge_is_refused_before_anything_starts(

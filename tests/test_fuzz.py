@@ -843,6 +843,15 @@ def test_fuzz_rejects_through_real_subscriptions_are_all_counted(
                     for i in range(sc.n)}
             assert wait_until(lambda: all(p.matching_status.matching for p in pubs.values()),
                               timeout_s=5)
+
+            # Matching says some subscriber is there, not both: each node declares its token
+            # after its subscribers on the same session, so once the router answers for both
+            # tokens it has both subscriptions (one observer decode was lost on CI without).
+            def present(role: str) -> bool:
+                return any(r.ok is not None for r in rogue.liveliness().get(
+                    keys.alive(namespace, role), timeout=1.0))
+
+            assert wait_until(lambda: present("world") and present("observer"), timeout_s=5)
             rng = np.random.default_rng(zlib.crc32(namespace.encode()))
             expected: dict[str, int] = {}
             for k in range(400):

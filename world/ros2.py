@@ -72,7 +72,8 @@ SENSOR_QOS = POSE_QOS                              # what odometry publishers us
 ZERO_ACK_S = 1.0   # [s] the last zero waits at most this long for the robots' acknowledgement
 NO_EVENTS_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 NO_EVENTS_PUB = PublisherEventCallbacks(use_default_callbacks=False)
-GRAPH_CHECK_S = 1.0  # [s] between two looks at who publishes and subscribes on our topics
+GRAPH_CHECK_S = 1.0
+UNNAMED_LOOKS = 3    # graph checks to wait for an endpoint's node name before reporting it  # [s] between two looks at who publishes and subscribes on our topics
 
 
 def topic(template: str, i: int) -> str:
@@ -176,10 +177,13 @@ class RosContext:
         def spin() -> None:
             last = 0.0
             while not self._closing.is_set():
-                self.executor.spin_once(timeout_sec=0.05)
-                if also is not None and time.monotonic() - last >= every_s:
-                    last = time.monotonic()
-                    also()
+                try:                           # a callback's exception must not end the
+                    self.executor.spin_once(timeout_sec=0.05)      # reception of poses
+                    if also is not None and time.monotonic() - last >= every_s:
+                        last = time.monotonic()
+                        also()
+                except Exception:
+                    log.exception("ROS 2: error in a callback (the executor goes on)")
         self._thread = threading.Thread(target=spin, name="rclpy", daemon=True)
         self._thread.start()
 
@@ -228,6 +232,7 @@ class Ros2Plant:
         self.commands_withheld = 0                 # dry run
         self._last_dry_log = 0.0
         self._reported: set[str] = set()
+        self._unnamed: dict[str, int] = {}
         self._ros = RosContext()
         node = self._node = self._ros.node("zswarm_bridge")
         cmd_msg = CMD_MESSAGES[options.cmd_type]
@@ -326,12 +331,20 @@ class Ros2Plant:
             for name in topics:
                 for info in offers(name):
                     key = f"{name} {info.topic_type}"
-                    if info.topic_type != want and key not in self._reported:
-                        self._reported.add(key)
-                        log.error("ROS 2: %s: node %s/%s %s %s, the bridge %s %s: they do not "
-                                  "connect (see --cmd-type and --pose-source)", name,
-                                  info.node_namespace.rstrip("/"), info.node_name, they,
-                                  info.topic_type, we, want)
+                    if info.topic_type == want or key in self._reported:
+                        continue
+                    # DDS can show an endpoint before ROS has said whose it is: wait a few
+                    # looks for its node's name (a plain DDS program never gets one)
+                    unnamed = info.node_name.startswith("_NODE_NAME_UNKNOWN_")
+                    self._unnamed[key] = self._unnamed.get(key, 0) + unnamed
+                    if unnamed and self._unnamed[key] < UNNAMED_LOOKS:
+                        continue
+                    self._reported.add(key)
+                    who = ("an unnamed DDS endpoint" if unnamed else
+                           f"node {info.node_namespace.rstrip('/')}/{info.node_name}")
+                    log.error("ROS 2: %s: %s %s %s, the bridge %s %s: they do not connect "
+                              "(see --cmd-type and --pose-source)", name, who, they,
+                              info.topic_type, we, want)
 
     # ---- the plant ------------------------------------------------------------------------
     def observe(self) -> Observation:
