@@ -72,8 +72,8 @@ SENSOR_QOS = POSE_QOS                              # what odometry publishers us
 ZERO_ACK_S = 1.0   # [s] the last zero waits at most this long for the robots' acknowledgement
 NO_EVENTS_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 NO_EVENTS_PUB = PublisherEventCallbacks(use_default_callbacks=False)
-GRAPH_CHECK_S = 1.0
-UNNAMED_LOOKS = 3    # graph checks to wait for an endpoint's node name before reporting it  # [s] between two looks at who publishes and subscribes on our topics
+GRAPH_CHECK_S = 1.0  # [s] between two looks at who publishes and subscribes on our topics
+UNNAMED_LOOKS = 3    # looks to wait for an endpoint's node name before reporting it
 
 
 def topic(template: str, i: int) -> str:
