@@ -18,7 +18,8 @@ start barrier to the last tick, so process start-up is excluded). Variants:
 * ``rx-workers-2``: ``ZENOH_RUNTIME="(rx: (worker_threads: 2))"`` (zenoh's default),
   likewise everywhere;
 * ``--tree DIR`` adds a variant ``tree DIR``: the default run from another source tree (a
-  ``git worktree`` of an earlier commit), started as ``python -m zswarm`` in DIR so that its
+  ``git worktree`` of an earlier commit), started as ``python -m zswarm`` (``launch`` before
+  the rename) in DIR so that its
   packages shadow this tree's: before/after comparisons in the same minutes.
 
 Runs of the variants are interleaved (round robin) so slow drift of the machine spreads over
@@ -65,7 +66,9 @@ def run_distributed(variant: str, timeout_s: float, keep: bool = False) -> dict[
     env.update(spec["env"])
     env["PYTHONUNBUFFERED"] = "1"
     cwd = spec.get("cwd", c.ROOT)
-    launcher = c.zswarm_cmd() if cwd == c.ROOT else [sys.executable, "-m", "zswarm"]
+    # (a tree from before the rename of launch/ to zswarm/ starts as python -m launch)
+    package = "zswarm" if (Path(cwd) / "zswarm" / "__main__.py").exists() else "launch"
+    launcher = c.zswarm_cmd() if cwd == c.ROOT else [sys.executable, "-m", package]
     cmd = [*launcher, "run", str(c.SCENARIO), "--mode", "lockstep", "--out", str(tmp),
            "--namespace", ns, "--sense", spec["sense"], "--timeout", str(timeout_s),
            "--progress", "5"]
