@@ -100,9 +100,14 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     held = [int(j) for j in np.flatnonzero(traj.stale[-1])]
     members = [j for j in range(n) if (scenario.leader is None or j != scenario.leader.agent_id)
                and j not in held]
-    final_speed = float(resid[members].max()) if members else 0.0
-    converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
-                       scenario.checks.converged_speed, measure="max |f_i| at the end")
+    if members:
+        final_speed = float(resid[members].max())
+        converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
+                           scenario.checks.converged_speed, measure="max |f_i| at the end")
+    else:                                   # every member held: nothing shows convergence
+        final_speed = math.inf
+        converged = _check(False, final_speed, scenario.checks.converged_speed,
+                           measure="every member was held for a stale pose at the end")
     checks: dict[str, dict[str, Any]] = {
         "collision_free": _check(dmin.min() > scenario.checks.min_distance, dmin.min(),
                                  scenario.checks.min_distance),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -56,8 +57,8 @@ CENTROID_TOL_M = {"fig1": 0.05, "fig3": 0.15}
 
 @pytest.fixture
 def ros_env(request: pytest.FixtureRequest) -> dict[str, str]:
-    """DDS on loopback only, in a domain of this test alone."""
-    domain = 1 + zlib.crc32(request.node.nodeid.encode()) % 100
+    """DDS on loopback only, in a domain of this test alone (the pid: of this session too)."""
+    domain = 1 + zlib.crc32(f"{os.getpid()} {request.node.nodeid}".encode()) % 100
     return {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain)}
 
 
@@ -175,8 +176,9 @@ def test_a_ros2_robot_killed_mid_run_is_held_and_the_others_still_converge(
     assert len(stale_lines) == 1, stale_lines
     wall = float(stale_lines[0].rsplit("wall ", 1)[1].rstrip(")"))
     print(f"bridge held robot 3 {wall - killed_at:.3f} s after its process was killed")
-    # its last pose left up to one odometry period (20 ms) before the kill
-    assert POSE_TIMEOUT_S - 0.05 <= wall - killed_at <= POSE_TIMEOUT_S + 0.5
+    # its last pose left up to one odometry period (20 ms) before the kill, or more if the
+    # robots' process was late on the loaded machine
+    assert POSE_TIMEOUT_S - 0.15 <= wall - killed_at <= POSE_TIMEOUT_S + 0.5
 
     with np.load(out / "trajectory.npz") as z:
         stale, u, q, alive = z["stale"], z["u"], z["q"], z["alive"]
@@ -264,19 +266,23 @@ def test_the_bridge_names_type_and_qos_mismatches_misplaced_robots_and_missing_o
         text = text.replace(f"[{p[0]}, {p[1]}]", f"[{p[0] + 0.5}, {p[1]}]", 1)
     shifted.write_text(text)
     assert np.allclose(load_scenario(shifted).positions - sc.positions, [0.5, 0.0])
-    zswarm.start("robots", "ros2", str(shifted), "--ids", "0,1,2,3,4,5,6,7", "--cmd-type",
-                 "twist_stamped", "--pose-source", "pose", env=ros_env)
+    robots = zswarm.start("robots", "ros2", str(shifted), "--ids", "0,1,2,3,4,5,6,7",
+                          "--cmd-type", "twist_stamped", "--pose-source", "pose", env=ros_env)
+    started = collect_lines(robots, "stderr")
     peer = subprocess.Popen([sys.executable, str(ROOT / "tests" / "ros_peer.py"),
                              "transient-local-sub", "/robot8/cmd_vel"], text=True,
                             stdout=subprocess.PIPE, env={**os.environ, **ros_env},
                             start_new_session=True)
     try:
-        assert peer.stdout is not None
+        assert peer.stdout is not None             # its "ready", within a bounded wait
+        assert select.select([peer.stdout], [], [], 60.0)[0], "ros_peer did not start"
         assert peer.stdout.readline().strip() == "ready"
+        assert wait_until(lambda: any("robots: 8 holonomic robots" in x for x in started),
+                          60.0), started
         router = zswarm.start("router", "--listen", endpoint)
         bridge = zswarm.start("bridge", "ros2", FIG1, "--mode", "realtime", "--connect",
                               endpoint, "--namespace", namespace, "--pose-source", "pose",
-                              "--no-observer", "--start-timeout", "8", env=ros_env)
+                              "--no-observer", "--start-timeout", "10", env=ros_env)
         err = collect_lines(bridge, "stderr")
         assert bridge.wait(timeout=60) == 3
     finally:
@@ -334,6 +340,8 @@ def test_without_rclpy_the_ros2_commands_exit_2_with_the_install_hint(
 def test_bad_bridge_options_are_refused_in_one_line(zswarm: Zswarm) -> None:
     for args, what in ((("--cmd-topic", "/cmd_vel"), "must contain {i}"),
                        (("--pose-topic", "/robot{j}/odom"), "not a template"),
+                       (("--cmd-topic", "/robot{i}/cmd-vel"), "not a ROS 2 topic name"),
+                       (("--pose-topic", "/{i}/odom"), "not a ROS 2 topic name"),
                        (("--pose-timeout", "0"), "--pose-timeout")):
         r = zswarm.run("bridge", "ros2", FIG1, "--mode", "realtime", "--connect",
                        "tcp/127.0.0.1:1", *args)

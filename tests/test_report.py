@@ -61,3 +61,16 @@ def test_a_robot_held_for_a_stale_pose_at_the_end_is_not_judged_converged_the_ot
                           wall_s=0.0)
     assert report["held_at_end"] == [3]
     assert report["checks"]["converged"]["value"] == resid[others].max()
+
+
+def test_a_swarm_all_held_for_stale_poses_at_the_end_has_not_converged() -> None:
+    """Every pose source lost (motion capture down): nobody is left to judge, so the check
+    fails instead of passing on an empty set."""
+    sc = load_scenario(FIG1)
+    ran = simulate(sc)
+    stale = np.zeros_like(ran.alive)
+    stale[-1] = True
+    report = build_report(sc, dataclasses.replace(ran, stale=stale), "realtime", wall_s=0.0)
+    assert report["held_at_end"] == list(range(sc.n))
+    assert not report["checks"]["converged"]["passed"]
+    assert not report["passed"]

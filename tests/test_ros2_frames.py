@@ -17,10 +17,11 @@ angles = st.floats(-10.0, 10.0)
 coords = st.floats(-50.0, 50.0)
 
 
-@given(angles)
-def test_yaw_of_a_yaw_quaternion_is_the_yaw(yaw: float) -> None:
-    assert math.isclose(yaw_of(*quaternion_of_yaw(yaw)), wrap(yaw), abs_tol=1e-12) or \
-        math.isclose(abs(wrap(yaw)), math.pi, abs_tol=1e-9)
+@given(angles, st.floats(0.5, 2.0))
+def test_yaw_of_a_yaw_quaternion_is_the_yaw_whatever_its_norm(yaw: float, norm: float) -> None:
+    got = yaw_of(*(norm * c for c in quaternion_of_yaw(yaw)))
+    assert math.isclose(math.cos(got), math.cos(yaw), abs_tol=1e-9)
+    assert math.isclose(math.sin(got), math.sin(yaw), abs_tol=1e-9)
 
 
 @given(coords, coords, angles, coords, coords, angles)
@@ -35,6 +36,7 @@ def test_compose_maps_odometry_from_the_start_pose_into_the_world(
     assert math.isclose(yw, y0 + s * x + c * y, abs_tol=1e-9)
     assert -math.pi < tw <= math.pi
     assert math.isclose(math.cos(tw), math.cos(t0 + yaw), abs_tol=1e-9)
+    assert math.isclose(math.sin(tw), math.sin(t0 + yaw), abs_tol=1e-9)
     assert compose((x0, y0, t0), 0.0, 0.0, 0.0)[:2] == (x0, y0)
 
 
@@ -47,6 +49,14 @@ def test_a_world_velocity_in_the_body_frame_points_the_same_way_in_the_world(
     c, s = math.cos(theta), math.sin(theta)
     assert math.isclose(c * bx - s * by, vx, abs_tol=1e-9)
     assert math.isclose(s * bx + c * by, vy, abs_tol=1e-9)
+
+
+@given(st.floats(-100.0, 100.0))
+def test_wrap_keeps_the_angle_and_lands_in_minus_pi_to_pi(a: float) -> None:
+    w = wrap(a)
+    assert -math.pi < w <= math.pi
+    assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9)
+    assert math.isclose(math.sin(w), math.sin(a), abs_tol=1e-9)
 
 
 def test_commands_are_clamped_as_the_world_clamps_them() -> None:

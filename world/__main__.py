@@ -94,8 +94,10 @@ def serve_world(args: argparse.Namespace, who: str, *,
                 state_path=args.state, resume=resume[0], history_s=args.history, plant=plant)
         except BaseException:
             if plant is not None:
-                plant.stop_all()
-                plant.close()
+                try:
+                    plant.stop_all()
+                finally:
+                    plant.close()
             raise
 
     return run_process(

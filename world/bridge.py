@@ -11,6 +11,7 @@ tell it from the simulated world. Realtime only.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,9 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# A ROS 2 topic name: tokens of letters, digits and underscores, none starting with a digit,
+# separated by single slashes, absolute or relative (no "~" or substitutions here).
+TOPIC_NAME = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
+
+
 def check_templates(args: argparse.Namespace) -> None:
-    """Raises UsageError for a topic template without ``{i}``."""
-    for flag, template in (("--cmd-topic", args.cmd_topic), ("--pose-topic", args.pose_topic)):
+    """Raises UsageError for a topic template without ``{i}``, or one that does not give a
+    valid ROS 2 topic name."""
+    for flag in ("--cmd-topic", "--pose-topic", "--odom-topic"):
+        template = getattr(args, flag[2:].replace("-", "_"), None)
         if template is None:
             continue
         try:
@@ -139,6 +147,9 @@ def check_templates(args: argparse.Namespace) -> None:
         if one == two:
             raise UsageError(f"{flag} {template!r}: must contain {{i}} (each robot has its own "
                              f"topic)")
+        if not TOPIC_NAME.fullmatch(one):
+            raise UsageError(f"{flag} {template!r}: {one!r} is not a ROS 2 topic name "
+                             f"(letters, digits, underscores; no token starts with a digit)")
 
 
 def require_rclpy(command: str) -> None:
@@ -160,6 +171,11 @@ def main(argv: list[str] | None = None) -> int:
     def check(scenario: Scenario) -> None:
         refuse_lockstep(scenario)
         require_rclpy("bridge ros2")
+        if scenario.run.max_speed <= 0 or (scenario.kinematics == "unicycle"
+                                            and scenario.run.max_turn_rate <= 0):
+            print(f"zswarm: bridge ros2: warning: {scenario.source}: run.max_speed or "
+                  f"run.max_turn_rate is 0 (no limit): the robots get the law's speeds "
+                  f"unclamped", file=sys.stderr)
 
     def plant_of(scenario: Scenario) -> Any:
         from world.ros2 import Ros2Plant

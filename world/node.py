@@ -116,7 +116,9 @@ class WorldNode:
             plant = SimPlant.of(scenario, *(resume.arrays() if resume is not None else ()))
         self._plant = plant
         seen = plant.observe()
-        self.q, self.theta, self.pose_fresh = seen.q, seen.theta, seen.fresh
+        # fresh until observed otherwise: a robot without a pose yet (a resumed bridge's)
+        # then gets its "stale" line at the first observation
+        self.q, self.theta, self.pose_fresh = seen.q, seen.theta, np.ones(n, dtype=bool)
         self._stale_since = np.full(n, np.nan)     # wall time a robot's pose went stale
         self.pose_stale_events = 0
         self._history: deque[tuple[int, bytes]] = deque(
@@ -533,13 +535,14 @@ class WorldNode:
             self._history.append((self.tick, truth))
             self._burst += len(truth)
             u = self._u.copy()
-        self._truth_pub.put(truth)                 # outside the lock: put may block
+        # the robots first: the truth's put may block (BLOCK) while the router is congested
         if final:
             self._plant.stop_all()
         else:
             self._plant.apply(u)
             if self._plant.steps:
                 self._plant.advance(self._dt)
+        self._truth_pub.put(truth)                 # outside the lock: put may block
         with self._lock:
             self._published = (self.tick, self.q, self.theta)   # observing makes new arrays
             self.tick += 1
@@ -601,12 +604,14 @@ class WorldNode:
 
     def close(self) -> None:
         try:
-            self._plant.stop_all()                 # on every way out, before anything else
+            try:
+                self._plant.stop_all()             # on every way out, before anything else
+            finally:
+                self._plant.close()
         finally:
-            self._plant.close()
-        undeclare_all(self._token, *self._subs, self._alive_sub, self._observer_sub,
-                      self._sense, self._history_q)
-        self._sense_thread.join(timeout=2.0)
-        self._history_thread.join(timeout=2.0)
-        if self._writer is not None:
-            self._writer.close()                   # the last state, on disk
+            undeclare_all(self._token, *self._subs, self._alive_sub, self._observer_sub,
+                          self._sense, self._history_q)
+            self._sense_thread.join(timeout=2.0)
+            self._history_thread.join(timeout=2.0)
+            if self._writer is not None:
+                self._writer.close()               # the last state, on disk

@@ -82,8 +82,9 @@ def topic(template: str, i: int) -> str:
 
 
 def yaw_of(x: float, y: float, z: float, w: float) -> float:
-    """The yaw [rad] of a quaternion (rotation about z; the plane's heading)."""
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    """The yaw [rad] of a quaternion (rotation about z; the plane's heading), whatever its norm
+    (a publisher's rounding need not keep it at 1)."""
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
 def quaternion_of_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -234,6 +235,14 @@ class Ros2Plant:
         self._reported: set[str] = set()
         self._unnamed: dict[str, int] = {}
         self._ros = RosContext()
+        try:
+            self._declare(options)
+        except BaseException:
+            self._ros.close()
+            raise
+
+    def _declare(self, options: BridgeOptions) -> None:
+        n = self.n
         node = self._node = self._ros.node("zswarm_bridge")
         cmd_msg = CMD_MESSAGES[options.cmd_type]
         pose_msg = POSE_MESSAGES[options.pose_source]
@@ -358,15 +367,36 @@ class Ros2Plant:
             return [int(i) for i in np.flatnonzero(self._poses == 0)]
 
     def apply(self, u: FloatArray) -> None:
+        """Each robot's command; zero for a robot whose pose is stale now (the shell holds it
+        too, from its last observation, up to a tick earlier)."""
+        now = time.monotonic()
         with self._lock:
             theta = self._theta.copy()
+            stale = (now - self._at > self.options.pose_timeout_s).tolist()
         rows = u.tolist()
+        twists = []
         for i in range(self.n):
-            lx, ly, az = twist_of((rows[i][0], rows[i][1]), float(theta[i]),
-                                  unicycle=self._unicycle, max_speed=self._max_speed,
-                                  max_turn_rate=self._max_turn_rate)
-            self._send(i, lx, ly, az)
-        self._dry_log(rows)
+            if stale[i]:
+                twists.append((0.0, 0.0, 0.0))
+            else:
+                twists.append(twist_of((rows[i][0], rows[i][1]), float(theta[i]),
+                                       unicycle=self._unicycle, max_speed=self._max_speed,
+                                       max_turn_rate=self._max_turn_rate))
+        self._send_all(twists)
+        self._dry_log(twists)
+
+    def _send_all(self, twists: list[tuple[float, float, float]]) -> None:
+        """Every robot its twist; one robot's failure does not keep the others from theirs."""
+        failed: list[tuple[int, Exception]] = []
+        for i, (lx, ly, az) in enumerate(twists):
+            try:
+                self._send(i, lx, ly, az)
+            except Exception as exc:
+                failed.append((i, exc))
+        if failed:
+            log.error("bridge: publishing failed for robots %s: %s",
+                      [i for i, _ in failed], failed[0][1])
+            raise failed[0][1]
 
     def _send(self, i: int, lx: float, ly: float, az: float) -> None:
         if self.options.dry_run:
@@ -379,21 +409,21 @@ class Ros2Plant:
                                                     ly, az))
         self.commands_sent += 1
 
-    def _dry_log(self, rows: list[list[float]]) -> None:
+    def _dry_log(self, twists: list[tuple[float, float, float]]) -> None:
         now = time.monotonic()
         if not self.options.dry_run or now - self._last_dry_log < 1.0:
             return
         self._last_dry_log = now
-        log.info("bridge: dry run, not published: %s", "; ".join(
-            f"robot {i} ({r[0]:+.3f}, {r[1]:+.3f})" for i, r in enumerate(rows)))
+        log.info("bridge: dry run, not published (linear.x, linear.y, angular.z): %s",
+                 "; ".join(f"robot {i} ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f})"
+                           for i, t in enumerate(twists)))
 
     def stop_all(self) -> None:
         """Zero to every robot (published synchronously: it has left when this returns)."""
         if self.options.dry_run:
             log.info("bridge: dry run: would command every robot to zero")
             return
-        for i in range(self.n):
-            self._send(i, 0.0, 0.0, 0.0)
+        self._send_all([(0.0, 0.0, 0.0)] * self.n)
         log.info("bridge: every robot commanded zero")
 
     def close(self) -> None:

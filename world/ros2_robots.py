@@ -126,23 +126,30 @@ class Robot:
             self._take_commands(now)
 
     def _take_commands(self, now: float) -> None:
-        """Every command due by ``now`` takes effect at its time; then the driver's watchdog."""
+        """Every command due by ``now`` takes effect at its time, the watchdog in between."""
         with self._lock:
             due = []
             while self._pending and self._pending[0][0] <= now:
                 due.append(self._pending.popleft())
         for at, cmd in due:
+            self._watchdog(at)                     # (the old one may have expired first)
             self._move_to(at)
             self.cmd, self._cmd_at, self._stopped_for_timeout = cmd, at, False
+        self._watchdog(now)
+
+    def _watchdog(self, t: float) -> None:
+        """The driver's own watchdog: zero once the command is older than cmd_timeout_s at
+        monotonic time ``t``, from the moment it expired."""
         stop_at = self._cmd_at + self._opt.cmd_timeout_s
-        if not self._stopped_for_timeout and now > stop_at:
-            self._move_to(stop_at)
-            self._stopped_for_timeout = True
-            if any(self.cmd):                      # (a robot told zero is stopped already)
-                self.cmd = (0.0, 0.0, 0.0)         # the driver's own watchdog
-                self.timeouts += 1
-                log.info("robots: robot %d: no command for %.2f s; stopped", self.i,
-                         self._opt.cmd_timeout_s)
+        if self._stopped_for_timeout or t <= stop_at:
+            return
+        self._move_to(stop_at)
+        self._stopped_for_timeout = True
+        if any(self.cmd):                          # (a robot told zero is stopped already)
+            self.cmd = (0.0, 0.0, 0.0)
+            self.timeouts += 1
+            log.info("robots: robot %d: no command for %.2f s; stopped", self.i,
+                     self._opt.cmd_timeout_s)
 
     def _limited(self) -> tuple[float, float, float]:
         vx, vy, wz = self.cmd
