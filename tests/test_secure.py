@@ -677,6 +677,7 @@ def _exec_starts(path: Path) -> list[str]:
     ("world.conf", "zswarm-world.service", "world"),
     ("observer.conf", "zswarm-observer.service", "observer"),
     ("agent.conf", "zswarm-agent@.service", "agent-%i"),
+    ("bridge.conf", "zswarm-bridge.service", "world"),   # the bridge writes the world's keys
 ])
 def test_systemd_drop_ins_run_the_units_command_with_the_process_own_file(
         drop_in: str, unit: str, name: str) -> None:
