@@ -24,7 +24,7 @@ from swarm.errors import ScenarioError
 from swarm.potentials import Potential
 
 __all__ = ["AgentConfig", "Checks", "Leader", "RunConfig", "Scenario", "load_agent_config",
-           "load_scenario", "parse_agent_config", "parse_scenario"]
+           "load_scenario", "parse_agent_config", "parse_scenario", "place_apart"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -356,15 +356,36 @@ def _agents(t: _Table, rng: np.random.Generator) -> FloatArray:
         raise r.fail("box", f"must be [low, high] with low < high, got {list(box)}")
     sep = r.get("min_separation", _positive)
     r.done()
+    placed = place_apart(count, box, sep, rng)
+    if placed is None:
+        raise r.fail("min_separation", f"cannot place {count} agents {sep} m apart in box "
+                                       f"{list(box)}")
+    return placed
+
+
+def place_apart(count: int, box: tuple[float, float], sep: float,
+                rng: np.random.Generator) -> FloatArray | None:
+    """``count`` points uniform in the square ``box`` [low, high]², each at least ``sep`` [m]
+    from those before it (rejection sampling, at most 200 candidates a point), or None.
+
+    A candidate is checked against the points in its 3 × 3 cells of a grid of side ``sep``
+    only (O(1) expected, O(count) in all): the same decisions, with the same arithmetic, as
+    checking every point placed, so a seed gives the positions it always gave.
+    """
+    cell = sep * (1.0 + 1e-9)          # a hair over sep: rounding in p / cell cannot hide one
+    grid: dict[tuple[int, int], list[npt.NDArray[np.float64]]] = {}
     placed: list[npt.NDArray[np.float64]] = []
     for _ in range(200 * count):
         p = rng.uniform(box[0], box[1], size=2)
-        if all(np.hypot(*(p - o)) >= sep for o in placed):
+        cx, cy = int(np.floor(p[0] / cell)), int(np.floor(p[1] / cell))
+        near = (o for dx in (-1, 0, 1) for dy in (-1, 0, 1)
+                for o in grid.get((cx + dx, cy + dy), ()))
+        if all(np.hypot(*(p - o)) >= sep for o in near):
             placed.append(p)
+            grid.setdefault((cx, cy), []).append(p)
             if len(placed) == count:
                 return np.asarray(placed)
-    raise r.fail("min_separation", f"cannot place {count} agents {sep} m apart in box "
-                                   f"{list(box)}")
+    return None
 
 
 def _potential(t: _Table) -> Potential:

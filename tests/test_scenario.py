@@ -8,10 +8,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from swarm import graph, metrics
 from swarm.errors import ScenarioError
-from swarm.scenario import load_scenario, parse_scenario
+from swarm.scenario import load_scenario, parse_scenario, place_apart
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 SCENARIO_FILES = sorted(SCENARIOS.glob("*.toml"))
@@ -262,3 +264,31 @@ def test_agent_config_errors_name_the_field(edit: dict, field: str) -> None:
             "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05}, **edit}
     with pytest.raises(ScenarioError, match=f": {field}:"):
         parse_agent_config(data, "a.toml")
+
+
+def _place_apart_all_pairs(count: int, box: tuple[float, float], sep: float,
+                           rng: np.random.Generator) -> np.ndarray | None:
+    """The placement as it was: every candidate checked against every point placed."""
+    placed: list[np.ndarray] = []
+    for _ in range(200 * count):
+        p = rng.uniform(box[0], box[1], size=2)
+        if all(np.hypot(*(p - o)) >= sep for o in placed):
+            placed.append(p)
+            if len(placed) == count:
+                return np.asarray(placed)
+    return None
+
+
+@given(st.integers(2, 60), st.floats(0.5, 6.0), st.floats(0.05, 1.5), st.integers(0, 2**32))
+def test_random_placement_on_a_grid_decides_as_all_pairs_did(count: int, half: float,
+                                                            sep: float, seed: int) -> None:
+    """The grid only skips points that are farther than sep: the same seed gives the same
+    positions (or the same refusal) as the all-pairs check did."""
+    box = (-half, half)
+    got = place_apart(count, box, sep, np.random.default_rng(seed))
+    want = _place_apart_all_pairs(count, box, sep, np.random.default_rng(seed))
+    assert (got is None) == (want is None)
+    if got is not None:
+        assert np.array_equal(got, want)
+        d = np.linalg.norm(got[:, None] - got[None], axis=-1)
+        assert d[np.triu_indices(count, 1)].min() >= sep
