@@ -29,7 +29,7 @@ ENV = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_I
 TICK = os.sysconf("SC_CLK_TCK")
 
 COMMANDER = """
-import sys, time
+import signal, sys, time
 sys.path.insert(0, ROOT_DIR)
 from world.ros2 import RosContext, COMMAND_QOS, NO_EVENTS_PUB
 from world import cdr
@@ -38,10 +38,12 @@ ros = RosContext()
 node = ros.node("bench_commander")
 pubs = [node.create_publisher(Twist, f"/robot{i}/cmd_vel", COMMAND_QOS,
                               event_callbacks=NO_EVENTS_PUB) for i in range(N_ROBOTS)]
+stop = []                              # SIGTERM ends the loop: rclpy shuts down cleanly
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
 print("ready", flush=True)
 end = time.monotonic() + float(sys.argv[1])
 k = 0
-while time.monotonic() < end:
+while time.monotonic() < end and not stop:
     for p in pubs:
         p.publish(cdr.twist(0.01 if k % 2 else -0.01, 0.0, 0.0))
     k += 1
@@ -90,7 +92,7 @@ def variant(split: bool, seconds: float) -> tuple[float, float, float]:
         return 100 * (c1 - c0) / (t1 - t0), pss, threads
     finally:
         for p in (*procs, commander):
-            if p.poll() is None:                  # the commander has no handler: TERM
+            if p.poll() is None:                  # the commander ends on TERM
                 os.killpg(p.pid, signal.SIGINT if p is not commander else signal.SIGTERM)
         for p in (*procs, commander):
             p.wait(timeout=20)

@@ -24,7 +24,7 @@ from _common import ROOT, machine, median, table
 ENV = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "87"}
 
 PEER = '''
-import sys, time
+import signal, sys, time
 sys.path.insert(0, ROOT_DIR)
 from nav_msgs.msg import Odometry
 from world.ros2 import NO_EVENTS_PUB, NO_EVENTS_SUB, POSE_QOS, RosContext
@@ -35,11 +35,15 @@ if role == "pub":
     pubs = [node.create_publisher(Odometry, f"/r{i}/odom", POSE_QOS,
                                   event_callbacks=NO_EVENTS_PUB) for i in range(9)]
     m = Odometry()
+    stop = []                          # SIGTERM ends the loop: rclpy shuts down cleanly
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     print("ready", flush=True)
-    while True:
+    while not stop:
         for p in pubs:
             p.publish(m)
         time.sleep(0.02)
+    ros.close()
+    sys.exit(0)
 count = [0]
 subs = [node.create_subscription(Odometry, f"/r{i}/odom", lambda _m: count.__setitem__(
     0, count[0] + 1), POSE_QOS, raw=raw, event_callbacks=NO_EVENTS_SUB) for i in range(9)]

@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from world.ros2 import compose, quaternion_of_yaw, topic, twist_of, wrap, yaw_of
+from swarm.control import wrap
+from world.ros2 import compose, quaternion_of_yaw, topic, twist_of, yaw_of
 
 pytestmark = pytest.mark.ros2
 

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 import rclpy
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
@@ -46,6 +47,7 @@ from rclpy.qos import (
 )
 from rclpy.signals import SignalHandlerOptions
 
+from swarm.control import clamp, saturate, wrap
 from swarm.scenario import Scenario
 from world import cdr
 from world.plant import FloatArray, Observation
@@ -92,12 +94,6 @@ def quaternion_of_yaw(yaw: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
 
 
-def wrap(a: float) -> float:
-    """An angle [rad] in (−π, π]."""
-    a = math.fmod(a + math.pi, 2.0 * math.pi)
-    return (a + 2.0 * math.pi if a <= 0.0 else a) - math.pi
-
-
 def compose(start: tuple[float, float, float], x: float, y: float, yaw: float
             ) -> tuple[float, float, float]:
     """The world pose of a pose (x, y, yaw) given in a frame whose origin is ``start`` (x0,
@@ -107,21 +103,21 @@ def compose(start: tuple[float, float, float], x: float, y: float, yaw: float
     return x0 + c * x - s * y, y0 + s * x + c * y, wrap(t0 + yaw)
 
 
+def limited(vx: float, vy: float, wz: float, max_speed: float,
+            max_turn_rate: float) -> tuple[float, float, float]:
+    """(vx, vy) scaled to ``max_speed`` (the direction kept) and wz clamped to
+    ``max_turn_rate`` (0: no limit), as the members and the simulated world limit them."""
+    (vx, vy), _ = saturate(np.array([vx, vy]), max_speed)
+    return float(vx), float(vy), clamp(wz, max_turn_rate)[0]
+
+
 def twist_of(u: tuple[float, float], theta: float, *, unicycle: bool, max_speed: float,
              max_turn_rate: float) -> tuple[float, float, float]:
     """A command (vx, vy) world frame, or (v, ω), as body-frame (linear.x, linear.y,
     angular.z), clamped to ``max_speed`` and ``max_turn_rate`` (0: no limit)."""
     if unicycle:
-        v, w = u
-        if max_speed > 0:
-            v = min(max(v, -max_speed), max_speed)
-        if max_turn_rate > 0:
-            w = min(max(w, -max_turn_rate), max_turn_rate)
-        return v, 0.0, w
-    vx, vy = u
-    speed = math.hypot(vx, vy)
-    if max_speed > 0 and speed > max_speed:        # scale: keeps the direction (V still falls)
-        vx, vy = vx * max_speed / speed, vy * max_speed / speed
+        return limited(u[0], 0.0, u[1], max_speed, max_turn_rate)
+    vx, vy, _ = limited(u[0], u[1], 0.0, max_speed, 0.0)
     c, s = math.cos(theta), math.sin(theta)
     return c * vx + s * vy, -s * vx + c * vy, 0.0
 
@@ -231,6 +227,7 @@ class Ros2Plant:
         self._poses = np.zeros(n, dtype=np.int64)
         self.commands_sent = 0
         self.commands_withheld = 0                 # dry run
+        self.bad_poses = 0
         self._last_dry_log = 0.0
         self._reported: set[str] = set()
         self._unnamed: dict[str, int] = {}
@@ -266,7 +263,6 @@ class Ros2Plant:
                                                              self._cmd_topics[i]),
                     use_default_callbacks=False))
             for i in range(n)]
-        self.bad_poses = 0
         for i in range(n):
             log.info("bridge: robot %d: commands %s on %s%s; poses %s on %s (%s)", i,
                      ROS_TYPE_NAMES[cmd_msg], self._cmd_topics[i],
@@ -356,11 +352,13 @@ class Ros2Plant:
                               info.topic_type, we, want)
 
     # ---- the plant ------------------------------------------------------------------------
+    def _fresh(self) -> npt.NDArray[np.bool_]:
+        """Which robots' poses are within the pose timeout now (hold the lock)."""
+        return time.monotonic() - self._at <= self.options.pose_timeout_s
+
     def observe(self) -> Observation:
-        now = time.monotonic()
         with self._lock:
-            return Observation(self._q.copy(), self._theta.copy(),
-                               now - self._at <= self.options.pose_timeout_s)
+            return Observation(self._q.copy(), self._theta.copy(), self._fresh())
 
     def missing(self) -> list[int]:
         with self._lock:
@@ -369,14 +367,13 @@ class Ros2Plant:
     def apply(self, u: FloatArray) -> None:
         """Each robot's command; zero for a robot whose pose is stale now (the shell holds it
         too, from its last observation, up to a tick earlier)."""
-        now = time.monotonic()
         with self._lock:
             theta = self._theta.copy()
-            stale = (now - self._at > self.options.pose_timeout_s).tolist()
+            fresh = self._fresh().tolist()
         rows = u.tolist()
         twists = []
         for i in range(self.n):
-            if stale[i]:
+            if not fresh[i]:
                 twists.append((0.0, 0.0, 0.0))
             else:
                 twists.append(twist_of((rows[i][0], rows[i][1]), float(theta[i]),
@@ -427,13 +424,15 @@ class Ros2Plant:
         log.info("bridge: every robot commanded zero")
 
     def close(self) -> None:
-        """Zero once more, wait (bounded) until each robot's driver has acknowledged it, so
-        that a lost sample is still retransmitted, then leave ROS."""
+        """Wait (bounded) until each robot's driver has acknowledged the zero the shell sent
+        just before (``stop_all``), so that a lost sample is still retransmitted, then leave
+        ROS."""
         try:
-            self.stop_all()
             deadline = time.monotonic() + ZERO_ACK_S   # one wait for all: a gone robot never
             unacked = [i for i, pub in enumerate(self._pubs) if not pub.wait_for_all_acked(
                 Duration(nanoseconds=int(max(0.0, deadline - time.monotonic()) * 1e9)))]
+            log.info("bridge: %d commands published, %d withheld by the dry run, %d poses "
+                     "dropped", self.commands_sent, self.commands_withheld, self.bad_poses)
             if unacked:                            # sent all the same (synchronously)
                 log.info("bridge: the last zero command not yet acknowledged after %g s by "
                          "robots %s (gone, or acknowledging on DDS's heartbeat)", ZERO_ACK_S,

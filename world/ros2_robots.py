@@ -28,6 +28,7 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 
+from swarm.control import wrap
 from swarm.scenario import Scenario
 from world import cdr
 from world.kinematics import unicycle_step
@@ -40,10 +41,10 @@ from world.ros2 import (
     POSE_QOS,
     RosContext,
     compose,
+    limited,
     quaternion_of_yaw,
     stamp_now,
     topic,
-    wrap,
 )
 
 log = logging.getLogger(__name__)
@@ -155,13 +156,7 @@ class Robot:
         vx, vy, wz = self.cmd
         if not self._holonomic:
             vy = 0.0                               # a differential drive cannot strafe
-        o = self._opt
-        speed = math.hypot(vx, vy)
-        if o.max_speed > 0 and speed > o.max_speed:
-            vx, vy = vx * o.max_speed / speed, vy * o.max_speed / speed
-        if o.max_turn_rate > 0:
-            wz = min(max(wz, -o.max_turn_rate), o.max_turn_rate)
-        return vx, vy, wz
+        return limited(vx, vy, wz, self._opt.max_speed, self._opt.max_turn_rate)
 
     def _move_to(self, t: float) -> None:
         """Integrate the pose under the current command up to monotonic time ``t``."""
