@@ -64,7 +64,22 @@ def ros_env(request: pytest.FixtureRequest) -> dict[str, str]:
 
 def start_robots(zswarm: Zswarm, scenario: str, report: Path, env: dict[str, str],
                  *extra: str) -> subprocess.Popen[str]:
-    return zswarm.start("robots", "ros2", scenario, "--report", str(report), *extra, env=env)
+    """The rehearsal robots, stopping by themselves after max(0.1 s, 3 periods) without a
+    command rather than the default 0.5 s. A stall of the whole host (a CI machine's) leaves
+    every robot running on its last command until its own watchdog: at fig1's speeds 0.5 s of
+    that brought two robots to 0.038 m in CI (the world 2 s behind its clock). A real robot's
+    cmd_vel timeout bounds the same thing; README "Real robots" says how to size it."""
+    period = load_scenario(scenario).run.dt
+    return zswarm.start("robots", "ros2", scenario, "--report", str(report), "--cmd-timeout",
+                        f"{max(0.1, 3 * period):g}", *extra, env=env)
+
+
+def world_warnings(out: Path) -> str:
+    """The world's (the bridge's) warnings and errors, for an assertion's message."""
+    log = out / "logs" / "world.log"
+    if not log.exists():
+        return ""
+    return "\n".join(x for x in log.read_text().splitlines() if " WARNING " in x or " ERROR " in x)
 
 
 def stop(proc: subprocess.Popen[str], sig: int = signal.SIGINT) -> int:
@@ -90,7 +105,7 @@ def shape_and_centroid(a: Path, b: Path) -> tuple[float, float]:
 def assert_passed(r: subprocess.CompletedProcess[str], out: Path) -> dict[str, Any]:
     assert r.returncode == 0, r.stdout + r.stderr
     report = read_report(out)
-    assert report["passed"], report["checks"]
+    assert report["passed"], (report["checks"], world_warnings(out))
     assert report["complete"], report
     assert report["mode"] == "realtime"
     return report  # type: ignore[no-any-return]
@@ -164,7 +179,8 @@ def test_a_ros2_robot_killed_mid_run_is_held_and_the_others_still_converge(
         killed_at = time.time()
         os.killpg(lone.pid, signal.SIGKILL)
     code = proc.wait(timeout=120)
-    assert code == 0, "".join(seen) + proc.stderr.read()  # type: ignore[union-attr]
+    assert code == 0, ("".join(seen) + proc.stderr.read()  # type: ignore[union-attr]
+                       + world_warnings(out))
     report = read_report(out)
     assert report["passed"], report["checks"]
     assert report["checks"]["collision_free"]["passed"]

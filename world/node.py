@@ -588,8 +588,10 @@ class WorldNode:
             if self._should_stop():
                 return False
         if now - due > SLIP_S:                     # stopped or starved: no burst of ticks
-            log.warning("world: %.2f s behind the clock at tick %d; going on from now",
-                        now - due, k)
+            log.warning("world: %.2f s behind the clock at tick %d; %s", now - due, k,
+                        "going on from now" if self._plant.steps else
+                        "the robots ran on their last commands meanwhile (up to their own "
+                        "command timeout)")
             self._t0 += now - due
         self._drain(0.0)
         with self._lock:                           # watchdog: stale command, robot stops
