@@ -110,7 +110,7 @@ class Recorder:
             e = np.asarray(self._edges)
             strips = np.stack([q[:, e[:, 0]], q[:, e[:, 1]]], axis=2)    # (K, E, 2, 2)
             rec.send_columns("/world/links", indexes=times, columns=rr.LineStrips2D.columns(
-                strips=list(strips.reshape(-1, 2, 2))).partition([len(e)] * k))
+                strips=strips.reshape(-1, 2, 2)).partition([len(e)] * k))  # numpy: no loop
         if theta is not None:
             rec.send_columns("/world/headings", indexes=times, columns=rr.Arrows2D.columns(
                 origins=flat, vectors=self._heading_vectors(theta.reshape(-1))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -34,6 +35,21 @@ def speed_series(traj: Trajectory) -> np.ndarray:
     return metrics.speeds(traj.u, traj.kinematics).max(axis=1)
 
 
+@dataclass(frozen=True)
+class Series:
+    """The three per-tick metrics of a trajectory: what the report judges and the recording
+    plots, computed once (at 10⁴ agents they cost about what the stepping does)."""
+
+    dmin: np.ndarray
+    v: np.ndarray
+    speed: np.ndarray
+
+    @classmethod
+    def of(cls, scenario: Scenario, traj: Trajectory) -> Series:
+        return cls(min_distance_series(traj), lyapunov_series(scenario, traj),
+                   speed_series(traj))
+
+
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:
     return {"passed": bool(passed), "value": float(value), "limit": float(limit), **extra}
 
@@ -41,7 +57,8 @@ def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, 
 def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: float,
                  dropped: dict[str, dict[str, int]] | None = None,
                  complete: bool = True,
-                 goals: list[tuple[float, float, float]] | None = None) -> dict[str, Any]:
+                 goals: list[tuple[float, float, float]] | None = None,
+                 series: Series | None = None) -> dict[str, Any]:
     """The report.json content: ``passed``, one entry per applicable check, metrics.
 
     Args:
@@ -53,11 +70,11 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         complete: false when the run ended before its final tick (then it cannot pass).
         goals: goals (x, y, epsilon) given to the leader at run time, in order; the last
             one is the goal the leader must end at.
+        series: the trajectory's per-tick metrics, if already computed.
     """
     n, edges, pot = scenario.n, scenario.edges, scenario.potential
-    v = lyapunov_series(scenario, traj)
-    dmin = min_distance_series(traj)
-    speed = speed_series(traj)
+    series = series or Series.of(scenario, traj)
+    v, dmin, speed = series.v, series.dmin, series.speed
     q_end = traj.q[-1]
     saturation = bool(traj.saturated.any())
     lockstep = mode in ("lockstep", "batch")
@@ -66,7 +83,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     comp_rows = []
     for comp in comps:
         qc = traj.q[:, comp]
-        betas = metrics.pair_betas(q_end[comp])
+        betas = metrics.close_betas(q_end[comp], pot.d)     # ρ = 0 beyond d
         rho_bar = pot.rho_bar(betas)
         comp_rows.append({
             "agents": comp,

@@ -1,17 +1,30 @@
 """The paper's quantities of a configuration: pair distances, the Lyapunov function V,
-the swarm centre, β_max and the size bound (9), and a stiffness estimate for dt."""
+the swarm centre, β_max and the size bound (9), and a stiffness estimate for dt.
+
+Every quantity is exact. Up to ``ALL_PAIRS_MAX`` bodies they are computed over all pairs (a
+figure's nine agents, every tick at once); beyond, from the pairs a cell list finds
+(:mod:`swarm.pairs`): V's repulsive part and ρ̄ vanish beyond d, the minimum distance is
+searched in widening radii, β_max is the squared diameter of the convex hull. Nothing is
+quadratic in N there, so a run of 10⁵ agents has its report.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
 
+from swarm import pairs
 from swarm.control import single_integrator_swarm
 from swarm.potentials import Potential
 
-__all__ = ["beta_max", "center", "equilibrium_residual", "lyapunov", "lyapunov_series",
-           "max_speed", "min_pair_distance", "min_pair_distance_series", "pair_betas",
-           "size_bound", "speeds", "stiffness"]
+__all__ = ["ALL_PAIRS_MAX", "beta_max", "center", "close_betas", "diameter_squared",
+           "equilibrium_residual", "lyapunov", "lyapunov_series", "max_speed",
+           "min_pair_distance", "min_pair_distance_series", "pair_betas", "size_bound",
+           "speeds", "stiffness"]
+
+# Up to this many bodies every pair is formed (N (N − 1) / 2 = 8128 of them, all ticks at once
+# in one array); beyond it, a cell list. Both are exact; tests hold them equal.
+ALL_PAIRS_MAX = 128
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -25,32 +38,51 @@ def pair_betas(q: FloatArray) -> FloatArray:
     return np.asarray(np.einsum("...ij,...ij->...i", diff, diff), dtype=np.float64)
 
 
+def close_betas(q: FloatArray, r: float) -> FloatArray:
+    """β_ij of every unordered pair within r (others are left out), from positions (N, 2)."""
+    if len(q) <= ALL_PAIRS_MAX:
+        b = pair_betas(q)
+        return b[b <= r * r]
+    return pairs.close_pairs(q, r)[2]
+
+
 def min_pair_distance(q: FloatArray) -> float:
     """min_{i<j} ‖q_i − q_j‖ [m]."""
-    return float(np.sqrt(pair_betas(q).min()))
+    if len(q) <= ALL_PAIRS_MAX:
+        return float(np.sqrt(pair_betas(q).min()))
+    # a first radius that holds a pair: the square around the swarm cut in √N × √N cells
+    # of this size has a cell with two bodies in it (fewer cells than bodies)
+    span = float(np.ptp(q, axis=0).max())
+    return pairs.min_distance(q, 1.5 * span / (np.sqrt(len(q)) - 1.0) if span > 0 else 1.0)
 
 
 def min_pair_distance_series(q: FloatArray) -> FloatArray:
     """min_{i<j} ‖q_i − q_j‖ of each configuration of q (K, N, 2), (K,) [m]."""
-    return np.asarray(np.sqrt(pair_betas(q).min(axis=-1)), dtype=np.float64)
+    if q.shape[-2] <= ALL_PAIRS_MAX:
+        return np.asarray(np.sqrt(pair_betas(q).min(axis=-1)), dtype=np.float64)
+    return np.array([min_pair_distance(qk) for qk in q], dtype=np.float64)
+
+
+def _attraction(q: FloatArray, edges: IntArray) -> FloatArray:
+    """Σ_{(i,j)∈E} β_ij of each configuration of q (..., N, 2), (...)."""
+    if not len(edges):
+        return np.zeros(q.shape[:-2])
+    diff = q[..., edges[:, 0], :] - q[..., edges[:, 1], :]
+    return np.asarray(np.einsum("...ij,...ij->...", diff, diff), dtype=np.float64)
 
 
 def lyapunov(q: FloatArray, edges: IntArray, potential: Potential) -> float:
     """V = Σ_i (γ_i + Σ_{j≠i} V_ij) = Σ_{(i,j)∈E} β_ij + 2 Σ_{i<j} V(β_ij)."""
-    diff = q[edges[:, 0]] - q[edges[:, 1]] if len(edges) else np.zeros((0, 2))
-    attraction = float(np.einsum("ij,ij->", diff, diff))
-    return attraction + 2.0 * float(potential.value(pair_betas(q)).sum())
+    betas = pair_betas(q) if len(q) <= ALL_PAIRS_MAX else close_betas(q, potential.d)
+    return float(_attraction(q, edges)) + 2.0 * float(potential.value(betas).sum())
 
 
 def lyapunov_series(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:
     """V of each configuration of q (K, N, 2), (K,)."""
-    if len(edges):
-        diff = q[:, edges[:, 0]] - q[:, edges[:, 1]]
-        attraction = np.einsum("kij,kij->k", diff, diff)
-    else:
-        attraction = np.zeros(len(q))
+    if q.shape[-2] > ALL_PAIRS_MAX:
+        return np.array([lyapunov(qk, edges, potential) for qk in q], dtype=np.float64)
     repulsion = potential.value(pair_betas(q)).sum(axis=-1)
-    return np.asarray(attraction + 2.0 * repulsion, dtype=np.float64)
+    return np.asarray(_attraction(q, edges) + 2.0 * repulsion, dtype=np.float64)
 
 
 def center(q: FloatArray) -> FloatArray:
@@ -60,7 +92,43 @@ def center(q: FloatArray) -> FloatArray:
 
 def beta_max(q: FloatArray) -> float:
     """β_max = max_{i,j} ‖q_i − q_j‖² [m²]."""
-    return float(pair_betas(q).max()) if len(q) > 1 else 0.0
+    if len(q) < 2:
+        return 0.0
+    if len(q) <= ALL_PAIRS_MAX:
+        return float(pair_betas(q).max())
+    return diameter_squared(q)
+
+
+def _hull(q: FloatArray) -> FloatArray:
+    """The convex hull's vertices, counter-clockwise (Andrew's monotone chain), (H, 2)."""
+    pts = np.unique(q, axis=0)                      # sorted by x, then y
+    if len(pts) <= 2:
+        return pts
+    rows = pts.tolist()
+
+    def chain(points: list[list[float]]) -> list[list[float]]:
+        out: list[list[float]] = []
+        for p in points:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = chain(rows), chain(rows[::-1])
+    return np.array(lower[:-1] + upper[:-1], dtype=np.float64)
+
+
+def diameter_squared(q: FloatArray) -> float:
+    """max_{i,j} ‖q_i − q_j‖² [m²] from the convex hull: the farthest pair is two of its
+    vertices. O(N log N), then the hull's pairs in blocks (a hull of H vertices: H² / 2)."""
+    hull = _hull(q)
+    best = 0.0
+    block = max(1, 4_000_000 // max(len(hull), 1))
+    for a in range(0, len(hull), block):
+        diff = hull[a:a + block, None, :] - hull[None, :, :]
+        best = max(best, float(np.einsum("ijk,ijk->ij", diff, diff).max()))
+    return best
 
 
 def size_bound(rho_bar: float, n: int) -> float:
@@ -109,11 +177,6 @@ def stiffness(potential: Potential, q: FloatArray, edges: IntArray) -> float:
 
 def equilibrium_residual(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:
     """‖f_i‖ = ‖((L + 2 R₂) q)_i‖ for every agent (N,) [m/s]: zero exactly at the equilibria
-    of Theorems 1 and 5 (all pairs within d found by brute force)."""
-    n = len(q)
-    ii, jj = np.nonzero(~np.eye(n, dtype=bool))
-    off = q[jj] - q[ii]
-    near = np.einsum("ij,ij->i", off, off) <= potential.d**2
-    pairs = np.stack([ii[near], jj[near]], axis=1).astype(np.intp)
-    u = single_integrator_swarm(q, edges, pairs, potential)
+    of Theorems 1 and 5 (every pair within d)."""
+    u = single_integrator_swarm(q, edges, pairs.ordered_pairs(q, potential.d), potential)
     return np.asarray(np.sqrt((u * u).sum(axis=1)), dtype=np.float64)

@@ -19,7 +19,7 @@ from typing import Any, Literal, Self
 import numpy as np
 import numpy.typing as npt
 
-from swarm import graph
+from swarm import graph, pairs
 from swarm.errors import ScenarioError
 from swarm.potentials import Potential
 
@@ -490,17 +490,34 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         checks_t.done()
     top.done()
 
-    diff = positions[:, None, :] - positions[None, :, :]
-    dist = np.sqrt((diff**2).sum(axis=2)) + np.diag(np.full(n, np.inf))
-    i, j = np.unravel_index(np.argmin(dist), dist.shape)
-    if dist[i, j] <= checks.min_distance:
+    closest = _closest_pair(positions, checks.min_distance)
+    if closest is not None:
+        i, j, dist = closest
         raise ScenarioError(
-            f"{source}: agents.positions: agents {min(i, j)} and {max(i, j)} collide at the "
-            f"start ({dist[i, j]:.3g} m apart, checks.min_distance = {checks.min_distance})")
+            f"{source}: agents.positions: agents {i} and {j} collide at the "
+            f"start ({dist:.3g} m apart, checks.min_distance = {checks.min_distance})")
 
     return Scenario(name=name, positions=positions, headings=headings, edges=edges,
                     potential=potential, namespace=namespace, kinematics=kinematics, seed=seed,
                     leader=leader, run=run, checks=checks, source=source)
+
+
+def _closest_pair(q: FloatArray, limit: float) -> tuple[int, int, float] | None:
+    """The closest pair (i < j, distance [m]) if it is no farther apart than ``limit``,
+    else None; O(N) expected (swarm.pairs), for 10⁵ agents too."""
+    if len(q) < 2:
+        return None
+    dmin = pairs.min_distance(q, limit if limit > 0 else 1.0)
+    if dmin > limit:
+        return None
+    if dmin == 0.0:                                 # coincident: equal rows, sorted together
+        order = np.lexsort((q[:, 1], q[:, 0]))
+        k = int(np.flatnonzero((np.diff(q[order], axis=0) == 0).all(axis=1))[0])
+        a, b = sorted((int(order[k]), int(order[k + 1])))
+        return a, b, 0.0
+    i, j, beta = pairs.close_pairs(q, dmin)
+    k = int(np.argmin(beta))
+    return int(i[k]), int(j[k]), float(np.sqrt(beta[k]))
 
 
 def _run_table(run_t: _Table | None) -> RunConfig:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from swarm.pairs import ordered_pairs
+
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
@@ -62,7 +64,5 @@ class SpatialGrid:
         return self._near(i)[1]
 
     def pairs(self) -> IntArray:
-        """Every ordered pair (i, j), i ≠ j, within d, (P, 2)."""
-        rows = [np.stack([np.full(len(js), i), js], axis=1)
-                for i in range(len(self.q)) if len(js := self.near(i))]
-        return np.concatenate(rows).astype(np.intp) if rows else np.zeros((0, 2), np.intp)
+        """Every ordered pair (i, j), i ≠ j, within d, (P, 2), sorted by i then j."""
+        return ordered_pairs(self.q, self.d)

@@ -15,6 +15,7 @@ import numpy.typing as npt
 
 from swarm.control import robot_command, saturate_all, single_integrator, single_integrator_swarm
 from swarm.goals import GoalPlan, leader_command
+from swarm.pairs import ordered_pairs
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
 from world.plant import SimPlant
@@ -29,12 +30,13 @@ def swarm_command(scenario: Scenario, q: FloatArray, plan: GoalPlan | None = Non
 
     Followers run law (5), vectorized; the leader (with its goal ``plan``) runs law (11).
     """
-    grid = SpatialGrid(q, scenario.potential.d)
-    u = single_integrator_swarm(q, scenario.edges, grid.pairs(), scenario.potential)
+    close = ordered_pairs(q, scenario.potential.d)      # no Python loop over the agents
+    u = single_integrator_swarm(q, scenario.edges, close, scenario.potential)
     lead = scenario.leader
     if lead is not None and plan is not None:
         i = lead.agent_id
-        offsets = grid.offsets(i) if lead.avoid else np.zeros((0, 2))
+        mine = close[close[:, 0] == i, 1]                    # ascending j: the scan's order
+        offsets = q[mine] - q[i] if lead.avoid else np.zeros((0, 2))
         u[i] = leader_command(plan, q[i], offsets, scenario.potential, avoid=lead.avoid)
     return saturate_all(u, scenario.run.max_speed)
 

@@ -81,7 +81,7 @@ def _print_verdict(report: dict[str, Any], out: Path | None) -> None:
 def cmd_simulate(args: argparse.Namespace) -> int:
     os.environ.setdefault("CI", "1")               # rerun: no telemetry (see observer)
     from observer.recorder import Recorder, write_report, write_trajectory
-    from observer.report import build_report, lyapunov_series, min_distance_series, speed_series
+    from observer.report import Series, build_report
     from world.sim import simulate
 
     scenario = _load(args)
@@ -89,12 +89,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     traj = simulate(scenario)
-    report = build_report(scenario, traj, "batch", wall_s=traj.wall_s)
+    series = Series.of(scenario, traj)
+    report = build_report(scenario, traj, "batch", wall_s=traj.wall_s, series=series)
     write_trajectory(out / "trajectory.npz", traj)
     write_report(out / "report.json", report)
     rec = Recorder(scenario, out / "run.rrd")
-    rec.log_batch(traj, min_distance_series(traj), lyapunov_series(scenario, traj),
-                  speed_series(traj))
+    rec.log_batch(traj, series.dmin, series.v, series.speed)
     rec.close()
     print(f"simulated {traj.ticks} ticks in {traj.wall_s:.2f} s "
           f"({traj.ticks / max(traj.wall_s, 1e-9):.0f} ticks/s)")
