@@ -25,7 +25,7 @@ import zenoh
 
 from observer.journal import Frame, Journal, Kind, header_of
 from observer.recorder import Recorder, write_report, write_trajectory
-from observer.report import build_report, lyapunov_series, min_distance_series, speed_series
+from observer.report import Series, build_report
 from swarm import codec, keys, msgs
 from swarm.bus import Inbox, direct, undeclare_all
 from swarm.drops import DropCounter
@@ -246,9 +246,9 @@ class ObserverNode:
         if not rows:
             return
         traj = self._trajectory_of(rows)
+        series = Series.of(self.scenario, traj)
         self._recorder.log_ticks(np.array([r.tick for r in rows]), traj.t, traj.q,
-                                 min_distance_series(traj),
-                                 lyapunov_series(self.scenario, traj), speed_series(traj),
+                                 series.dmin, series.v, series.speed,
                                  theta=traj.theta if traj.kinematics == "unicycle" else None)
 
     def missing(self) -> list[tuple[int, int]]:

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -110,7 +111,7 @@ class Recorder:
             e = np.asarray(self._edges)
             strips = np.stack([q[:, e[:, 0]], q[:, e[:, 1]]], axis=2)    # (K, E, 2, 2)
             rec.send_columns("/world/links", indexes=times, columns=rr.LineStrips2D.columns(
-                strips=strips.reshape(-1, 2, 2)).partition([len(e)] * k))  # numpy: no loop
+                strips=_segments(strips.reshape(-1, 2, 2))).partition([len(e)] * k))
         if theta is not None:
             rec.send_columns("/world/headings", indexes=times, columns=rr.Arrows2D.columns(
                 origins=flat, vectors=self._heading_vectors(theta.reshape(-1))
@@ -148,13 +149,28 @@ class Recorder:
         self._rec.disconnect()
 
 
+def _segments(strips: FloatArray) -> Any:
+    """M two-point line strips (M, 2, 2) as the arrow array rerun stores: built in one go.
+    (rerun's own conversion walks the strips in Python, 1.4 s for 2.1 M links, against
+    0.1 s.) Without the datatype (another rerun version), the strips as they are."""
+    datatype = getattr(rr.components.LineStrip2DBatch, "_ARROW_DATATYPE", None)
+    if datatype is None:
+        return strips
+    points = pa.FixedSizeListArray.from_arrays(
+        pa.array(strips.reshape(-1).astype(np.float32)), type=datatype.value_type)
+    offsets = pa.array(np.arange(0, 2 * len(strips) + 1, 2, dtype=np.int32))
+    return pa.ListArray.from_arrays(offsets, points, type=datatype)
+
+
 def write_trajectory(path: Path, traj: Trajectory) -> None:
     """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive, stale)."""
     tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, t=traj.t, q=traj.q, theta=traj.theta, u=traj.u,
-                        edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
-                        leader=np.int64(traj.leader), saturated=traj.saturated,
-                        alive=traj.alive, stale=traj.stale)
+    # not compressed: positions and commands are noise to zlib (64 -> 85 MB at 10^5 agents
+    # and 21 ticks, for 2.9 s of compression), and loading is faster
+    np.savez(tmp, t=traj.t, q=traj.q, theta=traj.theta, u=traj.u,
+             edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
+             leader=np.int64(traj.leader), saturated=traj.saturated,
+             alive=traj.alive, stale=traj.stale)
     tmp.replace(path)
 
 

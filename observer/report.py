@@ -46,8 +46,9 @@ class Series:
 
     @classmethod
     def of(cls, scenario: Scenario, traj: Trajectory) -> Series:
-        return cls(min_distance_series(traj), lyapunov_series(scenario, traj),
-                   speed_series(traj))
+        dmin, v = metrics.distance_and_lyapunov_series(traj.q, scenario.edges,
+                                                       scenario.potential)
+        return cls(dmin, v, speed_series(traj))
 
 
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:

@@ -18,9 +18,9 @@ from swarm.control import single_integrator_swarm
 from swarm.potentials import Potential
 
 __all__ = ["ALL_PAIRS_MAX", "beta_max", "center", "close_betas", "diameter_squared",
-           "equilibrium_residual", "lyapunov", "lyapunov_series", "max_speed",
-           "min_pair_distance", "min_pair_distance_series", "pair_betas", "size_bound",
-           "speeds", "stiffness"]
+           "distance_and_lyapunov_series", "equilibrium_residual", "lyapunov",
+           "lyapunov_series", "max_speed", "min_pair_distance", "min_pair_distance_series",
+           "pair_betas", "size_bound", "speeds", "stiffness"]
 
 # Up to this many bodies every pair is formed (N (N − 1) / 2 = 8128 of them, all ticks at once
 # in one array); beyond it, a cell list. Both are exact; tests hold them equal.
@@ -63,6 +63,21 @@ def min_pair_distance_series(q: FloatArray) -> FloatArray:
     return np.array([min_pair_distance(qk) for qk in q], dtype=np.float64)
 
 
+def distance_and_lyapunov_series(q: FloatArray, edges: IntArray, potential: Potential
+                                 ) -> tuple[FloatArray, FloatArray]:
+    """(min_{i<j} ‖q_i − q_j‖ [m], V) of each configuration of q (K, N, 2), both (K,): past
+    ALL_PAIRS_MAX bodies from one search for the pairs within d per tick (the closest pair
+    is among them whenever any pair is within d)."""
+    if q.shape[-2] <= ALL_PAIRS_MAX:
+        return min_pair_distance_series(q), lyapunov_series(q, edges, potential)
+    dmin, v = np.empty(len(q)), np.empty(len(q))
+    for k, qk in enumerate(q):
+        betas = pairs.close_pairs(qk, potential.d)[2]
+        dmin[k] = np.sqrt(betas.min()) if len(betas) else min_pair_distance(qk)
+        v[k] = float(_attraction(qk, edges)) + 2.0 * float(potential.value(betas).sum())
+    return dmin, v
+
+
 def _attraction(q: FloatArray, edges: IntArray) -> FloatArray:
     """Σ_{(i,j)∈E} β_ij of each configuration of q (..., N, 2), (...)."""
     if not len(edges):
@@ -99,9 +114,27 @@ def beta_max(q: FloatArray) -> float:
     return diameter_squared(q)
 
 
+def _outside_octagon(q: FloatArray) -> FloatArray:
+    """The points not strictly inside the octagon of q's extreme points along x, y and the
+    diagonals (Akl and Toussaint): no hull vertex is inside it, and of 10⁵ points spread
+    uniformly about a hundred are left for the hull's Python loop."""
+    if len(q) < 16:
+        return q
+    dirs = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]],
+                    dtype=np.float64)
+    ext = q[np.argmax(q @ dirs.T, axis=0)]          # (8, 2), counter-clockwise
+    a, b = ext, np.roll(ext, -1, axis=0)
+    edge = b - a                                    # inside: strictly left of every edge
+    rel = q[:, None, :] - a[None, :, :]
+    cross = edge[None, :, 0] * rel[..., 1] - edge[None, :, 1] * rel[..., 0]
+    degenerate = (edge == 0).all(axis=1)            # two extremes the same point: no edge
+    inside = ((cross > 0) | degenerate[None, :]).all(axis=1)
+    return np.asarray(q[~inside], dtype=np.float64)
+
+
 def _hull(q: FloatArray) -> FloatArray:
     """The convex hull's vertices, counter-clockwise (Andrew's monotone chain), (H, 2)."""
-    pts = np.unique(q, axis=0)                      # sorted by x, then y
+    pts = np.unique(_outside_octagon(q), axis=0)    # sorted by x, then y
     if len(pts) <= 2:
         return pts
     rows = pts.tolist()

@@ -69,6 +69,9 @@ def test_metrics_past_all_pairs_max_equal_the_all_pairs_values(
             [metrics.beta_max(q) for q in qs],
             [metrics.equilibrium_residual(q, edges, potential) for q in qs])
     monkeypatch.setattr(metrics, "ALL_PAIRS_MAX", 1)
+    dmin, v = metrics.distance_and_lyapunov_series(qs, edges, potential)
+    np.testing.assert_array_equal(dmin, want[0])
+    np.testing.assert_allclose(v, want[1], rtol=1e-13)
     np.testing.assert_array_equal(metrics.min_pair_distance_series(qs), want[0])
     np.testing.assert_allclose(metrics.lyapunov_series(qs, edges, potential), want[1],
                                rtol=1e-13)
