@@ -1,9 +1,10 @@
 """Every benchmark, one after the other: ``python bench/run_all.py [--json FILE]``.
 
 Waits (at most 5 minutes, checking every 10 s) for a 1-min load average <= 1.0 first, since
-another job's tests may be running; then runs bench/lockstep.py, bench/latency.py and
-bench/rss.py, each as its own process (none of them shares a zenoh session with another),
-and prints the machine, the tables and the project's targets. About 2-3 minutes on 2 cores.
+another job's tests may be running; then runs bench/lockstep.py, bench/latency.py,
+bench/rss.py and bench/batch.py, each as its own process (none of them shares a zenoh session
+with another), and prints the machine, the tables and the project's targets. About 2-3 minutes
+on 2 cores for the first three; bench/batch.py (10^3 to 10^5 agents, 2 rounds) adds several.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ BENCHES = [  # script, extra arguments, wall limit [s]
     ("lockstep", ["--repeats", "3"], 240.0),
     ("latency", ["--count", "1000", "--rounds", "4"], 120.0),
     ("rss", [], 120.0),
+    ("batch", ["--rounds", "2"], 1200.0),
 ]
 
 
@@ -93,6 +95,18 @@ def main(argv: list[str] | None = None) -> int:
         a, b = lat["pose+codec"], lat["raw 64 B"]
         print(f"pose latency p50 {a['p50']:.0f} µs / p99 {a['p99']:.0f} µs vs raw "
               f"{b['p50']:.0f} / {b['p99']:.0f} µs (x{a['p50_ratio']:.2f} / x{a['p99_ratio']:.2f})")
+    for f in results["batch"].get("summary", {}).get("fits", []):
+        if f["variant"] != "this tree" or not f.get("target_steps_per_s"):
+            continue
+        pts = [q for q in results["batch"]["summary"]["points"]
+               if q["variant"] == f["variant"] and q["n"] == f["n"]]
+        top = max(pts, key=lambda q: q["k"]) if pts else None
+        e2e = top["steps_per_s"] if top else float("nan")
+        goal = f["target_steps_per_s"]
+        print(f"zswarm simulate, {f['n']} agents: {e2e:.1f} steps/s end to end at K = "
+              f"{top['k'] if top else '?'} (marginal {f['marginal_steps_per_s']:.1f}, fixed "
+              f"{f['fixed_s']:.1f} s; target >= {goal:.0f}): "
+              f"{'MET' if e2e >= goal else 'NOT MET'}")
     print(f"total {results['total_wall_s']:.0f} s; load average now {c.load_now()}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=str))

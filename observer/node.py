@@ -310,7 +310,9 @@ class ObserverNode:
             leader=self.scenario.leader.agent_id if self.scenario.leader is not None else -1,
             alive=np.array([r.alive for r in rows], dtype=bool),
             kinematics=self.scenario.kinematics,
-            stale=np.array([r.stale or [False] * n for r in rows], dtype=bool))
+            stale=np.array([r.stale or [False] * n for r in rows], dtype=bool),
+            held=np.array([r.held or [False] * n for r in rows], dtype=bool),
+            late=np.array([r.late for r in rows], dtype=np.float64))
 
     def run(self, *, timeout_s: float = 600.0, parent: ParentWatch | None = None) -> int:
         """Collect until the final tick (or stop, or ``timeout_s``), then write the files.

@@ -163,14 +163,15 @@ def _segments(strips: FloatArray) -> Any:
 
 
 def write_trajectory(path: Path, traj: Trajectory) -> None:
-    """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive, stale)."""
+    """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive, stale, held,
+    late)."""
     tmp = path.with_suffix(".tmp.npz")
     # not compressed: positions and commands are noise to zlib (64 -> 85 MB at 10^5 agents
     # and 21 ticks, for 2.9 s of compression), and loading is faster
     np.savez(tmp, t=traj.t, q=traj.q, theta=traj.theta, u=traj.u,
              edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
              leader=np.int64(traj.leader), saturated=traj.saturated,
-             alive=traj.alive, stale=traj.stale)
+             alive=traj.alive, stale=traj.stale, held=traj.held, late=traj.late)
     tmp.replace(path)
 
 

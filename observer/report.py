@@ -18,6 +18,10 @@ LYAPUNOV_RTOL_LOCKSTEP = 1e-9
 # realtime: agents act on data up to a period old, so V may rise slightly between samples.
 LYAPUNOV_RTOL_REALTIME = 1e-3
 CENTER_DRIFT_LIMIT = 1e-9  # [m], Lemma 3 in lockstep
+# A realtime run is overloaded when more than this share of its live robot-ticks were held for
+# a late command, or of its ticks ran over a period late (issue 12: a machine that holds the
+# rate gives >= 99 % of robot-ticks a fresh command and keeps >= 99 % of ticks on time).
+OVERLOAD_SHARE = 0.01
 
 
 def lyapunov_series(scenario: Scenario, traj: Trajectory) -> np.ndarray:
@@ -49,6 +53,19 @@ class Series:
         dmin, v = metrics.distance_and_lyapunov_series(traj.q, scenario.edges,
                                                        scenario.potential)
         return cls(dmin, v, speed_series(traj))
+
+
+def overload_of(traj: Trajectory, dt: float) -> dict[str, Any]:
+    """How often the world held a live robot for a late command, and ran late (realtime)."""
+    live = traj.alive & ~traj.stale
+    robot_ticks, held = int(live.sum()), int((traj.held & live).sum())
+    late_ticks = int((traj.late > dt).sum())
+    held_share = held / robot_ticks if robot_ticks else 0.0
+    late_share = late_ticks / traj.ticks if traj.ticks else 0.0
+    return {"overloaded": bool(held_share > OVERLOAD_SHARE or late_share > OVERLOAD_SHARE),
+            "held_share": held_share, "held_robot_ticks": held, "robot_ticks": robot_ticks,
+            "late_share": late_share, "late_ticks": late_ticks,
+            "max_late_s": float(traj.late.max()) if traj.ticks else 0.0}
 
 
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:
@@ -168,6 +185,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "wall_s": float(wall_s),
         "components": comp_rows,
         "held_at_end": held,
+        "overload": overload_of(traj, scenario.run.dt),
         **leader_info,
         "dropped": dropped or {},
         "dropped_total": int(sum(sum(d.values()) for d in (dropped or {}).values())),

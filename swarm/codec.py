@@ -153,13 +153,19 @@ def offset_rows(flat: list[float]) -> list[tuple[float, float]]:
 
 def truth(tick: int, time: float, q: FloatArray, theta: FloatArray, u: FloatArray,
           saturated: npt.NDArray[np.bool_], alive: npt.NDArray[np.bool_], *,
-          final: bool = False, stale: npt.NDArray[np.bool_] | None = None) -> msgs.Truth:
-    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated, alive and stale (N,)
-    (``stale`` None or all false: sent empty)."""
-    held = [] if stale is None or not stale.any() else [bool(s) for s in stale]
+          final: bool = False, stale: npt.NDArray[np.bool_] | None = None,
+          held: npt.NDArray[np.bool_] | None = None, late: float = 0.0) -> msgs.Truth:
+    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated, alive, stale and held
+    (N,) (``stale``, ``held`` None or all false: sent empty), ``late`` [s]."""
     return msgs.Truth(msgs.SCHEMA, tick, float(time), q.ravel().tolist(), theta.tolist(),
                       u.ravel().tolist(), [bool(s) for s in saturated],
-                      [bool(a) for a in alive], final, held)
+                      [bool(a) for a in alive], final, _flags(stale), _flags(held),
+                      float(late))
+
+
+def _flags(flags: npt.NDArray[np.bool_] | None) -> list[bool]:
+    """Per-robot flags for a message: empty when none is set."""
+    return [] if flags is None or not flags.any() else [bool(f) for f in flags]
 
 
 def truth_arrays(msg: msgs.Truth) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -82,7 +82,10 @@ class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth")
     ``q`` and ``u`` are flat ``(2N,)``; ``theta`` is ``(N,)``; ``alive`` and ``saturated`` are
     per robot. ``final`` marks the last tick of the run. ``stale`` (per robot, or empty:
     none) marks a robot the world holds because its pose is too old (a robot bridge whose
-    robot stopped reporting); its ``q`` is the last pose seen.
+    robot stopped reporting); its ``q`` is the last pose seen. ``held`` (per robot, or empty:
+    none) marks a live robot the world held at this tick (realtime) because its command was
+    late: none fresh (the watchdog), or computed from odometry more than the world's
+    ``max_lag`` ticks old. ``late`` is how far behind its clock the world was at this tick [s].
     """
 
     schema: int
@@ -95,6 +98,8 @@ class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth")
     alive: list[bool]
     final: bool = False
     stale: list[bool] = []
+    held: list[bool] = []
+    late: float = 0.0
 
 
 class Goal(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="goal"):

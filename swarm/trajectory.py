@@ -16,7 +16,10 @@ FloatArray = npt.NDArray[np.float64]
 class Trajectory:
     """t (K,) [s], q (K, N, 2) [m], theta (K, N) [rad], u (K, N, 2) the commands (vx, vy) or
     (v, ω), saturated (K, N), alive (K, N), edges (E, 2), leader id or −1, wall time [s];
-    stale (K, N): the robot was held because its pose was too old (a bridge's robot)."""
+    stale (K, N): the robot was held because its pose was too old (a bridge's robot);
+    held (K, N): the world held the live robot for a late command (realtime: no fresh one,
+    or one computed from odometry over ``max_lag`` ticks old); late (K,): how far behind its
+    clock the world was at the tick [s]."""
 
     t: FloatArray
     q: FloatArray
@@ -29,12 +32,18 @@ class Trajectory:
     alive: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
     kinematics: str = "single_integrator"
     stale: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
+    held: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
+    late: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         if self.alive.size == 0:
             self.alive = np.ones(self.saturated.shape, dtype=bool)
         if self.stale.size == 0:
             self.stale = np.zeros(self.saturated.shape, dtype=bool)
+        if self.held.size == 0:
+            self.held = np.zeros(self.saturated.shape, dtype=bool)
+        if self.late.size == 0:
+            self.late = np.zeros(len(self.t))
 
     @property
     def ticks(self) -> int:

@@ -11,7 +11,7 @@ from typing import Any
 from swarm.errors import ScenarioError
 from swarm.process import add_process_args, run_process, scenario_from_args
 from swarm.scenario import Scenario
-from world.node import WorldNode
+from world.node import MAX_LAG_TICKS, WorldNode
 from world.plant import Plant
 from world.state import StateError, WorldState, load
 
@@ -29,6 +29,9 @@ def add_world_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cmd-timeout", type=float, default=None, metavar="S",
                    help="realtime watchdog: a command older than S seconds stops the robot "
                         "(default 5 dt)")
+    p.add_argument("--max-lag", type=int, default=MAX_LAG_TICKS, metavar="TICKS",
+                   help="realtime: apply a command only if it was computed from odometry at "
+                        f"most TICKS ticks old, else hold the robot (default {MAX_LAG_TICKS})")
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S",
                    help="give up if the start barrier is not met within S seconds")
     p.add_argument("--state", type=Path, default=None, metavar="FILE",
@@ -91,6 +94,7 @@ def serve_world(args: argparse.Namespace, who: str, *,
             return WorldNode(
                 scenario, session, scenario.run.mode, scan_in_odom=args.sense == "odom",
                 expect_observer=not args.no_observer, cmd_timeout_s=args.cmd_timeout,
+                max_lag_ticks=args.max_lag,
                 state_path=args.state, resume=resume[0], history_s=args.history, plant=plant)
         except BaseException:
             if plant is not None:

@@ -21,6 +21,14 @@ pose the plant reports stale), let the plant advance where it steps, then publis
 that cannot step (real robots) runs in realtime only. Every robot is commanded zero when the
 run ends and at close.
 
+Overload (realtime): a command is applied only if it was computed from odometry at most
+``max_lag`` ticks old (a command carries the tick of the odometry it answers). On a machine
+that cannot keep up, agents answer late, from poses the robots have left: such a command is
+replaced by zero, so a robot moves only on what it saw at most ``max_lag`` periods ago and
+slows down or stops instead of running into another. Each tick's truth says which robots
+were held for a late command (``held``) and how far behind its clock the world was
+(``late``); the observer's report sums them up (``overload``).
+
 Faults (README "Faults and stale data"): the state is persisted (``state_path``, see
 ``world.state``) and a world built with ``resume`` goes on from it; the last ``history_s`` of
 truth is served on ``{ns}/world/history`` for an observer that missed ticks; a robot's token
@@ -52,6 +60,10 @@ from world.state import StateWriter, WorldState, snapshot
 
 log = logging.getLogger(__name__)
 
+MAX_LAG_TICKS = 2     # realtime: a command answering odometry older than this is not applied
+                      # (lag 0: the last odometry's; idle machine, fig3: 94.7 % lag 0, 4.4 %
+                      # lag 1, 0.8 % lag 2)
+OVERLOAD_SHARE = 0.05  # a second with this share of robot-ticks held gets a warning line
 SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
                       # restarts its clock from now instead of bursting the missed ticks
 RESUME_WAIT_S = 5.0   # [s] a resumed world waits at most this long for its subscribers
@@ -79,6 +91,8 @@ class WorldNode:
             spares the sense query; the queryable is served either way).
         expect_observer: hold the start until an observer's truth subscriber is present.
         cmd_timeout_s: realtime command watchdog [s].
+        max_lag_ticks: realtime: apply a command only if computed from odometry at most
+            this many ticks old.
         retransmit_s: lockstep: resend odom_k to robots silent this long [s].
         state_path: persist the state there once running (atomically, every
             ``world.state.STATE_PERIOD_S`` and at close); None: not persisted.
@@ -94,6 +108,7 @@ class WorldNode:
     def __init__(self, scenario: Scenario, session: zenoh.Session,
                  mode: Literal["lockstep", "realtime"], *, scan_in_odom: bool = False,
                  expect_observer: bool = True, cmd_timeout_s: float | None = None,
+                 max_lag_ticks: int = MAX_LAG_TICKS,
                  retransmit_s: float = 0.25, state_path: Path | None = None,
                  resume: WorldState | None = None, history_s: float = 30.0,
                  inline_burst_max: int = INLINE_BURST_MAX, plant: Plant | None = None) -> None:
@@ -107,6 +122,9 @@ class WorldNode:
         self._dt = scenario.run.dt
         self._scan_in_odom, self._expect_observer = scan_in_odom, expect_observer
         self._cmd_timeout = cmd_timeout_s if cmd_timeout_s is not None else 5 * self._dt
+        if max_lag_ticks < 0:
+            raise UsageError(f"--max-lag: must be >= 0 ticks, got {max_lag_ticks}")
+        self._max_lag = max_lag_ticks
         self._retransmit = retransmit_s
         self.tick = 0
         self.resumed = resume is not None
@@ -128,6 +146,12 @@ class WorldNode:
         self._stop_open = np.zeros(n, dtype=bool)   # a logged stop not yet over
         self._stop_began = np.zeros((n, 2))         # (command age [s], wall time) at a stop
         self.watchdog_stops = self.brief_stops = self._brief_logged = 0
+        # overload (realtime): robots held this tick for a late command, how late the tick
+        # was [s], and the run's counts (robot-ticks) for the summary and the warning
+        self._held = np.zeros(n, dtype=bool)
+        self._late = 0.0
+        self.overload = {"robot_ticks": 0, "held": 0, "lagging": 0, "late_ticks": 0}
+        self._window = [0, 0, time.monotonic()]    # robot-ticks, held, since
         self._t0 = 0.0
         self._published: tuple[int, npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None
         self.drops = DropCounter("world", log)
@@ -433,7 +457,8 @@ class WorldNode:
         """truth_k, encoded (hold the lock: it reads the commands callbacks write)."""
         return codec.encode(codec.truth(self.tick, self.tick * self._dt, self.q, self.theta,
                                         self._u, self._sat, self.alive, final=final,
-                                        stale=~self.pose_fresh))
+                                        stale=~self.pose_fresh, held=self._held,
+                                        late=self._late))
 
     def run(self, *, start_timeout_s: float = 120.0, parent: ParentWatch | None = None) -> int:
         """Barrier, then the whole run, then serve until stopped. Returns the exit status."""
@@ -467,6 +492,12 @@ class WorldNode:
         if self.mode == "realtime":
             log.info("world: the watchdog stopped a robot %d times, %d of them for one tick",
                      self.watchdog_stops, self.brief_stops)
+            o = self.overload
+            log.info("world: robots held for a late command on %d of %d robot-ticks "
+                     "(%.2f %%), %d of them for a command computed from odometry over %d "
+                     "ticks old; %d ticks ran over a period late", o["held"],
+                     o["robot_ticks"], 100.0 * o["held"] / max(o["robot_ticks"], 1),
+                     o["lagging"], self._max_lag, o["late_ticks"])
         while not self._should_stop():             # keep serving sense until told to stop
             self._drain(0.2)
             self._stats.poll()
@@ -587,22 +618,50 @@ class WorldNode:
             self._drain(due - now)
             if self._should_stop():
                 return False
-        if now - due > SLIP_S:                     # stopped or starved: no burst of ticks
-            log.warning("world: %.2f s behind the clock at tick %d; %s", now - due, k,
+        self._late = now - due
+        if self._late > SLIP_S:                    # stopped or starved: no burst of ticks
+            log.warning("world: %.2f s behind the clock at tick %d; %s", self._late, k,
                         "going on from now" if self._plant.steps else
                         "the robots ran on their last commands meanwhile (up to their own "
                         "command timeout)")
-            self._t0 += now - due
+            self._t0 += self._late
         self._drain(0.0)
         with self._lock:                           # watchdog: stale command, robot stops
-            fresh = self.alive & (now - self._cmd_at <= self._cmd_timeout)
-        self._watch_commands(fresh, now)
+            answered = self.alive & (now - self._cmd_at <= self._cmd_timeout)
+            lag = k - self._cmd_tick               # (< 0: a command to the world before a
+            lagging = answered & ((lag > self._max_lag) | (lag < 0))   # resume: not ours)
+            pose_fresh = self.pose_fresh.copy()
+            started = np.isfinite(self._cmd_at)    # (not yet: the start, not a load)
+        self._watch_commands(answered, now)
+        fresh = answered & ~lagging
+        self._held = self.alive & started & ~fresh & pose_fresh
+        self._count_overload(lagging, now)
         if not self._step(~fresh, final=k == ticks):
             return False
         grid = self._snapshot()
         for i in np.flatnonzero(self.alive):
             self._publish_odom(int(i), grid)
         return True
+
+    def _count_overload(self, lagging: npt.NDArray[np.bool_], now: float) -> None:
+        """Count this tick's held robots; a warning line when over a second at least
+        OVERLOAD_SHARE of the robot-ticks were held (at most one a second)."""
+        live, held = int((self.alive & np.isfinite(self._cmd_at)).sum()), int(self._held.sum())
+        o = self.overload
+        o["robot_ticks"] += live
+        o["held"] += held
+        o["lagging"] += int(lagging.sum())
+        o["late_ticks"] += int(self._late > self._dt)
+        w = self._window
+        w[0] += live
+        w[1] += held
+        if now - w[2] < 1.0:
+            return
+        if w[0] and w[1] >= OVERLOAD_SHARE * w[0]:
+            log.warning("world: overloaded: robots held for a late command on %.1f %% of "
+                        "robot-ticks over the last %.1f s (tick %d)", 100.0 * w[1] / w[0],
+                        now - w[2], self.tick)
+        self._window = [0, 0, now]
 
     def close(self) -> None:
         try:

@@ -64,12 +64,40 @@ def warn_stiffness(scenario: Scenario) -> float:
     return ratio
 
 
+# CPU one agent-tick costs across all the processes of a run on one machine (agents, world,
+# observer, router): 1.6 ms, measured with 100 agents at 20 Hz on a 2-core host (issue 12,
+# BENCHMARKS.md). Past CAPACITY_SHARE of the cores a realtime run falls behind and its robots
+# are held (world.node: the overload rule).
+CPU_PER_AGENT_TICK_S = 1.6e-3
+CAPACITY_SHARE = 0.8
+
+
+def warn_capacity(scenario: Scenario, cores: int | None = None) -> float:
+    """Print a warning when a realtime run of ``scenario`` on this machine alone needs more
+    CPU than it has (CAPACITY_SHARE of its cores); returns the cores it needs."""
+    cores = cores or len(os.sched_getaffinity(0))
+    need = scenario.n / scenario.run.dt * CPU_PER_AGENT_TICK_S
+    if scenario.run.mode == "realtime" and need > CAPACITY_SHARE * cores:
+        most = int(CAPACITY_SHARE * cores * scenario.run.dt / CPU_PER_AGENT_TICK_S)
+        print(f"zswarm: warning: {scenario.n} agents at {1 / scenario.run.dt:g} Hz need about "
+              f"{need:.1f} cores ({CPU_PER_AGENT_TICK_S * 1e3:g} ms of CPU per agent-tick); "
+              f"this machine has {cores}, which hold about {most} at this rate: expect an "
+              f"overloaded run (robots held still, the world late). Raise run.dt, or spread "
+              f"the agents over machines (deploy/)", file=sys.stderr)
+    return need
+
+
 def _print_verdict(report: dict[str, Any], out: Path | None) -> None:
     print(f"verdict: {'PASSED' if report.get('passed') else 'FAILED'}"
           f"{'' if report.get('complete', True) else ' (run incomplete)'}")
     for name, c in report.get("checks", {}).items():
         print(f"  {'ok  ' if c['passed'] else 'FAIL'} {name:24s} value {c['value']:.6g}  "
               f"limit {c['limit']:.6g}")
+    load = report.get("overload")
+    if load is not None and report.get("mode") == "realtime":
+        print(f"  {'OVERLOADED' if load['overloaded'] else 'load'}: robots held for a late "
+              f"command on {100 * load['held_share']:.2f} % of robot-ticks, the world a "
+              f"period late on {100 * load['late_share']:.2f} % of ticks")
     if report.get("dropped_total"):
         print(f"  dropped messages: {report['dropped']}")
     if out is not None:
@@ -180,6 +208,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = _load(args)
     world_package, world_args = _world_of(args, scenario)
     warn_stiffness(scenario)
+    warn_capacity(scenario)
     mode, ns, n = scenario.run.mode, scenario.namespace, scenario.n
     secured = _secure_dir(args, scenario)
     out: Path = args.out or Path("runs") / scenario.name
@@ -223,7 +252,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  *bus("observer"), "--out", str(out.resolve()), "--timeout",
                                  str(args.timeout), "--nice", str(OBSERVER_NICE), *live)
             sup.start("world", world_package, *world_args, scenario_path, *common,
-                      *bus("world"), "--sense", args.sense, "--start-timeout",
+                      *bus("world"), "--sense", args.sense, "--max-lag", str(args.max_lag),
+                      "--start-timeout",
                       str(args.timeout), *_world_state(out))
             leader = scenario.leader.agent_id if scenario.leader is not None else -1
             for i in range(n):
@@ -478,9 +508,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sim: the simulated world; ros2: zswarm bridge ros2 in its place, "
                         "with the user's robots on ROS 2 (realtime only; the options below)")
     from world.bridge import add_bridge_args
+    from world.node import MAX_LAG_TICKS
     add_bridge_args(r)
     r.add_argument("--sense", choices=["odom", "query"], default="odom",
                    help="how agents get their scan (see zswarm world --help)")
+    r.add_argument("--max-lag", type=int, default=MAX_LAG_TICKS, metavar="TICKS",
+                   help="realtime: the world applies a command only if it answers odometry "
+                        f"at most TICKS ticks old, else holds the robot (default "
+                        f"{MAX_LAG_TICKS}; see zswarm world --help)")
     r.add_argument("--timeout", type=float, default=600.0, metavar="S",
                    help="wall-time limit of the whole run [s]")
     r.add_argument("--rerun-serve", type=int, default=None, metavar="PORT",

@@ -1,0 +1,102 @@
+"""10⁴ agents through `zswarm simulate`, as a user would run it: the three files, the
+report's minimum distance and β_max against the all-pairs formulas on the final tick, and a
+memory footprint linear in N (the quadratic metrics took 24 GB and were OOM-killed).
+Speeds are BENCHMARKS.md's business (bench/batch.py), not this test's."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from support import ROOT
+
+from swarm import metrics
+
+N = 10_000
+TICKS = 20
+RSS_LIMIT_MB = 1024          # measured 171 MB (issue 12: the old metrics went past 24 GB)
+SCENARIO = f"""
+name = "scale"
+kinematics = "single_integrator"
+seed = 1
+[graph]
+kind = "ring"
+[agents]
+count = {N}
+random = {{ box = [-50.0, 50.0], min_separation = 0.3 }}
+[potential]
+kind = "log_barrier"
+d = 0.6
+k = 0.02
+[run]
+mode = "lockstep"
+dt = 0.01
+duration = {TICKS * 0.01}
+max_speed = 1.0
+[checks]
+min_distance = 0.05
+converged_speed = 0.001
+"""
+
+
+def brute_min_and_max(q: np.ndarray, block: int = 500) -> tuple[float, float]:
+    """(min, max) of ‖q_i − q_j‖² over every pair i ≠ j, in blocks of rows."""
+    lo, hi = np.inf, 0.0
+    for a in range(0, len(q), block):
+        diff = q[a:a + block, None, :] - q[None, :, :]
+        d2 = np.einsum("ijk,ijk->ij", diff, diff)
+        d2[np.arange(len(d2)), np.arange(a, a + len(d2))] = np.inf      # i = j
+        lo = min(lo, float(d2.min()))
+        d2[np.isinf(d2)] = 0.0
+        hi = max(hi, float(d2.max()))
+    return lo, hi
+
+
+def run_measured(argv: list[str], log: Path, timeout_s: float) -> tuple[int, float]:
+    """Run argv to its end (bounded); (exit status, its own peak RSS [MB]) from wait4."""
+    with log.open("w") as f:
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
+                                env={**os.environ, "CI": "1"})
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid:
+            proc.returncode = os.waitstatus_to_exitcode(status)   # reaped: tell Popen
+            return proc.returncode, usage.ru_maxrss / 1024
+        time.sleep(0.05)                                          # polling an exit, bounded
+    proc.kill()
+    proc.wait(timeout=10)
+    raise AssertionError(f"{argv} still running after {timeout_s} s:\n{log.read_text()}")
+
+
+def test_ten_thousand_agents_simulate_with_exact_metrics_in_linear_memory(
+        tmp_path: Path) -> None:
+    scenario, out = tmp_path / "scale.toml", tmp_path / "out"
+    scenario.write_text(SCENARIO)
+    log = tmp_path / "simulate.log"
+    code, peak_mb = run_measured([sys.executable, "-m", "zswarm", "simulate", str(scenario),
+                                  "--out", str(out)], log, timeout_s=300)
+    print(f"{N} agents, {TICKS} ticks: peak RSS {peak_mb:.0f} MB; {log.read_text()}")
+    # exit 1: the verdict says FAILED (20 ticks do not converge a random crowd), not a crash
+    assert code == 1, log.read_text()
+    assert "verdict: FAILED" in log.read_text()
+    assert peak_mb < RSS_LIMIT_MB
+    report = json.loads((out / "report.json").read_text())
+    assert (out / "run.rrd").stat().st_size > 0
+    with np.load(out / "trajectory.npz") as z:
+        q = z["q"]
+    assert q.shape == (TICKS + 1, N, 2)
+
+    # the final tick against every pair: the cell list's minimum distance, and β_max (one
+    # ring: one component, whose β_max is the final diameter squared)
+    lo, hi = brute_min_and_max(q[-1])
+    assert metrics.min_pair_distance(q[-1]) == np.sqrt(lo)
+    assert report["components"][0]["beta_max"] == hi
+    # the run's minimum is the least of the ticks'
+    assert report["min_distance"] == min(metrics.min_pair_distance(qk) for qk in q)
+    assert report["checks"]["collision_free"]["value"] == report["min_distance"]
