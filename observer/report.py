@@ -50,6 +50,8 @@ class Series:
 
     @classmethod
     def of(cls, scenario: Scenario, traj: Trajectory) -> Series:
+        if len(traj.dmin) == len(traj.v) == traj.ticks > 0:    # computed on the way
+            return cls(traj.dmin, traj.v, speed_series(traj))
         dmin, v = metrics.distance_and_lyapunov_series(traj.q, scenario.edges,
                                                        scenario.potential)
         return cls(dmin, v, speed_series(traj))

@@ -18,9 +18,9 @@ from swarm.control import single_integrator_swarm
 from swarm.potentials import Potential
 
 __all__ = ["ALL_PAIRS_MAX", "beta_max", "center", "close_betas", "diameter_squared",
-           "distance_and_lyapunov_series", "equilibrium_residual", "lyapunov",
-           "lyapunov_series", "max_speed", "min_pair_distance", "min_pair_distance_series",
-           "pair_betas", "size_bound", "speeds", "stiffness"]
+           "distance_and_lyapunov", "distance_and_lyapunov_series", "equilibrium_residual",
+           "lyapunov", "lyapunov_series", "max_speed", "min_pair_distance",
+           "min_pair_distance_series", "pair_betas", "size_bound", "speeds", "stiffness"]
 
 # Up to this many bodies every pair is formed (N (N − 1) / 2 = 8128 of them, all ticks at once
 # in one array); beyond it, a cell list. Both are exact; tests hold them equal.
@@ -72,10 +72,19 @@ def distance_and_lyapunov_series(q: FloatArray, edges: IntArray, potential: Pote
         return min_pair_distance_series(q), lyapunov_series(q, edges, potential)
     dmin, v = np.empty(len(q)), np.empty(len(q))
     for k, qk in enumerate(q):
-        betas = pairs.close_pairs(qk, potential.d)[2]
-        dmin[k] = np.sqrt(betas.min()) if len(betas) else min_pair_distance(qk)
-        v[k] = float(_attraction(qk, edges)) + 2.0 * float(potential.value(betas).sum())
+        dmin[k], v[k] = distance_and_lyapunov(qk, edges, potential)
     return dmin, v
+
+
+def distance_and_lyapunov(q: FloatArray, edges: IntArray, potential: Potential,
+                          betas: FloatArray | None = None) -> tuple[float, float]:
+    """(min_{i<j} ‖q_i − q_j‖ [m], V) of one configuration (N, 2) through the pairs within d:
+    their β (of each unordered pair once, i then j ascending, as swarm.pairs.close_pairs
+    gives them) if the caller has them already (the batch simulator's step found them)."""
+    if betas is None:
+        betas = pairs.close_pairs(q, potential.d)[2]
+    dmin = float(np.sqrt(betas.min())) if len(betas) else min_pair_distance(q)
+    return dmin, float(_attraction(q, edges)) + 2.0 * float(potential.value(betas).sum())
 
 
 def _attraction(q: FloatArray, edges: IntArray) -> FloatArray:

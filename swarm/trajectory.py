@@ -34,6 +34,10 @@ class Trajectory:
     stale: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
     held: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
     late: FloatArray = field(default_factory=lambda: np.zeros(0))
+    # the minimum pair distance and V of each tick (K,), when the producer computed them on
+    # the way (the batch simulator past metrics.ALL_PAIRS_MAX agents); empty otherwise
+    dmin: FloatArray = field(default_factory=lambda: np.zeros(0))
+    v: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         if self.alive.size == 0:

@@ -129,3 +129,24 @@ def test_a_start_collision_among_many_agents_names_the_closest_pair() -> None:
     data["agents"] = {"positions": q.tolist()}
     with pytest.raises(ScenarioError, match=r"agents 123 and 321 collide .*\(0 m apart"):
         parse_scenario(data, "many.toml")
+
+
+@pytest.mark.parametrize("kinematics", ["single_integrator", "unicycle"])
+def test_the_batch_simulators_own_metrics_equal_the_reports_search(kinematics: str) -> None:
+    """Past ALL_PAIRS_MAX agents simulate() keeps each tick's minimum distance and V from its
+    own search for the pairs within d; they are exactly what the report would compute."""
+    from observer.report import Series
+    from world.sim import simulate
+    n = metrics.ALL_PAIRS_MAX + 72
+    sc = parse_scenario({
+        "name": "many", "seed": 2, "kinematics": kinematics, "graph": {"kind": "ring"},
+        "agents": {"count": n, "random": {"box": [-4.0, 4.0], "min_separation": 0.3}},
+        "potential": {"kind": "log_barrier", "d": 0.6, "k": 0.02},
+        "run": {"dt": 0.01, "duration": 0.05, "max_speed": 1.0}})
+    traj = simulate(sc)
+    assert len(traj.dmin) == len(traj.v) == traj.ticks
+    dmin, v = metrics.distance_and_lyapunov_series(traj.q, sc.edges, sc.potential)
+    np.testing.assert_array_equal(traj.dmin, dmin)
+    np.testing.assert_array_equal(traj.v, v)
+    series = Series.of(sc, traj)
+    assert series.dmin is traj.dmin

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import numpy.typing as npt
 
+from swarm import metrics
 from swarm.control import robot_command, saturate_all, single_integrator, single_integrator_swarm
 from swarm.goals import GoalPlan, leader_command
 from swarm.pairs import ordered_pairs
@@ -22,15 +23,18 @@ from world.plant import SimPlant
 from world.sensing import SpatialGrid
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
 
 
-def swarm_command(scenario: Scenario, q: FloatArray, plan: GoalPlan | None = None
-                  ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+def swarm_command(scenario: Scenario, q: FloatArray, plan: GoalPlan | None = None,
+                  close: IntArray | None = None) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
     """Every member's saturated command at positions q (N, 2): (u (N, 2), saturated (N,)).
 
     Followers run law (5), vectorized; the leader (with its goal ``plan``) runs law (11).
+    ``close``: the ordered pairs within d at q, if already found.
     """
-    close = ordered_pairs(q, scenario.potential.d)      # no Python loop over the agents
+    if close is None:
+        close = ordered_pairs(q, scenario.potential.d)  # no Python loop over the agents
     u = single_integrator_swarm(q, scenario.edges, close, scenario.potential)
     lead = scenario.leader
     if lead is not None and plan is not None:
@@ -80,13 +84,23 @@ def simulate(scenario: Scenario) -> Trajectory:
     plant = SimPlant.of(scenario)
     plan = GoalPlan.from_leader(scenario.leader) if scenario.leader is not None else None
     unicycle = scenario.kinematics == "unicycle"
+    # past ALL_PAIRS_MAX agents the metrics come from the pairs within d: the step's search
+    # for them serves both (the report's series would search again, tick by tick)
+    cached = n > metrics.ALL_PAIRS_MAX
+    dmin, v = np.empty(k_end + 1 if cached else 0), np.empty(k_end + 1 if cached else 0)
     for k in range(k_end + 1):
         seen = plant.observe()
         q[k], theta[k] = seen.q, seen.theta
+        close = ordered_pairs(q[k], scenario.potential.d) if cached else None
+        if close is not None:
+            once = close[close[:, 0] < close[:, 1]]          # i < j, sorted: close_pairs's
+            off = q[k][once[:, 1]] - q[k][once[:, 0]]
+            dmin[k], v[k] = metrics.distance_and_lyapunov(
+                q[k], scenario.edges, scenario.potential, np.einsum("ij,ij->i", off, off))
         if unicycle:
             u[k], sat[k] = unicycle_command(scenario, q[k], theta[k], plan)
         else:
-            u[k], sat[k] = swarm_command(scenario, q[k], plan)
+            u[k], sat[k] = swarm_command(scenario, q[k], plan, close)
         if k == k_end:
             break
         plant.apply(u[k])
@@ -95,4 +109,4 @@ def simulate(scenario: Scenario) -> Trajectory:
     t = np.arange(k_end + 1) * run.dt
     leader = scenario.leader.agent_id if scenario.leader is not None else -1
     return Trajectory(t, q, theta, u, sat, scenario.edges, leader, wall,
-                      kinematics=scenario.kinematics)
+                      kinematics=scenario.kinematics, dmin=dmin, v=v)
