@@ -3,7 +3,8 @@ on 2 cores, with CPU hogs beside it) must stay collision-free, the robots slowin
 stopping, and its report must say it was overloaded and how often robots were held.
 
 The rule (world.node): a command is applied only if it answers odometry at most ``max_lag``
-ticks old. Without it (``--max-lag 1000``) the same run came to 0.027 m, against 0.05 (FAULTS.md).
+ticks old (5). Without it (``--max-lag 1000``) the same run came to 0.027 m, against 0.05
+(FAULTS.md).
 """
 
 from __future__ import annotations

@@ -60,9 +60,10 @@ from world.state import StateWriter, WorldState, snapshot
 
 log = logging.getLogger(__name__)
 
-MAX_LAG_TICKS = 2     # realtime: a command answering odometry older than this is not applied
-                      # (lag 0: the last odometry's; idle machine, fig3: 94.7 % lag 0, 4.4 %
-                      # lag 1, 0.8 % lag 2)
+MAX_LAG_TICKS = 5     # realtime: a command answering odometry older than this is not applied:
+                      # the watchdog's 5 dt, for the data a command answers (lag 0: the last
+                      # odometry's; idle machine, fig3: 94.7 % lag 0, 4.4 % 1, 0.8 % 2). 2 held
+                      # a quarter of fig1's robot-ticks through the ROS 2 bridge at 100 Hz
 OVERLOAD_SHARE = 0.05  # a second with this share of robot-ticks held gets a warning line
 SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
                       # restarts its clock from now instead of bursting the missed ticks
