@@ -2,9 +2,11 @@
 
 Waits (at most 5 minutes, checking every 10 s) for a 1-min load average <= 1.0 first, since
 another job's tests may be running; then runs bench/lockstep.py, bench/latency.py,
-bench/rss.py and bench/batch.py, each as its own process (none of them shares a zenoh session
-with another), and prints the machine, the tables and the project's targets. About 2-3 minutes
-on 2 cores for the first three; bench/batch.py (10^3 to 10^5 agents, 2 rounds) adds several.
+bench/rss.py, bench/batch.py and bench/processes.py, each as its own process (none of them
+shares a zenoh session with another), and prints the machine, the tables and the project's
+targets. About 2-3 minutes on 2 cores for the first three; bench/batch.py (10^3 to 10^5
+agents, 2 rounds) adds several, bench/processes.py (10 to 100 agent processes in realtime,
+1 round) about 2.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ BENCHES = [  # script, extra arguments, wall limit [s]
     ("latency", ["--count", "1000", "--rounds", "4"], 120.0),
     ("rss", [], 120.0),
     ("batch", ["--rounds", "2"], 1200.0),
+    ("processes", ["--rounds", "1"], 1500.0),
 ]
 
 
@@ -107,6 +110,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{top['k'] if top else '?'} (marginal {f['marginal_steps_per_s']:.1f}, fixed "
               f"{f['fixed_s']:.1f} s; target >= {goal:.0f}): "
               f"{'MET' if e2e >= goal else 'NOT MET'}")
+    pr = results["processes"].get("summary", {})
+    if pr:
+        knee = pr.get("knee")
+        print(f"agent processes held in realtime on {mach['nproc']} cores (>= 99 % of ticks on "
+              f"time and >= 99 % fresh commands): up to N = {knee if knee is not None else 'none'}"
+              f" of {', '.join(str(n) for n in pr.get('per_n', {}))}")
     print(f"total {results['total_wall_s']:.0f} s; load average now {c.load_now()}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=str))
