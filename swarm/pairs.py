@@ -66,19 +66,26 @@ def _candidates(q: FloatArray, r: float) -> tuple[IntArray, IntArray]:
     return np.concatenate(aa), np.concatenate(bb)
 
 
-def close_pairs(q: FloatArray, r: float) -> tuple[IntArray, IntArray, FloatArray]:
-    """Every unordered pair i < j with ‖q_i − q_j‖ ≤ r, positions q (N, 2) [m].
-
-    Returns (i, j, β) with β = ‖q_i − q_j‖² [m²], sorted by i then j.
-    """
-    n = len(q)
-    if n < 2 or not r > 0:
+def _within(q: FloatArray, r: float) -> tuple[IntArray, IntArray, FloatArray]:
+    """(a, b, β) of every unordered pair a < b within r, in the cell list's order."""
+    if len(q) < 2 or not r > 0:
         return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
     a, b = _candidates(q, r)
     off = q[b] - q[a]
     beta = np.einsum("ij,ij->i", off, off)
     near = beta <= r * r
-    key = np.sort(a[near] * n + b[near])              # i then j, in one sort of one key
+    return a[near], b[near], beta[near]
+
+
+def close_pairs(q: FloatArray, r: float) -> tuple[IntArray, IntArray, FloatArray]:
+    """Every unordered pair i < j with ‖q_i − q_j‖ ≤ r, positions q (N, 2) [m].
+
+    Returns (i, j, β) with β = ‖q_i − q_j‖² [m²], sorted by i then j (so a sum over them does
+    not depend on the cells' layout).
+    """
+    n = len(q)
+    a, b, _ = _within(q, r)
+    key = np.sort(a * n + b)                          # i then j, in one sort of one key
     i, j = (key // n).astype(np.intp), (key % n).astype(np.intp)
     off = q[j] - q[i]
     return i, j, np.einsum("ij,ij->i", off, off)
@@ -88,8 +95,8 @@ def ordered_pairs(q: FloatArray, r: float) -> IntArray:
     """Every ordered pair (i, j), i ≠ j, within r, (P, 2), sorted by i then j: both orders of
     each close pair, as the law (5) sums them."""
     n = len(q)
-    i, j, _ = close_pairs(q, r)
-    key = np.sort(np.concatenate([i * n + j, j * n + i]))
+    a, b, _ = _within(q, r)
+    key = np.sort(np.concatenate([a * n + b, b * n + a]))
     return np.stack([key // n, key % n], axis=1).astype(np.intp)
 
 
@@ -103,7 +110,7 @@ def min_distance(q: FloatArray, r: float) -> float:
     # a bounded number of bodies (they are m apart), so each try is O(N)
     radius = r if r > 0 else 1.0
     while True:
-        _, _, beta = close_pairs(q, radius)
+        beta = _within(q, radius)[2]                  # (the minimum needs no order)
         if len(beta):
             return float(np.sqrt(beta.min()))
         radius *= 2.0

@@ -504,20 +504,23 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
 
 def _closest_pair(q: FloatArray, limit: float) -> tuple[int, int, float] | None:
     """The closest pair (i < j, distance [m]) if it is no farther apart than ``limit``,
-    else None; O(N) expected (swarm.pairs), for 10⁵ agents too."""
+    else None; one search of the pairs within ``limit`` (swarm.pairs), for 10⁵ agents too."""
     if len(q) < 2:
         return None
-    dmin = pairs.min_distance(q, limit if limit > 0 else 1.0)
-    if dmin > limit:
+    if limit > 0:
+        i, j, beta = pairs.close_pairs(q, limit)
+        if not len(beta):
+            return None
+        k = int(np.argmin(beta))                    # the first of equals: lowest (i, j)
+        return int(i[k]), int(j[k]), float(np.sqrt(beta[k]))
+    # limit 0: coincident rows, sorted together (stably: ascending ids within a group, so the
+    # lowest pair of each group is adjacent there)
+    order = np.lexsort((q[:, 1], q[:, 0]))
+    same = np.flatnonzero((np.diff(q[order], axis=0) == 0).all(axis=1))
+    if not len(same):
         return None
-    if dmin == 0.0:                                 # coincident: equal rows, sorted together
-        order = np.lexsort((q[:, 1], q[:, 0]))
-        k = int(np.flatnonzero((np.diff(q[order], axis=0) == 0).all(axis=1))[0])
-        a, b = sorted((int(order[k]), int(order[k + 1])))
-        return a, b, 0.0
-    i, j, beta = pairs.close_pairs(q, dmin)
-    k = int(np.argmin(beta))
-    return int(i[k]), int(j[k]), float(np.sqrt(beta[k]))
+    a, b = min((int(order[k]), int(order[k + 1])) for k in same)
+    return a, b, 0.0
 
 
 def _run_table(run_t: _Table | None) -> RunConfig:

@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -62,16 +63,17 @@ def run_measured(argv: list[str], log: Path, timeout_s: float) -> tuple[int, flo
     with log.open("w") as f:
         proc = subprocess.Popen(argv, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
                                 env={**os.environ, "CI": "1"})
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-        if pid:
-            proc.returncode = os.waitstatus_to_exitcode(status)   # reaped: tell Popen
-            return proc.returncode, usage.ru_maxrss / 1024
-        time.sleep(0.05)                                          # polling an exit, bounded
-    proc.kill()
-    proc.wait(timeout=10)
-    raise AssertionError(f"{argv} still running after {timeout_s} s:\n{log.read_text()}")
+    reaped: list[tuple[int, int, resource.struct_rusage]] = []
+    waiter = threading.Thread(target=lambda: reaped.append(os.wait4(proc.pid, 0)), daemon=True)
+    waiter.start()
+    waiter.join(timeout_s)
+    if not reaped:
+        proc.kill()
+        waiter.join(10)
+        raise AssertionError(f"{argv} still running after {timeout_s} s:\n{log.read_text()}")
+    _, status, usage = reaped[0]
+    proc.returncode = os.waitstatus_to_exitcode(status)           # reaped: tell Popen
+    return proc.returncode, usage.ru_maxrss / 1024
 
 
 def test_ten_thousand_agents_simulate_with_exact_metrics_in_linear_memory(

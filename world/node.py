@@ -636,7 +636,7 @@ class WorldNode:
         self._watch_commands(answered, now)
         fresh = answered & ~lagging
         self._held = self.alive & started & ~fresh & pose_fresh
-        self._count_overload(lagging, now)
+        self._count_overload(int((self.alive & started).sum()), lagging, now)
         if not self._step(~fresh, final=k == ticks):
             return False
         grid = self._snapshot()
@@ -644,10 +644,11 @@ class WorldNode:
             self._publish_odom(int(i), grid)
         return True
 
-    def _count_overload(self, lagging: npt.NDArray[np.bool_], now: float) -> None:
-        """Count this tick's held robots; a warning line when over a second at least
-        OVERLOAD_SHARE of the robot-ticks were held (at most one a second)."""
-        live, held = int((self.alive & np.isfinite(self._cmd_at)).sum()), int(self._held.sum())
+    def _count_overload(self, live: int, lagging: npt.NDArray[np.bool_], now: float) -> None:
+        """Count this tick's held robots among the ``live`` ones (alive, commanding since the
+        start); a warning line when over a second at least OVERLOAD_SHARE of the robot-ticks
+        were held (at most one a second)."""
+        held = int(self._held.sum())
         o = self.overload
         o["robot_ticks"] += live
         o["held"] += held
