@@ -109,21 +109,79 @@ def zswarm_cmd() -> list[str]:
 
 
 # ---- processes --------------------------------------------------------------------------------
+def stat_fields(pid: int) -> list[str] | None:
+    """/proc/PID/stat's fields after the command name (state, ppid, ...); None if gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    # the comm field is in parentheses and may contain spaces: split after the last ')'
+    return stat[stat.rfind(")") + 2:].split()
+
+
 def children_of(pid: int) -> list[int]:
     """PIDs whose parent is ``pid`` (from /proc/*/stat)."""
     out = []
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        # the comm field is in parentheses and may contain spaces: split after the last ')'
-        fields = stat[stat.rfind(")") + 2:].split()
-        if int(fields[1]) == pid:
+        if entry.name.isdigit() and (f := stat_fields(int(entry.name))) and int(f[1]) == pid:
             out.append(int(entry.name))
     return sorted(out)
+
+
+def cpu_s_of(pid: int) -> float | None:
+    """utime + stime [s] of ``pid`` (every thread, its own: not its children's)."""
+    f = stat_fields(pid)
+    return None if f is None else (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rollup_kib(pid: int, keys: Sequence[str] = ("Pss",)) -> dict[str, int] | None:
+    """Those fields of /proc/PID/smaps_rollup [KiB] (Pss: RSS with shared pages divided among
+    the processes sharing them); None if gone."""
+    try:
+        rollup = Path(f"/proc/{pid}/smaps_rollup").read_text()
+    except OSError:
+        return None
+    out = {}
+    for line in rollup.splitlines():
+        key, _, rest = line.partition(":")
+        if key in keys:
+            out[key] = int(rest.split()[0])
+    return out
+
+
+# issue 12's scale scenario: single integrators on a ring, placed at random in [-b, b]² with
+# b = spread · 0.5 √N, log barrier d 0.6 k 0.02, max_speed 1
+SCALE_SCENARIO = """\
+name = "{name}"
+kinematics = "single_integrator"
+seed = 1
+[graph]
+kind = "ring"
+[agents]
+count = {n}
+random = {{ box = [{lo!r}, {hi!r}], min_separation = 0.3 }}
+[potential]
+kind = "log_barrier"
+d = 0.6
+k = 0.02
+[run]
+mode = "{mode}"
+dt = {dt!r}
+duration = {duration!r}
+max_speed = 1.0
+[checks]
+min_distance = 0.05
+converged_speed = 0.001
+"""
+
+
+def write_scale_scenario(path: Path, n: int, *, mode: str, dt: float, duration: float,
+                         spread: float = 1.0) -> Path:
+    """:data:`SCALE_SCENARIO` for ``n`` agents, written to ``path``."""
+    b = spread * 0.5 * math.sqrt(n)
+    path.write_text(SCALE_SCENARIO.format(name=path.stem, n=n, lo=-b, hi=b, mode=mode, dt=dt,
+                                          duration=duration), encoding="utf-8")
+    return path
 
 
 def cmdline(pid: int) -> list[str]:

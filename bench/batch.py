@@ -71,28 +71,6 @@ FILES = ("trajectory.npz", "report.json", "run.rrd")
 TARGETS = {10_000: 50.0, 100_000: 5.0}       # issue 12, target 1: steps/s end to end
 NEW = "this tree"
 
-SCENARIO = """\
-name = "bench_batch_{n}_{k}"
-kinematics = "single_integrator"
-seed = 1
-[graph]
-kind = "ring"
-[agents]
-count = {n}
-random = {{ box = [{lo!r}, {hi!r}], min_separation = 0.3 }}
-[potential]
-kind = "log_barrier"
-d = 0.6
-k = 0.02
-[run]
-mode = "lockstep"
-dt = {dt!r}
-duration = {duration!r}
-max_speed = 1.0
-[checks]
-min_distance = 0.05
-converged_speed = 0.001
-"""
 
 # The stages of cmd_simulate (zswarm/cli.py), one by one; prints one JSON line.
 STAGES = r"""
@@ -138,11 +116,8 @@ PER_TICK = ("simulate", "Series.of", "build_report", "write_trajectory", "write_
 
 # ---- scenarios and runs -------------------------------------------------------------------------
 def write_scenario(folder: Path, n: int, k: int, dt: float = 0.01) -> Path:
-    b = 0.5 * math.sqrt(n)
-    path = folder / f"n{n}_k{k}.toml"
-    path.write_text(SCENARIO.format(n=n, k=k, lo=-b, hi=b, dt=dt, duration=round(k * dt, 12)),
-                    encoding="utf-8")
-    return path
+    return c.write_scale_scenario(folder / f"bench_batch_{n}_{k}.toml", n, mode="lockstep",
+                                  dt=dt, duration=round(k * dt, 12))
 
 
 def _package(tree: Path) -> str:

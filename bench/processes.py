@@ -80,53 +80,20 @@ WORLD_LINE = re.compile(r"world: (\d+) ticks in ([0-9.]+) s \(([0-9.]+) ticks/s\
 SHARE_LIMIT = 0.99          # issue 12: >= 99 % on time and >= 99 % fresh commands
 GRACE_S = 20.0              # SIGINT to SIGKILL when a run overruns
 
-SCENARIO = """\
-name = "bench_processes_{n}"
-kinematics = "single_integrator"
-seed = 1
-[graph]
-kind = "ring"
-[agents]
-count = {n}
-random = {{ box = [{lo!r}, {hi!r}], min_separation = 0.3 }}
-[potential]
-kind = "log_barrier"
-d = 0.6
-k = 0.02
-[run]
-mode = "realtime"
-dt = {dt!r}
-duration = {duration!r}
-max_speed = 1.0
-[checks]
-min_distance = 0.05
-converged_speed = 0.001
-"""
 
 
 def write_scenario(folder: Path, n: int, dt: float, duration: float) -> Path:
-    b = 0.5 * math.sqrt(n) * 2
-    path = folder / f"n{n}.toml"
-    path.write_text(SCENARIO.format(n=n, lo=-b, hi=b, dt=dt, duration=duration),
-                    encoding="utf-8")
-    return path
+    return c.write_scale_scenario(folder / f"bench_processes_{n}.toml", n, mode="realtime",
+                                  dt=dt, duration=duration, spread=2.0)
 
 
 # ---- the processes of a run -----------------------------------------------------------------
-def _stat_fields(pid: int) -> list[str] | None:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    return stat[stat.rfind(")") + 2:].split()
-
-
 def descendants(root: int) -> list[int]:
     """``root``'s descendants (by ppid chains over /proc/*/stat), ``root`` excluded."""
     parent: dict[int, int] = {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
-            f = _stat_fields(int(entry.name))
+            f = c.stat_fields(int(entry.name))
             if f is not None:
                 parent[int(entry.name)] = int(f[1])
     kids: dict[int, list[int]] = {}
@@ -144,24 +111,6 @@ def run_pids(launcher: int, ns: str) -> list[int]:
     """Every live process of the run: the launcher, its descendants, anything with ``ns``."""
     pids = {launcher, *descendants(launcher), *c.pids_with_arg(ns)}
     return sorted(p for p in pids if Path(f"/proc/{p}").exists())
-
-
-def pss_kib(pid: int) -> int | None:
-    try:
-        rollup = Path(f"/proc/{pid}/smaps_rollup").read_text()
-    except OSError:
-        return None
-    for line in rollup.splitlines():
-        key, _, rest = line.partition(":")
-        if key == "Pss":
-            return int(rest.split()[0])
-    return None
-
-
-def cpu_s_of(pid: int) -> float | None:
-    """utime + stime [s] of ``pid`` (every thread, its own: not its children's)."""
-    f = _stat_fields(pid)
-    return None if f is None else (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _signal_run(pid: int, ns: str, sig: int) -> None:
@@ -222,15 +171,15 @@ def run_one(n: int, scenario: Path, duration: float, dt: float, timeout_s: float
                 tick, total_ticks = int(m.group(1)), int(m.group(2))
                 if tick < total_ticks and (not samples or tick > samples[-1]["tick"]):
                     pids = run_pids(proc.pid, ns)
-                    cpus = [cpu_s_of(p) for p in pids]
+                    cpus = [c.cpu_s_of(p) for p in pids]
                     samples.append({"t": now, "tick": tick, "pids": len(pids),
                                     "cpu_s": sum(x for x in cpus if x is not None),
                                     "busy_s": c.cpu_busy_s()})
             if (alive_at is not None and "pss_kib" not in res
                     and now >= alive_at + duration / 2):
                 pids = run_pids(proc.pid, ns)
-                pss = [pss_kib(p) for p in pids]
-                res["pss_kib"] = sum(x for x in pss if x is not None)
+                pss = [c.rollup_kib(p) for p in pids]
+                res["pss_kib"] = sum(x.get("Pss", 0) for x in pss if x)
                 res["pss_processes"] = sum(x is not None for x in pss)
                 res["pss_at_s_after_alive"] = round(now - alive_at, 2)
         got = _wait4(proc.pid, max(0.0, deadline - time.monotonic()) + 5.0)

@@ -73,29 +73,17 @@ def mem_of(pid: int) -> dict[str, Any] | None:
     """VmRSS, VmHWM, RssAnon, Threads [KiB / count] and Pss [KiB] of ``pid``; None if gone."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
-        rollup = Path(f"/proc/{pid}/smaps_rollup").read_text()
     except OSError:
+        return None
+    rollup = c.rollup_kib(pid, ("Pss", "Pss_Anon"))
+    if rollup is None:
         return None
     out: dict[str, Any] = {}
     for line in status.splitlines():
         key, _, rest = line.partition(":")
         if key in ("VmRSS", "VmHWM", "RssAnon", "RssFile", "Threads"):
             out[key] = int(rest.split()[0])
-    for line in rollup.splitlines():
-        key, _, rest = line.partition(":")
-        if key in ("Pss", "Pss_Anon"):
-            out[key] = int(rest.split()[0])
-    return out
-
-
-def cpu_s_of(pid: int) -> float | None:
-    """utime + stime [s] of ``pid`` (every thread), from /proc/PID/stat."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = stat[stat.rfind(")") + 2:].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return {**out, **rollup}
 
 
 def cpu_per_tick(out: c.LineReader, procs: dict[str, int], lines: int = 3) -> dict[str, Any]:
@@ -106,7 +94,7 @@ def cpu_per_tick(out: c.LineReader, procs: dict[str, int], lines: int = 3) -> di
     if first is None:
         return {"error": "no progress line"}
     t1, k1 = time.monotonic(), int(TICK.search(first).group(1))  # type: ignore[union-attr]
-    cpu1 = {name: cpu_s_of(pid) for name, pid in procs.items()}
+    cpu1 = {name: c.cpu_s_of(pid) for name, pid in procs.items()}
     last = first
     for _ in range(lines):
         nxt = out.until(is_tick, 5.0)
@@ -114,7 +102,7 @@ def cpu_per_tick(out: c.LineReader, procs: dict[str, int], lines: int = 3) -> di
             return {"error": "the run ended inside the CPU window (raise --duration)"}
         last = nxt
     t2, k2 = time.monotonic(), int(TICK.search(last).group(1))  # type: ignore[union-attr]
-    cpu2 = {name: cpu_s_of(pid) for name, pid in procs.items()}
+    cpu2 = {name: c.cpu_s_of(pid) for name, pid in procs.items()}
     if any(v is None for v in (*cpu1.values(), *cpu2.values())):
         return {"error": "a process exited inside the CPU window (raise --duration)"}
     ticks = k2 - k1
