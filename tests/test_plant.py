@@ -173,3 +173,24 @@ def test_a_stale_pose_holds_the_robot_flags_it_in_truth_and_logs_both_edges(
     assert world.pose_stale_events == 1
     # zero to every robot at the end of the run (the final tick, after the loop) and at close
     assert len(plant.stops) >= 3
+
+
+def test_the_lag_bound_is_ticks_over_the_simulator_and_at_least_time_over_robots(
+        router: str, client: list[zenoh.Session], namespace: str) -> None:
+    """--max-lag's default: MAX_LAG_TICKS over the simulator; over a plant that cannot step,
+    at least BRIDGE_MIN_LAG_S of ticks (the bridge's own round trip is near 5 ticks at
+    100 Hz); a value given wins over both."""
+    from world.node import BRIDGE_MIN_LAG_S, MAX_LAG_TICKS
+    sc = _scenario(namespace)
+    session = _open(router, client)
+    want_robots = max(MAX_LAG_TICKS, round(BRIDGE_MIN_LAG_S / sc.run.dt))
+    for plant, given, want in ((None, None, MAX_LAG_TICKS), (ScriptedPlant(sc), None, want_robots),
+                               (ScriptedPlant(sc), 3, 3)):
+        world = WorldNode(sc, session, "realtime", expect_observer=False, plant=plant,
+                          max_lag_ticks=given)
+        try:
+            assert world._max_lag == want, (plant, given)
+        finally:
+            world.close()
+    with pytest.raises(UsageError, match="--max-lag: must be >= 0"):
+        WorldNode(sc, session, "realtime", plant=ScriptedPlant(sc), max_lag_ticks=-1)

@@ -11,7 +11,7 @@ from typing import Any
 from swarm.errors import ScenarioError
 from swarm.process import add_process_args, run_process, scenario_from_args
 from swarm.scenario import Scenario
-from world.node import MAX_LAG_TICKS, WorldNode
+from world.node import BRIDGE_MIN_LAG_S, MAX_LAG_TICKS, WorldNode
 from world.plant import Plant
 from world.state import StateError, WorldState, load
 
@@ -29,9 +29,10 @@ def add_world_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cmd-timeout", type=float, default=None, metavar="S",
                    help="realtime watchdog: a command older than S seconds stops the robot "
                         "(default 5 dt)")
-    p.add_argument("--max-lag", type=int, default=MAX_LAG_TICKS, metavar="TICKS",
+    p.add_argument("--max-lag", type=int, default=None, metavar="TICKS",
                    help="realtime: apply a command only if it was computed from odometry at "
-                        f"most TICKS ticks old, else hold the robot (default {MAX_LAG_TICKS})")
+                        f"most TICKS ticks old, else hold the robot (default {MAX_LAG_TICKS}; "
+                        f"over real robots at least {BRIDGE_MIN_LAG_S:g} s of ticks)")
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S",
                    help="give up if the start barrier is not met within S seconds")
     p.add_argument("--state", type=Path, default=None, metavar="FILE",

@@ -38,6 +38,7 @@ going and coming back, and its commands going stale, are logged with the wall ti
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -64,6 +65,11 @@ MAX_LAG_TICKS = 5     # realtime: a command answering odometry older than this i
                       # the watchdog's 5 dt, for the data a command answers (lag 0: the last
                       # odometry's; idle machine, fig3: 94.7 % lag 0, 4.4 % 1, 0.8 % 2). 2 held
                       # a quarter of fig1's robot-ticks through the ROS 2 bridge at 100 Hz
+# [s] over real robots (a plant that cannot step) the bound is at least this much time: the
+# bridge's own command -> pose round trip is 35 ms p50 / 52 ms p99 (BENCHMARKS.md), 5 ticks at
+# fig1's 100 Hz, so 5 ticks held its robots for its normal latency (8 % of fig1's robot-ticks
+# in CI, and convergence missed at 15 s)
+BRIDGE_MIN_LAG_S = 0.1
 OVERLOAD_SHARE = 0.05  # a second with this share of robot-ticks held gets a warning line
 SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
                       # restarts its clock from now instead of bursting the missed ticks
@@ -93,7 +99,8 @@ class WorldNode:
         expect_observer: hold the start until an observer's truth subscriber is present.
         cmd_timeout_s: realtime command watchdog [s].
         max_lag_ticks: realtime: apply a command only if computed from odometry at most
-            this many ticks old.
+            this many ticks old (None: MAX_LAG_TICKS; over a plant that cannot step, at least
+            BRIDGE_MIN_LAG_S of ticks).
         retransmit_s: lockstep: resend odom_k to robots silent this long [s].
         state_path: persist the state there once running (atomically, every
             ``world.state.STATE_PERIOD_S`` and at close); None: not persisted.
@@ -109,7 +116,7 @@ class WorldNode:
     def __init__(self, scenario: Scenario, session: zenoh.Session,
                  mode: Literal["lockstep", "realtime"], *, scan_in_odom: bool = False,
                  expect_observer: bool = True, cmd_timeout_s: float | None = None,
-                 max_lag_ticks: int = MAX_LAG_TICKS,
+                 max_lag_ticks: int | None = None,
                  retransmit_s: float = 0.25, state_path: Path | None = None,
                  resume: WorldState | None = None, history_s: float = 30.0,
                  inline_burst_max: int = INLINE_BURST_MAX, plant: Plant | None = None) -> None:
@@ -123,9 +130,8 @@ class WorldNode:
         self._dt = scenario.run.dt
         self._scan_in_odom, self._expect_observer = scan_in_odom, expect_observer
         self._cmd_timeout = cmd_timeout_s if cmd_timeout_s is not None else 5 * self._dt
-        if max_lag_ticks < 0:
+        if max_lag_ticks is not None and max_lag_ticks < 0:
             raise UsageError(f"--max-lag: must be >= 0 ticks, got {max_lag_ticks}")
-        self._max_lag = max_lag_ticks
         self._retransmit = retransmit_s
         self.tick = 0
         self.resumed = resume is not None
@@ -134,6 +140,9 @@ class WorldNode:
         if plant is None:
             plant = SimPlant.of(scenario, *(resume.arrays() if resume is not None else ()))
         self._plant = plant
+        self._max_lag = (max_lag_ticks if max_lag_ticks is not None
+                         else MAX_LAG_TICKS if plant.steps
+                         else max(MAX_LAG_TICKS, math.ceil(BRIDGE_MIN_LAG_S / self._dt - 1e-9)))
         seen = plant.observe()
         # fresh until observed otherwise: a robot without a pose yet (a resumed bridge's)
         # then gets its "stale" line at the first observation

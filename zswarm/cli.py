@@ -253,7 +253,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  *bus("observer"), "--out", str(out.resolve()), "--timeout",
                                  str(args.timeout), "--nice", str(OBSERVER_NICE), *live)
             sup.start("world", world_package, *world_args, scenario_path, *common,
-                      *bus("world"), "--sense", args.sense, "--max-lag", str(args.max_lag),
+                      *bus("world"), "--sense", args.sense,
+                      *(["--max-lag", str(args.max_lag)] if args.max_lag is not None else []),
                       "--start-timeout",
                       str(args.timeout), *_world_state(out))
             leader = scenario.leader.agent_id if scenario.leader is not None else -1
@@ -513,10 +514,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_bridge_args(r)
     r.add_argument("--sense", choices=["odom", "query"], default="odom",
                    help="how agents get their scan (see zswarm world --help)")
-    r.add_argument("--max-lag", type=int, default=MAX_LAG_TICKS, metavar="TICKS",
+    r.add_argument("--max-lag", type=int, default=None, metavar="TICKS",
                    help="realtime: the world applies a command only if it answers odometry "
                         f"at most TICKS ticks old, else holds the robot (default "
-                        f"{MAX_LAG_TICKS}; see zswarm world --help)")
+                        f"{MAX_LAG_TICKS}; with --world ros2 at least 0.1 s of ticks; see zswarm "
+                        "world --help)")
     r.add_argument("--timeout", type=float, default=600.0, metavar="S",
                    help="wall-time limit of the whole run [s]")
     r.add_argument("--rerun-serve", type=int, default=None, metavar="PORT",
