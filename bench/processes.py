@@ -136,15 +136,15 @@ def _wait4(pid: int, timeout_s: float) -> tuple[int, Any] | None:
 
 # ---- one run --------------------------------------------------------------------------------
 def run_one(n: int, scenario: Path, duration: float, dt: float, timeout_s: float,
-            keep: bool) -> dict[str, Any]:
+            keep: bool, spawn: str = "fork") -> dict[str, Any]:
     ns = c.unique_ns("proc")
     out = Path(tempfile.mkdtemp(prefix="zswarm-bench-processes-"))
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     env.update(CI="1", PYTHONUNBUFFERED="1")
     cmd = [PYTHON, "-m", "zswarm", "run", str(scenario), "--mode", "realtime",
            "--out", str(out / "run"), "--duration", str(duration), "--namespace", ns,
-           "--timeout", str(timeout_s)]
-    res: dict[str, Any] = {"n": n, "namespace": ns, "out": str(out)}
+           "--timeout", str(timeout_s), "--spawn", spawn]
+    res: dict[str, Any] = {"n": n, "spawn": spawn, "namespace": ns, "out": str(out)}
     meter = c.Interference().start()
     busy0 = c.cpu_busy_s()
     t0 = time.monotonic()
@@ -373,7 +373,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="do not wait for a load average <= 1.0 first")
     p.add_argument("--keep", action="store_true", help="keep each run's output folder")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
+    p.add_argument("--spawn", default="fork", help="zswarm run --spawn: fork, exec or "
+                   "fork,exec (both, interleaved run by run)")
     args = p.parse_args(argv)
+    spawns = [x.strip() for x in args.spawn.split(",") if x.strip()]
     command = "python bench/processes.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     mach = c.machine()
     gate = ({"load_at_start": c.load_now(), "waited_s": 0.0} if args.no_load_wait
@@ -383,11 +386,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="zswarm-bench-processes-scen-") as tmp:
         files = {n: write_scenario(Path(tmp), n, args.dt, args.duration) for n in args.sizes}
         for rnd in range(args.rounds):
-            for n in args.sizes:
-                r = run_one(n, files[n], args.duration, args.dt, args.timeout, args.keep)
+            for n, spawn in [(n, sp) for n in args.sizes for sp in spawns]:
+                r = run_one(n, files[n], args.duration, args.dt, args.timeout, args.keep,
+                            spawn)
                 r["round"] = rnd
                 runs.append(r)
-                print(f"processes: round {rnd + 1}/{args.rounds} N={n}: alive after "
+                print(f"processes: round {rnd + 1}/{args.rounds} N={n} --spawn {spawn}: "
+                      f"alive after "
                       f"{r.get('alive_after_s')} s, world {r.get('world_tps', float('nan')):.2f}"
                       f" ticks/s, on time {_pct(r.get('on_time_share'))}, fresh "
                       f"{_pct(r.get('fresh_share'))}, wall {r['wall_s']:.0f} s, exit "
@@ -396,18 +401,21 @@ def main(argv: list[str] | None = None) -> int:
                       + (f", leftovers {r['leftovers']}" if r["leftovers"] else "")
                       + (f"  ERROR {r['error']}" if "error" in r else ""),
                       file=sys.stderr, flush=True)
-    summary = summarise(runs, args.sizes, args.dt)
+    summaries = {sp: summarise([r for r in runs if r["spawn"] == sp], args.sizes, args.dt)
+                 for sp in spawns}
     print(f"\ncommand: {command}")
     print("machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()))
     print(f"load average at start {gate['load_at_start']}, now {c.load_now()}; "
           f"{args.rounds} round(s), {time.monotonic() - t_start:.0f} s; duration "
           f"{args.duration:g} s at dt {args.dt:g} s (target {1 / args.dt:g} ticks/s)")
-    print(render(summary), flush=True)
+    for sp, summary in summaries.items():
+        print(f"\n--spawn {sp}\n{render(summary)}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(
             {"command": command, "machine": mach, "load": gate, "rounds": args.rounds,
              "duration": args.duration, "dt": args.dt, "runs": runs,
-             "summary": {**summary, "per_n": {str(n): s for n, s in summary["per_n"].items()}}},
+             "summary": {sp: {**sm, "per_n": {str(n): s for n, s in sm["per_n"].items()}}
+                         for sp, sm in summaries.items()}},
             indent=1, default=str))
     return 0
 

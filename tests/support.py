@@ -182,12 +182,44 @@ def tap(endpoint: str, ns: str) -> Iterator[Tap]:
         t.close()
 
 
+def _stat(pid: int) -> list[str] | None:
+    """/proc/PID/stat's fields after the command name (state first), or None: gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def parent_of(pid: int) -> int | None:
+    """A process's parent pid, or None: gone."""
+    fields = _stat(pid)
+    return None if fields is None else int(fields[1])
+
+
+def running(pid: int) -> bool:
+    """The process exists and is not a zombie waiting to be reaped."""
+    fields = _stat(pid)
+    return fields is not None and fields[0] not in ("Z", "X")
+
+
+def argv_of(pid: int) -> list[str]:
+    """A process's command line as a list: /proc/PID/cmdline split at its NULs, or, for an
+    agent forked by ``zswarm run`` (its title set to its command line, one string), at its
+    spaces.
+
+    Raises:
+        OSError: the process is gone.
+    """
+    argv = [a for a in Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0") if a]
+    return argv[0].split() if len(argv) == 1 else argv
+
+
 def pid_of(ns: str, package: str, agent_id: int | None = None) -> int:
     """The pid of this test's ``python -m <package>`` process (agent/leader: of that id)."""
     found = []
     for pid in processes_with(ns):
         try:
-            argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+            argv = argv_of(pid)
         except OSError:
             continue
         if argv[1:3] != ["-m", package] and argv[1:4] != ["-m", "zswarm", package]:

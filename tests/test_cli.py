@@ -5,11 +5,21 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import signal
 from pathlib import Path
 
 import pytest
-from support import SCENARIOS, Zswarm, lines_once_alive, processes_with
+from support import (
+    SCENARIOS,
+    Zswarm,
+    argv_of,
+    lines_once_alive,
+    parent_of,
+    pid_of,
+    processes_with,
+    running,
+)
 
 from swarm.scenario import load_scenario, parse_scenario
 from zswarm.cli import LOOPBACK_ROUTER_RUNTIME, ROUTER_RUNTIME, router_runtime, warn_stiffness
@@ -93,7 +103,7 @@ def _thread_names(pid: int) -> list[str]:
 
 
 def _role(pid: int) -> str:
-    argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    argv = argv_of(pid)
     return "launcher" if argv[1:4] == ["-m", "zswarm", "run"] else argv[2]
 
 
@@ -123,3 +133,31 @@ def test_children_send_from_their_rx_workers_and_the_router_does_not(
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=30) == 130
     assert processes_with(namespace) == []
+
+
+@pytest.mark.parametrize("spawn", ["fork", "exec"])
+def test_spawn_fork_forks_agents_from_one_server_and_exec_starts_interpreters(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, spawn: str) -> None:
+    """--spawn fork (the default): the agents are children of one fork server (a child of
+    the launcher), each its own process and session, titled with its python -m command line;
+    the world and observer are exec'd. --spawn exec: every child is the launcher's. Either
+    way Ctrl-C leaves nothing behind, the fork server included."""
+    proc = zswarm.start("run", str(SCENARIOS / "fig1.toml"), "--mode", "lockstep",
+                        "--duration", "100", "--out", str(tmp_path / "run"),
+                        "--namespace", namespace, "--spawn", spawn)
+    lines_once_alive(proc)
+    agents = {pid: argv_of(pid) for pid in processes_with(namespace)
+              if argv_of(pid)[1:3] == ["-m", "agent"]}
+    assert sorted(int(a[a.index("--id") + 1]) for a in agents.values()) == list(range(9))
+    parents = {parent_of(pid) for pid in agents}
+    servers = [pid for pid in processes_with("multiprocessing.forkserver")
+               if parent_of(pid) == proc.pid]
+    assert len(servers) == (1 if spawn == "fork" else 0), servers
+    assert parents == (set(servers) if spawn == "fork" else {proc.pid}), (parents, servers)
+    assert all(os.getsid(pid) == pid for pid in agents)        # each in its own session
+    for role in ("world", "observer"):
+        assert parent_of(pid_of(namespace, role)) == proc.pid
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=30) == 130
+    assert processes_with(namespace) == []
+    assert not any(running(pid) for pid in servers)

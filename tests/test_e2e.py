@@ -21,8 +21,10 @@ from support import (
     collect_lines,
     free_port,
     lines_once_alive,
+    parent_of,
     processes_with,
     read_report,
+    running,
     wait_until,
 )
 
@@ -306,7 +308,11 @@ def test_children_of_a_killed_launcher_exit(zswarm: Zswarm, tmp_path: Path,
     proc = zswarm.start("run", FIG1, "--mode", "realtime", "--duration", "120",
                         "--out", str(tmp_path / "orphans"), "--namespace", namespace)
     lines_once_alive(proc)
+    servers = [pid for pid in processes_with("multiprocessing.forkserver")
+               if parent_of(pid) == proc.pid]
+    assert len(servers) == 1, servers                  # the agents' fork server (--spawn fork)
     os.kill(proc.pid, signal.SIGKILL)                 # no chance to clean up
     proc.wait(timeout=10)
     assert wait_until(lambda: not processes_with(namespace), timeout_s=20), \
         processes_with(namespace)
+    assert wait_until(lambda: not running(servers[0]), timeout_s=20)   # it saw us go

@@ -227,7 +227,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         common += ["--duration", str(args.duration)]
     # The embedded router gets the router's RX threads; children keep the user's setting or
     # choose their own (swarm.bus.CLIENT_RUNTIME).
-    sup = Supervisor(out / "logs", zenoh_runtime=os.environ.get("ZENOH_RUNTIME"))
+    sup = Supervisor(out / "logs", zenoh_runtime=os.environ.get("ZENOH_RUNTIME"),
+                     spawn=args.spawn)
     os.environ.setdefault("ZENOH_RUNTIME", router_runtime([endpoint]))
     print(f"zswarm run {scenario.name}: {n} agents, {mode}, dt {scenario.run.dt:g} s, "
           f"{scenario.run.ticks} ticks; router {endpoint}; logs in {out / 'logs'}")
@@ -532,6 +533,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "the observer --resume from its journal); no: the run fails")
     r.add_argument("--restart-limit", type=int, default=3, metavar="N",
                    help="restart each process at most N times (then the run fails)")
+    r.add_argument("--spawn", choices=["fork", "exec"], default="fork",
+                   help="fork: agents and the leader are forked by a fork server that has "
+                        "imported their modules once (faster start, shared memory; each is "
+                        "still its own process); exec: a fresh interpreter for every process")
     r.add_argument("--log-level", default="INFO")
     r.set_defaults(func=cmd_run)
 
