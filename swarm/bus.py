@@ -7,9 +7,11 @@ Also the command-line flags every process shares (``--connect``, ``--zenoh-confi
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import queue
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -152,11 +154,33 @@ def stream_congestion(mode: str) -> zenoh.CongestionControl:
     return zenoh.CongestionControl.BLOCK if mode == "lockstep" else zenoh.CongestionControl.DROP
 
 
+_pinned = threading.local()
+
+
+def _keep_thread_state() -> None:
+    """Keep the Python thread state of the zenoh thread running this callback.
+
+    zenoh's receiving threads are not Python threads: each callback enters Python through
+    ``PyGILState_Ensure`` and leaves through ``PyGILState_Release``, which, the thread having
+    no state of its own, creates a thread state and frees it again, per message (an mmap and
+    munmap of its frame stack each time: strace of an agent at 20 Hz). One extra
+    ``PyGILState_Ensure`` here, never released, keeps that state for the thread's life (the
+    GIL itself is still released after every callback: the count only says the state is in
+    use). Agents at N = 50 spent about a tenth of their CPU on it.
+    """
+    if not getattr(_pinned, "done", False):
+        _pinned.done = True
+        ctypes.pythonapi.PyGILState_Ensure()
+
+
 def direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback[zenoh.Sample]:
     """A callback run on zenoh's receiving thread itself, not handed to a Python thread of
     its own: one thread switch less per message (measured in BENCHMARKS.md). Only for
     callbacks that copy and store, never block, and never call zenoh."""
-    return zenoh.handlers.Callback(fn, indirect=False)
+    def call(sample: zenoh.Sample) -> None:
+        _keep_thread_state()
+        fn(sample)
+    return zenoh.handlers.Callback(call, indirect=False)
 
 
 class Inbox:

@@ -26,7 +26,7 @@ from zswarm.cli import warn_capacity
 
 pytestmark = pytest.mark.e2e
 
-HOGS = 4
+HOGS = 8
 # A crowd squeezed by a ring graph: the batch simulator's closest pair is 0.147 m, so
 # commands computed from poses many periods old (an overloaded machine's) can run robots into
 # each other within d = 0.6 m.
