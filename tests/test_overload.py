@@ -106,14 +106,14 @@ def test_the_capacity_warning_comes_past_what_the_cores_hold(
         capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     text = (SCENARIOS / "fig1.toml").read_text().replace('mode = "lockstep"', 'mode = "realtime"')
     (tmp_path / "fig1.toml").write_text(text)
-    fig1 = load_scenario(tmp_path / "fig1.toml")            # 9 agents at 100 Hz: 1.44 cores
+    fig1 = load_scenario(tmp_path / "fig1.toml")            # 9 agents at 100 Hz: 0.99 cores
     assert fig1.run.mode == "realtime"
-    assert warn_capacity(fig1, cores=2) == pytest.approx(1.44)
+    assert warn_capacity(fig1, cores=2) == pytest.approx(0.99)
     assert capsys.readouterr().err == ""
-    warn_capacity(fig1, cores=1)
+    assert warn_capacity(fig1, cores=1) == pytest.approx(0.99)   # past 0.8 of one core
     err = capsys.readouterr().err
-    assert "9 agents at 100 Hz need about 1.4 cores" in err
-    assert "which hold about 5 at this rate" in err
+    assert "9 agents at 100 Hz need about 1.0 cores" in err
+    assert "which hold about 7 at this rate" in err
     (tmp_path / "lockstep.toml").write_text(CROWD.replace('"realtime"', '"lockstep"'))
     warn_capacity(load_scenario(tmp_path / "lockstep.toml"), cores=1)    # lockstep: waits
     assert capsys.readouterr().err == ""
