@@ -250,6 +250,18 @@ def ratio(a: float, b: float) -> float:
     return a / b if b else float("nan")
 
 
+def line_fit(xs: list[float], ys: list[float]) -> tuple[float, float]:
+    """Least-squares slope and intercept (nan for fewer than two distinct x)."""
+    pts = [(x, y) for x, y in zip(xs, ys, strict=True) if not math.isnan(y)]
+    if len({x for x, _ in pts}) < 2:
+        return float("nan"), float("nan")
+    mx = sum(x for x, _ in pts) / len(pts)
+    my = sum(y for _, y in pts) / len(pts)
+    sxx = sum((x - mx) ** 2 for x, _ in pts)
+    slope = sum((x - mx) * (y - my) for x, y in pts) / sxx
+    return slope, my - slope * mx
+
+
 def table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     """A Markdown table (also readable as plain text)."""
     def fmt(x: Any) -> str:

@@ -216,18 +216,6 @@ def check_tree(tree: Path) -> str:
 
 
 # ---- statistics -------------------------------------------------------------------------------
-def line_fit(xs: list[float], ys: list[float]) -> tuple[float, float]:
-    """Least-squares slope and intercept (nan for fewer than two distinct x)."""
-    pts = [(x, y) for x, y in zip(xs, ys, strict=True) if not math.isnan(y)]
-    if len({x for x, _ in pts}) < 2:
-        return float("nan"), float("nan")
-    mx = sum(x for x, _ in pts) / len(pts)
-    my = sum(y for _, y in pts) / len(pts)
-    sxx = sum((x - mx) ** 2 for x, _ in pts)
-    slope = sum((x - mx) * (y - my) for x, y in pts) / sxx
-    return slope, my - slope * mx
-
-
 def summarise(runs: list[dict[str, Any]], stages: list[dict[str, Any]]) -> dict[str, Any]:
     cells: dict[tuple[str, int, int], list[dict[str, Any]]] = {}
     for r in runs:
@@ -261,8 +249,8 @@ def summarise(runs: list[dict[str, Any]], stages: list[dict[str, Any]]) -> dict[
         ps = sorted((p for p in points if (p["variant"], p["n"]) == (v, n)),
                     key=lambda p: p["k"])
         ks = [float(p["k"]) for p in ps]
-        slope, fixed = line_fit(ks, [p["wall_s"] for p in ps])
-        rss_slope, rss0 = line_fit(ks, [p["peak_rss_mib"] for p in ps])
+        slope, fixed = c.line_fit(ks, [p["wall_s"] for p in ps])
+        rss_slope, rss0 = c.line_fit(ks, [p["peak_rss_mib"] for p in ps])
         fits.append({"variant": v, "n": n, "ks": [p["k"] for p in ps],
                      "marginal_steps_per_s": 1 / slope if slope > 0 else float("nan"),
                      "marginal_ms_per_step": 1e3 * slope, "fixed_s": fixed,

@@ -297,21 +297,9 @@ def summarise(runs: list[dict[str, Any]], sizes: list[int], dt: float) -> dict[s
         }
     held = [n for n, s in per.items()
             if s["on_time_share"] >= SHARE_LIMIT and s["fresh_share"] >= SHARE_LIMIT]
-    slope, icpt = line_fit([float(n) for n in per], [s["pss_mb"] for s in per.values()])
+    slope, icpt = c.line_fit([float(n) for n in per], [s["pss_mb"] for s in per.values()])
     return {"per_n": per, "knee": max(held) if held else None, "held": held,
             "pss_mb_per_added_agent": slope, "pss_mb_fixed": icpt}
-
-
-def line_fit(xs: list[float], ys: list[float]) -> tuple[float, float]:
-    """Least-squares slope and intercept (nan for fewer than two distinct x)."""
-    pts = [(x, y) for x, y in zip(xs, ys, strict=True) if not math.isnan(y)]
-    if len({x for x, _ in pts}) < 2:
-        return float("nan"), float("nan")
-    mx = sum(x for x, _ in pts) / len(pts)
-    my = sum(y for _, y in pts) / len(pts)
-    sxx = sum((x - mx) ** 2 for x, _ in pts)
-    slope = sum((x - mx) * (y - my) for x, y in pts) / sxx
-    return slope, my - slope * mx
 
 
 def _pct(x: float) -> str:

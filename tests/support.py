@@ -202,6 +202,12 @@ def running(pid: int) -> bool:
     return fields is not None and fields[0] not in ("Z", "X")
 
 
+def fork_servers_of(launcher: int) -> list[int]:
+    """The fork servers (``zswarm run --spawn fork``) that ``launcher`` started."""
+    return [pid for pid in processes_with("multiprocessing.forkserver")
+            if parent_of(pid) == launcher]
+
+
 def argv_of(pid: int) -> list[str]:
     """A process's command line as a list: /proc/PID/cmdline split at its NULs, or, for an
     agent forked by ``zswarm run`` (its title set to its command line, one string), at its

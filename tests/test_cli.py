@@ -14,6 +14,7 @@ from support import (
     SCENARIOS,
     Zswarm,
     argv_of,
+    fork_servers_of,
     lines_once_alive,
     parent_of,
     pid_of,
@@ -150,8 +151,7 @@ def test_spawn_fork_forks_agents_from_one_server_and_exec_starts_interpreters(
               if argv_of(pid)[1:3] == ["-m", "agent"]}
     assert sorted(int(a[a.index("--id") + 1]) for a in agents.values()) == list(range(9))
     parents = {parent_of(pid) for pid in agents}
-    servers = [pid for pid in processes_with("multiprocessing.forkserver")
-               if parent_of(pid) == proc.pid]
+    servers = fork_servers_of(proc.pid)
     assert len(servers) == (1 if spawn == "fork" else 0), servers
     assert parents == (set(servers) if spawn == "fork" else {proc.pid}), (parents, servers)
     assert all(os.getsid(pid) == pid for pid in agents)        # each in its own session

@@ -19,9 +19,9 @@ from support import (
     SCENARIOS,
     Zswarm,
     collect_lines,
+    fork_servers_of,
     free_port,
     lines_once_alive,
-    parent_of,
     processes_with,
     read_report,
     running,
@@ -308,8 +308,7 @@ def test_children_of_a_killed_launcher_exit(zswarm: Zswarm, tmp_path: Path,
     proc = zswarm.start("run", FIG1, "--mode", "realtime", "--duration", "120",
                         "--out", str(tmp_path / "orphans"), "--namespace", namespace)
     lines_once_alive(proc)
-    servers = [pid for pid in processes_with("multiprocessing.forkserver")
-               if parent_of(pid) == proc.pid]
+    servers = fork_servers_of(proc.pid)
     assert len(servers) == 1, servers                  # the agents' fork server (--spawn fork)
     os.kill(proc.pid, signal.SIGKILL)                 # no chance to clean up
     proc.wait(timeout=10)
