@@ -119,12 +119,18 @@ def stat_fields(pid: int) -> list[str] | None:
     return stat[stat.rfind(")") + 2:].split()
 
 
-def children_of(pid: int) -> list[int]:
-    """PIDs whose parent is ``pid`` (from /proc/*/stat)."""
-    out = []
+def descendants(root: int) -> list[int]:
+    """``root``'s descendants (by ppid chains over /proc/*/stat), ``root`` excluded: with
+    ``zswarm run --spawn fork`` the agents are the fork server's children, not the launcher's."""
+    kids: dict[int, list[int]] = {}
     for entry in Path("/proc").iterdir():
-        if entry.name.isdigit() and (f := stat_fields(int(entry.name))) and int(f[1]) == pid:
-            out.append(int(entry.name))
+        if entry.name.isdigit() and (f := stat_fields(int(entry.name))) is not None:
+            kids.setdefault(int(f[1]), []).append(int(entry.name))
+    out, todo = [], list(kids.get(root, []))
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        todo += kids.get(pid, [])
     return sorted(out)
 
 
@@ -185,8 +191,10 @@ def write_scale_scenario(path: Path, n: int, *, mode: str, dt: float, duration: 
 
 
 def cmdline(pid: int) -> list[str]:
-    raw = _read(f"/proc/{pid}/cmdline")
-    return [a for a in raw.split("\0") if a]
+    """A process's arguments; a forked agent's title (its command line as one string, set by
+    setproctitle) split at its spaces."""
+    argv = [a for a in _read(f"/proc/{pid}/cmdline").split("\0") if a]
+    return argv[0].split() if len(argv) == 1 else argv
 
 
 def pids_with_arg(token: str) -> list[int]:
@@ -216,7 +224,7 @@ def stop_process(proc: subprocess.Popen[Any], *, token: str | None = None,
     its children now, and (if ``token`` is given) by the unique ``token`` in their command
     line, which also finds the ones orphaned by a launcher that already exited.
     """
-    kids = children_of(proc.pid) if proc.poll() is None else []
+    kids = descendants(proc.pid) if proc.poll() is None else []
     if proc.poll() is None:
         _kill(proc.pid, sig)
         try:

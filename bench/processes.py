@@ -88,28 +88,9 @@ def write_scenario(folder: Path, n: int, dt: float, duration: float) -> Path:
 
 
 # ---- the processes of a run -----------------------------------------------------------------
-def descendants(root: int) -> list[int]:
-    """``root``'s descendants (by ppid chains over /proc/*/stat), ``root`` excluded."""
-    parent: dict[int, int] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            f = c.stat_fields(int(entry.name))
-            if f is not None:
-                parent[int(entry.name)] = int(f[1])
-    kids: dict[int, list[int]] = {}
-    for pid, ppid in parent.items():
-        kids.setdefault(ppid, []).append(pid)
-    out, todo = [], list(kids.get(root, []))
-    while todo:
-        pid = todo.pop()
-        out.append(pid)
-        todo += kids.get(pid, [])
-    return sorted(out)
-
-
 def run_pids(launcher: int, ns: str) -> list[int]:
     """Every live process of the run: the launcher, its descendants, anything with ``ns``."""
-    pids = {launcher, *descendants(launcher), *c.pids_with_arg(ns)}
+    pids = {launcher, *c.descendants(launcher), *c.pids_with_arg(ns)}
     return sorted(p for p in pids if Path(f"/proc/{p}").exists())
 
 
@@ -117,7 +98,7 @@ def _signal_run(pid: int, ns: str, sig: int) -> None:
     """``sig`` to the launcher's group and to every process of the run."""
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(pid, sig)
-    for p in {*descendants(pid), *c.pids_with_arg(ns)}:
+    for p in {*c.descendants(pid), *c.pids_with_arg(ns)}:
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.kill(p, sig)
 

@@ -123,6 +123,10 @@ def role_of(pid: int) -> str:
         if pkg == "agent" and "--id" in argv:
             return f"agent-{argv[argv.index('--id') + 1]}"
         return pkg
+    if any("multiprocessing.forkserver" in a for a in argv):
+        return "fork server"
+    if any("multiprocessing.resource_tracker" in a for a in argv):
+        return "resource tracker"
     return " ".join(argv[:3])
 
 
@@ -164,7 +168,7 @@ def measure(duration: float, settle_s: float, timeout_s: float,
                 raise RuntimeError(f"baseline {name!r} not ready in 20 s")
         time.sleep(settle_s)
         procs: dict[str, int] = {"launcher (+ router)": launcher.pid}
-        for pid in c.children_of(launcher.pid):
+        for pid in c.descendants(launcher.pid):
             procs[role_of(pid)] = pid
         out.drain()
         progress = [ln for ln in out.lines if ln.startswith("t = ")]
