@@ -12,7 +12,7 @@ Both are zenoh clients of the router ENDPOINT, on key ``swarm.keys.pose(NS, 0)``
   callback does, then takes the receive time.
 * ``raw``: 64 bytes, ``struct`` packed (sequence, send ns) plus padding; no codec.
 
-The publisher uses the agent's pose publisher options (``express=True``, BLOCK) and waits
+The publisher uses the agent's pose publisher options (not express, BLOCK) and waits
 (bounded) for ``matching_status.matching`` before its first put. The subscriber prints
 ``ready`` once declared, then, when it has every sample or its stdin closes, one JSON line.
 The publisher prints one JSON line at the end.
@@ -88,8 +88,7 @@ def run_sub(args: argparse.Namespace, session: zenoh.Session, key: str) -> dict[
 
 
 def run_pub(args: argparse.Namespace, session: zenoh.Session, key: str) -> dict[str, object]:
-    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                    express=True)
+    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     t0 = time.monotonic()
     deadline = t0 + args.match_timeout
     while not pub.matching_status.matching and time.monotonic() < deadline:

@@ -6,7 +6,7 @@ This process hosts the router (a router-mode session on ``tcp/127.0.0.1:<free po
 ``zswarm run``'s launcher). Two client processes (``bench/_latency_peer.py``) make a pair:
 
 * ``pose+codec``: a Pose encoded with ``swarm.codec`` on ``swarm.keys.pose(ns, 0)``, decoded
-  with the agent's checks (``agent_id`` against the key), publisher ``express=True`` + BLOCK
+  with the agent's checks (``agent_id`` against the key), publisher not express + BLOCK
   as in ``agent/node.py``;
 * ``raw 64 B`` (baseline): 64-byte payloads, same key shape, same publisher options, no codec.
 

@@ -98,10 +98,10 @@ class MemberNode:
         self.ticks_done = 0
 
         cc = stream_congestion(mode)
-        self._pose_pub = session.declare_publisher(keys.pose(ns, agent_id),
-                                                   congestion_control=cc, express=True)
-        self._cmd_pub = session.declare_publisher(keys.cmd(ns, agent_id),
-                                                  congestion_control=cc, express=True)
+        # Not express: a tick's pose and command leave in one batch (one write, one wake-up
+        # of the router); on a plain thread express gained no latency (BENCHMARKS.md).
+        self._pose_pub = session.declare_publisher(keys.pose(ns, agent_id), congestion_control=cc)
+        self._cmd_pub = session.declare_publisher(keys.cmd(ns, agent_id), congestion_control=cc)
         self._querier = session.declare_querier(keys.sense(ns, agent_id), timeout=_RETRY_S)
         self._subs = [
             session.declare_subscriber(keys.odom(ns, agent_id), direct(self._on_odom_sample)),
