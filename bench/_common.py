@@ -190,6 +190,64 @@ def write_scale_scenario(path: Path, n: int, *, mode: str, dt: float, duration: 
     return path
 
 
+# A ring of N on the circle where it is at rest (law (5) gives u = 0 there by symmetry), every
+# agent moved by up to ±perturb [m] in x and y (seeded): it settles within seconds at 20 Hz.
+# The random layout above cannot pass every check at that rate in any implementation: its
+# batch run collides (0.003 m at N = 100, dt 0.05) and a random ring needs minutes to converge.
+RING_SCENARIO = SCALE_SCENARIO.replace('seed = 1\n', '').replace(
+    "count = {n}\nrandom = {{ box = [{lo!r}, {hi!r}], min_separation = 0.3 }}",
+    "positions = [{positions}]")
+
+
+def ring_rest_spacing(n: int, d: float = 0.6, k: float = 0.02) -> float:
+    """The neighbour spacing [m] at which a ring of ``n`` on a circle is at rest under law (5)
+    with the log barrier (d, k): the attraction's inward pull balances the repulsion of
+    neighbours and second neighbours (bisection on the mean radial speed, to 1e-15 m)."""
+    import numpy as np
+
+    from swarm.control import single_integrator_swarm
+    from swarm.pairs import ordered_pairs
+    from swarm.potentials import Potential
+
+    pot = Potential("log_barrier", d, k)
+    edges = np.array([[i, (i + 1) % n] for i in range(n)])
+
+    def outward(spacing: float) -> float:
+        q = circle(n, spacing)
+        u = single_integrator_swarm(q, edges, ordered_pairs(q, d), pot)
+        return float(np.mean(np.einsum("ij,ij->i", u, q)))
+
+    lo, hi = 0.05 * d, d               # pushed out when too close, pulled in when too far
+    if not outward(lo) > 0 > outward(hi):
+        raise ValueError(f"no rest spacing for a ring of {n} in [{lo}, {hi}] m")
+    while hi - lo > 1e-15:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if outward(mid) > 0 else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def circle(n: int, spacing: float) -> Any:
+    """``n`` points (n, 2) [m] evenly on a circle, ``spacing`` apart along it."""
+    import numpy as np
+
+    th = 2 * math.pi * np.arange(n) / n
+    r = n * spacing / (2 * math.pi)
+    return np.c_[r * np.cos(th), r * np.sin(th)]
+
+
+def write_ring_scenario(path: Path, n: int, *, mode: str, dt: float, duration: float,
+                        perturb: float = 0.02, seed: int = 1) -> Path:
+    """:data:`RING_SCENARIO` for ``n`` agents, written to ``path``."""
+    import numpy as np
+
+    q = circle(n, ring_rest_spacing(n)) + np.random.default_rng(seed).uniform(
+        -perturb, perturb, (n, 2))
+    positions = ", ".join(f"[{x!r}, {y!r}]" for x, y in q.tolist())
+    path.write_text(RING_SCENARIO.format(name=path.stem, positions=positions, mode=mode,
+                                         dt=dt, duration=duration), encoding="utf-8")
+    return path
+
+
 def cmdline(pid: int) -> list[str]:
     """A process's arguments; a forked agent's title (its command line as one string, set by
     setproctitle) split at its spaces."""

@@ -2,14 +2,24 @@
 
     python bench/processes.py [--sizes 10,25,50,75,100] [--duration 10] [--dt 0.05]
                               [--rounds 1] [--timeout 240] [--no-load-wait] [--keep]
+                              [--layout ring|random] [--spawn fork|exec|fork,exec]
                               [--json FILE]
 
 For each N of ``--sizes`` a scenario is written to a temporary folder: single integrators on
-a ring, ``random = {box = [-b, b], min_separation = 0.3}`` with b = 0.5 √N · 2 = √N (twice
-the spread of issue 12 and bench/batch.py, so that the swarm does not squeeze together
-within the run: the potential's pull is the same as in a long run, the distances stay
-comfortable), seed 1, the log-barrier potential (d 0.6, k 0.02), realtime, dt ``--dt``
-(0.05 s: 20 Hz), max_speed 1.0, checks min_distance 0.05 and converged_speed 0.001. Each run
+a ring graph, the log-barrier potential (d 0.6, k 0.02), realtime, dt ``--dt`` (0.05 s:
+20 Hz), max_speed 1.0, checks min_distance 0.05 and converged_speed 0.001, placed by
+``--layout``:
+
+* ``ring`` (the default): the agents on the circle where the ring is at rest under law (5)
+  (``_common.ring_rest_spacing``: 0.227 m apart at N = 100), each moved by up to ±2 cm
+  (seed 1). The batch simulator passes every check of it within 10 s at 20 Hz
+  (``zswarm simulate``: closest pair 0.195 m, converged 4.8e-4 m/s at N = 100), so a
+  realtime run can be held to issue 12's "every check passes".
+* ``random``: issue 12's ``random = {box = [-b, b], min_separation = 0.3}`` with
+  b = 0.5 √N · 2 = √N, seed 1. At 20 Hz it collides in the batch simulator too (0.003 m at
+  N = 100) and a random ring needs minutes to converge: a load test only.
+
+Each run
 is ``python -m zswarm run FILE --mode realtime --out DIR --duration D --namespace NS`` (cwd
 this tree, NS unique to the run) as a process of its own, in a session of its own. Per run:
 
@@ -36,9 +46,9 @@ this tree, NS unique to the run) as a process of its own, in a session of its ow
   once, D / 2 after the alive line; the processes are the launcher and its descendants (by
   /proc/*/stat ppid chains) plus any process with NS in its command line; a least-squares
   line over N gives MB per added agent and the fixed part;
-* the verdict's collision_free value (the report's min_distance) and the exit code: 0 or 1
-  with a report.json is a verdict (realtime random swarms usually fail ``converged`` within
-  D: expected); anything else is an error, shown in the table.
+* the verdict (passed, and the names of any failed checks), its collision_free value (the
+  report's min_distance) and the exit code: 0 or 1 with a report.json is a verdict; anything
+  else is an error, shown in the table.
 
 After each run no process with NS in its command line may remain: any is killed and
 reported (``leftovers``). A run that overruns ``--timeout`` gets SIGINT (the launcher's own
@@ -82,9 +92,12 @@ GRACE_S = 20.0              # SIGINT to SIGKILL when a run overruns
 
 
 
-def write_scenario(folder: Path, n: int, dt: float, duration: float) -> Path:
-    return c.write_scale_scenario(folder / f"bench_processes_{n}.toml", n, mode="realtime",
-                                  dt=dt, duration=duration, spread=2.0)
+def write_scenario(folder: Path, n: int, dt: float, duration: float, layout: str) -> Path:
+    path = folder / f"bench_processes_{n}.toml"
+    if layout == "ring":
+        return c.write_ring_scenario(path, n, mode="realtime", dt=dt, duration=duration)
+    return c.write_scale_scenario(path, n, mode="realtime", dt=dt, duration=duration,
+                                  spread=2.0)
 
 
 # ---- the processes of a run -----------------------------------------------------------------
@@ -221,6 +234,7 @@ def run_one(n: int, scenario: Path, duration: float, dt: float, timeout_s: float
         r = json.loads(report.read_text())
         load = r.get("overload") or {}
         res.update(passed=r.get("passed"), report_ticks=r.get("ticks"),
+                   failed=[k for k, v in r.get("checks", {}).items() if not v.get("passed")],
                    min_distance=r.get("min_distance"),
                    collision_free=r.get("checks", {}).get("collision_free", {}).get("passed"),
                    overload=load,
@@ -273,6 +287,8 @@ def summarise(runs: list[dict[str, Any]], sizes: list[int], dt: float) -> dict[s
             "pss_processes": _med(rs, "pss_processes"),
             "min_distance": _med(rs, "min_distance"),
             "collision_free": [r.get("collision_free") for r in rs],
+            "passed": [r.get("passed") for r in rs],
+            "failed": sorted({k for r in rs for k in r.get("failed", [])}),
             "exit": [r["exit"] for r in rs],
             "leftovers": sum(len(r["leftovers"]) for r in rs),
         }
@@ -287,6 +303,10 @@ def _pct(x: float) -> str:
     return "" if x is None or math.isnan(x) else f"{100 * x:.2f} %"
 
 
+def _yn(xs: list[Any]) -> str:
+    return "/".join("y" if x else "n" if x is not None else "?" for x in xs)
+
+
 def render(summary: dict[str, Any]) -> str:
     per = summary["per_n"]
     rows = []
@@ -296,13 +316,13 @@ def render(summary: dict[str, Any]) -> str:
                      _pct(s["on_time_share"]), _pct(s["fresh_share"]),
                      f"{1e3 * s['max_late_s']:.0f}" if not math.isnan(s["max_late_s"]) else "",
                      f"{s['min_distance']:.3f}",
-                     "/".join("y" if x else "n" if x is not None else "?"
-                              for x in s["collision_free"]),
+                     _yn(s["collision_free"]), _yn(s["passed"]),
+                     ", ".join(s["failed"]) or "-",
                      "/".join(str(x) for x in s["exit"]),
                      "; ".join(s["errors"]) or ""])
     t1 = c.table(["N", "runs", "alive after s", "world ticks/s vs target", "ticks",
                   "on time", "fresh commands", "max late ms", "min distance m",
-                  "collision free", "exit", "errors"], rows)
+                  "collision free", "passed", "failed checks", "exit", "errors"], rows)
     rows = []
     for n, s in per.items():
         rows.append([n, s["tree_ms"], s["machine_ms"], s["steady_ms"], s["steady_busy_ms"],
@@ -342,6 +362,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="do not wait for a load average <= 1.0 first")
     p.add_argument("--keep", action="store_true", help="keep each run's output folder")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
+    p.add_argument("--layout", choices=("ring", "random"), default="ring",
+                   help="ring: a ring at rest on its circle, perturbed (every check can "
+                   "pass); random: issue 12's random placement (collides at 20 Hz, batch too)")
     p.add_argument("--spawn", default="fork", help="zswarm run --spawn: fork, exec or "
                    "fork,exec (both, interleaved run by run)")
     args = p.parse_args(argv)
@@ -353,7 +376,8 @@ def main(argv: list[str] | None = None) -> int:
     runs: list[dict[str, Any]] = []
     t_start = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="zswarm-bench-processes-scen-") as tmp:
-        files = {n: write_scenario(Path(tmp), n, args.dt, args.duration) for n in args.sizes}
+        files = {n: write_scenario(Path(tmp), n, args.dt, args.duration, args.layout)
+                 for n in args.sizes}
         for rnd in range(args.rounds):
             for n, spawn in [(n, sp) for n in args.sizes for sp in spawns]:
                 r = run_one(n, files[n], args.duration, args.dt, args.timeout, args.keep,

@@ -1,10 +1,10 @@
-"""Overload, end to end: a realtime run the machine cannot keep up with (16 agents at 100 Hz
+"""Overload, end to end: a realtime run the machine cannot keep up with (16 agents at 200 Hz
 on 2 cores, with CPU hogs beside it) must stay collision-free, the robots slowing down or
 stopping, and its report must say it was overloaded and how often robots were held.
 
 The rule (world.node): a command is applied only if it answers odometry at most ``max_lag``
-ticks old (5). Without it (``--max-lag 1000``) the same run came to 0.027 m, against 0.05
-(FAULTS.md).
+ticks old (5). Without it (``--max-lag 1000``) this crowd came to 0.027 m, against 0.05, at
+100 Hz beside 4 hogs when agents cost more CPU (FAULTS.md).
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ d = 0.6
 k = 0.1
 [run]
 mode = "realtime"
-dt = 0.01
-duration = 4.0
+dt = 0.005
+duration = 2.0
 max_speed = 1.0
 [checks]
 min_distance = 0.05
@@ -105,15 +105,16 @@ def test_an_overloaded_realtime_run_holds_robots_and_stays_collision_free(
 def test_the_capacity_warning_comes_past_what_the_cores_hold(
         capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     text = (SCENARIOS / "fig1.toml").read_text().replace('mode = "lockstep"', 'mode = "realtime"')
-    (tmp_path / "fig1.toml").write_text(text)
-    fig1 = load_scenario(tmp_path / "fig1.toml")            # 9 agents at 100 Hz: 0.99 cores
+    (tmp_path / "fig1.toml").write_text(text.replace("dt = 0.01 ", "dt = 0.005 "))
+    fig1 = load_scenario(tmp_path / "fig1.toml")            # 9 agents at 200 Hz: 1.44 cores
     assert fig1.run.mode == "realtime"
-    assert warn_capacity(fig1, cores=2) == pytest.approx(0.99)
+    assert fig1.run.dt == 0.005
+    assert warn_capacity(fig1, cores=2) == pytest.approx(1.44)
     assert capsys.readouterr().err == ""
-    assert warn_capacity(fig1, cores=1) == pytest.approx(0.99)   # past 0.8 of one core
+    assert warn_capacity(fig1, cores=1) == pytest.approx(1.44)   # past 0.8 of one core
     err = capsys.readouterr().err
-    assert "9 agents at 100 Hz need about 1.0 cores" in err
-    assert "which hold about 7 at this rate" in err
+    assert "9 agents at 200 Hz need about 1.4 cores" in err
+    assert "which hold about 5 at this rate" in err
     (tmp_path / "lockstep.toml").write_text(CROWD.replace('"realtime"', '"lockstep"'))
     warn_capacity(load_scenario(tmp_path / "lockstep.toml"), cores=1)    # lockstep: waits
     assert capsys.readouterr().err == ""

@@ -102,3 +102,34 @@ def test_ten_thousand_agents_simulate_with_exact_metrics_in_linear_memory(
     # the run's minimum is the least of the ticks'
     assert report["min_distance"] == min(metrics.min_pair_distance(qk) for qk in q)
     assert report["checks"]["collision_free"]["value"] == report["min_distance"]
+
+
+def test_the_process_benchmarks_ring_is_at_rest_on_its_circle_and_passes_in_batch(
+        tmp_path: Path) -> None:
+    """bench/processes.py's default layout: law (5) is zero on the unperturbed circle, and
+    the perturbed ring passes every check at 20 Hz in the batch simulator (what a realtime
+    run of it is held to)."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import _common
+
+    from observer.report import build_report
+    from swarm.control import single_integrator_swarm
+    from swarm.pairs import ordered_pairs
+    from swarm.scenario import load_scenario
+    from world.sim import simulate
+
+    n = 40
+    spacing = _common.ring_rest_spacing(n)
+    q = _common.circle(n, spacing)
+    sc = load_scenario(_common.write_ring_scenario(tmp_path / "ring.toml", n, mode="realtime",
+                                                   dt=0.05, duration=10.0))
+    pot = sc.potential
+    u = single_integrator_swarm(q, sc.edges, ordered_pairs(q, pot.d), pot)
+    assert np.abs(u).max() < 1e-12
+    assert 0.3 * pot.d < spacing < 0.5 * pot.d      # second neighbours within d too
+    assert np.abs(sc.positions - q).max() <= 0.02   # the perturbation, and no more
+    assert sc.run.mode == "realtime"
+    assert sc.run.ticks == 200
+    traj = simulate(sc)
+    report = build_report(sc, traj, "batch", wall_s=traj.wall_s)
+    assert report["passed"], report["checks"]

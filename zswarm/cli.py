@@ -65,11 +65,11 @@ def warn_stiffness(scenario: Scenario) -> float:
 
 
 # CPU one agent-tick costs across all the processes of a run on one machine (agents, world,
-# observer, router), in steady state: 1.0-1.2 ms at 50-75 agents, 20 Hz, on a 2-core host
-# (bench/processes.py, BENCHMARKS.md; the knee there: 75 agents, about as this estimate
-# gives: 72). Past CAPACITY_SHARE of the cores a realtime run falls behind and its robots are
-# held (world.node: the overload rule).
-CPU_PER_AGENT_TICK_S = 1.1e-3
+# observer, router), in steady state: 0.78 ms at 100 agents, 20 Hz, on a 2-core host
+# (bench/processes.py, BENCHMARKS.md; the knee there: 100 agents, as this estimate gives).
+# Past CAPACITY_SHARE of the cores a realtime run falls behind and its robots are held
+# (world.node: the overload rule).
+CPU_PER_AGENT_TICK_S = 0.8e-3
 CAPACITY_SHARE = 0.8
 
 
