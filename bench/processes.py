@@ -3,7 +3,11 @@
     python bench/processes.py [--sizes 10,25,50,75,100] [--duration 10] [--dt 0.05]
                               [--rounds 1] [--timeout 240] [--no-load-wait] [--keep]
                               [--layout ring|random] [--spawn fork|exec|fork,exec]
-                              [--json FILE]
+                              [--tree DIR] [--json FILE]
+
+``--tree DIR`` also runs each N from another source tree (a ``git worktree`` of an earlier
+commit, with that tree's own defaults), interleaved with this tree's runs: a baseline
+measured in the same minutes.
 
 For each N of ``--sizes`` a scenario is written to a temporary folder: single integrators on
 a ring graph, the log-barrier potential (d 0.6, k 0.02), realtime, dt ``--dt`` (0.05 s:
@@ -19,9 +23,9 @@ a ring graph, the log-barrier potential (d 0.6, k 0.02), realtime, dt ``--dt`` (
   b = 0.5 √N · 2 = √N, seed 1. At 20 Hz it collides in the batch simulator too (0.003 m at
   N = 100) and a random ring needs minutes to converge: a load test only.
 
-Each run
-is ``python -m zswarm run FILE --mode realtime --out DIR --duration D --namespace NS`` (cwd
-this tree, NS unique to the run) as a process of its own, in a session of its own. Per run:
+Each run is ``python -m zswarm run FILE --mode realtime --out DIR --duration D --namespace
+NS`` (cwd this tree, NS unique to the run) as a process of its own, in a session of its own.
+Per run:
 
 * alive after: the launcher's line ``all M processes alive after X s; running`` (M = N + 2:
   the world and the observer too; the launcher hosts the router);
@@ -135,9 +139,10 @@ def run_one(n: int, scenario: Path, duration: float, dt: float, timeout_s: float
     out = Path(tempfile.mkdtemp(prefix="zswarm-bench-processes-"))
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     env.update(CI="1", PYTHONUNBUFFERED="1")
+    tree = Path(spawn.removeprefix("tree:")) if spawn.startswith("tree:") else None
     cmd = [PYTHON, "-m", "zswarm", "run", str(scenario), "--mode", "realtime",
            "--out", str(out / "run"), "--duration", str(duration), "--namespace", ns,
-           "--timeout", str(timeout_s), "--spawn", spawn]
+           "--timeout", str(timeout_s), *(["--spawn", spawn] if tree is None else [])]
     res: dict[str, Any] = {"n": n, "spawn": spawn, "namespace": ns, "out": str(out)}
     meter = c.Interference().start()
     busy0 = c.cpu_busy_s()
@@ -145,7 +150,7 @@ def run_one(n: int, scenario: Path, duration: float, dt: float, timeout_s: float
     with (out / "launcher.err").open("wb") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err,
                                 stdin=subprocess.DEVNULL, start_new_session=True, env=env,
-                                cwd=c.ROOT)
+                                cwd=tree or c.ROOT)
     reader = c.LineReader(proc.stdout)
     deadline = t0 + timeout_s + 15.0          # zswarm's own --timeout fires first, normally
     alive_at: float | None = None
@@ -345,6 +350,11 @@ def render(summary: dict[str, Any]) -> str:
             f"(held at N = {held})")
 
 
+def _label(spawn: str) -> str:
+    return (f"tree {spawn.removeprefix('tree:')}" if spawn.startswith("tree:")
+            else f"--spawn {spawn}")
+
+
 def _ints(s: str) -> list[int]:
     return [int(x) for x in s.split(",") if x.strip()]
 
@@ -367,8 +377,12 @@ def main(argv: list[str] | None = None) -> int:
                    "pass); random: issue 12's random placement (collides at 20 Hz, batch too)")
     p.add_argument("--spawn", default="fork", help="zswarm run --spawn: fork, exec or "
                    "fork,exec (both, interleaved run by run)")
+    p.add_argument("--tree", type=Path, action="append", default=[],
+                   help="also run from this source tree (a git worktree of an earlier "
+                   "commit, its own defaults), interleaved; repeatable")
     args = p.parse_args(argv)
     spawns = [x.strip() for x in args.spawn.split(",") if x.strip()]
+    spawns += [f"tree:{t.resolve()}" for t in args.tree]
     command = "python bench/processes.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     mach = c.machine()
     gate = ({"load_at_start": c.load_now(), "waited_s": 0.0} if args.no_load_wait
@@ -384,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
                             spawn)
                 r["round"] = rnd
                 runs.append(r)
-                print(f"processes: round {rnd + 1}/{args.rounds} N={n} --spawn {spawn}: "
+                print(f"processes: round {rnd + 1}/{args.rounds} N={n} {_label(spawn)}: "
                       f"alive after "
                       f"{r.get('alive_after_s')} s, world {r.get('world_tps', float('nan')):.2f}"
                       f" ticks/s, on time {_pct(r.get('on_time_share'))}, fresh "
@@ -402,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.rounds} round(s), {time.monotonic() - t_start:.0f} s; duration "
           f"{args.duration:g} s at dt {args.dt:g} s (target {1 / args.dt:g} ticks/s)")
     for sp, summary in summaries.items():
-        print(f"\n--spawn {sp}\n{render(summary)}", flush=True)
+        print(f"\n{_label(sp)}\n{render(summary)}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(
             {"command": command, "machine": mach, "load": gate, "rounds": args.rounds,
