@@ -122,7 +122,13 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     center_drift = float(np.linalg.norm(traj.q.mean(axis=1) - traj.q[0].mean(axis=0),
                                         axis=1).max())
     rtol = LYAPUNOV_RTOL_LOCKSTEP if lockstep else LYAPUNOV_RTOL_REALTIME
-    v_rise = float(np.max(np.diff(v))) if len(v) > 1 else 0.0
+    # Theorem 5's V̇ ≤ 0 holds in continuous time; a sampled unicycle step may raise V by its
+    # second-order term, at most metrics.sampling_rise_bound (README "Unicycles in sampled
+    # time"), and the check allows that much. A single integrator's step gets no allowance.
+    rise = np.diff(v) if len(v) > 1 else np.zeros(1)
+    unicycle = traj.kinematics == "unicycle" and len(v) > 1
+    allowed = metrics.sampling_rise_bound(traj.q, edges, pot) if unicycle else 0.0
+    v_rise = float(np.max(rise - allowed))
     v_limit = rtol * max(1.0, abs(float(v[0])))
 
     # Theorems 1 and 5: the swarm reaches an equilibrium (L + 2 R₂) q = 0. Judged on the final
@@ -149,7 +155,10 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "collision_free": _check(dmin.min() > scenario.checks.min_distance, dmin.min(),
                                  scenario.checks.min_distance),
         "converged": converged,
-        "lyapunov_nonincreasing": _check(v_rise <= v_limit, v_rise, v_limit),
+        "lyapunov_nonincreasing": _check(
+            v_rise <= v_limit, v_rise, v_limit,
+            **({"measure": "max over steps of (V rise - its sampled-step bound)"}
+               if unicycle else {})),
         "size_bound": _check(all(c["beta_max"] <= c["beta_max_bound"] for c in comp_rows),
                              worst["beta_max"], worst["beta_max_bound"],
                              rho_bar=worst["rho_bar"],

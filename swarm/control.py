@@ -147,22 +147,36 @@ def wrap(angle: float) -> float:
     return a - math.pi
 
 
-def unicycle(f: FloatArray, theta: float) -> tuple[float, float]:
+def unicycle(f: FloatArray, theta: float, dt: float = 0.0,
+             max_turn_rate: float = 0.0) -> tuple[float, float]:
     """Laws (14)-(15) for one unicycle: (v [m/s], ω [rad/s]) from f_i (2,) and heading θ_i.
 
     f_i = ((L + 2 R₂) q)_i, the negative of the single-integrator command, evaluated from the
-    agent's own data. v = −sgn(f·h) ‖f‖², with h = (cos θ, sin θ) and sgn(0) = 1 as the
-    paper defines it; ω = −wrap(θ − atan2(f_y, f_x)). Where f is exactly zero (a leader
-    inside ε, a stationary leader) its direction is undefined and ω = 0: a robot at rest
-    does not spin.
+    agent's own data. ω = −wrap(θ − atan2(f_y, f_x)), clamped to ``max_turn_rate`` (0: none);
+    v = −sgn(f·h) ‖f‖² with sgn(0) = 1 as the paper defines it, and h the heading the robot
+    holds on average over the coming period dt, h = (cos θ̄, sin θ̄) with θ̄ = θ + ω dt / 2:
+    a held (v, ω) moves the robot along the chord of its arc, which points along θ̄, so the
+    first-order change of V over the period, 2 v (f·h̄) dt sinc(ω dt / 2), is never positive.
+    With the sign from θ (dt = 0, the paper's continuous-time law) that change is positive
+    whenever f·h changes sign within the period (README "Unicycles in sampled time"). Where
+    f is exactly zero (a leader inside ε, a stationary leader) its direction is undefined
+    and ω = 0: a robot at rest does not spin.
     """
+    v, omega, _ = _unicycle(f, theta, dt, max_turn_rate)
+    return v, omega
+
+
+def _unicycle(f: FloatArray, theta: float, dt: float,
+              max_turn_rate: float) -> tuple[float, float, bool]:
+    """:func:`unicycle`, and whether ω was clamped."""
     fx, fy = float(f[0]), float(f[1])
     if fx == 0.0 and fy == 0.0:
-        return 0.0, 0.0
-    along = fx * math.cos(theta) + fy * math.sin(theta)
+        return 0.0, 0.0, False
+    omega, clamped = clamp(-wrap(theta - math.atan2(fy, fx)), max_turn_rate)
+    mean = theta + 0.5 * omega * dt
+    along = fx * math.cos(mean) + fy * math.sin(mean)
     v = -(1.0 if along >= 0.0 else -1.0) * (fx * fx + fy * fy)
-    omega = -wrap(theta - math.atan2(fy, fx))
-    return v, omega
+    return v, omega, clamped
 
 
 def clamp(value: float, limit: float) -> tuple[float, bool]:
@@ -173,19 +187,20 @@ def clamp(value: float, limit: float) -> tuple[float, bool]:
 
 
 def robot_command(u: FloatArray, theta: float, kinematics: str, max_speed: float,
-                  max_turn_rate: float) -> tuple[FloatArray, float, bool]:
-    """What a member sends its robot, from its single-integrator law's u (2,) [m/s].
+                  max_turn_rate: float, dt: float) -> tuple[FloatArray, float, bool]:
+    """What a member sends its robot for the coming period dt [s], from its
+    single-integrator law's u (2,) [m/s].
 
     Single integrator: u saturated to ``max_speed`` (direction kept); unicycle: laws
-    (14)-(15) with f = −u, v clamped to ``max_speed`` and ω to ``max_turn_rate``.
+    (14)-(15) with f = −u and v's sign from the heading over the period (:func:`unicycle`),
+    v clamped to ``max_speed`` and ω to ``max_turn_rate``.
 
     Returns:
         (command (2,), wz, saturated): ((vx, vy), 0) world frame, or ((v, 0), ω) body frame.
     """
     if kinematics == "unicycle":
-        v, omega = unicycle(-u, theta)
+        v, omega, sat_w = _unicycle(-u, theta, dt, max_turn_rate)
         v, sat_v = clamp(v, max_speed)
-        omega, sat_w = clamp(omega, max_turn_rate)
         return np.array([v, 0.0]), omega, sat_v or sat_w
     out, sat = saturate(u, max_speed)
     return out, 0.0, sat

@@ -375,7 +375,7 @@ class MemberNode:
             nbr_q = [(nb.pose.x, nb.pose.y) for nb in self._nbrs.values() if nb.pose is not None]
         return control.robot_command(self.law(np.array([odom.x, odom.y]), nbr_q, offsets),
                                      odom.theta, self.kinematics, self._max_speed,
-                                     self._max_turn_rate)
+                                     self._max_turn_rate, self._dt)
 
     def close(self) -> None:
         """Undeclare everything; the caller closes the session."""

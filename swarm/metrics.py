@@ -20,7 +20,8 @@ from swarm.potentials import Potential
 __all__ = ["ALL_PAIRS_MAX", "beta_max", "center", "close_betas", "diameter_squared",
            "distance_and_lyapunov", "distance_and_lyapunov_series", "equilibrium_residual",
            "lyapunov", "lyapunov_series", "max_speed", "min_pair_distance",
-           "min_pair_distance_series", "pair_betas", "size_bound", "speeds", "stiffness"]
+           "min_pair_distance_series", "pair_betas", "sampling_rise_bound", "size_bound",
+           "speeds", "stiffness"]
 
 # Up to this many bodies every pair is formed (N (N − 1) / 2 = 8128 of them, all ticks at once
 # in one array); beyond it, a cell list. Both are exact; tests hold them equal.
@@ -215,6 +216,34 @@ def stiffness(potential: Potential, q: FloatArray, edges: IntArray) -> float:
     b = float(np.sqrt(lo * hi))
     pair = 8.0 * abs(float(potential.rho_prime(np.array(b)))) * b
     return max(lap, pair)
+
+
+def sampling_rise_bound(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:
+    """How much V may rise over each sampled step of a trajectory q (K, N, 2) whose first-order
+    change ∇V(q_k)·Δq_k is not positive (the unicycle law with v's sign from the heading over
+    the step, control.unicycle), (K − 1,) [m²].
+
+    V(q + Δq) − V(q) − ∇V(q)·Δq is, along the segment q + tΔq, t ∈ [0, 1]: exactly
+    Σ_E ‖δ_ij‖² for the attraction (δ_ij = Δq_i − Δq_j), and for each pair's 2 V(β) at most
+    sup g'' with g(t) = V(β(t)), g'' = ρ'(β) β'² + ρ(β) β'' ≤ ρ'(β) 4 β ‖δ_ij‖² (ρ ≤ 0,
+    β'' = 2‖δ‖² ≥ 0, |β'| ≤ 2 √β ‖δ‖), so at most 4 ‖δ_ij‖² ρ'(β_min) β_min with β_min the
+    pair's closest approach on the segment (ρ'β decreases in β: Potential.curvature). The
+    derivation is the README's "Unicycles in sampled time".
+    """
+    out = np.zeros(max(len(q) - 1, 0))
+    for k in range(len(q) - 1):
+        dq = q[k + 1] - q[k]
+        attract = _attraction(dq, edges)
+        reach = potential.d + 2.0 * float(np.sqrt((dq * dq).sum(axis=1)).max())
+        i, j, _ = pairs.close_pairs(q[k], reach)
+        p, delta = q[k][j] - q[k][i], dq[j] - dq[i]
+        dd = np.einsum("ij,ij->i", delta, delta)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.clip(np.where(dd > 0, -np.einsum("ij,ij->i", p, delta) / dd, 0.0), 0.0, 1.0)
+        closest = p + t[:, None] * delta
+        beta_min = np.einsum("ij,ij->i", closest, closest)
+        out[k] = float(attract) + float((4.0 * dd * potential.curvature(beta_min)).sum())
+    return out
 
 
 def equilibrium_residual(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:

@@ -123,6 +123,26 @@ class Potential:
             return 0.0
         return _paper_rho_inside(beta, d2, paper_a(self.d, self.gain)) if beta > 0.0 else -math.inf
 
+    def curvature(self, beta: FloatArray) -> FloatArray:
+        """ρ'(β)·β (dimensionless, ≥ 0), exactly: k/β for log_barrier inside d;
+        |ρ| (3β/(d² − 3β) + 2 − 3β/(d² − β)) for paper inside d/√3; 0 beyond. Both are
+        decreasing in β where non-zero (log_barrier by its formula; paper checked on a
+        grid of 2·10⁶ points over (0, d²/3), the form being scale-free), so its value at the
+        closest approach bounds it over a step (metrics.sampling_rise_bound)."""
+        beta = np.asarray(beta, dtype=np.float64)
+        d2 = self.d * self.d
+        if self.kind == "log_barrier":
+            inside = beta < d2
+            b = np.where(inside, beta, d2)
+            with np.errstate(divide="ignore"):
+                return np.where(inside, self.gain / b, 0.0)
+        inside = beta < d2 / 3.0
+        b = np.where(inside, beta, d2 / 6.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = -_paper_rho_inside(b, d2, paper_a(self.d, self.gain)) * (
+                3.0 * b / (d2 - 3.0 * b) + 2.0 - 3.0 * b / (d2 - b))
+        return np.where(inside, c, 0.0)
+
     def rho_prime(self, beta: FloatArray, rel_step: float = 1e-6) -> FloatArray:
         """∂ρ/∂β by a central difference (used only for the stiffness estimate)."""
         beta = np.asarray(beta, dtype=np.float64)

@@ -84,12 +84,14 @@ def test_unicycle_law_matches_the_paper() -> None:
 
 
 def test_robot_command_saturates_each_input() -> None:
-    cmd, wz, sat = control.robot_command(np.array([-3.0, 0.0]), 0.0, "unicycle", 1.0, 0.5)
+    cmd, wz, sat = control.robot_command(np.array([-3.0, 0.0]), 0.0, "unicycle", 1.0, 0.5,
+                                         0.05)
     assert cmd[0] == -1.0                      # u points behind the robot: v = −9, clamped
     assert cmd[1] == 0.0
     assert wz == 0.0                           # f = −u points along the heading: no turn
     assert sat
-    cmd, wz, sat = control.robot_command(np.array([0.0, -0.5]), 0.0, "unicycle", 1.0, 0.5)
+    cmd, wz, sat = control.robot_command(np.array([0.0, -0.5]), 0.0, "unicycle", 1.0, 0.5,
+                                         0.05)
     assert wz == 0.5                                      # π/2 clamped
     assert sat
 

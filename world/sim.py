@@ -67,7 +67,7 @@ def unicycle_command(scenario: Scenario, q: FloatArray, theta: FloatArray,
             u = single_integrator(np.array([q[i, 0], q[i, 1]]), nbr_q, offsets,
                                   scenario.potential)
         cmd, wz, sat[i] = robot_command(u, float(theta[i]), "unicycle", run.max_speed,
-                                        run.max_turn_rate)
+                                        run.max_turn_rate, run.dt)
         out[i] = (cmd[0], wz)
     return out, sat
 
