@@ -357,10 +357,12 @@ class ObserverNode:
         if self._final is not None and traj.ticks != expected:
             log.error("observer: %d of %d ticks received; missing %s", traj.ticks, expected,
                       self.missing())
-        write_trajectory(self.out / "trajectory.npz", traj)
+        series = Series.of(self.scenario, traj) if traj.ticks else None
+        write_trajectory(self.out / "trajectory.npz", traj, series)
         if traj.ticks:
             self.report = build_report(self.scenario, traj, self.mode, wall_s=wall_s,
-                                       dropped=dropped, complete=complete, goals=self.goals)
+                                       dropped=dropped, complete=complete, goals=self.goals,
+                                       series=series)
         else:
             self.report = {"scenario": self.scenario.name, "mode": self.mode, "passed": False,
                            "complete": False, "checks": {}, "ticks": 0, "wall_s": wall_s,

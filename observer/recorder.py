@@ -26,6 +26,8 @@ LINK_COLOR = [90, 140, 230]
 
 
 def _blueprint(scenario: Scenario) -> rrb.Blueprint:
+    """The viewer's layout, the figure's (observer/figure.py): the swarm beside V, the minimum
+    pair distance and the maximum speed."""
     lo = scenario.positions.min(axis=0) - scenario.potential.d
     hi = scenario.positions.max(axis=0) + scenario.potential.d
     return rrb.Blueprint(
@@ -33,8 +35,8 @@ def _blueprint(scenario: Scenario) -> rrb.Blueprint:
             rrb.Spatial2DView(name="swarm", origin="/world", visual_bounds=rrb.VisualBounds2D(
                 x_range=[float(lo[0]), float(hi[0])], y_range=[float(lo[1]), float(hi[1])])),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="min distance [m]", origin="/metrics/min_distance"),
                 rrb.TimeSeriesView(name="V", origin="/metrics/V"),
+                rrb.TimeSeriesView(name="min distance [m]", origin="/metrics/min_distance"),
                 rrb.TimeSeriesView(name="max speed [m/s]", origin="/metrics/max_speed")),
             column_shares=[2, 1]),
         rrb.TimePanel(timeline="sim_time"), collapse_panels=True)
@@ -162,16 +164,20 @@ def _segments(strips: FloatArray) -> Any:
     return pa.ListArray.from_arrays(offsets, points, type=datatype)
 
 
-def write_trajectory(path: Path, traj: Trajectory) -> None:
+def write_trajectory(path: Path, traj: Trajectory, series: Any = None) -> None:
     """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive, stale, held,
-    late)."""
+    late, kinematics); with ``series`` (observer.report.Series) also the per-tick V,
+    min_distance and max_speed that the report judged and the figure draws."""
     tmp = path.with_suffix(".tmp.npz")
+    extra = ({} if series is None else
+             {"V": series.v, "min_distance": series.dmin, "max_speed": series.speed})
     # not compressed: positions and commands are noise to zlib (64 -> 85 MB at 10^5 agents
     # and 21 ticks, for 2.9 s of compression), and loading is faster
     np.savez(tmp, t=traj.t, q=traj.q, theta=traj.theta, u=traj.u,
              edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
              leader=np.int64(traj.leader), saturated=traj.saturated,
-             alive=traj.alive, stale=traj.stale, held=traj.held, late=traj.late)
+             alive=traj.alive, stale=traj.stale, held=traj.held, late=traj.late,
+             kinematics=np.str_(traj.kinematics), **extra)
     tmp.replace(path)
 
 

@@ -2,6 +2,7 @@
 
     zswarm run SCENARIO [--out DIR] [--mode lockstep|realtime]   the swarm as processes
     zswarm simulate SCENARIO --out DIR                           the batch simulator
+    zswarm plot RUN_DIR [--out FILE.png]                         a run's figure
     zswarm router [--listen ENDPOINT ...] [--config FILE]        a zenoh router
     zswarm agent|leader|world|observer SCENARIO ... --connect E  one process, by hand
     zswarm bridge ros2 SCENARIO --connect E [options]            the world, real robots
@@ -120,7 +121,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     traj = simulate(scenario)
     series = Series.of(scenario, traj)
     report = build_report(scenario, traj, "batch", wall_s=traj.wall_s, series=series)
-    write_trajectory(out / "trajectory.npz", traj)
+    write_trajectory(out / "trajectory.npz", traj, series)
     write_report(out / "report.json", report)
     rec = Recorder(scenario, out / "run.rrd")
     rec.log_batch(traj, series.dmin, series.v, series.speed)
@@ -128,7 +129,39 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(f"simulated {traj.ticks} ticks in {traj.wall_s:.2f} s "
           f"({traj.ticks / max(traj.wall_s, 1e-9):.0f} ticks/s)")
     _print_verdict(report, out)
+    if args.figure:
+        _write_figure(out)
     return 0 if report["passed"] else 1
+
+
+# ---- zswarm plot -----------------------------------------------------------------------------
+def _write_figure(out: Path) -> None:
+    """``out/figure.png`` after a run, or a line saying how to get it."""
+    from observer import figure
+
+    if not figure.available():
+        print("figure: " + figure.INSTALL_HINT.format(run=out))
+        return
+    try:
+        print(f"figure: {figure.write_figure(out)}")
+    except (OSError, ValueError) as exc:
+        print(f"zswarm: figure: {exc}", file=sys.stderr)
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from observer import figure
+
+    run_dir: Path = args.run_dir
+    for name in ("trajectory.npz", "report.json"):
+        if not (run_dir / name).is_file():
+            raise UsageError(f"plot: {run_dir / name} not found (give the folder a run wrote)")
+    try:
+        print(f"figure: {figure.write_figure(run_dir, args.out)}")
+    except figure.PlotUnavailable as exc:
+        raise UsageError(f"plot needs matplotlib: {exc}") from None
+    except ValueError as exc:
+        raise UsageError(f"plot: {exc}") from None
+    return 0
 
 
 # ---- zswarm router ---------------------------------------------------------------------------
@@ -280,6 +313,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     report_path = out / "report.json"
     if code in (0, 1) and report_path.exists():
         _print_verdict(json.loads(report_path.read_text()), out)
+        if args.figure:
+            _write_figure(out)
     return code
 
 
@@ -491,6 +526,11 @@ def _delegate(package: str, argv: list[str]) -> int:
     return int(module.main(argv))
 
 
+def _figure_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-figure", dest="figure", action="store_false",
+                   help="do not draw RUN_DIR/figure.png at the end (zswarm plot draws it)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zswarm", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -538,13 +578,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "imported their modules once (faster start, shared memory; each is "
                         "still its own process); exec: a fresh interpreter for every process")
     r.add_argument("--log-level", default="INFO")
+    _figure_arg(r)
     r.set_defaults(func=cmd_run)
 
     s = sub.add_parser("simulate", help="run a scenario in one process (batch simulator)")
     s.add_argument("scenario")
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
+    _figure_arg(s)
     s.set_defaults(func=cmd_simulate, namespace=None, mode=None)
+
+    pl = sub.add_parser("plot", help="figure.png of a run, in the paper's style (matplotlib)")
+    pl.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    pl.add_argument("--out", type=Path, default=None, help="the PNG [RUN_DIR/figure.png]")
+    pl.set_defaults(func=cmd_plot)
 
     ro = sub.add_parser("router", help="a zenoh router for the swarm")
     ro.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
