@@ -78,7 +78,7 @@ def figure(run_dir: Path) -> Any:
 
     def links(ax: Any, qk: FloatArray) -> None:
         if len(edges):
-            ax.add_collection(LineCollection(qk[edges], colors=LINK_COLOR, linewidths=1.0,
+            ax.add_collection(LineCollection(list(qk[edges]), colors=LINK_COLOR, linewidths=1.0,
                                              zorder=1))
 
     def headings(ax: Any, qk: FloatArray, th: FloatArray) -> None:
@@ -111,7 +111,7 @@ def figure(run_dir: Path) -> Any:
 
     step = max(1, len(t) // MAX_POINTS)
     sub = q[::step] if (len(t) - 1) % step == 0 else np.concatenate([q[::step], q[-1:]])
-    path_ax.add_collection(LineCollection(np.transpose(sub, (1, 0, 2)), colors=colors,
+    path_ax.add_collection(LineCollection(list(np.transpose(sub, (1, 0, 2))), colors=colors,
                                           linewidths=0.8, alpha=0.8, zorder=1))
     links(path_ax, q[-1])
     path_ax.scatter(q[0, :, 0], q[0, :, 1], facecolors="none", edgecolors=colors, s=36,
@@ -159,6 +159,6 @@ def write_figure(run_dir: Path, out: Path | None = None) -> Path:
 
     out = out if out is not None else run_dir / "figure.png"
     tmp = out.with_name(out.stem + ".tmp.png")
-    FigureCanvasAgg(fig).print_png(str(tmp))
+    FigureCanvasAgg(fig).print_png(str(tmp))  # type: ignore[no-untyped-call]
     tmp.replace(out)
     return out

@@ -18,7 +18,7 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zenoh
@@ -133,7 +133,8 @@ class ObserverNode:
                 self._on_truth(codec.decode(payload, msgs.Truth), payload, live=kind == "truth")
             elif kind == "stats":
                 st = codec.decode(payload, msgs.Stats)
-                if key != keys.stats(self._ns, st.role, st.agent_id):  # its own key only
+                # its own key only (a role off the wire is any string; the key decides)
+                if key != keys.stats(self._ns, cast(keys.Role, st.role), st.agent_id):
                     raise Rejected("id_mismatch", f"Stats of {st.role}/{st.agent_id} on {key}")
                 self._remote[f"{st.role}/{st.agent_id}"] = dict(st.dropped)
                 self._record(Kind.STATS, payload)

@@ -72,12 +72,13 @@ class Recorder:
             radii=[0.07 if i == lid else 0.04 for i in range(self.n)],
             labels=[f"L{i}" if i == lid else str(i) for i in range(self.n)]), static=True)
         if lead is not None and lead.mode != "stationary":
-            path = [list(scenario.positions[lid]), *map(list, lead.waypoints or [lead.goal])]
-            rec.log("/world/plan", rr.LineStrips2D([path], colors=[GOAL_COLOR], radii=0.01),
+            plan = [(float(scenario.positions[lid][0]), float(scenario.positions[lid][1])),
+                    *(lead.waypoints or ([lead.goal] if lead.goal is not None else []))]
+            rec.log("/world/plan", rr.LineStrips2D([plan], colors=[GOAL_COLOR], radii=0.01),
                     static=True)
-            rec.log("/world/plan/waypoints", rr.Points2D(path[1:], colors=[GOAL_COLOR],
+            rec.log("/world/plan/waypoints", rr.Points2D(plan[1:], colors=[GOAL_COLOR],
                                                          radii=0.05), static=True)
-            self.log_goal(*path[-1], lead.epsilon, static=True)
+            self.log_goal(plan[-1][0], plan[-1][1], lead.epsilon, static=True)
         rec.log("/world/sensing", rr.Ellipses2D.from_fields(
             half_sizes=[[self.d, self.d]] * self.n, colors=[SENSE_COLOR], line_radii=0.005),
             static=True)

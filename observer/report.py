@@ -36,7 +36,7 @@ def min_distance_series(traj: Trajectory) -> np.ndarray:
 
 def speed_series(traj: Trajectory) -> np.ndarray:
     """The fastest robot's speed at every recorded tick, (K,) [m/s]."""
-    return metrics.speeds(traj.u, traj.kinematics).max(axis=1)
+    return np.asarray(metrics.speeds(traj.u, traj.kinematics).max(axis=1), dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     lockstep = mode in ("lockstep", "batch")
 
     comps = graph.components(n, edges)
-    comp_rows = []
+    comp_rows: list[dict[str, Any]] = []
     for comp in comps:
         qc = traj.q[:, comp]
         betas = metrics.close_betas(q_end[comp], pot.d)     # ρ = 0 beyond d

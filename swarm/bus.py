@@ -22,8 +22,8 @@ from swarm import codec, msgs
 from swarm.drops import DropCounter
 
 __all__ = ["CLIENT_RUNTIME", "Inbox", "StatsReporter", "add_bus_args", "config_from_args",
-           "direct", "stream_congestion", "undeclare_all", "use_client_runtime", "wait_until",
-           "zenoh_config"]
+           "direct", "matching", "stream_congestion", "undeclare_all", "use_client_runtime",
+           "wait_until", "zenoh_config"]
 
 
 # zenoh's threads in a client process (ZENOH_RUNTIME, read once, when zenoh first starts a
@@ -141,6 +141,12 @@ class StatsReporter:
 
 
 Event = tuple[str, str, bytes]
+
+
+def matching(pub: zenoh.Publisher) -> bool:
+    """Whether any subscriber matches ``pub``'s key. (``matching_status`` is a MatchingStatus
+    at run time, always truthy; zenoh 1.10's stub calls it a bool.)"""
+    return bool(pub.matching_status.matching)  # type: ignore[attr-defined]
 
 
 def stream_congestion(mode: str) -> zenoh.CongestionControl:

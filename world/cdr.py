@@ -45,7 +45,7 @@ def _skip_header(buf: bytes, e: str, off: int = 4) -> int:
         (length,) = struct.unpack_from(e + "I", buf, off + 8)
     except struct.error:
         raise CdrError("truncated header") from None
-    return off + 12 + length
+    return off + 12 + int(length)
 
 
 def _skip_string(buf: bytes, e: str, off: int) -> int:
@@ -54,7 +54,7 @@ def _skip_string(buf: bytes, e: str, off: int) -> int:
         (length,) = struct.unpack_from(e + "I", buf, off)
     except struct.error:
         raise CdrError("truncated string") from None
-    return off + 4 + length
+    return off + 4 + int(length)
 
 
 def _doubles(buf: bytes, e: str, off: int, n: int) -> tuple[float, ...]:

@@ -50,7 +50,7 @@ import numpy.typing as npt
 import zenoh
 
 from swarm import codec, keys, msgs
-from swarm.bus import Inbox, StatsReporter, direct, stream_congestion, undeclare_all
+from swarm.bus import Inbox, StatsReporter, direct, matching, stream_congestion, undeclare_all
 from swarm.drops import DropCounter
 from swarm.errors import Rejected, UsageError
 from swarm.lifecycle import ParentWatch
@@ -414,9 +414,8 @@ class WorldNode:
         deadline = time.monotonic() + timeout_s
         while not self.stop_event.is_set() and time.monotonic() < deadline:
             self._drain(0.01)
-            odom_ok = all(self._odom_pubs[i].matching_status.matching
-                          for i in np.flatnonzero(self.alive))
-            truth_ok = not self.observer_alive or self._truth_pub.matching_status.matching
+            odom_ok = all(matching(self._odom_pubs[i]) for i in np.flatnonzero(self.alive))
+            truth_ok = not self.observer_alive or matching(self._truth_pub)
             if odom_ok and truth_ok:
                 break
         self._observe()
@@ -434,9 +433,9 @@ class WorldNode:
         last_report = 0.0
         while not self.stop_event.is_set():
             self._drain(0.01)
-            odom_ok = all(p.matching_status.matching for p in self._odom_pubs)
+            odom_ok = all(matching(p) for p in self._odom_pubs)
             truth_ok = not self._expect_observer or (
-                self.observer_alive and self._truth_pub.matching_status.matching)
+                self.observer_alive and matching(self._truth_pub))
             no_pose = self._plant.missing()
             if self.alive.all() and odom_ok and truth_ok and not no_pose:
                 self._observe()

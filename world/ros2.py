@@ -139,7 +139,7 @@ def make_executor(context: rclpy.Context, events: bool = True) -> Any:
     set in Python on each wake-up (BENCHMARKS.md: the cost per message received)."""
     if events:
         try:
-            from rclpy.experimental import EventsExecutor
+            from rclpy.experimental import EventsExecutor  # type: ignore[attr-defined]
         except ImportError:
             pass
         else:

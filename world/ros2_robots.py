@@ -221,7 +221,13 @@ def run_robots(scenario: Scenario, ids: list[int], options: RobotOptions,
     # One timer for the process's robots: every timer is one more entity that each spin of
     # the executor waits on and one more wake-up.
     period = 1.0 / options.rate_hz
-    robots[0].node.create_timer(period, lambda: [r.tick(time.monotonic()) for r in robots])
+
+    def tick_all() -> None:
+        now = time.monotonic()
+        for r in robots:
+            r.tick(now)
+
+    robots[0].node.create_timer(period, tick_all)
     log.info("robots: %d %s robots (%s) on %s, odometry at %g Hz%s", len(robots),
              "holonomic" if holonomic else "differential-drive", ", ".join(map(str, ids)),
              options.cmd_type, options.rate_hz,

@@ -106,7 +106,7 @@ def simulate(scenario: Scenario) -> Trajectory:
         plant.apply(u[k])
         plant.advance(run.dt)
     wall = time.perf_counter() - start
-    t = np.arange(k_end + 1) * run.dt
+    t = np.arange(k_end + 1, dtype=np.float64) * run.dt
     leader = scenario.leader.agent_id if scenario.leader is not None else -1
     return Trajectory(t, q, theta, u, sat, scenario.edges, leader, wall,
                       kinematics=scenario.kinematics, dmin=dmin, v=v)
