@@ -8,7 +8,8 @@ import sys
 import zenoh
 
 from leader.node import LeaderNode
-from swarm.process import add_process_args, run_process
+from swarm.errors import ScenarioError, UsageError
+from swarm.process import add_process_args, run_process, scenario_from_args
 from swarm.scenario import Scenario
 
 
@@ -26,15 +27,21 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
-    def make(scenario: Scenario, session: zenoh.Session) -> LeaderNode:
+    def load(args: argparse.Namespace) -> Scenario:
+        """The scenario, refused before any session opens unless it has this leader."""
+        scenario = scenario_from_args(args)
         if scenario.leader is None:
-            raise NotImplementedError(f"{scenario.source}: no [leader] table")
+            raise ScenarioError(f"leader: {scenario.source}: no [leader] table")
         if args.agent_id is not None and args.agent_id != scenario.leader.agent_id:
-            raise NotImplementedError(f"--id {args.agent_id}: the scenario's leader is "
-                                      f"agent {scenario.leader.agent_id}")
+            raise UsageError(f"leader: --id {args.agent_id}: the scenario's leader is "
+                             f"agent {scenario.leader.agent_id}")
+        return scenario
+
+    def make(scenario: Scenario, session: zenoh.Session) -> LeaderNode:
         return LeaderNode(scenario, session, scenario.run.mode, stale_s=args.stale)
 
-    return run_process(args, "leader", make, lambda node, parent: node.run(parent=parent))
+    return run_process(args, "leader", make, lambda node, parent: node.run(parent=parent),
+                       load)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from typing import Literal
 import zenoh
 
 from swarm import codec, control, keys, msgs
+from swarm.errors import ScenarioError
 from swarm.goals import GoalPlan, check_goal, leader_command
 from swarm.member import MemberNode
 from swarm.scenario import Scenario
@@ -30,7 +31,7 @@ class LeaderNode(MemberNode):
     def __init__(self, scenario: Scenario, session: zenoh.Session,
                  mode: Literal["lockstep", "realtime"], *, stale_s: float = 0.5) -> None:
         if scenario.leader is None:
-            raise NotImplementedError("the scenario has no [leader] table")
+            raise ScenarioError(f"{scenario.source}: no [leader] table")
         self.spec = scenario.leader
         self.plan = GoalPlan.from_leader(self.spec)
         super().__init__(scenario.member(self.spec.agent_id), session, mode, neighbours=(),

@@ -111,16 +111,11 @@ class ObserverNode:
         def handler(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             try:
-                i = keys.agent_id_of(self._ns, key)
-                if not 0 <= i < self.scenario.n:
-                    raise Rejected("unknown_id", f"no agent {i}")
-                codec.decode(sample.payload.to_bytes(), kind, agent_id=i)
+                codec.decode(sample.payload.to_bytes(), kind,
+                             agent_id=keys.member_of(self._ns, key, self.scenario.n))
             except Rejected as exc:
                 with self._lock:
                     self.drops.drop(exc, key)
-            except ValueError as exc:
-                with self._lock:
-                    self.drops.drop(Rejected("bad_key", str(exc)), key)
         return direct(handler)
 
     def request_stop(self) -> None:

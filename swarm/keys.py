@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Literal
 
+from swarm.errors import Rejected
+
 __all__ = [
     "Role",
     "agent_id_of",
@@ -23,6 +25,7 @@ __all__ = [
     "control",
     "goal",
     "history",
+    "member_of",
     "odom",
     "pose",
     "sense",
@@ -128,3 +131,18 @@ def agent_id_of(ns: str, key: str) -> int:
     if pos is None or pos >= len(parts) or not parts[pos].isdigit():
         raise ValueError(f"no agent id in key {key!r}")
     return int(parts[pos])
+def member_of(ns: str, key: str, n: int) -> int:
+    """The id i of a member's key (:func:`agent_id_of`) in a swarm of ``n``.
+
+    Raises:
+        Rejected: ``bad_key`` (no id in the key) or ``unknown_id`` (i not in 0..n−1).
+    """
+    try:
+        i = agent_id_of(ns, key)
+    except ValueError as exc:
+        raise Rejected("bad_key", str(exc)) from None
+    if not 0 <= i < n:
+        raise Rejected("unknown_id", f"no member {i} in a swarm of {n}")
+    return i
+
+

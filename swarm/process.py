@@ -103,7 +103,7 @@ def run_process(args: argparse.Namespace, who: str,
     with session:
         try:
             node = make(scenario, session)
-        except NotImplementedError as exc:
+        except (ScenarioError, UsageError) as exc:  # the scenario does not fit this process
             print(f"zswarm: {who}: {exc}", file=sys.stderr)
             return 2
         stop_on_signals(node.request_stop)

@@ -134,3 +134,19 @@ def test_stationary_leader_run_gathers_followers_around_it(
     traj = np.load(out / "trajectory.npz")
     start = traj["q"][0, 8]
     assert np.linalg.norm(traj["q"][-1] - start, axis=1).max() < 1.0
+
+
+@pytest.mark.parametrize(("scenario", "extra", "says"), [
+    ("fig1.toml", [], "no [leader] table"),
+    ("fig2.toml", ["--id", "3"], "--id 3: the scenario's leader is agent 8"),
+])
+def test_a_leader_process_refuses_a_scenario_that_is_not_its_own(
+        zswarm: Zswarm, namespace: str, endpoint: str, scenario: str, extra: list[str],
+        says: str) -> None:
+    r = zswarm.run("leader", str(SCENARIOS / scenario), "--connect", endpoint,
+                   "--namespace", namespace, *extra, timeout_s=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("zswarm: leader: ")
+    assert says in lines[0]

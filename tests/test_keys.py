@@ -137,3 +137,17 @@ def test_keys_agent_id_of_multi_chunk_namespace() -> None:
         keys.agent_id_of("lab/run-3", keys.pose("lab/run-4", 5))
     with pytest.raises(ValueError, match="no agent id"):
         keys.agent_id_of("lab", keys.pose("lab/run-3", 5))
+
+
+def test_member_of_names_the_reason_a_key_is_refused() -> None:
+    from swarm.errors import Rejected
+
+    assert keys.member_of("zswarm", keys.cmd("zswarm", 3), 9) == 3
+    assert keys.member_of("zswarm", keys.sense("zswarm", 0), 9) == 0
+    with pytest.raises(Rejected) as unknown:
+        keys.member_of("zswarm", keys.cmd("zswarm", 9), 9)
+    assert unknown.value.reason == "unknown_id"
+    for key in ("zswarm/agent/x/cmd", "other/agent/1/cmd", "zswarm/agent"):
+        with pytest.raises(Rejected) as bad:
+            keys.member_of("zswarm", key, 9)
+        assert bad.value.reason == "bad_key"

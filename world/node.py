@@ -218,17 +218,11 @@ class WorldNode:
         """Decode and store a command; wake the loop only when it completes the tick."""
         key = str(sample.key_expr)
         try:
-            i = keys.agent_id_of(self._ns, key)
-            if not 0 <= i < self.n:
-                raise Rejected("unknown_id", f"no robot {i}")
+            i = keys.member_of(self._ns, key, self.n)
             c = codec.decode(sample.payload.to_bytes(), msgs.Cmd, agent_id=i)
         except Rejected as exc:
             with self._lock:
                 self.drops.drop(exc, key)
-            return
-        except ValueError as exc:
-            with self._lock:
-                self.drops.drop(Rejected("bad_key", str(exc)), key)
             return
         with self._lock:
             # realtime takes the latest command, whatever its tick: after a resume from an
@@ -257,16 +251,10 @@ class WorldNode:
             with query:                            # no reply to a bad query: counted
                 key = str(query.key_expr)
                 try:
-                    i = keys.agent_id_of(self._ns, key)
-                    if not 0 <= i < self.n:
-                        raise Rejected("unknown_id", f"no robot {i}")
+                    i = keys.member_of(self._ns, key, self.n)
                 except Rejected as exc:
                     with self._lock:
                         self.drops.drop(exc, key)
-                    continue
-                except ValueError as exc:
-                    with self._lock:
-                        self.drops.drop(Rejected("bad_key", str(exc)), key)
                     continue
                 with self._lock:
                     grid, tick = self._grid, self._grid_tick
