@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from swarm import codec, keys, metrics, msgs
-from swarm.bus import wait_until, zenoh_config
+from swarm.bus import matching, undeclare_all, wait_until, zenoh_config
 from swarm.errors import ScenarioError, UsageError
 from swarm.lifecycle import configure_logging, stop_on_signals
 from swarm.scenario import Scenario
@@ -232,7 +232,7 @@ class _Presence:
             return [k for k in expected if k not in self.keys]
 
     def close(self) -> None:
-        self._sub.undeclare()
+        undeclare_all(self._sub)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -309,7 +309,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 control.put(codec.encode(msgs.Control(msgs.SCHEMA, "stop")))
             sup.stop_all()
             presence.close()
-            truth.undeclare()
+            undeclare_all(truth)
     report_path = out / "report.json"
     if code in (0, 1) and report_path.exists():
         _print_verdict(json.loads(report_path.read_text()), out)
@@ -478,14 +478,14 @@ def cmd_goal(args: argparse.Namespace) -> int:
             return any(r.ok is not None for r in replies)
 
         if not (wait_until(leader_present, args.timeout, poll_s=0.1)
-                and wait_until(lambda: pub.matching_status.matching, args.timeout)):
+                and wait_until(lambda: matching(pub), args.timeout)):
             print(f"zswarm: goal: no leader in namespace {ns!r} within {args.timeout:g} s",
                   file=sys.stderr)
             return 3
         pub.put(codec.encode(goal))
         # A round trip through the router after the put: the goal has left this process.
         leader_present()
-        pub.undeclare()
+        undeclare_all(pub)
     print(f"goal ({args.x:g}, {args.y:g}), epsilon {args.epsilon:g} sent to the leader")
     return 0
 
