@@ -1,4 +1,4 @@
-"""Every zenoh key expression of the wire contract (README "Wire contract").
+"""Every zenoh key expression of the wire contract (docs/architecture.md, "Wire contract").
 
 No other module types a key: build them here. Keys are lowercase, slash separated, with no
 leading or trailing slash. ``ns`` is the scenario's namespace.

@@ -1,8 +1,8 @@
 """Scenario files (TOML), validated strictly: an unknown key or a bad value is a
 :class:`ScenarioError` whose one-line message names the file and the field.
 
-Schema (README "Scenario file"): top level ``name``, ``namespace``, ``kinematics``, ``seed``;
-tables ``[graph]``, ``[agents]``, ``[potential]``, ``[leader]``, ``[run]``, ``[checks]``.
+Schema (docs/architecture.md, "Scenario schema"): top level ``name``, ``namespace``,
+``kinematics``, ``seed``; tables ``[graph]``, ``[agents]``, ``[potential]``, ``[leader]``, ``[run]``, ``[checks]``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Wire codec (DESIGN §3): round trips, tags, rejection reasons, schema evolution."""
+"""Wire codec (docs/architecture.md, "Wire contract"): round trips, tags, rejection reasons,
+schema evolution."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Law (5), per agent and vectorized, and saturation (DESIGN §5)."""
+"""Law (5), per agent and vectorized, and saturation (README "Control maths")."""
 
 from __future__ import annotations
 

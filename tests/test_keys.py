@@ -1,4 +1,5 @@
-"""Key expressions (DESIGN §3): valid, canonical, matched by their patterns, ids parsed back."""
+"""Key expressions (docs/architecture.md, "Wire contract"): valid, canonical, matched by their
+patterns, ids parsed back."""
 
 from __future__ import annotations
 

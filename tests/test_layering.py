@@ -1,4 +1,4 @@
-"""Import layering (style guide, "Layout and import rules"), by an AST scan of every module."""
+"""Import layering (docs/architecture.md, "Layering"), by an AST scan of every module."""
 
 from __future__ import annotations
 
@@ -60,6 +60,8 @@ def _forbidden(rule: str, package: str, name: str) -> bool:
         return package == "swarm" and name in set(PACKAGES) - {"swarm"}
     if rule == "rerun":
         return name == "rerun" and package != "observer"
+    if rule == "matplotlib":
+        return name == "matplotlib" and package != "observer"
     if rule == "agent-deps":
         return package == "agent" and name in {"rerun", "scipy"}
     if rule == "swarm-deps":
@@ -99,6 +101,8 @@ def test_layering_scanner_sees_every_import_form() -> None:
     ("swarm-leaf", "swarm", "swarm", False),
     ("rerun", "zswarm", "rerun", True),
     ("rerun", "observer", "rerun", False),
+    ("matplotlib", "zswarm", "matplotlib", True),
+    ("matplotlib", "observer", "matplotlib", False),
     ("agent-deps", "agent", "scipy", True),
     ("swarm-deps", "swarm", "scipy", True),
     ("swarm-deps", "swarm", "rerun", True),
@@ -119,6 +123,12 @@ def test_layering_swarm_imports_no_sibling() -> None:
 
 def test_layering_only_observer_imports_rerun() -> None:
     assert _violations("rerun") == []
+
+
+def test_layering_only_observer_imports_matplotlib() -> None:
+    assert _violations("matplotlib") == []
+    users = {rel for rel, (_, names) in MODULES.items() if "matplotlib" in names}
+    assert users == {"observer/figure.py"}                 # and only lazily, in its functions
 
 
 def test_layering_agent_imports_neither_rerun_nor_scipy() -> None:

@@ -105,7 +105,7 @@ def test_metrics_stiffness_paper_scale_exceeds_fig1() -> None:
     assert dt * fig1_stiffness < 2.0, "fig1 is stable at its own dt"
     assert paper_stiffness > 1e3 * fig1_stiffness
     assert dt * paper_stiffness > 1.0
-    assert 1e6 < paper_stiffness < 1e7      # DESIGN §5: eigenvalues of order −5.7e6 1/s
+    assert 1e6 < paper_stiffness < 1e7      # scenarios/fig1.toml: eigenvalues of order −5.7e6 1/s
 
 
 @pytest.mark.parametrize("potential", [LOG, PAPER_SCALE], ids=["log_barrier", "paper"])

@@ -1,4 +1,5 @@
-"""Scenario files (DESIGN §6): the shipped files load; every error is one line naming its field."""
+"""Scenario files (docs/architecture.md, "Scenario schema"): the shipped files load; every
+error is one line naming its field."""
 
 from __future__ import annotations
 

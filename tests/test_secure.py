@@ -124,8 +124,9 @@ def test_the_leader_holds_both_tokens_reads_the_goal_and_no_pose() -> None:
 
 
 def test_every_key_has_exactly_its_one_writer_and_no_reader_may_put() -> None:
-    """DESIGN §3: every key has one writer role. Only rules on ingress may let a put in, and
-    each concrete key is in exactly one principal's; readers get put on egress only."""
+    """docs/architecture.md, "Wire contract": every key has one writer role. Only rules on
+    ingress may let a put in, and each concrete key is in exactly one principal's; readers get
+    put on egress only."""
     sc = _scenario("fig2", "ns")
     acl = secure.access_control(secure.principals(sc), "ns")
     policies = {p["id"]: set(p["rules"]) for p in acl["policies"]}
