@@ -236,7 +236,7 @@ class ObserverNode:
 
     def _log_unlogged(self) -> None:
         """Send the ticks held for rerun as one batch of columns (cheaper than a call per
-        tick: the observer's CPU per tick fell from 2.46 to 1.74 ms)."""
+        tick, BENCHMARKS.md)."""
         self._logged_at = time.monotonic()
         rows, self._unlogged = self._unlogged, []
         if not rows:

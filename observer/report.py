@@ -19,8 +19,8 @@ LYAPUNOV_RTOL_LOCKSTEP = 1e-9
 LYAPUNOV_RTOL_REALTIME = 1e-3
 CENTER_DRIFT_LIMIT = 1e-9  # [m], Lemma 3 in lockstep
 # A realtime run is overloaded when more than this share of its live robot-ticks were held for
-# a late command, or of its ticks ran over a period late (issue 12: a machine that holds the
-# rate gives >= 99 % of robot-ticks a fresh command and keeps >= 99 % of ticks on time).
+# a late command, or of its ticks ran over a period late: a machine that holds the rate gives
+# at least 99 % of robot-ticks a fresh command and keeps at least 99 % of ticks on time.
 OVERLOAD_SHARE = 0.01
 
 

@@ -26,19 +26,13 @@ __all__ = ["CLIENT_RUNTIME", "Inbox", "StatsReporter", "add_bus_args", "config_f
            "wait_until", "zenoh_config"]
 
 
-# zenoh's threads in a client process (ZENOH_RUNTIME, read once, when zenoh first starts a
-# task): every runtime (tx, accept, app, net) handed over to the RX workers. By default each
-# runtime has its own threads, so every put wakes the TX thread (an eventfd write and a
-# context switch) and a message takes two thread switches to leave the process; with a dozen
-# processes on 2 cores that was most of a lockstep tick (fig1: 1.4x the ticks/s with this,
-# BENCHMARKS.md). A put from a callback is now sent by the same thread once the callback
-# returns. Two workers, not one: with one, a flood of 1 MB payloads kept the only worker
-# reading and the TX task starved until zenoh closed the link 5 s later (tests/test_flood.py,
-# realtime); the second worker sends meanwhile (one worker was 1.09x faster in fig1).
-# What this asks of callers: a callback never waits for zenoh, and a put from a callback fits
-# in the TX queue (the world: INLINE_BURST_MAX). Not for routers: a router's RX tasks block on
-# full TX queues of slow clients under BLOCK congestion control, and with its TX on the same
-# workers they never drain (every robot's token was lost within seconds).
+# zenoh's runtimes in a client process (ZENOH_RUNTIME, read when zenoh starts its first task):
+# tx, accept, app and net run on the two RX workers, so a put from a callback leaves on the
+# same thread when the callback returns instead of waking a TX thread (BENCHMARKS.md, "zenoh's
+# threads"); two workers, so that one sends while the other reads a flood. What this asks of
+# callers: a callback never waits for zenoh, and what it puts fits in the TX queue
+# (world.node.INLINE_BURST_MAX). Not for routers: their RX tasks block on slow clients' full
+# queues, and with the TX on the same workers nothing would drain them.
 CLIENT_RUNTIME = ("(rx: (worker_threads: 2), tx: (handover: rx), acc: (handover: rx), "
                   "app: (handover: rx), net: (handover: rx))")
 

@@ -321,8 +321,8 @@ class MemberNode:
 
     def _heard_every_neighbour(self) -> bool:
         """Realtime start: every live neighbour's pose has arrived once. Until then the
-        member holds still: a law over part of N_i is not the paper's, and it let V rise at
-        tick 1 (robot 8 moved on agent 3's pose alone)."""
+        member holds still: a law over part of N_i is not the paper's, and V can rise under
+        it (FAULTS.md)."""
         with self._lock:
             return all(nb.pose is not None or not nb.alive for nb in self._nbrs.values())
 

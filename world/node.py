@@ -61,14 +61,11 @@ from world.state import StateWriter, WorldState, snapshot
 
 log = logging.getLogger(__name__)
 
-MAX_LAG_TICKS = 5     # realtime: a command answering odometry older than this is not applied:
-                      # the watchdog's 5 dt, for the data a command answers (lag 0: the last
-                      # odometry's; idle machine, fig3: 94.7 % lag 0, 4.4 % 1, 0.8 % 2). 2 held
-                      # a quarter of fig1's robot-ticks through the ROS 2 bridge at 100 Hz
-# [s] over real robots (a plant that cannot step) the bound is at least this much time: the
-# bridge's own command -> pose round trip is 35 ms p50 / 52 ms p99 (BENCHMARKS.md), 5 ticks at
-# fig1's 100 Hz, so 5 ticks held its robots for its normal latency (8 % of fig1's robot-ticks
-# in CI, and convergence missed at 15 s)
+MAX_LAG_TICKS = 5     # realtime: a command answering odometry older than this is not applied
+                      # (the watchdog's 5 dt, for the data a command answers; FAULTS.md)
+# [s] over real robots (a plant that cannot step) the bound is at least this much time, twice
+# the bridge's own p99 command -> pose round trip (BENCHMARKS.md), so that the normal latency
+# of real robots does not hold them
 BRIDGE_MIN_LAG_S = 0.1
 OVERLOAD_SHARE = 0.05  # a second with this share of robot-ticks held gets a warning line
 SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)

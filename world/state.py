@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 STATE_SCHEMA = 1
-STATE_PERIOD_S = 0.1     # [s] between two writes at most (the issue asks for at least 1 s)
+STATE_PERIOD_S = 0.1     # [s] between two writes at most: what a restarted world can lose
 
 
 class StateError(ValueError):
