@@ -2,7 +2,8 @@
 :class:`ScenarioError` whose one-line message names the file and the field.
 
 Schema (docs/architecture.md, "Scenario schema"): top level ``name``, ``namespace``,
-``kinematics``, ``seed``; tables ``[graph]``, ``[agents]``, ``[potential]``, ``[leader]``, ``[run]``, ``[checks]``.
+``kinematics``, ``seed``; tables ``[graph]``, ``[agents]``, ``[potential]``, ``[leader]``,
+``[run]``, ``[checks]``.
 """
 
 from __future__ import annotations
