@@ -1,4 +1,5 @@
-"""Potentials V(β) and ρ = ∂V/∂β (README "Control maths"): barrier, cut-off, C¹, gradient, bounds."""
+"""Potentials V(β) and ρ = ∂V/∂β (README "Control maths"): barrier, cut-off, C¹, gradient,
+bounds."""
 
 from __future__ import annotations
 
