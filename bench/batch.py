@@ -100,7 +100,7 @@ t = mark("Series.of", t)
 r = build_report(sc, traj, "batch", wall_s=traj.wall_s, series=s)
 t = mark("build_report", t)
 out = Path(sys.argv[2]); out.mkdir(parents=True, exist_ok=True)
-write_trajectory(out / "trajectory.npz", traj)
+write_trajectory(out / "trajectory.npz", traj, s)
 t = mark("write_trajectory", t)
 write_report(out / "report.json", r)
 t = mark("write_report", t)
@@ -165,6 +165,8 @@ def run_simulate(tree: Path, scenario: Path, timeout_s: float, keep: bool) -> di
     """One ``zswarm simulate`` of ``scenario`` from source tree ``tree``."""
     out = Path(tempfile.mkdtemp(prefix="zswarm-bench-batch-"))
     cmd = [PYTHON, "-m", _package(tree), "simulate", str(scenario), "--out", str(out / "run")]
+    if (tree / "observer" / "figure.py").exists():
+        cmd.append("--no-figure")        # the issue's three files; figure.png is not one
     res = run_child(cmd, tree, out / "stdout.txt", timeout_s)
     text = (out / "stdout.txt").read_text(errors="replace")
     res["sizes_mb"] = {f: (out / "run" / f).stat().st_size / 1e6

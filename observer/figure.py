@@ -12,6 +12,7 @@ through its object API (no pyplot: no global state, no display needed).
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ FIGURE_DPI = 100                   # 1200 x 900 pixels
 INSTALL_HINT = "pip install 'zswarm[plot]' (matplotlib), then: zswarm plot {run}"
 AGENT_COLOR, LEADER_COLOR, GOAL_COLOR, LINK_COLOR = "#e63c3c", "#285aff", "#28c85a", "#5a8ce6"
 MAX_POINTS = 600                   # per path: longer runs are drawn at every k-th tick
+MAX_PATHS = 500                    # more agents: the paths of every k-th (and the leader)
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -56,12 +58,20 @@ def figure(run_dir: Path) -> Any:
     except ImportError as exc:
         raise PlotUnavailable(INSTALL_HINT.format(run=run_dir)) from exc
     report = json.loads((run_dir / "report.json").read_text(encoding="utf-8"))
+    if not isinstance(report, dict):
+        raise ValueError(f"{run_dir / 'report.json'} is not a report (not a JSON object)")
     with np.load(run_dir / "trajectory.npz") as z:
-        data = {k: z[k] for k in z.files}
-    missing = [k for k in ("V", "min_distance", "max_speed") if k not in data]
-    if missing:
-        raise ValueError(f"{run_dir / 'trajectory.npz'} has no {', '.join(missing)} series "
-                         "(written by an older zswarm): run the scenario again")
+        missing = [k for k in ("t", "q", "theta", "edges", "leader") if k not in z.files]
+        if missing:
+            raise ValueError(f"{run_dir / 'trajectory.npz'} has no {', '.join(missing)}")
+        if not len(z["t"]):
+            raise ValueError(f"{run_dir / 'trajectory.npz'}: no ticks recorded")
+        missing = [k for k in ("V", "min_distance", "max_speed") if k not in z.files]
+        if missing:
+            raise ValueError(f"{run_dir / 'trajectory.npz'} has no {', '.join(missing)} series "
+                             "(written by an older zswarm): run the scenario again")
+        data = {k: z[k] for k in ("t", "q", "theta", "edges", "leader", "V", "min_distance",
+                                  "max_speed", "kinematics") if k in z.files}   # not u
     t, q, theta = data["t"], data["q"], data["theta"]
     edges, leader = data["edges"].reshape(-1, 2), int(data["leader"])
     n = q.shape[1]
@@ -109,10 +119,14 @@ def figure(run_dir: Path) -> Any:
     mark_leader(start_ax, at_start=True)
     start_ax.set_title("initial positions and communication graph")
 
-    step = max(1, len(t) // MAX_POINTS)
+    step = max(1, math.ceil((len(t) - 1) / MAX_POINTS))
     sub = q[::step] if (len(t) - 1) % step == 0 else np.concatenate([q[::step], q[-1:]])
-    path_ax.add_collection(LineCollection(list(np.transpose(sub, (1, 0, 2))), colors=colors,
-                                          linewidths=0.8, alpha=0.8, zorder=1))
+    shown = list(range(0, n, math.ceil(n / MAX_PATHS)))
+    if 0 <= leader < n and leader not in shown:
+        shown.append(leader)
+    path_ax.add_collection(LineCollection(list(np.transpose(sub[:, shown], (1, 0, 2))),
+                                          colors=[colors[i] for i in shown], linewidths=0.8,
+                                          alpha=0.8, zorder=1))
     links(path_ax, q[-1])
     path_ax.scatter(q[0, :, 0], q[0, :, 1], facecolors="none", edgecolors=colors, s=36,
                     zorder=2, label="start")
@@ -121,7 +135,8 @@ def figure(run_dir: Path) -> Any:
         headings(path_ax, q[0], theta[0])
         headings(path_ax, q[-1], theta[-1])
     mark_leader(path_ax, at_start=False)
-    path_ax.set_title(f"trajectories, t = 0 to {t[-1]:g} s, and the final links")
+    path_ax.set_title(f"trajectories, t = 0 to {t[-1]:g} s, and the final links"
+                      + ("" if len(shown) == n else f" (paths of {len(shown)} of {n} agents)"))
     path_ax.legend(loc="best", fontsize=8)
     for ax in (start_ax, path_ax):
         ax.set_aspect("equal", adjustable="datalim")
@@ -144,8 +159,9 @@ def figure(run_dir: Path) -> Any:
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
     verdict = "PASSED" if report.get("passed") else "FAILED"
+    incomplete = "" if report.get("complete", True) else " (run incomplete)"
     fig.suptitle(f"{report.get('scenario', run_dir.name)} ({report.get('mode', '?')}): "
-                 f"{verdict}")
+                 f"{verdict}{incomplete}")
     return fig
 
 

@@ -124,11 +124,16 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     rtol = LYAPUNOV_RTOL_LOCKSTEP if lockstep else LYAPUNOV_RTOL_REALTIME
     # Theorem 5's V̇ ≤ 0 holds in continuous time; a sampled unicycle step may raise V by its
     # second-order term, at most metrics.sampling_rise_bound (README "Unicycles in sampled
-    # time"), and the check allows that much. A single integrator's step gets no allowance.
+    # time"), and the check allows that much; in lockstep no robot's first-order term may be
+    # positive either. A single integrator's step gets no allowance. (A moving leader's run
+    # has no V check: _leader_checks.)
     rise = np.diff(v) if len(v) > 1 else np.zeros(1)
-    unicycle = traj.kinematics == "unicycle" and len(v) > 1
+    moving_leader = scenario.leader is not None and scenario.leader.mode != "stationary"
+    unicycle = traj.kinematics == "unicycle" and len(v) > 1 and not moving_leader
     allowed = metrics.sampling_rise_bound(traj.q, edges, pot) if unicycle else 0.0
     v_rise = float(np.max(rise - allowed))
+    if unicycle and lockstep:
+        v_rise = max(v_rise, float(metrics.first_order_rise(traj.q, edges, pot).max()))
     v_limit = rtol * max(1.0, abs(float(v[0])))
 
     # Theorems 1 and 5: the swarm reaches an equilibrium (L + 2 R₂) q = 0. Judged on the final
@@ -157,7 +162,9 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "converged": converged,
         "lyapunov_nonincreasing": _check(
             v_rise <= v_limit, v_rise, v_limit,
-            **({"measure": "max over steps of (V rise - its sampled-step bound)"}
+            **({"measure": "max over steps of (V rise - its sampled-step bound)"
+                           + (" and of the robots' positive first-order terms" if lockstep
+                              else "")}
                if unicycle else {})),
         "size_bound": _check(all(c["beta_max"] <= c["beta_max_bound"] for c in comp_rows),
                              worst["beta_max"], worst["beta_max_bound"],

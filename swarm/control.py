@@ -155,8 +155,9 @@ def unicycle(f: FloatArray, theta: float, dt: float = 0.0,
     agent's own data. ω = −wrap(θ − atan2(f_y, f_x)), clamped to ``max_turn_rate`` (0: none);
     v = −sgn(f·h) ‖f‖² with sgn(0) = 1 as the paper defines it, and h the heading the robot
     holds on average over the coming period dt, h = (cos θ̄, sin θ̄) with θ̄ = θ + ω dt / 2:
-    a held (v, ω) moves the robot along the chord of its arc, which points along θ̄, so the
-    first-order change of V over the period, 2 v (f·h̄) dt sinc(ω dt / 2), is never positive.
+    a held (v, ω) moves the robot along the chord of its arc, v dt sinc(ω dt / 2) h̄, so the
+    first-order change of V over the period, 2 v (f·h̄) dt sinc(ω dt / 2), is never positive
+    (the sign also takes sinc's, negative only once |ω| dt > 2π).
     With the sign from θ (dt = 0, the paper's continuous-time law) that change is positive
     whenever f·h changes sign within the period (README "Unicycles in sampled time"). Where
     f is exactly zero (a leader inside ε, a stationary leader) its direction is undefined
@@ -173,8 +174,11 @@ def _unicycle(f: FloatArray, theta: float, dt: float,
     if fx == 0.0 and fy == 0.0:
         return 0.0, 0.0, False
     omega, clamped = clamp(-wrap(theta - math.atan2(fy, fx)), max_turn_rate)
-    mean = theta + 0.5 * omega * dt
+    half = 0.5 * omega * dt
+    mean = theta + half
     along = fx * math.cos(mean) + fy * math.sin(mean)
+    if half != 0.0 and math.sin(half) / half < 0.0:   # |ω| dt > 2π: the chord points back
+        along = -along
     v = -(1.0 if along >= 0.0 else -1.0) * (fx * fx + fy * fy)
     return v, omega, clamped
 

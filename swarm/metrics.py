@@ -19,7 +19,7 @@ from swarm.potentials import Potential
 
 __all__ = ["ALL_PAIRS_MAX", "beta_max", "center", "close_betas", "diameter_squared",
            "distance_and_lyapunov", "distance_and_lyapunov_series", "equilibrium_residual",
-           "lyapunov", "lyapunov_series", "max_speed", "min_pair_distance",
+           "first_order_rise", "lyapunov", "lyapunov_series", "max_speed", "min_pair_distance",
            "min_pair_distance_series", "pair_betas", "sampling_rise_bound", "size_bound",
            "speeds", "stiffness"]
 
@@ -243,6 +243,20 @@ def sampling_rise_bound(q: FloatArray, edges: IntArray, potential: Potential) ->
         closest = p + t[:, None] * delta
         beta_min = np.einsum("ij,ij->i", closest, closest)
         out[k] = float(attract) + float((4.0 * dd * potential.curvature(beta_min)).sum())
+    return out
+
+
+def first_order_rise(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:
+    """Σ_i max(0, 2 f_i(q_k)·Δq_i) of each step of a trajectory q (K, N, 2), (K − 1,) [m²]:
+    how much the robots whose own first-order change of V was positive added. Zero for the
+    unicycle law with v's sign from the heading over the step, whenever each robot's f is the
+    one computed here (lockstep: every member acts on the tick's exact poses)."""
+    out = np.zeros(max(len(q) - 1, 0))
+    for k in range(len(q) - 1):
+        f = -single_integrator_swarm(q[k], edges, pairs.ordered_pairs(q[k], potential.d),
+                                     potential)
+        c = 2.0 * np.einsum("ij,ij->i", f, q[k + 1] - q[k])
+        out[k] = float(c[c > 0].sum())
     return out
 
 

@@ -124,11 +124,12 @@ class Potential:
         return _paper_rho_inside(beta, d2, paper_a(self.d, self.gain)) if beta > 0.0 else -math.inf
 
     def curvature(self, beta: FloatArray) -> FloatArray:
-        """ρ'(β)·β (dimensionless, ≥ 0), exactly: k/β for log_barrier inside d;
-        |ρ| (3β/(d² − 3β) + 2 − 3β/(d² − β)) for paper inside d/√3; 0 beyond. Both are
-        decreasing in β where non-zero (log_barrier by its formula; paper checked on a
-        grid of 2·10⁶ points over (0, d²/3), the form being scale-free), so its value at the
-        closest approach bounds it over a step (metrics.sampling_rise_bound)."""
+        """ρ'(β)·β (≥ 0), exactly: k/β for log_barrier inside d;
+        |ρ| (3β/(d² − 3β) + 2 − 3β/(d² − β)) for paper inside d/√3, which with x = β/d² is
+        (8h/27d²)(1 − 4x + 6x²)/(x²(1 − x)⁴); 0 beyond. Both decrease in β where non-zero
+        (for paper the log-derivative (12x − 4)/(6x² − 4x + 1) + (6x − 2)/(x(1 − x)) is
+        negative on (0, 1/3)), so the value at a pair's closest approach bounds it over a step
+        (metrics.sampling_rise_bound)."""
         beta = np.asarray(beta, dtype=np.float64)
         d2 = self.d * self.d
         if self.kind == "log_barrier":

@@ -77,6 +77,13 @@ def test_the_figure_draws_the_reports_numbers(fig2_run: tuple[Path, str]) -> Non
     assert {"L-i", "L-d"} <= texts                                  # fig2 has a leader
     start = _axis(fig, "initial positions and communication graph")
     assert np.array_equal(start.collections[1].get_offsets(), q[0])  # type: ignore[attr-defined]
+    paths = next(ax for ax in fig.axes if ax.get_title().startswith("trajectories"))
+    segments = paths.collections[0].get_segments()                 # type: ignore[attr-defined]
+    assert len(segments) == q.shape[1]                              # one path per agent
+    for i, seg in enumerate(segments):                              # from the start to the end
+        assert np.array_equal(seg[0], q[0, i])
+        assert np.array_equal(seg[-1], q[-1, i])
+        assert len(seg) <= figure.MAX_POINTS + 1
 
 
 def test_plot_writes_where_asked_and_unicycles_get_their_headings(
@@ -135,3 +142,31 @@ def test_the_recording_opens_on_the_figures_layout(fig2_run: tuple[Path, str]) -
     assert views == {"swarm": "/world", "V": "/metrics/V",
                      "min distance [m]": "/metrics/min_distance",
                      "max speed [m/s]": "/metrics/max_speed"}
+
+
+def test_a_run_dir_without_ticks_or_series_gets_a_one_line_reason(
+        fig2_run: tuple[Path, str], tmp_path: Path, zswarm: Zswarm) -> None:
+    src, _ = fig2_run
+    with np.load(src / "trajectory.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    for case, change, says in [
+            ("empty", {k: v[:0] for k, v in arrays.items() if k in ("t", "q", "theta")},
+             "no ticks recorded"),
+            ("old", None, "has no V, min_distance, max_speed series")]:
+        run = tmp_path / case
+        run.mkdir()
+        (run / "report.json").write_text((src / "report.json").read_text())
+        kept = ({**arrays, **change} if change is not None else
+                {k: v for k, v in arrays.items() if k not in ("V", "min_distance", "max_speed")})
+        np.savez(run / "trajectory.npz", **kept)
+        with pytest.raises(ValueError, match=says):
+            figure.figure(run)
+        r = zswarm.run("plot", str(run))
+        assert r.returncode == 2
+        assert len(r.stderr.strip().splitlines()) == 1
+        assert says in r.stderr
+    r = zswarm.run("plot", str(src), "--out", str(tmp_path / "no" / "such" / "dir" / "f.png"))
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        f"zswarm: plot: cannot write {tmp_path / 'no' / 'such' / 'dir' / 'f.png'}: "
+        "No such file or directory"]

@@ -10,6 +10,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -59,7 +60,7 @@ def test_the_sign_follows_the_clamped_turn() -> None:
     assert control.unicycle(f, theta, 0.0) == control.unicycle(f, theta)   # dt 0: law (14)
 
 
-@given(fx=component, fy=component, theta=angle, dt=st.floats(1e-4, 0.5),
+@given(fx=component, fy=component, theta=angle, dt=st.floats(1e-4, 3.0),
        max_speed=st.sampled_from([0.0, 0.3, 1.0]), max_turn_rate=st.sampled_from([0.0, 0.5, 2.0]))
 def test_a_held_command_never_raises_v_to_first_order(
         fx: float, fy: float, theta: float, dt: float, max_speed: float,
@@ -143,3 +144,51 @@ def test_random_unicycle_swarms_keep_v_within_the_bound_and_pass(seed: int) -> N
     assert failed <= {"converged"}, report["checks"]
     assert report["checks"]["lyapunov_nonincreasing"]["value"] <= 1e-9 * max(1.0, v[0])
     assert v[-1] < v[0]
+
+
+def _crossing_swarm(folder: Path) -> Scenario:
+    """7 unicycles (a ring and one chord) whose headings cross the perpendicular to f early on:
+    with v's sign from θ its V rose by up to 1.6e-4 in a step (README "Unicycles in sampled
+    time")."""
+    rng = np.random.default_rng(4)
+    path = folder / "crossing.toml"
+    path.write_text(f"""
+name = "crossing"
+kinematics = "unicycle"
+seed = 4
+[graph]
+edges = [[0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [5, 6], [6, 0], [0, 3]]
+[agents]
+count = 7
+random = {{ box = [-1.2, 1.2], min_separation = 0.4 }}
+headings = {[round(x, 6) for x in rng.uniform(-math.pi, math.pi, 7).tolist()]}
+[potential]
+kind = "log_barrier"
+d = 0.8
+k = 0.03
+[run]
+mode = "lockstep"
+dt = 0.01
+duration = 10.0
+max_speed = 1.0
+max_turn_rate = 2.0
+[checks]
+min_distance = 0.05
+converged_speed = 1.0
+""")
+    return load_scenario(path)
+
+
+def test_the_report_fails_a_swarm_that_takes_vs_sign_from_theta(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    sc = _crossing_swarm(tmp_path)
+    good = build_report(sc, simulate(sc), "batch", wall_s=0.0)["checks"]
+    assert good["lyapunov_nonincreasing"]["passed"], good
+    import world.sim
+    paper = control.robot_command
+    monkeypatch.setattr(world.sim, "robot_command",
+                        lambda u, th, kin, vmax, wmax, dt: paper(u, th, kin, vmax, wmax, 0.0))
+    traj = simulate(sc)
+    assert metrics.first_order_rise(traj.q, sc.edges, sc.potential).max() > 1e-6
+    bad = build_report(sc, traj, "batch", wall_s=0.0)["checks"]["lyapunov_nonincreasing"]
+    assert not bad["passed"], bad

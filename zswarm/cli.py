@@ -1,7 +1,7 @@
 """The ``zswarm`` command.
 
     zswarm run SCENARIO [--out DIR] [--mode lockstep|realtime]   the swarm as processes
-    zswarm simulate SCENARIO --out DIR                           the batch simulator
+    zswarm simulate SCENARIO --out DIR [--integrator radau]      the batch simulator
     zswarm plot RUN_DIR [--out FILE.png]                         a run's figure
     zswarm router [--listen ENDPOINT ...] [--config FILE]        a zenoh router
     zswarm agent|leader|world|observer SCENARIO ... --connect E  one process, by hand
@@ -112,15 +112,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     os.environ.setdefault("CI", "1")               # rerun: no telemetry (see observer)
     from observer.recorder import Recorder, write_report, write_trajectory
     from observer.report import Series, build_report
-    from world.sim import simulate
+    from world import ode, sim
 
     scenario = _load(args)
-    warn_stiffness(scenario)
+    radau = args.integrator == "radau"
+    if radau:
+        ode.require_scipy()                        # one line saying how to install it
+    else:
+        warn_stiffness(scenario)                   # about the discrete-time loop's dt
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    traj = simulate(scenario)
+    traj = ode.integrate(scenario) if radau else sim.simulate(scenario)
     series = Series.of(scenario, traj)
     report = build_report(scenario, traj, "batch", wall_s=traj.wall_s, series=series)
+    report["integrator"] = args.integrator         # euler: world.sim; radau: world.ode
     write_trajectory(out / "trajectory.npz", traj, series)
     write_report(out / "report.json", report)
     rec = Recorder(scenario, out / "run.rrd")
@@ -144,7 +149,7 @@ def _write_figure(out: Path) -> None:
         return
     try:
         print(f"figure: {figure.write_figure(out)}")
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, KeyError) as exc:
         print(f"zswarm: figure: {exc}", file=sys.stderr)
 
 
@@ -159,8 +164,11 @@ def cmd_plot(args: argparse.Namespace) -> int:
         print(f"figure: {figure.write_figure(run_dir, args.out)}")
     except figure.PlotUnavailable as exc:
         raise UsageError(f"plot needs matplotlib: {exc}") from None
-    except ValueError as exc:
+    except (ValueError, KeyError) as exc:
         raise UsageError(f"plot: {exc}") from None
+    except OSError as exc:
+        raise UsageError(f"plot: cannot write {args.out or run_dir / 'figure.png'}: "
+                         f"{exc.strerror}") from None
     return 0
 
 
@@ -585,6 +593,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario")
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
+    s.add_argument("--integrator", choices=["euler", "radau"], default="euler",
+                   help="euler: the sampled loop the processes run, q += u dt (default); "
+                        "radau: the paper's continuous-time loop by scipy's stiff Radau, "
+                        "sampled every run.dt (needs the [ode] extra)")
     _figure_arg(s)
     s.set_defaults(func=cmd_simulate, namespace=None, mode=None)
 
