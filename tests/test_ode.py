@@ -4,8 +4,10 @@ along that closed loop.
 The reference is q' = u(q) with law (5),
 u_i = −2 Σ_{j∈M_i} ρ_ij (q_i − q_j) − Σ_{j∈N_i} (q_i − q_j),
 M_i = every j with ‖q_i − q_j‖ ≤ d, integrated by scipy's Radau (stiff, implicit) at tight
-tolerances. M_i is found here by brute force over all ordered pairs, not through the
-simulator's sensing grid, so the comparison also covers the grid.
+tolerances: ``world.ode.Flow``, the right-hand side of ``zswarm simulate --integrator radau``,
+with its exact Jacobian. Flow finds M_i by brute force over all ordered pairs (up to
+metrics.ALL_PAIRS_MAX agents), not through the simulator's sensing grid, so the comparison also
+covers the grid. (tests/test_integrator.py tests the sampled integration, ``world.ode.integrate``.)
 
 Why agreement is only O(dt): the simulator is a sampled-data loop, q_{k+1} = q_k + u(q_k) dt
 (each agent holds its command over the period), i.e. forward Euler of the continuous flow,
@@ -29,9 +31,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from swarm import graph, metrics
-from swarm.control import single_integrator_swarm
 from swarm.scenario import Scenario, load_scenario
 from swarm.trajectory import Trajectory
+from world.ode import Flow
 from world.sim import simulate
 
 ODE12 = Path(__file__).resolve().parent / "data" / "ode12.toml"
@@ -43,36 +45,15 @@ V_RTOL = 1e-9                    # V may rise along the solution by rounding onl
 SAMPLES_PER_STEP = 8             # dense sampling of the Radau solution inside every step
 
 
-class ClosedLoop:
-    """Right-hand side q' = u(q) of law (5), every sensing pair found by brute force."""
-
-    def __init__(self, scenario: Scenario) -> None:
-        self.scenario = scenario
-        n = scenario.n
-        i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-        off_diag = i != j
-        self.i, self.j = i[off_diag], j[off_diag]      # all N (N − 1) ordered pairs
-        self.d2 = scenario.potential.d ** 2
-
-    def u(self, q: np.ndarray) -> np.ndarray:
-        """u (N, 2) at q (N, 2)."""
-        diff = q[self.i] - q[self.j]
-        within = np.einsum("ij,ij->i", diff, diff) <= self.d2       # j ∈ M_i
-        pairs = np.stack([self.i[within], self.j[within]], axis=1).astype(np.intp)
-        return single_integrator_swarm(q, self.scenario.edges, pairs, self.scenario.potential)
-
-    def __call__(self, _t: float, y: np.ndarray) -> np.ndarray:
-        return self.u(y.reshape(-1, 2)).ravel()
-
-
 @pytest.fixture(scope="module")
 def scenario() -> Scenario:
     return load_scenario(ODE12)
 
 
 @pytest.fixture(scope="module")
-def loop(scenario: Scenario) -> ClosedLoop:
-    return ClosedLoop(scenario)
+def loop(scenario: Scenario) -> Flow:
+    """q' = u(q) of law (5): ode12 has no leader and no saturation."""
+    return Flow(scenario)
 
 
 @pytest.fixture(scope="module")
@@ -81,10 +62,11 @@ def batch(scenario: Scenario) -> Trajectory:
 
 
 @pytest.fixture(scope="module")
-def ode(scenario: Scenario, loop: ClosedLoop, batch: Trajectory) -> Any:
+def ode(scenario: Scenario, loop: Flow, batch: Trajectory) -> Any:
     """The Radau solution over the batch run's horizon, with dense output."""
     sol = solve_ivp(loop, (0.0, float(batch.t[-1])), scenario.positions.ravel(),
-                    method="Radau", rtol=RTOL, atol=ATOL, dense_output=True)
+                    method="Radau", rtol=RTOL, atol=ATOL, jac=loop.jacobian,
+                    dense_output=True)
     assert sol.success, sol.message
     return sol
 
@@ -111,7 +93,7 @@ def test_ode12_is_the_intended_case(scenario: Scenario, batch: Trajectory) -> No
 
 
 def test_batch_simulator_agrees_with_continuous_closed_loop(
-        scenario: Scenario, loop: ClosedLoop, batch: Trajectory, ode: Any) -> None:
+        scenario: Scenario, loop: Flow, batch: Trajectory, ode: Any) -> None:
     q_ode = _final(ode, scenario.n)
     # both have converged: the comparison is between two equilibria, not two moving states
     assert metrics.max_speed(loop.u(q_ode)) < scenario.checks.converged_speed
@@ -140,7 +122,7 @@ def test_batch_simulator_error_is_first_order_in_dt(
 
 
 def test_ode_center_fixed_and_lyapunov_nonincreasing(
-        scenario: Scenario, loop: ClosedLoop, ode: Any) -> None:
+        scenario: Scenario, loop: Flow, ode: Any) -> None:
     """Lemma 3, Lemma 2 and Theorem 1 / eq. (6) along the continuous solution: the centre
     does not move, no pair collides, V never rises, and it falls by exactly 2 ∫ ‖u‖² dt
     (V' = −2 ‖u‖²)."""
