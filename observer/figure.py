@@ -80,8 +80,8 @@ def figure(run_dir: Path) -> Any:
     goal = report.get("goal")
 
     fig = Figure(figsize=FIGURE_INCHES, dpi=FIGURE_DPI)
-    grid = fig.add_gridspec(2, 3, height_ratios=[2.2, 1.0], left=0.06, right=0.98,
-                            bottom=0.06, top=0.93, wspace=0.25, hspace=0.25)
+    grid = fig.add_gridspec(2, 3, height_ratios=[2.2, 1.0], left=0.07, right=0.98,
+                            bottom=0.06, top=0.93, wspace=0.32, hspace=0.25)
     start_ax = fig.add_subplot(grid[0, 0])
     path_ax = fig.add_subplot(grid[0, 1:])
     v_ax, d_ax, s_ax = (fig.add_subplot(grid[1, i]) for i in range(3))

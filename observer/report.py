@@ -177,7 +177,9 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     leader_info: dict[str, Any] = {}
     lead = scenario.leader
     if lead is None:
-        if lockstep and not saturation:
+        # Lemma 3 (symmetric, simultaneous single-integrator updates): a unicycle moves along
+        # its heading, not along −f, so the centre of unicycles drifts
+        if lockstep and not saturation and traj.kinematics != "unicycle":
             checks["center_fixed"] = _check(center_drift <= CENTER_DRIFT_LIMIT, center_drift,
                                             CENTER_DRIFT_LIMIT)
     else:

@@ -192,3 +192,14 @@ def test_the_report_fails_a_swarm_that_takes_vs_sign_from_theta(
     assert metrics.first_order_rise(traj.q, sc.edges, sc.potential).max() > 1e-6
     bad = build_report(sc, traj, "batch", wall_s=0.0)["checks"]["lyapunov_nonincreasing"]
     assert not bad["passed"], bad
+
+
+def test_unsaturated_unicycles_get_no_center_check(tmp_path: Path) -> None:
+    """Lemma 3 (a fixed centre) is for single integrators: unicycles move along their headings,
+    so even unsaturated ones move their centre, and the report does not judge it."""
+    sc = _crossing_swarm(tmp_path).with_run(duration=3.0, max_speed=0.0, max_turn_rate=0.0)
+    traj = simulate(sc)
+    assert not traj.saturated.any()
+    report = build_report(sc, traj, "batch", wall_s=0.0)
+    assert "center_fixed" not in report["checks"]
+    assert report["center_drift"] > 1e-3                  # it would have failed (limit 1e-9)
