@@ -205,17 +205,15 @@ def ring_rest_spacing(n: int, d: float = 0.6, k: float = 0.02) -> float:
     neighbours and second neighbours (bisection on the mean radial speed, to 1e-15 m)."""
     import numpy as np
 
-    from swarm.control import single_integrator_swarm
-    from swarm.pairs import ordered_pairs
+    from swarm.metrics import equilibrium_field
     from swarm.potentials import Potential
 
     pot = Potential("log_barrier", d, k)
     edges = np.array([[i, (i + 1) % n] for i in range(n)])
 
-    def outward(spacing: float) -> float:
+    def outward(spacing: float) -> float:          # mean radial speed of law (5): −f·q
         q = circle(n, spacing)
-        u = single_integrator_swarm(q, edges, ordered_pairs(q, d), pot)
-        return float(np.mean(np.einsum("ij,ij->i", u, q)))
+        return -float(np.mean(np.einsum("ij,ij->i", equilibrium_field(q, edges, pot), q)))
 
     lo, hi = 0.05 * d, d               # pushed out when too close, pulled in when too far
     if not outward(lo) > 0 > outward(hi):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -15,6 +15,9 @@ import rerun.blueprint as rrb
 
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from observer.report import Series
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -165,12 +168,12 @@ def _segments(strips: FloatArray) -> Any:
     return pa.ListArray.from_arrays(offsets, points, type=datatype)
 
 
-def write_trajectory(path: Path, traj: Trajectory, series: Any = None) -> None:
+def write_trajectory(path: Path, traj: Trajectory, series: Series | None = None) -> None:
     """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive, stale, held,
-    late, kinematics); with ``series`` (observer.report.Series) also the per-tick V,
-    min_distance and max_speed that the report judged and the figure draws."""
+    late, kinematics); with ``series`` also the per-tick V, min_distance and max_speed that
+    the report judged and the figure draws."""
     tmp = path.with_suffix(".tmp.npz")
-    extra = ({} if series is None else
+    extra: dict[str, Any] = ({} if series is None else
              {"V": series.v, "min_distance": series.dmin, "max_speed": series.speed})
     # not compressed: positions and commands are noise to zlib (64 -> 85 MB at 10^5 agents
     # and 21 ticks, for 2.9 s of compression), and loading is faster

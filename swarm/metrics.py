@@ -18,10 +18,10 @@ from swarm.control import single_integrator_swarm
 from swarm.potentials import Potential
 
 __all__ = ["ALL_PAIRS_MAX", "beta_max", "center", "close_betas", "diameter_squared",
-           "distance_and_lyapunov", "distance_and_lyapunov_series", "equilibrium_residual",
-           "first_order_rise", "lyapunov", "lyapunov_series", "max_speed", "min_pair_distance",
-           "min_pair_distance_series", "pair_betas", "sampling_rise_bound", "size_bound",
-           "speeds", "stiffness"]
+           "distance_and_lyapunov", "distance_and_lyapunov_series", "equilibrium_field",
+           "equilibrium_residual", "first_order_rise", "lyapunov", "lyapunov_series",
+           "max_speed", "min_pair_distance", "min_pair_distance_series", "pair_betas",
+           "sampling_rise_bound", "size_bound", "speeds", "stiffness"]
 
 # Up to this many bodies every pair is formed (N (N − 1) / 2 = 8128 of them, all ticks at once
 # in one array); beyond it, a cell list. Both are exact; tests hold them equal.
@@ -253,15 +253,20 @@ def first_order_rise(q: FloatArray, edges: IntArray, potential: Potential) -> Fl
     one computed here (lockstep: every member acts on the tick's exact poses)."""
     out = np.zeros(max(len(q) - 1, 0))
     for k in range(len(q) - 1):
-        f = -single_integrator_swarm(q[k], edges, pairs.ordered_pairs(q[k], potential.d),
-                                     potential)
-        c = 2.0 * np.einsum("ij,ij->i", f, q[k + 1] - q[k])
+        c = 2.0 * np.einsum("ij,ij->i", equilibrium_field(q[k], edges, potential),
+                            q[k + 1] - q[k])
         out[k] = float(c[c > 0].sum())
     return out
 
 
+def equilibrium_field(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:
+    """f_i = ((L + 2 R₂) q)_i for every agent (N, 2) [m/s], every pair within d: ∇V / 2, the
+    negative of law (5)'s command before saturation."""
+    return -single_integrator_swarm(q, edges, pairs.ordered_pairs(q, potential.d), potential)
+
+
 def equilibrium_residual(q: FloatArray, edges: IntArray, potential: Potential) -> FloatArray:
-    """‖f_i‖ = ‖((L + 2 R₂) q)_i‖ for every agent (N,) [m/s]: zero exactly at the equilibria
-    of Theorems 1 and 5 (every pair within d)."""
-    u = single_integrator_swarm(q, edges, pairs.ordered_pairs(q, potential.d), potential)
-    return np.asarray(np.sqrt((u * u).sum(axis=1)), dtype=np.float64)
+    """‖f_i‖ for every agent (N,) [m/s] (:func:`equilibrium_field`): zero exactly at the
+    equilibria of Theorems 1 and 5."""
+    f = equilibrium_field(q, edges, potential)
+    return np.asarray(np.sqrt((f * f).sum(axis=1)), dtype=np.float64)

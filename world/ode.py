@@ -50,14 +50,13 @@ import numpy as np
 import numpy.typing as npt
 
 from swarm import metrics
-from swarm.control import robot_command
 from swarm.errors import UsageError
 from swarm.goals import GoalPlan
 from swarm.pairs import ordered_pairs
 from swarm.scenario import Leader, Scenario
 from swarm.trajectory import Trajectory
 from world.kinematics import wrap_all
-from world.sim import swarm_command
+from world.sim import swarm_command, unicycle_rows
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -208,14 +207,7 @@ class Flow:
         """Every unicycle's (v [m/s], ω [rad/s]) (N, 2) of laws (14)-(15) with v's sign at θ
         (the continuous-time law), and the saturation flags (N,)."""
         u = swarm_command(self._free, q, plan, self.pairs(q))[0]
-        run = self.scenario.run
-        out = np.empty((self.n, 2))
-        sat = np.zeros(self.n, dtype=bool)
-        for i in range(self.n):
-            cmd, wz, sat[i] = robot_command(u[i], float(theta[i]), "unicycle", run.max_speed,
-                                            run.max_turn_rate, 0.0)
-            out[i] = (cmd[0], wz)
-        return out, sat
+        return unicycle_rows(self.scenario, u, theta, 0.0)
 
     def command(self, q: FloatArray, theta: FloatArray,
                 plan: GoalPlan | None) -> tuple[FloatArray, BoolArray]:

@@ -54,20 +54,30 @@ def unicycle_command(scenario: Scenario, q: FloatArray, theta: FloatArray,
     grid = SpatialGrid(q, scenario.potential.d)
     nbrs = scenario.neighbours()
     lead = scenario.leader
-    run = scenario.run
-    out = np.zeros((len(q), 2))
-    sat = np.zeros(len(q), dtype=bool)
+    u = np.empty((len(q), 2))
     for i in range(len(q)):
         offsets = grid.offsets(i)
         if lead is not None and plan is not None and i == lead.agent_id:
-            u = leader_command(plan, q[i], offsets if lead.avoid else np.zeros((0, 2)),
-                               scenario.potential, avoid=lead.avoid)
+            u[i] = leader_command(plan, q[i], offsets if lead.avoid else np.zeros((0, 2)),
+                                  scenario.potential, avoid=lead.avoid)
         else:
             nbr_q = np.array([[q[j, 0], q[j, 1]] for j in nbrs[i]]).reshape(-1, 2)
-            u = single_integrator(np.array([q[i, 0], q[i, 1]]), nbr_q, offsets,
-                                  scenario.potential)
-        cmd, wz, sat[i] = robot_command(u, float(theta[i]), "unicycle", run.max_speed,
-                                        run.max_turn_rate, run.dt)
+            u[i] = single_integrator(np.array([q[i, 0], q[i, 1]]), nbr_q, offsets,
+                                     scenario.potential)
+    return unicycle_rows(scenario, u, theta, scenario.run.dt)
+
+
+def unicycle_rows(scenario: Scenario, u: FloatArray, theta: FloatArray,
+                  dt: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """Laws (14)-(15) robot by robot from the law's commands u (N, 2) [m/s] and headings θ
+    (N,): (v, ω) (N, 2) and saturation flags (N,). ``dt`` is the period the command is held
+    for (v's sign from the heading over it); 0 is the paper's continuous-time law."""
+    run = scenario.run
+    out = np.zeros((len(u), 2))
+    sat = np.zeros(len(u), dtype=bool)
+    for i in range(len(u)):
+        cmd, wz, sat[i] = robot_command(u[i], float(theta[i]), "unicycle", run.max_speed,
+                                        run.max_turn_rate, dt)
         out[i] = (cmd[0], wz)
     return out, sat
 
