@@ -60,7 +60,7 @@ clean stop), then after 20 s SIGKILL for its group and every process with NS.
 
 Sizes are interleaved round robin over ``--rounds``; the tables give medians. "The knee" is
 the largest N whose world kept >= 99 % of ticks on time and gave >= 99 % of robot-ticks a
-fresh command (issue 12's overload rule, observer/report.py OVERLOAD_SHARE), medians.
+fresh command (issue 12's overload rule, swarm/trajectory.py OVERLOAD_SHARE), medians.
 Each run also records the CPU time other processes used meanwhile (not re-run).
 Numbers only: nothing here asserts a speed.
 """

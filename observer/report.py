@@ -11,17 +11,13 @@ import numpy as np
 from swarm import graph, metrics
 from swarm.goals import GoalPlan
 from swarm.scenario import Scenario
-from swarm.trajectory import Trajectory
+from swarm.trajectory import OVERLOAD_SHARE, Trajectory
 
 # V may rise by rounding only: relative tolerance of the Lyapunov check (lockstep).
 LYAPUNOV_RTOL_LOCKSTEP = 1e-9
 # realtime: agents act on data up to a period old, so V may rise slightly between samples.
 LYAPUNOV_RTOL_REALTIME = 1e-3
 CENTER_DRIFT_LIMIT = 1e-9  # [m], Lemma 3 in lockstep
-# A realtime run is overloaded when more than this share of its live robot-ticks were held for
-# a late command, or of its ticks ran over a period late: a machine that holds the rate gives
-# at least 99 % of robot-ticks a fresh command and keeps at least 99 % of ticks on time.
-OVERLOAD_SHARE = 0.01
 
 
 def lyapunov_series(scenario: Scenario, traj: Trajectory) -> np.ndarray:

@@ -7,9 +7,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Trajectory"]
+__all__ = ["OVERLOAD_SHARE", "Trajectory"]
 
 FloatArray = npt.NDArray[np.float64]
+
+# A realtime run is overloaded when more than this share of its live robot-ticks were held for
+# a late command, or of its ticks ran over a period late: a machine that holds the rate gives
+# at least 99 % of robot-ticks a fresh command and keeps at least 99 % of ticks on time. The
+# report judges the whole run by it, the world each second of it (its warning line).
+OVERLOAD_SHARE = 0.01
 
 
 @dataclass

@@ -55,6 +55,7 @@ from swarm.drops import DropCounter
 from swarm.errors import Rejected, UsageError
 from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
+from swarm.trajectory import OVERLOAD_SHARE
 from world.plant import Plant, SimPlant
 from world.sensing import SpatialGrid
 from world.state import StateWriter, WorldState, snapshot
@@ -67,7 +68,6 @@ MAX_LAG_TICKS = 5     # realtime: a command answering odometry older than this i
 # the bridge's own p99 command -> pose round trip (BENCHMARKS.md), so that the normal latency
 # of real robots does not hold them
 BRIDGE_MIN_LAG_S = 0.1
-OVERLOAD_SHARE = 0.05  # a second with this share of robot-ticks held gets a warning line
 SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
                       # restarts its clock from now instead of bursting the missed ticks
 RESUME_WAIT_S = 5.0   # [s] a resumed world waits at most this long for its subscribers
@@ -484,6 +484,7 @@ class WorldNode:
                  self.tick / wall if wall > 0 else 0.0)
         self._plant.stop_all()                     # the run is over: every robot to zero
         if self.mode == "realtime":
+            self._judge_window(time.monotonic())
             log.info("world: the watchdog stopped a robot %d times, %d of them for one tick",
                      self.watchdog_stops, self.brief_stops)
             o = self.overload
@@ -639,8 +640,7 @@ class WorldNode:
 
     def _count_overload(self, live: int, lagging: npt.NDArray[np.bool_], now: float) -> None:
         """Count this tick's held robots among the ``live`` ones (alive, commanding since the
-        start); a warning line when over a second at least OVERLOAD_SHARE of the robot-ticks
-        were held (at most one a second)."""
+        start), and judge the second they close."""
         held = int(self._held.sum())
         o = self.overload
         o["robot_ticks"] += live
@@ -650,9 +650,15 @@ class WorldNode:
         w = self._window
         w[0] += live
         w[1] += held
-        if now - w[2] < 1.0:
-            return
-        if w[0] and w[1] >= OVERLOAD_SHARE * w[0]:
+        if now - w[2] >= 1.0:
+            self._judge_window(now)
+
+    def _judge_window(self, now: float) -> None:
+        """A warning line when more than OVERLOAD_SHARE of the window's robot-ticks were held
+        (the report's bound for the whole run, so an overloaded run has at least one: the
+        windows cover every tick, the last one judged at the end of the run)."""
+        w = self._window
+        if w[0] and w[1] > OVERLOAD_SHARE * w[0]:
             log.warning("world: overloaded: robots held for a late command on %.1f %% of "
                         "robot-ticks over the last %.1f s (tick %d)", 100.0 * w[1] / w[0],
                         now - w[2], self.tick)
