@@ -1,5 +1,7 @@
-"""Scenario files (TOML), validated strictly: an unknown key or a bad value is a
-:class:`ScenarioError` whose one-line message names the file and the field.
+"""Scenario files and agent configs (TOML): their schemas, as msgspec Structs, and the checks
+across fields that a schema cannot state (links against the agent count, the leader, the random
+placement, the run's length). A bad file is a :class:`ScenarioError` whose one-line message
+names the file and the field; msgspec's own messages are put in those words.
 
 Schema (docs/architecture.md, "Scenario schema"): top level ``name``, ``namespace``,
 ``kinematics``, ``seed``; tables ``[graph]``, ``[agents]``, ``[potential]``, ``[leader]``,
@@ -9,14 +11,18 @@ Schema (docs/architecture.md, "Scenario schema"): top level ``name``, ``namespac
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import operator
 import re
+import sys
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Self
+from typing import Annotated, Any, Literal, Self, TypeVar, get_args
 
+import msgspec
 import numpy as np
 import numpy.typing as npt
 
@@ -29,12 +35,11 @@ __all__ = ["AgentConfig", "Checks", "Leader", "RunConfig", "Scenario", "load_age
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
+T = TypeVar("T")
 
 # Far beyond any run (a day at 1 kHz); the batch simulator and the observer hold every tick,
 # so a duration of 1e300 s must be refused here, not fail there with a traceback.
 MAX_TICKS = 10**8
-
-_NAMESPACE = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
 
 
 @dataclass(frozen=True)
@@ -83,10 +88,9 @@ class _Overrides:
         return dataclasses.replace(self, **changes)  # type: ignore[type-var]
 
     def with_run(self, **changes: Any) -> Self:
-        """A copy with ``[run]`` fields overridden, validated."""
-        run = dataclasses.replace(self.run, **changes)
-        _check_run(run, self.source)
-        return dataclasses.replace(self, run=run)  # type: ignore[type-var]
+        """A copy with ``[run]`` fields overridden, validated as the file's ``[run]`` is."""
+        run = _convert(dataclasses.asdict(self.run) | changes, _Run, self.source, "run")
+        return dataclasses.replace(self, run=_run_config(run, self.source))  # type: ignore[type-var]
 
 
 @dataclass(frozen=True)
@@ -126,7 +130,6 @@ class Scenario(_Overrides):
                            source=f"{self.source} (agent {agent_id})")
 
 
-
 @dataclass(frozen=True)
 class AgentConfig(_Overrides):
     """One member's part of a scenario (``zswarm scenario agent-config``): its id, its
@@ -162,205 +165,214 @@ def _toml_str(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-class _Table:
-    """Reads one TOML table, tracking which keys were used so unknown ones are errors."""
-
-    def __init__(self, data: Mapping[str, Any], where: str, source: str) -> None:
-        if not isinstance(data, Mapping):
-            raise ScenarioError(f"{source}: {where}: must be a table, got {type(data).__name__}")
-        self.data, self.where, self.source = data, where, source
-        self.used: set[str] = set()
-
-    def name(self, key: str) -> str:
-        return f"{self.where}.{key}" if self.where else key
-
-    def fail(self, key: str, why: str) -> ScenarioError:
-        return ScenarioError(f"{self.source}: {self.name(key)}: {why}")
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def get(self, key: str, check: Callable[[Any], Any], default: Any = ...) -> Any:
-        self.used.add(key)
-        if key not in self.data:
-            if default is ...:
-                raise self.fail(key, "missing")
-            return default
-        try:
-            return check(self.data[key])
-        except (TypeError, ValueError) as exc:
-            raise self.fail(key, str(exc)) from None
-
-    def table(self, key: str, required: bool = False) -> _Table | None:
-        self.used.add(key)
-        if key not in self.data:
-            if required:
-                raise self.fail(key, "missing table")
-            return None
-        return _Table(self.data[key], self.name(key), self.source)
-
-    def done(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            raise self.fail(unknown[0], "unknown key")
+# Values of the schemas. msgspec takes an int for a float, never a bool for a number; it refuses
+# nan against any bound and inf against the largest float, so these floats are finite.
+_BIG = sys.float_info.max
+_Finite = Annotated[float, msgspec.Meta(ge=-_BIG, le=_BIG)]
+_Positive = Annotated[float, msgspec.Meta(gt=0, le=_BIG)]
+_NonNegative = Annotated[float, msgspec.Meta(ge=0, le=_BIG)]
+_Point = tuple[_Finite, _Finite]                       # [x, y] [m]
+_Kinematics = Literal["single_integrator", "unicycle"]
+_Namespace = Annotated[str, msgspec.Meta(
+    pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*\Z",  # \Z: $ accepts a trailing newline
+    description="key chunks of letters, digits, '_' or '-', separated by '/'")]
 
 
-def _real(v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise TypeError(f"must be a number, got {type(v).__name__} {v!r}")
-    if not math.isfinite(v):
-        raise ValueError(f"must be finite, got {v!r}")
-    return float(v)
+class _Schema(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """A TOML table: an unknown key is an error; None is a key not given (TOML has no null)."""
 
 
-def _positive(v: Any) -> float:
-    x = _real(v)
-    if x <= 0:
-        raise ValueError(f"must be > 0, got {v!r}")
-    return x
+class _Run(_Schema):
+    """``[run]``, of a scenario and of an agent config."""
+
+    mode: Literal["lockstep", "realtime"] = RunConfig.mode
+    dt: _Positive = RunConfig.dt
+    duration: _Positive = RunConfig.duration
+    max_speed: _NonNegative = RunConfig.max_speed
+    max_turn_rate: _NonNegative = RunConfig.max_turn_rate
 
 
-def _nonneg(v: Any) -> float:
-    x = _real(v)
-    if x < 0:
-        raise ValueError(f"must be >= 0, got {v!r}")
-    return x
+class _Checks(_Schema):
+    min_distance: _NonNegative = Checks.min_distance
+    converged_speed: _Positive = Checks.converged_speed
 
 
-def _int(v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise TypeError(f"must be an integer, got {type(v).__name__} {v!r}")
-    return v
+class _Leader(_Schema):
+    """``[leader]``; its checks against the agents and each other are :func:`_leader`'s."""
+
+    id: int
+    mode: Literal["goal", "stationary"] = Leader.mode
+    goal: _Point | None = None
+    waypoints: list[_Point] | None = None
+    epsilon: _Positive = Leader.epsilon
+    avoid: bool = Leader.avoid
 
 
-def _str(v: Any) -> str:
-    if not isinstance(v, str):
-        raise TypeError(f"must be a string, got {type(v).__name__} {v!r}")
-    return v
+class _Potential(_Schema):
+    """``[potential]``: ``k`` or ``h`` by kind (:func:`_potential`)."""
+
+    kind: Literal["log_barrier", "paper"]
+    d: _Positive                                        # sensing radius [m]
+    k: _Positive | None = None                          # log_barrier's gain [m²]
+    h: _Positive | None = None                          # paper's (1 if not given)
 
 
-def _bool(v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise TypeError(f"must be true or false, got {v!r}")
-    return v
+class _Placement(_Schema):
+    """``[agents.random]``: ``count`` agents uniform in a square, at least apart."""
+
+    box: _Point                                         # [low, high] of both axes [m]
+    min_separation: _Positive                           # [m]
 
 
-def _choice(*options: str) -> Callable[[Any], str]:
-    def check(v: Any) -> str:
-        s = _str(v)
-        if s not in options:
-            raise ValueError(f"must be one of {', '.join(map(repr, options))}, got {s!r}")
-        return s
-    return check
+class _Agents(_Schema):
+    """``[agents]``: positions, or a count placed at random."""
+
+    positions: list[_Point] | None = None               # or count and random
+    count: int | None = None
+    random: _Placement | None = None
+    headings: Any = None                # N angles [rad]: checked once N is known (_headings)
 
 
-def _point(v: Any) -> tuple[float, float]:
-    if not isinstance(v, list) or len(v) != 2:
-        raise TypeError(f"must be a pair [x, y], got {v!r}")
-    return (_real(v[0]), _real(v[1]))
+class _Graph(_Schema):
+    """``[graph]``: edges, or a kind and that kind's own keys (:func:`_edges`)."""
+
+    edges: list[tuple[int, int]] | None = None          # or kind
+    kind: Literal["path", "ring", "star", "complete", "random"] | None = None
+    p: _Positive | None = None                          # random: 0.5 if not given
+    connected: bool | None = None                       # random: true if not given
+    centre: int | None = None                           # star: 0 if not given
 
 
-def _points(v: Any) -> list[tuple[float, float]]:
-    if not isinstance(v, list):
-        raise TypeError(f"must be a list of [x, y] pairs, got {type(v).__name__}")
-    out = []
-    for k, p in enumerate(v):
-        try:
-            out.append(_point(p))
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"[{k}] {exc}") from None
-    return out
+class _ScenarioFile(_Schema):
+    name: str
+    agents: _Agents
+    graph: _Graph
+    potential: _Potential
+    namespace: _Namespace = "zswarm"
+    kinematics: _Kinematics = "single_integrator"
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 0        # numpy's default_rng refuses a negative
+    leader: _Leader | None = None
+    run: _Run = msgspec.field(default_factory=_Run)
+    checks: _Checks = msgspec.field(default_factory=_Checks)
 
 
-def _check_run(run: RunConfig, source: str) -> None:
-    if run.mode not in ("lockstep", "realtime"):
-        raise ScenarioError(f"{source}: run.mode: must be 'lockstep' or 'realtime', "
-                            f"got {run.mode!r}")
-    for key in ("dt", "duration"):
-        v = getattr(run, key)
-        if not (math.isfinite(v) and v > 0):
-            raise ScenarioError(f"{source}: run.{key}: must be > 0, got {v!r}")
+class _AgentFile(_Schema):
+    """An agent config file (:meth:`AgentConfig.to_toml`)."""
+
+    agent_id: Annotated[int, msgspec.Meta(ge=0)]
+    neighbours: list[int]
+    potential: _Potential
+    namespace: _Namespace = "zswarm"
+    kinematics: _Kinematics = "single_integrator"
+    run: _Run = msgspec.field(default_factory=_Run)
+
+
+def _convert(data: Any, schema: type[T], source: str, where: str = "") -> T:
+    """``data`` as ``schema``, or the :class:`ScenarioError` of its first bad or unknown field;
+    ``where`` is the field of ``data`` in the file, if it is not all of it."""
+    try:
+        return msgspec.convert(data, schema)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{source}: {_why(str(exc), data, schema, where)}") from None
+
+
+_PATH = re.compile(r"\.(\w+)|\[(\d+)\]")                 # msgspec's $.agents.positions[1][0]
+_EXPECTED = re.compile(r"Expected `(\w+)(?: \| null)?`(.*)")
+_SCALARS = {"float": "must be a number", "int": "must be an integer", "str": "must be a string"}
+_POINT_LISTS = ("agents.positions", "leader.waypoints")  # a bad point is named by its index
+# msgspec says "Expected `array`" of a list and of a pair alike
+_LISTS = {"agents.positions": "must be a list of [x, y] pairs, got {type}",
+          "leader.waypoints": "must be a list of [x, y] pairs, got {type}",
+          "graph.edges": "must be a list of [i, j] pairs",
+          "neighbours": "must be a list of agent ids"}
+
+
+def _why(message: str, data: Any, schema: Any, where: str) -> str:
+    """``field: why`` for msgspec's ``message``, e.g. ``run.dt: must be a number, got str 'x'``
+    for ``Expected `float`, got `str` - at `$.dt``` (where ``run``)."""
+    what, _, at = message.partition(" - at `$")
+    path: list[Any] = [int(i) if i else key for key, i in _PATH.findall(at)]
+    keys = [p for p in path if isinstance(p, str)]          # the field; any index follows it
+    index = path[len(keys):]
+    name = ".".join(filter(None, [where, *keys]))
+    if m := re.fullmatch(r"Object (contains unknown|missing required) field `(.*)`", what):
+        name = ".".join(filter(None, [name, m[2]]))
+        if m[1] == "contains unknown":
+            return f"{name}: unknown key"
+        table = _field(schema, [*keys, m[2]])
+        is_table = isinstance(table, type) and issubclass(table, msgspec.Struct)
+        return f"{name}: missing table" if is_table else f"{name}: missing"
+    if name == "graph.edges" and index:                     # a bad edge is named whole
+        edge = functools.reduce(operator.getitem, path[:len(keys) + 1], data)
+        return f"{name}[{index[0]}]: must be a pair of agent ids [i, j], got {edge!r}"
+    v = functools.reduce(operator.getitem, path, data)
+    expected = _EXPECTED.fullmatch(what)
+    if what.startswith("Invalid enum value"):
+        why = f"must be one of {', '.join(map(repr, get_args(_field(schema, keys))))}, got {v!r}"
+    elif expected is None:                                  # e.g. an int beyond a float's range
+        why = what[:1].lower() + what[1:]
+    elif expected[1] == "array":
+        why = (_LISTS[name].format(type=type(v).__name__) if name in _LISTS and not index
+               else f"must be a pair [x, y], got {v!r}")
+    elif expected[1] == "object":
+        why = f"must be a table, got {type(v).__name__}"
+    elif expected[1] == "bool":
+        why = f"must be true or false, got {v!r}"
+    elif expected[2].startswith(", got"):
+        why = f"{_SCALARS[expected[1]]}, got {type(v).__name__} {v!r}"
+    elif isinstance(v, float) and not math.isfinite(v):
+        why = f"must be finite, got {v!r}"
+    elif expected[2].startswith(" matching regex"):
+        why = f"must be {get_args(_field(schema, keys))[1].description}, got {v!r}"
+    else:                                                   # a bound: " > 0.0"
+        op, bound = expected[2].split()
+        why = f"must be {op} {float(bound):g}, got {v!r}"
+    return f"{name}: [{index[0]}] {why}" if name in _POINT_LISTS and index else f"{name}: {why}"
+
+
+def _field(schema: Any, keys: Sequence[str]) -> Any:
+    """The type of the field at ``keys`` in the Struct ``schema``, without its ``| None``."""
+    for key in keys:
+        schema = next(f.type for f in msgspec.structs.fields(schema) if f.name == key)
+        if type(None) in get_args(schema):
+            schema = get_args(schema)[0]
+    return schema
+
+
+def _run_config(run: _Run, source: str) -> RunConfig:
+    """The :class:`RunConfig` of ``[run]`` (of a file or of overrides), checked across fields."""
     if run.dt > run.duration:
         raise ScenarioError(f"{source}: run.dt: must not exceed run.duration ({run.duration})")
     if run.duration / run.dt > MAX_TICKS:
         raise ScenarioError(f"{source}: run.duration: {run.duration:g} s at dt {run.dt:g} s is "
                             f"{run.duration / run.dt:.3g} ticks, more than {MAX_TICKS:.0e}")
-    for key in ("max_speed", "max_turn_rate"):
-        v = getattr(run, key)
-        if not (math.isfinite(v) and v >= 0):
-            raise ScenarioError(f"{source}: run.{key}: must be >= 0, got {v!r}")
+    return RunConfig(**msgspec.structs.asdict(run))
 
 
-def _graph(t: _Table, n: int, rng: np.random.Generator) -> IntArray:
-    if t.has("edges") == t.has("kind"):
-        raise t.fail("edges", "give exactly one of graph.edges or graph.kind")
-    if t.has("edges"):
-        raw = t.get("edges", lambda v: v)
-        if not isinstance(raw, list):
-            raise t.fail("edges", "must be a list of [i, j] pairs")
-        pairs = []
-        seen: dict[tuple[int, int], int] = {}
-        for k, e in enumerate(raw):
-            where = f"edges[{k}]"
-            if (not isinstance(e, list) or len(e) != 2
-                    or not all(isinstance(x, int) and not isinstance(x, bool) for x in e)):
-                raise t.fail(where, f"must be a pair of agent ids [i, j], got {e!r}")
-            i, j = e
-            if not (0 <= i < n and 0 <= j < n):
-                raise t.fail(where, f"links agent {i if not 0 <= i < n else j}, "
-                                    f"which does not exist (ids are 0..{n - 1})")
-            if i == j:
-                raise t.fail(where, f"links agent {i} to itself")
-            link = (min(i, j), max(i, j))          # undirected: [1, 0] is the link [0, 1]
-            if link in seen:
-                raise t.fail(where, f"repeats the link of graph.edges[{seen[link]}]")
-            seen[link] = k
-            pairs.append((i, j))
-        t.done()
-        return graph.normalize(pairs)
-    kind = t.get("kind", _choice("path", "ring", "star", "complete", "random"))
-    if kind == "random":
-        p = t.get("p", _positive, 0.5)
-        if p > 1:
-            raise t.fail("p", f"must be <= 1, got {p}")
-        connected = t.get("connected", _bool, True)
-        t.done()
-        try:
-            return graph.random_graph(n, p, rng, connected=connected)
-        except ValueError as exc:
-            raise t.fail("p", str(exc)) from None
-    if kind == "star":
-        centre = t.get("centre", _int, 0)
-        if not 0 <= centre < n:
-            raise t.fail("centre", f"agent {centre} does not exist (ids are 0..{n - 1})")
-        t.done()
-        return graph.star(n, centre)
-    t.done()
-    return {"path": graph.path, "ring": graph.ring, "complete": graph.complete}[kind](n)
-
-
-def _agents(t: _Table, rng: np.random.Generator) -> FloatArray:
-    if t.has("positions") == t.has("count"):
-        raise t.fail("positions", "give exactly one of agents.positions or agents.count")
-    if t.has("positions"):
-        pts = t.get("positions", _points)
-        if len(pts) < 2:
-            raise t.fail("positions", f"needs at least 2 agents, got {len(pts)}")
-        return np.asarray(pts, dtype=np.float64)
-    count = t.get("count", _int)
+def _positions(agents: _Agents, rng: np.random.Generator, source: str) -> FloatArray:
+    if (agents.positions is None) == (agents.count is None):
+        raise ScenarioError(f"{source}: agents.positions: give exactly one of agents.positions "
+                            f"or agents.count")
+    if agents.positions is not None:
+        if len(agents.positions) < 2:
+            raise ScenarioError(f"{source}: agents.positions: needs at least 2 agents, "
+                                f"got {len(agents.positions)}")
+        if agents.random is not None:
+            raise ScenarioError(f"{source}: agents.random: unknown key")
+        return np.asarray(agents.positions, dtype=np.float64)
+    count, r = agents.count, agents.random
+    assert count is not None                                # exactly one was given
     if count < 2:
-        raise t.fail("count", f"needs at least 2 agents, got {count}")
-    r = t.table("random", required=True)
-    assert r is not None
-    box = r.get("box", _point)
-    if box[0] >= box[1]:
-        raise r.fail("box", f"must be [low, high] with low < high, got {list(box)}")
-    sep = r.get("min_separation", _positive)
-    r.done()
-    placed = place_apart(count, box, sep, rng)
+        raise ScenarioError(f"{source}: agents.count: needs at least 2 agents, got {count}")
+    if r is None:
+        raise ScenarioError(f"{source}: agents.random: missing table")
+    if r.box[0] >= r.box[1]:
+        raise ScenarioError(f"{source}: agents.random.box: must be [low, high] with low < high, "
+                            f"got {list(r.box)}")
+    placed = place_apart(count, r.box, r.min_separation, rng)
     if placed is None:
-        raise r.fail("min_separation", f"cannot place {count} agents {sep} m apart in box "
-                                       f"{list(box)}")
+        raise ScenarioError(f"{source}: agents.random.min_separation: cannot place {count} "
+                            f"agents {r.min_separation} m apart in box {list(r.box)}")
     return placed
 
 
@@ -389,52 +401,86 @@ def place_apart(count: int, box: tuple[float, float], sep: float,
     return None
 
 
-def _potential(t: _Table) -> Potential:
-    kind = t.get("kind", _choice("log_barrier", "paper"))
-    d = t.get("d", _positive)
-    if kind == "log_barrier":
-        if t.has("h"):
-            raise t.fail("h", "only for kind = 'paper' (log_barrier uses k)")
-        gain = t.get("k", _positive)
-    else:
-        if t.has("k"):
-            raise t.fail("k", "only for kind = 'log_barrier' (paper uses h)")
-        gain = t.get("h", _positive, 1.0)
-    t.done()
-    return Potential(kind, d, gain)
+def _headings(headings: Any, n: int, source: str) -> FloatArray:
+    if headings is None:
+        return np.zeros(n)
+    if not isinstance(headings, list) or len(headings) != n:
+        raise ScenarioError(f"{source}: agents.headings: must be a list of {n} angles [rad]")
+    return np.asarray(_convert(headings, list[_Finite], source, "agents.headings"))
 
 
-def _leader(t: _Table, n: int) -> Leader:
-    agent_id = t.get("id", _int)
-    if not 0 <= agent_id < n:
-        raise t.fail("id", f"agent {agent_id} does not exist (ids are 0..{n - 1})")
-    mode = t.get("mode", _choice("goal", "stationary"), "goal")
-    goal = t.get("goal", _point, None)
-    waypoints = tuple(t.get("waypoints", _points, []))
-    if goal is not None and waypoints:
-        raise t.fail("waypoints", "give leader.goal or leader.waypoints, not both")
-    if waypoints == () and t.has("waypoints"):
-        raise t.fail("waypoints", "must list at least one [x, y]")
-    if mode == "goal" and goal is None and not waypoints:
-        raise t.fail("goal", "missing (or give leader.waypoints, or mode = 'stationary')")
-    if mode == "stationary" and (goal is not None or waypoints):
-        raise t.fail("mode", "a stationary leader has no goal or waypoints")
-    avoid = t.get("avoid", _bool, False)
-    if mode == "stationary" and avoid:
-        raise t.fail("avoid", "a stationary leader does not move (u = 0), so it cannot avoid")
-    leader = Leader(agent_id, goal, t.get("epsilon", _positive, 0.01), waypoints, mode, avoid)
-    t.done()
-    return leader
+def _edges(g: _Graph, n: int, rng: np.random.Generator, source: str) -> IntArray:
+    if (g.edges is None) == (g.kind is None):
+        raise ScenarioError(f"{source}: graph.edges: give exactly one of graph.edges or "
+                            f"graph.kind")
+    # the keys of another kind (or of any kind, with edges) are unknown keys
+    own = {"random": ("p", "connected"), "star": ("centre",)}.get(g.kind or "", ())
+    for key in ("centre", "connected", "p"):
+        if getattr(g, key) is not None and key not in own:
+            raise ScenarioError(f"{source}: graph.{key}: unknown key")
+    if g.edges is not None:
+        seen: dict[tuple[int, int], int] = {}
+        for k, (i, j) in enumerate(g.edges):
+            where = f"{source}: graph.edges[{k}]"
+            if not (0 <= i < n and 0 <= j < n):
+                raise ScenarioError(f"{where}: links agent {i if not 0 <= i < n else j}, "
+                                    f"which does not exist (ids are 0..{n - 1})")
+            if i == j:
+                raise ScenarioError(f"{where}: links agent {i} to itself")
+            link = (min(i, j), max(i, j))                   # undirected: [1, 0] is [0, 1]
+            if link in seen:
+                raise ScenarioError(f"{where}: repeats the link of graph.edges[{seen[link]}]")
+            seen[link] = k
+        return graph.normalize(g.edges)
+    if g.kind == "random":
+        p, connected = 0.5 if g.p is None else g.p, g.connected is not False
+        if p > 1:
+            raise ScenarioError(f"{source}: graph.p: must be <= 1, got {p}")
+        try:
+            return graph.random_graph(n, p, rng, connected=connected)
+        except ValueError as exc:
+            raise ScenarioError(f"{source}: graph.p: {exc}") from None
+    if g.kind == "star":
+        centre = g.centre or 0
+        if not 0 <= centre < n:
+            raise ScenarioError(f"{source}: graph.centre: agent {centre} does not exist "
+                                f"(ids are 0..{n - 1})")
+        return graph.star(n, centre)
+    assert g.kind is not None                               # exactly one was given
+    return {"path": graph.path, "ring": graph.ring, "complete": graph.complete}[g.kind](n)
 
 
-def _namespace_and_kinematics(top: _Table) -> tuple[str, Any]:
-    namespace = top.get("namespace", _str, "zswarm")
-    if not _NAMESPACE.fullmatch(namespace):  # match() with $ accepts a trailing newline
-        raise top.fail("namespace", f"must be key chunks of letters, digits, '_' or '-', "
-                                    f"separated by '/', got {namespace!r}")
-    kinematics = top.get("kinematics", _choice("single_integrator", "unicycle"),
-                         "single_integrator")
-    return namespace, kinematics
+def _potential(p: _Potential, source: str) -> Potential:
+    if p.kind == "log_barrier":
+        if p.h is not None:
+            raise ScenarioError(f"{source}: potential.h: only for kind = 'paper' "
+                                f"(log_barrier uses k)")
+        if p.k is None:
+            raise ScenarioError(f"{source}: potential.k: missing")
+        return Potential(p.kind, p.d, p.k)
+    if p.k is not None:
+        raise ScenarioError(f"{source}: potential.k: only for kind = 'log_barrier' (paper uses h)")
+    return Potential(p.kind, p.d, 1.0 if p.h is None else p.h)
+
+
+def _leader(t: _Leader, n: int, source: str) -> Leader:
+    def fail(key: str, why: str) -> ScenarioError:
+        return ScenarioError(f"{source}: leader.{key}: {why}")
+
+    if not 0 <= t.id < n:
+        raise fail("id", f"agent {t.id} does not exist (ids are 0..{n - 1})")
+    waypoints = tuple(t.waypoints or ())
+    if t.goal is not None and waypoints:
+        raise fail("waypoints", "give leader.goal or leader.waypoints, not both")
+    if t.waypoints == []:
+        raise fail("waypoints", "must list at least one [x, y]")
+    if t.mode == "goal" and t.goal is None and not waypoints:
+        raise fail("goal", "missing (or give leader.waypoints, or mode = 'stationary')")
+    if t.mode == "stationary" and (t.goal is not None or waypoints):
+        raise fail("mode", "a stationary leader has no goal or waypoints")
+    if t.mode == "stationary" and t.avoid:
+        raise fail("avoid", "a stationary leader does not move (u = 0), so it cannot avoid")
+    return Leader(t.id, t.goal, t.epsilon, waypoints, t.mode, t.avoid)
 
 
 def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
@@ -443,53 +489,16 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     Raises:
         ScenarioError: naming the first bad or unknown field.
     """
-    top = _Table(data, "", source)
-    name = top.get("name", _str)
-    namespace, kinematics = _namespace_and_kinematics(top)
-    seed = top.get("seed", _int, 0)
-    if seed < 0:  # numpy's default_rng raises a bare ValueError on it
-        raise top.fail("seed", f"must be >= 0, got {seed}")
-    rng = np.random.default_rng(seed)
-
-    agents_t = top.table("agents", required=True)
-    assert agents_t is not None
-    positions = _agents(agents_t, rng)
+    f = _convert(data, _ScenarioFile, source)
+    rng = np.random.default_rng(f.seed)
+    positions = _positions(f.agents, rng, source)
     n = len(positions)
-    headings_raw = agents_t.get("headings", lambda v: v, None)
-    agents_t.done()
-    if headings_raw is None:
-        headings = np.zeros(n)
-    else:
-        if not isinstance(headings_raw, list) or len(headings_raw) != n:
-            raise agents_t.fail("headings", f"must be a list of {n} angles [rad]")
-        try:
-            headings = np.asarray([_real(h) for h in headings_raw])
-        except (TypeError, ValueError) as exc:
-            raise agents_t.fail("headings", str(exc)) from None
-
-    graph_t = top.table("graph", required=True)
-    assert graph_t is not None
-    edges = _graph(graph_t, n, rng)
-
-    potential_t = top.table("potential", required=True)
-    assert potential_t is not None
-    potential = _potential(potential_t)
-
-    leader_t = top.table("leader")
-    leader = _leader(leader_t, n) if leader_t is not None else None
-
-    run = _run_table(top.table("run"))
-    _check_run(run, source)
-
-    checks_t = top.table("checks")
-    checks = Checks()
-    if checks_t is not None:
-        checks = Checks(
-            min_distance=checks_t.get("min_distance", _nonneg, checks.min_distance),
-            converged_speed=checks_t.get("converged_speed", _positive, checks.converged_speed),
-        )
-        checks_t.done()
-    top.done()
+    headings = _headings(f.agents.headings, n, source)
+    edges = _edges(f.graph, n, rng, source)
+    potential = _potential(f.potential, source)
+    leader = _leader(f.leader, n, source) if f.leader is not None else None
+    run = _run_config(f.run, source)
+    checks = Checks(**msgspec.structs.asdict(f.checks))
 
     closest = _closest_pair(positions, checks.min_distance)
     if closest is not None:
@@ -498,9 +507,9 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
             f"{source}: agents.positions: agents {i} and {j} collide at the "
             f"start ({dist:.3g} m apart, checks.min_distance = {checks.min_distance})")
 
-    return Scenario(name=name, positions=positions, headings=headings, edges=edges,
-                    potential=potential, namespace=namespace, kinematics=kinematics, seed=seed,
-                    leader=leader, run=run, checks=checks, source=source)
+    return Scenario(name=f.name, positions=positions, headings=headings, edges=edges,
+                    potential=potential, namespace=f.namespace, kinematics=f.kinematics,
+                    seed=f.seed, leader=leader, run=run, checks=checks, source=source)
 
 
 def _closest_pair(q: FloatArray, limit: float) -> tuple[int, int, float] | None:
@@ -524,49 +533,19 @@ def _closest_pair(q: FloatArray, limit: float) -> tuple[int, int, float] | None:
     return a, b, 0.0
 
 
-def _run_table(run_t: _Table | None) -> RunConfig:
-    run = RunConfig()
-    if run_t is None:
-        return run
-    run = RunConfig(
-        mode=run_t.get("mode", _choice("lockstep", "realtime"), run.mode),
-        dt=run_t.get("dt", _positive, run.dt),
-        duration=run_t.get("duration", _positive, run.duration),
-        max_speed=run_t.get("max_speed", _nonneg, run.max_speed),
-        max_turn_rate=run_t.get("max_turn_rate", _nonneg, run.max_turn_rate),
-    )
-    run_t.done()
-    return run
-
-
 def parse_agent_config(data: Mapping[str, Any], source: str = "<agent config>") -> AgentConfig:
     """An :class:`AgentConfig` from parsed TOML, validated as strictly as a scenario.
 
     Raises:
         ScenarioError: naming the first bad or unknown field.
     """
-    top = _Table(data, "", source)
-    agent_id = top.get("agent_id", _int)
-    if agent_id < 0:
-        raise top.fail("agent_id", f"must be >= 0, got {agent_id}")
-    namespace, kinematics = _namespace_and_kinematics(top)
-
-    def ids(v: Any) -> tuple[int, ...]:
-        if not isinstance(v, list):
-            raise TypeError("must be a list of agent ids")
-        out = tuple(_int(x) for x in v)
-        if any(x < 0 or x == agent_id for x in out) or len(set(out)) != len(out):
-            raise ValueError(f"must be distinct ids >= 0 other than {agent_id}, got {v!r}")
-        return tuple(sorted(out))
-
-    neighbours = top.get("neighbours", ids)
-    pot_t = top.table("potential", required=True)
-    assert pot_t is not None
-    potential = _potential(pot_t)
-    run = _run_table(top.table("run"))
-    _check_run(run, source)
-    top.done()
-    return AgentConfig(agent_id, neighbours, potential, namespace, kinematics, run, source)
+    f = _convert(data, _AgentFile, source)
+    ids = f.neighbours
+    if any(x < 0 or x == f.agent_id for x in ids) or len(set(ids)) != len(ids):
+        raise ScenarioError(f"{source}: neighbours: must be distinct ids >= 0 other than "
+                            f"{f.agent_id}, got {ids!r}")
+    return AgentConfig(f.agent_id, tuple(sorted(ids)), _potential(f.potential, source),
+                       f.namespace, f.kinematics, _run_config(f.run, source), source)
 
 
 def load_agent_config(path: str | Path) -> AgentConfig:

@@ -146,6 +146,93 @@ def test_scenario_error_names_field(path: str, value: Any, field: str) -> None:
     assert f" {field}: " in message, message
 
 
+# The whole line after "case.toml: ", as the hand validators wrote it before the schemas were
+# msgspec Structs (issue 14): msgspec's own messages are translated to these.
+EXACT_ERRORS: list[tuple[str, Any, str]] = [
+    ("run.dt", "x", "run.dt: must be a number, got str 'x'"),
+    ("run.dt", True, "run.dt: must be a number, got bool True"),     # TOML true is no number
+    ("run.dt", 0, "run.dt: must be > 0, got 0"),
+    ("run.dt", float("nan"), "run.dt: must be finite, got nan"),
+    ("run.duration", float("inf"), "run.duration: must be finite, got inf"),
+    ("run.max_speed", -1, "run.max_speed: must be >= 0, got -1"),
+    ("run.mode", "fast", "run.mode: must be one of 'lockstep', 'realtime', got 'fast'"),
+    ("run.mode", 1, "run.mode: must be a string, got int 1"),
+    ("run.speed", 1.0, "run.speed: unknown key"),
+    ("run.extra", {"x": 1}, "run.extra: unknown key"),
+    ("run", [1], "run: must be a table, got list"),
+    ("seed", True, "seed: must be an integer, got bool True"),
+    ("seed", 1.0, "seed: must be an integer, got float 1.0"),
+    ("seed", -1, "seed: must be >= 0, got -1"),
+    ("name", ..., "name: missing"),
+    ("colour", "red", "colour: unknown key"),
+    ("namespace", "zswarm\n", "namespace: must be key chunks of letters, digits, '_' or '-', "
+                              "separated by '/', got 'zswarm\\n'"),
+    ("kinematics", "bicycle",
+     "kinematics: must be one of 'single_integrator', 'unicycle', got 'bicycle'"),
+    ("potential", ..., "potential: missing table"),
+    ("potential.d", ..., "potential.d: missing"),
+    ("potential.k", ..., "potential.k: missing"),
+    ("potential.h", 1.0, "potential.h: only for kind = 'paper' (log_barrier uses k)"),
+    ("graph", "ring", "graph: must be a table, got str"),
+    ("graph.edges", "0-1", "graph.edges: must be a list of [i, j] pairs"),
+    ("graph.edges", [[0, 1], [1, True]],
+     "graph.edges[1]: must be a pair of agent ids [i, j], got [1, True]"),
+    ("graph.edges", [[0, 1], [1, 2, 0]],
+     "graph.edges[1]: must be a pair of agent ids [i, j], got [1, 2, 0]"),
+    ("graph.edges", [[0, 1], [1, 3]],
+     "graph.edges[1]: links agent 3, which does not exist (ids are 0..2)"),
+    ("graph.p", 0.5, "graph.p: unknown key"),                        # only for kind = "random"
+    ("agents.positions", "here", "agents.positions: must be a list of [x, y] pairs, got str"),
+    ("agents.positions", [[0.0, 0.0], [1.0], [2.0, 0.0]],
+     "agents.positions: [1] must be a pair [x, y], got [1.0]"),
+    ("agents.positions", [[0.0, 0.0], [1.0, "x"], [2.0, 0.0]],
+     "agents.positions: [1] must be a number, got str 'x'"),
+    ("agents.positions", [[0.0, 0.0], [1.0, 0.5], [2.0, -float("inf")]],
+     "agents.positions: [2] must be finite, got -inf"),
+    ("agents.headings", "x", "agents.headings: must be a list of 3 angles [rad]"),
+    ("agents.headings", [0.0, "x", 1.0], "agents.headings: must be a number, got str 'x'"),
+    ("agents.random", {"box": [0.0, 1.0], "min_separation": 0.1}, "agents.random: unknown key"),
+    ("leader", 8, "leader: must be a table, got int"),
+    ("leader", {"goal": [1.0, 1.0]}, "leader.id: missing"),
+    ("leader", {"id": 0, "goal": [1.0, 1.0], "x": 1}, "leader.x: unknown key"),
+    ("leader", {"id": 0, "goal": [1.0, 1.0], "avoid": 1},
+     "leader.avoid: must be true or false, got 1"),
+    ("leader", {"id": 0, "goal": "x"}, "leader.goal: must be a pair [x, y], got 'x'"),
+    ("leader", {"id": 0, "goal": [1.0, float("nan")]}, "leader.goal: must be finite, got nan"),
+    ("leader", {"id": 0, "waypoints": [[1.0, 1.0], [2.0]]},
+     "leader.waypoints: [1] must be a pair [x, y], got [2.0]"),
+    ("leader", {"id": 0, "waypoints": []}, "leader.waypoints: must list at least one [x, y]"),
+    ("checks.min_distance", -0.1, "checks.min_distance: must be >= 0, got -0.1"),
+]
+
+
+@pytest.mark.parametrize(("path", "value", "line"), EXACT_ERRORS,
+                         ids=[f"{p}={'missing' if v is ... else repr(v)}"
+                              for p, v, _ in EXACT_ERRORS])
+def test_scenario_error_words_are_kept(path: str, value: Any, line: str) -> None:
+    assert _error(_with(path, value)) == f"case.toml: {line}"
+
+
+def test_scenario_ints_are_numbers_but_bools_are_not() -> None:
+    data = _with("run.dt", 1)                                # TOML 1 for a float field
+    data["agents"]["positions"] = [[0, 0], [1, 0], [2, 0]]
+    s = parse_scenario(data)
+    assert s.run.dt == 1.0
+    assert type(s.run.dt) is float
+    assert s.positions.dtype == np.float64
+    assert " agents.count: must be an integer, got bool True" in _error(
+        _with("agents", {"count": True, "random": {"box": [0.0, 1.0], "min_separation": 0.1}}))
+
+
+def test_scenario_with_run_checks_as_the_file() -> None:
+    s = parse_scenario(_base(), "case.toml")
+    with pytest.raises(ScenarioError, match=r"^case\.toml: run\.speed: unknown key$"):
+        s.with_run(speed=1.0)
+    with pytest.raises(ScenarioError, match=r"^case\.toml: run\.duration: must be finite, "):
+        s.with_run(duration=float("nan"))
+    assert type(s.with_run(duration=3).run.duration) is float
+
+
 def test_scenario_error_k_given_for_paper() -> None:
     data = _with("potential", {"kind": "paper", "d": 1.0, "k": 0.05})
     assert " potential.k: " in _error(data)
@@ -265,6 +352,25 @@ def test_agent_config_errors_name_the_field(edit: dict, field: str) -> None:
             "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05}, **edit}
     with pytest.raises(ScenarioError, match=f": {field}:"):
         parse_agent_config(data, "a.toml")
+
+
+@pytest.mark.parametrize(("edit", "line"), [
+    ({"agent_id": -1}, "agent_id: must be >= 0, got -1"),
+    ({"agent_id": True}, "agent_id: must be an integer, got bool True"),
+    ({"neighbours": "1"}, "neighbours: must be a list of agent ids"),
+    ({"neighbours": [1, True]}, "neighbours: must be an integer, got bool True"),
+    ({"neighbours": [1, 1]}, "neighbours: must be distinct ids >= 0 other than 3, got [1, 1]"),
+    ({"potential": {"kind": "log_barrier", "d": 1.0}}, "potential.k: missing"),
+    ({"run": {"dt": 0}}, "run.dt: must be > 0, got 0"),
+])
+def test_agent_config_error_words_are_kept(edit: dict, line: str) -> None:
+    from swarm.scenario import parse_agent_config
+
+    data = {"agent_id": 3, "neighbours": [1, 2],
+            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05}, **edit}
+    with pytest.raises(ScenarioError) as info:
+        parse_agent_config(data, "a.toml")
+    assert str(info.value) == f"a.toml: {line}"
 
 
 def _place_apart_all_pairs(count: int, box: tuple[float, float], sep: float,
