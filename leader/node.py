@@ -4,6 +4,10 @@ Goals come from the scenario's ``[leader]`` table (a goal, or waypoints each hel
 reached) and at run time from ``{ns}/leader/goal`` (``zswarm goal``), which replaces the plan.
 A bad goal (undecodable, non-finite, epsilon not positive) is dropped, counted and logged; the
 leader keeps its current goal.
+
+Owns: the goal plan and law (11); the rest is :class:`swarm.member.MemberNode`'s. The plan is
+touched only under the shell's lock (:meth:`LeaderNode.handle_extra` and the law both run
+under it), so a run-time goal never lands halfway through a tick.
 """
 
 from __future__ import annotations

@@ -1,23 +1,29 @@
 """MemberNode: the zenoh shell of one swarm member (an agent or the leader).
 
-Reads its own odometry, the poses of its communication set N_i and a range scan M_i (from
-the odometry when the world carries it, else by querying its own sense key); computes its
-control law (a subclass's :meth:`MemberNode.law`); publishes its command and its pose.
-Subscribes to nothing else.
+Owns: the member's zenoh declarations (pose and command publishers, the sense querier, its
+tokens; subscriptions to its own odometry, the poses and tokens of N_i and run control, and to
+nothing else), its loop and its drop counter. Touches the protocol state (lockstep and
+realtime ticks, neighbours, staleness) only through :class:`swarm.member_logic.Member`, which
+holds all of it and does no I/O. The shell decodes samples into that machine's events (a
+malformed one is dropped and counted), puts what it returns, and runs the one blocking call,
+the sense query, on the loop's thread. A subclass adds the law (:meth:`MemberNode.law`) and
+may subscribe to more (:meth:`MemberNode.subscribe`).
 
-Lockstep: odom_k → publish pose_k → wait for pose_k of every live neighbour → scan_k → cmd_k.
-A repeated odom_k (the world's retransmit) repeats pose_k and cmd_k, so a lost message only
-delays the tick. When the scan rides in the odometry (or the law needs none) the whole tick runs
-in zenoh's callbacks: odom_k's callback publishes pose_k, and the callback of the neighbour pose
-that completes the tick computes and publishes cmd_k. Nothing there blocks (put only queues;
-lockstep traffic is a few messages a tick), and it saves two thread hand-offs per tick (fig1 in
-lockstep: BENCHMARKS.md). A sense query (``--sense query``) blocks, so that tick runs on the
-loop's thread. Realtime: every dt, with the latest data held; stale odometry → zero command.
+Thread rule: the Member, the law's own state (a leader's plan) and the drop counter belong to
+whoever holds ``_lock``, on any thread (a zenoh callback or the loop); every call into the
+machine, and the puts of what it returns, happen under it, so a tick's messages leave in the
+order it gave them. Nothing under the lock blocks (put only queues; lockstep traffic is a few
+messages a tick): the sense query runs on the loop's thread with the lock released, and its
+answer goes back in as an event.
 
-A neighbour whose token is gone, or (realtime) whose pose is older than ``stale_s``, is flagged
-stale (logged once when it goes stale and once when it is fresh again); its last pose stays in
-the law: the links are static (the paper's N_i), and the world holds a robot that has stopped
-talking where its last pose says (README "Faults and stale data").
+The fast path (lockstep, ``inline``): odometry that carries its scan (or a law that needs none)
+and neighbour poses are fed to the machine on zenoh's callback thread, so odom_k's callback
+puts pose_k and the callback of the neighbour pose that completes the tick puts cmd_k. It saves
+two thread hand-offs per tick (fig1 in lockstep: BENCHMARKS.md). Without it those events go
+through the loop's inbox. A tick that needs a sense query (``--sense query``) finishes on the
+loop either way: its odometry goes there, and a pose that completes it hands its NeedScan over.
+Realtime callbacks only store (the machine returns nothing for them); the loop feeds a tick
+every dt.
 """
 
 from __future__ import annotations
@@ -25,10 +31,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
 import zenoh
 
 from swarm import codec, control, keys, msgs
@@ -36,6 +40,21 @@ from swarm.bus import Inbox, StatsReporter, direct, stream_congestion, undeclare
 from swarm.drops import DropCounter
 from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
+from swarm.member_logic import (
+    Event,
+    Member,
+    NeedScan,
+    Neighbour,
+    NeighbourToken,
+    Note,
+    OdomArrived,
+    Output,
+    PoseArrived,
+    ScanReady,
+    SendCmd,
+    SendPose,
+    TickDue,
+)
 from swarm.scenario import AgentConfig
 
 __all__ = ["MemberNode"]
@@ -43,14 +62,6 @@ __all__ = ["MemberNode"]
 log = logging.getLogger(__name__)
 
 _RETRY_S = 0.5          # lockstep: wait this long for a scan reply before retrying
-
-
-@dataclass
-class _Neighbour:
-    pose: msgs.Pose | None = None
-    alive: bool = True   # lockstep waits for a neighbour until its token is seen to go
-    at: float = -float("inf")     # monotonic time its last pose arrived [s]
-    stale: bool = False           # token gone, or (realtime) pose older than stale_s
 
 
 class MemberNode:
@@ -65,37 +76,29 @@ class MemberNode:
         role: ``agent`` or ``leader``: the leader declares ``alive/leader/{i}`` too.
         uses_scan: whether the law needs the range scan (else no sense query is made).
         stale_s: realtime: odometry older than this [s] makes the command zero.
+        inline: lockstep: the fast path (ticks in zenoh's callbacks when nothing blocks).
     """
 
     def __init__(self, config: AgentConfig, session: zenoh.Session,
                  mode: Literal["lockstep", "realtime"], *,
                  neighbours: tuple[int, ...] | None = None, role: keys.Role = "agent",
-                 uses_scan: bool = True, stale_s: float = 0.5) -> None:
+                 uses_scan: bool = True, stale_s: float = 0.5, inline: bool = True) -> None:
         agent_id = config.agent_id
         self.agent_id, self.mode, self._session = agent_id, mode, session
         self.role = role
-        self.potential = config.potential
-        self._dt, self._max_speed = config.run.dt, config.run.max_speed
-        self._max_turn_rate, self.kinematics = config.run.max_turn_rate, config.kinematics
+        self.potential, self.kinematics = config.potential, config.kinematics
         if neighbours is None:
             neighbours = config.neighbours
-        self._stale_s, self._uses_scan = stale_s, uses_scan
+        self._dt, self._stale_s, self._uses_scan = config.run.dt, stale_s, uses_scan
+        self.inline = inline
         ns = self._ns = config.namespace
-        self._nbrs = {j: _Neighbour() for j in neighbours}
+        self.member = Member(config, mode, neighbours, self.law, uses_scan=uses_scan,
+                             stale_s=stale_s)
         self.drops = DropCounter(f"{role} {agent_id}", log)
         self._events = Inbox()
-        self._lock = threading.Lock()              # neighbours, pending tick, drop counters
-        self._tick_lock = threading.RLock()        # the lockstep tick (taken before _lock)
-        self._odom: msgs.Odom | None = None
-        self._odom_at = -float("inf")
-        self._odom_stale = False
-        self._pending: int | None = None         # lockstep tick waiting for neighbours
-        self._inline = False                     # lockstep: this tick runs in callbacks
-        self._done_tick = -1
-        self._last_pose: bytes | None = None
-        self._last_cmd: bytes | None = None
+        self._lock = threading.Lock()              # the thread rule: see the module docstring
         self.stop_event = threading.Event()
-        self.ticks_done = 0
+        self.loop_ticks = 0                        # lockstep ticks completed on the loop
 
         cc = stream_congestion(mode)
         # Not express: a tick's pose and command leave in one batch (one write, one wake-up
@@ -107,13 +110,13 @@ class MemberNode:
             session.declare_subscriber(keys.odom(ns, agent_id), direct(self._on_odom_sample)),
             session.declare_subscriber(keys.control(ns), self._events.handler("control")),
             *(session.declare_subscriber(keys.pose(ns, j), direct(self._on_pose))
-              for j in self._nbrs),
+              for j in neighbours),
         ]
         # Presence of the communication set only: this agent watches nobody else.
         self._alive_subs = [
             session.liveliness().declare_subscriber(keys.alive(ns, "agent", j),
                                                     self._events.liveliness(), history=True)
-            for j in self._nbrs]
+            for j in neighbours]
         self._stats = StatsReporter(session, keys.stats(ns, role, agent_id), role, agent_id,
                                     self.drops)
         self._extra = self.subscribe(session)
@@ -128,7 +131,7 @@ class MemberNode:
     def law(self, q_i: codec.FloatArray, neighbours: control.Rows,
             offsets: control.Rows) -> codec.FloatArray:
         """u_i (2,) [m/s] before saturation, from own position, neighbour positions (M, 2)
-        and sensed offsets (S, 2) (rows: lists of (x, y), not arrays)."""
+        and sensed offsets (S, 2) (rows: lists of (x, y), not arrays). Runs under the lock."""
         raise NotImplementedError
 
     def subscribe(self, session: zenoh.Session) -> list[zenoh.Subscriber[None]]:
@@ -136,29 +139,106 @@ class MemberNode:
         return []
 
     def handle_extra(self, kind: str, key: str, payload: bytes) -> None:
-        """An event from :meth:`subscribe`'s subscriptions, on the loop's thread."""
+        """An event from :meth:`subscribe`'s subscriptions, on the loop's thread, under the
+        lock (what it changes, the law may read)."""
 
-    # ---- zenoh callbacks: decode and store (poses), or queue (the rest); no zenoh calls ----
+    # ---- the machine's state, read-only (tests/test_fuzz.py reads _odom and _nbrs) --------
+    @property
+    def ticks_done(self) -> int:
+        return self.member.ticks_done
+
+    @property
+    def _odom(self) -> msgs.Odom | None:
+        return self.member.odom
+
+    @property
+    def _nbrs(self) -> dict[int, Neighbour]:
+        return self.member.nbrs
+
+    def stale_neighbours(self) -> list[int]:
+        """Neighbours flagged stale now (token gone, or realtime pose older than stale_s)."""
+        with self._lock:
+            return self.member.stale_neighbours()
+
+    # ---- into the machine, and out of it --------------------------------------------------
+    def _feed(self, event: Event, *, on_loop: bool) -> None:
+        """Feed ``event`` under the lock and put what comes out. A NeedScan is served here
+        on the loop's thread (after the lock is released), else handed to the loop."""
+        with self._lock:
+            before = self.member.ticks_done
+            scans = self._send(self.member.handle(event))
+            if on_loop and self.mode == "lockstep":
+                self.loop_ticks += self.member.ticks_done - before
+        for tick in scans:
+            if on_loop:
+                self._serve_scan(tick)
+            else:
+                self._events.put("scan", "", b"%d" % tick)
+
+    def _send(self, outputs: list[Output]) -> list[int]:
+        """Put and log the machine's outputs in order (hold the lock); returns the ticks
+        whose scan it asked for."""
+        scans = []
+        for out in outputs:
+            if isinstance(out, SendPose):
+                self._pose_pub.put(codec.encode(out.pose))
+            elif isinstance(out, SendCmd):
+                self._cmd_pub.put(codec.encode(out.cmd))
+            elif isinstance(out, NeedScan):
+                scans.append(out.tick)
+            else:
+                self._log(out)
+        return scans
+
+    def _log(self, note: Note) -> None:
+        who, i, j = self.role, self.agent_id, note.j
+        if note.what == "gone":
+            log.warning("%s %d: neighbour %d is gone; keeping its last pose (stale)", who, i, j)
+        elif note.what == "back":
+            log.warning("%s %d: neighbour %d is back", who, i, j)
+        elif note.what == "pose_old":
+            log.warning("%s %d: neighbour %d's pose is %.2f s old; keeping it (stale)",
+                        who, i, j, note.age)
+        elif note.what == "fresh":
+            log.warning("%s %d: neighbour %d is fresh again", who, i, j)
+        elif note.what == "odom_old":
+            log.warning("%s %d: odometry %.3f s old (> %.3f s); commanding zero (wall %.6f)",
+                        who, i, note.age, self._stale_s, time.time())
+        else:
+            log.warning("%s %d: odometry fresh again (wall %.6f)", who, i, time.time())
+
+    def _serve_scan(self, tick: int) -> None:
+        """The loop's thread: query the scan of ``tick`` if the machine still wants it."""
+        with self._lock:
+            odom = self.member.scan_odom(tick)
+        if odom is not None:
+            self._feed(ScanReady(tick, self._scan(odom)), on_loop=True)
+
+    def _fast_path(self, odom: msgs.Odom | None = None) -> bool:
+        """Whether an odometry (or a neighbour pose: None) is fed on zenoh's thread. Realtime:
+        always (the machine only stores it). Lockstep: with ``inline``, unless the tick
+        would need a sense query (which blocks: the loop)."""
+        if self.mode == "realtime":
+            return True
+        return self.inline and (odom is None or odom.scan is not None or not self._uses_scan)
+
+    # ---- zenoh callbacks: decode, then feed or hand to the loop; never block ---------------
     def _on_pose(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        if not self._fast_path():
+            self._events.put("pose", key, sample.payload.to_bytes())
+            return
+        self._take_pose(key, sample.payload.to_bytes(), on_loop=False)
+
+    def _take_pose(self, key: str, payload: bytes, *, on_loop: bool) -> None:
         try:
             j = keys.agent_id_of(self._ns, key)
-            pose = codec.decode(sample.payload.to_bytes(), msgs.Pose, agent_id=j)
+            pose = codec.decode(payload, msgs.Pose, agent_id=j)
         except Rejected as exc:
             with self._lock:
                 self.drops.drop(exc, key)
             return
-        with self._lock:
-            nb = self._nbrs[j]
-            # realtime keeps the latest arrival: a resumed world's ticks may go back
-            if nb.pose is None or pose.tick >= nb.pose.tick or self.mode == "realtime":
-                nb.pose, nb.at = pose, time.monotonic()
-            wake = self._ready_locked()
-        if wake:                                   # only the pose that completes a tick acts
-            if self._inline:
-                self._try_lockstep()
-            else:
-                self._events.put("ready", key)
+        self._feed(PoseArrived(j, pose, time.monotonic()), on_loop=on_loop)
 
     def _on_odom_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -168,12 +248,9 @@ class MemberNode:
             with self._lock:
                 self.drops.drop(exc, key)
             return
-        if self.mode == "realtime":
-            with self._lock:
-                self._odom, self._odom_at = odom, time.monotonic()
-        elif odom.scan is not None or not self._uses_scan:
-            self._on_odom(odom)                    # the whole tick on this thread
-        else:                                      # the tick's sense query blocks: the loop
+        if self._fast_path(odom):
+            self._feed(OdomArrived(odom, time.monotonic()), on_loop=False)
+        else:
             self._events.put("odom", key, sample.payload.to_bytes())
 
     def request_stop(self) -> None:
@@ -194,7 +271,7 @@ class MemberNode:
             if event is not None:
                 self._handle(*event)
             if self.mode == "realtime" and time.monotonic() >= next_tick:
-                self._realtime_tick()
+                self._feed(TickDue(time.monotonic()), on_loop=True)
                 next_tick += self._dt
                 if next_tick < time.monotonic() - self._dt:     # fell behind: do not burst
                     next_tick = time.monotonic() + self._dt
@@ -205,151 +282,34 @@ class MemberNode:
         return 0
 
     def _handle(self, kind: str, key: str, payload: bytes) -> None:
-        if kind == "ready":
-            self._try_lockstep()
+        """One inbox event, on the loop's thread."""
+        if kind == "scan":
+            self._serve_scan(int(payload))
             return
         if kind == "alive":
-            j = keys.agent_id_of(self._ns, key)
-            if j in self._nbrs:
-                with self._lock:
-                    self._nbrs[j].alive = payload == b"1"
-                if payload != b"1":
-                    self._nbrs[j].stale = True
-                    log.warning("%s %d: neighbour %d is gone; keeping its last pose (stale)",
-                                self.role, self.agent_id, j)
-                elif self._nbrs[j].stale:
-                    self._nbrs[j].stale = self.mode == "realtime"   # until a fresh pose
-                    log.warning("%s %d: neighbour %d is back", self.role, self.agent_id, j)
-                self._try_lockstep()
+            self._feed(NeighbourToken(keys.agent_id_of(self._ns, key), payload == b"1"),
+                       on_loop=True)
+            return
+        if kind == "pose":
+            self._take_pose(key, payload, on_loop=True)
             return
         try:
             if kind == "odom":
-                self._on_odom(codec.decode(payload, msgs.Odom, agent_id=self.agent_id))
+                odom = codec.decode(payload, msgs.Odom, agent_id=self.agent_id)
+                self._feed(OdomArrived(odom, time.monotonic()), on_loop=True)
             elif kind == "control":
                 if codec.decode(payload, msgs.Control).command == "stop":
                     self.stop_event.set()
-            else:
-                self.handle_extra(kind, key, payload)
+            elif kind != "stop":
+                with self._lock:
+                    self.handle_extra(kind, key, payload)
         except Rejected as exc:
             with self._lock:
                 self.drops.drop(exc, key)
 
-    def _on_odom(self, odom: msgs.Odom) -> None:
-        """Lockstep: odom_k arrived (a callback's thread when inline, else the loop's)."""
-        with self._tick_lock:
-            in_hand = max(self._done_tick, -1 if self._pending is None else self._pending)
-            if odom.tick < in_hand:
-                return      # older than the tick in hand: not the world's (a second source)
-            self._odom, self._odom_at = odom, time.monotonic()
-            self._inline = odom.scan is not None or not self._uses_scan
-            if odom.tick <= self._done_tick:       # the world retransmits: repeat ourselves
-                if odom.tick == self._done_tick and self._last_pose and self._last_cmd:
-                    self._pose_pub.put(self._last_pose)
-                    self._cmd_pub.put(self._last_cmd)
-                return
-            with self._lock:
-                self._pending = odom.tick
-            self._last_pose = codec.encode(codec.pose(self.agent_id, odom.tick, odom.time,
-                                                      np.array([odom.x, odom.y]), odom.theta))
-            self._pose_pub.put(self._last_pose)
-            self._try_lockstep()
-
-    def _ready_locked(self) -> bool:
-        """Lockstep: the pending tick has pose_k of every live neighbour (hold the lock)."""
-        k = self._pending
-        if k is None:
-            return False
-        return all(not nb.alive or (nb.pose is not None and nb.pose.tick >= k)
-                   for nb in self._nbrs.values())
-
-    def _try_lockstep(self) -> None:
-        """Publish cmd_k if the pending tick has everything it needs."""
-        if self.mode != "lockstep":
-            return
-        with self._tick_lock:
-            odom = self._odom
-            with self._lock:
-                if odom is None or not self._ready_locked():
-                    return
-                k = self._pending
-            assert k is not None
-            assert odom.tick == k
-            offsets = self._scan(odom)
-            if offsets is None:
-                return                             # the world will retransmit odom_k
-            u, wz, saturated = self._command(odom, offsets)
-            self._last_cmd = codec.encode(codec.cmd(self.agent_id, k, odom.time, u, wz=wz,
-                                                    saturated=saturated))
-            self._cmd_pub.put(self._last_cmd)
-            with self._lock:
-                self._pending = None
-            self._done_tick = k
-            self.ticks_done += 1
-
-    def stale_neighbours(self) -> list[int]:
-        """Neighbours flagged stale now (token gone, or realtime pose older than stale_s)."""
-        return [j for j, nb in self._nbrs.items() if nb.stale]
-
-    def _watch_staleness(self, now: float) -> bool:
-        """Realtime: flag stale data, logging each change once. Returns whether the own
-        odometry is stale (then the command is zero)."""
-        age = now - self._odom_at
-        stale = age > self._stale_s
-        if stale != self._odom_stale:
-            self._odom_stale = stale
-            if stale:
-                log.warning("%s %d: odometry %.3f s old (> %.3f s); commanding zero "
-                            "(wall %.6f)", self.role, self.agent_id, age, self._stale_s,
-                            time.time())
-            else:
-                log.warning("%s %d: odometry fresh again (wall %.6f)", self.role,
-                            self.agent_id, time.time())
-        with self._lock:
-            changed = []
-            for j, nb in self._nbrs.items():
-                now_stale = not nb.alive or now - nb.at > self._stale_s
-                if now_stale != nb.stale and nb.pose is not None:
-                    nb.stale = now_stale
-                    changed.append((j, now_stale, now - nb.at))
-        for j, now_stale, pose_age in changed:
-            if now_stale:
-                log.warning("%s %d: neighbour %d's pose is %.2f s old; keeping it (stale)",
-                            self.role, self.agent_id, j, pose_age)
-            else:
-                log.warning("%s %d: neighbour %d is fresh again", self.role, self.agent_id, j)
-        return stale
-
-    def _heard_every_neighbour(self) -> bool:
-        """Realtime start: every live neighbour's pose has arrived once. Until then the
-        member holds still: a law over part of N_i is not the paper's, and V can rise under
-        it (FAULTS.md)."""
-        with self._lock:
-            return all(nb.pose is not None or not nb.alive for nb in self._nbrs.values())
-
-    def _realtime_tick(self) -> None:
-        with self._lock:                           # the odometry callback writes both
-            odom = self._odom
-        if odom is None:
-            return                                 # not started: the world has not spoken
-        if self._watch_staleness(time.monotonic()):
-            u, wz, saturated = np.zeros(2), 0.0, False   # stale odometry: stand still
-        else:
-            self._pose_pub.put(codec.encode(codec.pose(
-                self.agent_id, odom.tick, odom.time, np.array([odom.x, odom.y]), odom.theta)))
-            offsets = self._scan(odom)
-            if offsets is None:
-                u, wz, saturated = np.zeros(2), 0.0, False   # blind: no range data, stop
-            elif not self._heard_every_neighbour():
-                u, wz, saturated = np.zeros(2), 0.0, False   # the law needs all of N_i
-            else:
-                u, wz, saturated = self._command(odom, offsets)
-        self._cmd_pub.put(codec.encode(codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz,
-                                                 saturated=saturated)))
-        self.ticks_done += 1
-
     def _scan(self, odom: msgs.Odom) -> control.Rows | None:
         """This tick's offsets (S, 2) as rows: from the odometry if carried, else a sense
-        query."""
+        query (blocks: the loop's thread, without the lock)."""
         if not self._uses_scan:
             return []
         if odom.scan is not None:
@@ -368,14 +328,6 @@ class MemberNode:
                 continue
             return codec.offset_rows(scan.offsets)
         return None
-
-    def _command(self, odom: msgs.Odom,
-                 offsets: control.Rows) -> tuple[codec.FloatArray, float, bool]:
-        with self._lock:
-            nbr_q = [(nb.pose.x, nb.pose.y) for nb in self._nbrs.values() if nb.pose is not None]
-        return control.robot_command(self.law(np.array([odom.x, odom.y]), nbr_q, offsets),
-                                     odom.theta, self.kinematics, self._max_speed,
-                                     self._max_turn_rate, self._dt)
 
     def close(self) -> None:
         """Undeclare everything; the caller closes the session."""

@@ -103,6 +103,40 @@ def test_lockstep_nodes_in_process_equal_the_batch_simulator(
     assert (tmp_path / "report.json").exists()
 
 
+@pytest.mark.parametrize("inline", [True, False], ids=["callbacks", "loop"])
+def test_lockstep_members_fast_path_on_and_off_equal_the_batch_simulator(
+        router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path,
+        inline: bool) -> None:
+    """The members' callback fast path (swarm/member.py) is an optimisation only: with the
+    scan in the odometry every tick runs in zenoh's callbacks, without it on the loop's
+    thread, and both give the batch simulator's numbers."""
+    sc = _scenario(namespace)
+    observer = ObserverNode(sc, _client(router, sessions), tmp_path, "lockstep")
+    agents = [AgentNode(sc.member(i), _client(router, sessions), "lockstep", inline=inline)
+              for i in range(sc.n)]
+    world = WorldNode(sc, _client(router, sessions), "lockstep", scan_in_odom=True)
+    results: dict[str, int] = {}
+    threads = [_serve(a, results, f"agent{i}") for i, a in enumerate(agents)]
+    threads.append(_serve(world, results, "world"))
+    try:
+        observer.run(timeout_s=60)
+    finally:
+        for node in (world, *agents):
+            node.request_stop()
+        for t in threads:
+            t.join(timeout=10)
+        for node in (world, *agents, observer):
+            node.close()
+    assert results == {"world": 0, **{f"agent{i}": 0 for i in range(sc.n)}}
+    assert observer.report is not None
+    assert observer.report["complete"]
+    traj, batch = observer.trajectory(), simulate(sc)
+    assert traj.q.shape == batch.q.shape
+    assert np.abs(traj.q - batch.q).max() <= 1e-12
+    assert all(a.ticks_done == sc.run.ticks + 1 for a in agents)
+    assert all(a.loop_ticks == (0 if inline else sc.run.ticks + 1) for a in agents)
+
+
 def test_world_serves_the_range_scan_of_the_asking_robot(
         router: str, sessions: list[zenoh.Session], namespace: str) -> None:
     sc = _scenario(namespace)
