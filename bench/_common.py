@@ -155,7 +155,7 @@ def rollup_kib(pid: int, keys: Sequence[str] = ("Pss",)) -> dict[str, int] | Non
     return out
 
 
-# issue 12's scale scenario: single integrators on a ring, placed at random in [-b, b]² with
+# The scale scenario of the targets: single integrators on a ring, placed at random in [-b, b]² with
 # b = spread · 0.5 √N, log barrier d 0.6 k 0.02, max_speed 1
 SCALE_SCENARIO = """\
 name = "{name}"
@@ -193,7 +193,8 @@ def write_scale_scenario(path: Path, n: int, *, mode: str, dt: float, duration: 
 # A ring of N on the circle where it is at rest (law (5) gives u = 0 there by symmetry), every
 # agent moved by up to ±perturb [m] in x and y (seeded): it settles within seconds at 20 Hz.
 # The random layout above cannot pass every check at that rate in any implementation: its
-# batch run collides (0.003 m at N = 100, dt 0.05) and a random ring needs minutes to converge.
+# batch run collides and a random ring needs minutes to converge (BENCHMARKS.md, "Processes
+# at 20 Hz").
 RING_SCENARIO = SCALE_SCENARIO.replace('seed = 1\n', '').replace(
     "count = {n}\nrandom = {{ box = [{lo!r}, {hi!r}], min_separation = 0.3 }}",
     "positions = [{positions}]")

@@ -1,4 +1,4 @@
-"""The batch simulator at scale (issue 12, target 1: 10^4 agents at >= 50 steps/s and 10^5 at
+"""The batch simulator at scale, against its target (10^4 agents at >= 50 steps/s and 10^5 at
 >= 5 steps/s, end to end, metrics and the three output files included; memory O(N·K)).
 
     python bench/batch.py [--sizes 1000,10000,100000] [--ticks 20,200] [--ticks-large 20,100]
@@ -32,8 +32,9 @@ as ``zswarm simulate`` calls them; also its peak RSS after each stage.
 ``--tree DIR`` (repeatable) runs the same ``zswarm simulate`` from another source tree (a
 ``git worktree`` of an earlier commit, e.g. ``git worktree add /tmp/base 037c1ba``), started
 as ``python -m zswarm`` (``launch`` before the rename) with cwd DIR so that its packages
-shadow this tree's, for N <= ``--tree-max-n`` only (the code before issue 12 is quadratic:
-8 s at N = 1000, out of memory at 10^4); the table gives old wall / new wall at equal (N, K).
+shadow this tree's, for N <= ``--tree-max-n`` only (a tree with all-pairs metrics is quadratic:
+BENCHMARKS.md, "The batch simulator at scale"); the table gives old wall / new wall at equal
+(N, K).
 
 One discarded warm-up run per tree comes first (bytecode compilation, page cache). Then all
 runs (variant, N, K, and the stage runs) are interleaved round robin, ``--rounds`` times, so
@@ -68,7 +69,7 @@ VENV_PY = c.ROOT / ".venv" / "bin" / "python"
 PYTHON = str(VENV_PY) if VENV_PY.exists() else sys.executable
 SIM_LINE = re.compile(r"simulated (\d+) ticks in ([0-9.]+) s")
 FILES = ("trajectory.npz", "report.json", "run.rrd")
-TARGETS = {10_000: 50.0, 100_000: 5.0}       # issue 12, target 1: steps/s end to end
+TARGETS = {10_000: 50.0, 100_000: 5.0}       # the target: steps/s end to end
 NEW = "this tree"
 
 
@@ -166,7 +167,7 @@ def run_simulate(tree: Path, scenario: Path, timeout_s: float, keep: bool) -> di
     out = Path(tempfile.mkdtemp(prefix="zswarm-bench-batch-"))
     cmd = [PYTHON, "-m", _package(tree), "simulate", str(scenario), "--out", str(out / "run")]
     if (tree / "observer" / "figure.py").exists():
-        cmd.append("--no-figure")        # the issue's three files; figure.png is not one
+        cmd.append("--no-figure")        # the target's three files; figure.png is not one
     res = run_child(cmd, tree, out / "stdout.txt", timeout_s)
     text = (out / "stdout.txt").read_text(errors="replace")
     res["sizes_mb"] = {f: (out / "run" / f).stat().st_size / 1e6

@@ -13,7 +13,7 @@ This process hosts the router (a router-mode session on ``tcp/127.0.0.1:<free po
 Each pair sends ``warmup + count`` samples at ``rate`` Hz; the first ``warmup`` are not
 counted. Latency = receive time after decoding - send time before encoding (``time.time_ns``,
 one clock: same host). Rounds alternate the order of the pairs. The clients run with
-``swarm.bus.CLIENT_RUNTIME`` (one zenoh worker thread), as agents do; the router has zenoh's
+``swarm.bus.CLIENT_RUNTIME`` (two zenoh worker threads), as agents do; the router has zenoh's
 default.
 
 A third row, ``sleep loop (no zenoh)``, is the publisher's pacing loop alone in a process:

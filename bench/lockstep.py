@@ -9,7 +9,7 @@ Distributed ticks/s is the world's own figure, from the line
 start barrier to the last tick, so process start-up is excluded). Variants:
 
 * ``default``: ``--sense odom`` (the scan rides in the odometry); every child on
-  ``swarm.bus.CLIENT_RUNTIME`` (one zenoh worker thread, the other runtimes handed over to it);
+  ``swarm.bus.CLIENT_RUNTIME`` (two zenoh worker threads, the other runtimes handed over to them);
 * ``sense-query``: ``--sense query`` (each agent queries ``{ns}/sense/{i}`` every tick);
 * ``own-tx-thread``: ``ZENOH_RUNTIME="(rx: (worker_threads: 1))"``, the setting before
   CLIENT_RUNTIME: one RX worker, and zenoh's own thread for each other runtime (TX, accept,

@@ -3,8 +3,9 @@
 
     python bench/placement.py [--rounds 3]
 
-The scenario of issue 12: box [-b, b] with b = 0.5 √N, min_separation 0.3 m, seed 1. The
-all-pairs check runs up to N = 1000 (it is quadratic); both must give the same positions.
+The scale scenario's placement (``_common.SCALE_SCENARIO``): box [-b, b] with b = 0.5 √N,
+min_separation 0.3 m, seed 1. The all-pairs check runs up to N = 1000 (it is quadratic); both
+must give the same positions.
 """
 
 from __future__ import annotations

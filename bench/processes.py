@@ -1,4 +1,4 @@
-"""How many agent processes this machine holds in realtime (issue 12, target 2): the curve.
+"""How many agent processes this machine holds in realtime: the curve, against the target.
 
     python bench/processes.py [--sizes 10,25,50,75,100] [--duration 10] [--dt 0.05]
                               [--rounds 1] [--timeout 240] [--no-load-wait] [--keep]
@@ -16,12 +16,11 @@ a ring graph, the log-barrier potential (d 0.6, k 0.02), realtime, dt ``--dt`` (
 
 * ``ring`` (the default): the agents on the circle where the ring is at rest under law (5)
   (``_common.ring_rest_spacing``: 0.227 m apart at N = 100), each moved by up to ±2 cm
-  (seed 1). The batch simulator passes every check of it within 10 s at 20 Hz
-  (``zswarm simulate``: closest pair 0.195 m, converged 4.8e-4 m/s at N = 100), so a
-  realtime run can be held to issue 12's "every check passes".
-* ``random``: issue 12's ``random = {box = [-b, b], min_separation = 0.3}`` with
-  b = 0.5 √N · 2 = √N, seed 1. At 20 Hz it collides in the batch simulator too (0.003 m at
-  N = 100) and a random ring needs minutes to converge: a load test only.
+  (seed 1). The batch simulator passes every check of it within 10 s at 20 Hz (BENCHMARKS.md,
+  "Processes at 20 Hz"), so a realtime run can be held to the target's "every check passes".
+* ``random``: the scale scenario's ``random = {box = [-b, b], min_separation = 0.3}`` with
+  b = 0.5 √N · 2 = √N, seed 1. At 20 Hz it collides in the batch simulator too and a random
+  ring needs minutes to converge: a load test only.
 
 Each run is ``python -m zswarm run FILE --mode realtime --out DIR --duration D --namespace
 NS`` (cwd this tree, NS unique to the run) as a process of its own, in a session of its own.
@@ -60,7 +59,7 @@ clean stop), then after 20 s SIGKILL for its group and every process with NS.
 
 Sizes are interleaved round robin over ``--rounds``; the tables give medians. "The knee" is
 the largest N whose world kept >= 99 % of ticks on time and gave >= 99 % of robot-ticks a
-fresh command (issue 12's overload rule, swarm/trajectory.py OVERLOAD_SHARE), medians.
+fresh command (the overload rule's bound, swarm/trajectory.py OVERLOAD_SHARE), medians.
 Each run also records the CPU time other processes used meanwhile (not re-run).
 Numbers only: nothing here asserts a speed.
 """
@@ -91,7 +90,7 @@ PYTHON = str(VENV_PY) if VENV_PY.exists() else sys.executable
 ALIVE = re.compile(r"all (\d+) processes alive after ([0-9.]+) s; running")
 TICK = re.compile(r"^t = .* tick\s+(\d+)/(\d+)")
 WORLD_LINE = re.compile(r"world: (\d+) ticks in ([0-9.]+) s \(([0-9.]+) ticks/s\)")
-SHARE_LIMIT = 0.99          # issue 12: >= 99 % on time and >= 99 % fresh commands
+SHARE_LIMIT = 0.99          # the target: >= 99 % on time and >= 99 % fresh commands
 GRACE_S = 20.0              # SIGINT to SIGKILL when a run overruns
 
 

@@ -236,7 +236,7 @@ class ObserverNode:
 
     def _log_unlogged(self) -> None:
         """Send the ticks held for rerun as one batch of columns (cheaper than a call per
-        tick, BENCHMARKS.md)."""
+        tick: BENCHMARKS.md, "lockstep after the callback-driven tick")."""
         self._logged_at = time.monotonic()
         rows, self._unlogged = self._unlogged, []
         if not rows:

@@ -157,8 +157,8 @@ class Recorder:
 
 def _segments(strips: FloatArray) -> Any:
     """M two-point line strips (M, 2, 2) as the arrow array rerun stores: built in one go.
-    (rerun's own conversion walks the strips in Python, 1.4 s for 2.1 M links, against
-    0.1 s.) Without the datatype (another rerun version), the strips as they are."""
+    (rerun's own conversion walks the strips in Python: BENCHMARKS.md, "The batch simulator
+    at scale".) Without the datatype (another rerun version), the strips as they are."""
     datatype = getattr(rr.components.LineStrip2DBatch, "_ARROW_DATATYPE", None)
     if datatype is None:
         return strips
@@ -175,8 +175,8 @@ def write_trajectory(path: Path, traj: Trajectory, series: Series | None = None)
     tmp = path.with_suffix(".tmp.npz")
     extra: dict[str, Any] = ({} if series is None else
              {"V": series.v, "min_distance": series.dmin, "max_speed": series.speed})
-    # not compressed: positions and commands are noise to zlib (64 -> 85 MB at 10^5 agents
-    # and 21 ticks, for 2.9 s of compression), and loading is faster
+    # not compressed: positions and commands are near noise to zlib, which takes seconds at
+    # scale for little (BENCHMARKS.md, "The batch simulator at scale"); loading is faster
     np.savez(tmp, t=traj.t, q=traj.q, theta=traj.theta, u=traj.u,
              edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
              leader=np.int64(traj.leader), saturated=traj.saturated,

@@ -38,7 +38,7 @@ def speed_series(traj: Trajectory) -> np.ndarray:
 @dataclass(frozen=True)
 class Series:
     """The three per-tick metrics of a trajectory: what the report judges and the recording
-    plots, computed once (at 10⁴ agents they cost about what the stepping does)."""
+    plots, computed once (at scale they are not cheap)."""
 
     dmin: np.ndarray
     v: np.ndarray
@@ -134,8 +134,8 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
 
     # Theorems 1 and 5: the swarm reaches an equilibrium (L + 2 R₂) q = 0. Judged on the final
     # positions by the law's residual ‖f_i‖, not on the commands sent: a robot held still (its
-    # token gone) commands nothing, and a lockstep run whose robots all lost their tokens at
-    # tick 0 "converged" with max |u| = 0 without moving. For a single integrator ‖f_i‖ is
+    # token gone) commands nothing, so a run whose robots all lost their tokens would pass on
+    # max |u| = 0 without moving. For a single integrator ‖f_i‖ is
     # ‖u_i‖ of a live robot, unsaturated; for a unicycle, v = ‖f‖² and ω do not measure it.
     # The leader's own arrival is leader_at_goal's to judge. A robot held at the end because
     # its pose went stale (a bridge's robot that stopped reporting) is a fixed body for the

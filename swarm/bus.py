@@ -71,9 +71,8 @@ def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
         if lease_ms is not None:
             c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
         if mode == "client":
-            # Back within 0.1-1 s of a restarted router: zenoh's default retry starts at 1 s
-            # and doubles to 4 s (clients came back 1.4 s after a restarted router was up;
-            # 0.2 s with these; see FAULTS.md).
+            # Back soon after a restarted router: zenoh's default retry starts at 1 s and
+            # doubles to 4 s (FAULTS.md, router SIGKILL).
             c.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     if connect or not config_file:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -148,8 +147,7 @@ def stream_congestion(mode: str) -> zenoh.CongestionControl:
 
     lockstep: BLOCK, every message must arrive (a tick waits for it). realtime: DROP, the
     next sample supersedes a lost one, and a BLOCK message queued for a cut-off host stalls
-    the router for every other host (seen in the LAN partition test: all robots' tokens
-    expired while one host was cut).
+    the router for every other host (FAULTS.md, "Choices").
     """
     return zenoh.CongestionControl.BLOCK if mode == "lockstep" else zenoh.CongestionControl.DROP
 
@@ -162,11 +160,10 @@ def _keep_thread_state() -> None:
 
     zenoh's receiving threads are not Python threads: each callback enters Python through
     ``PyGILState_Ensure`` and leaves through ``PyGILState_Release``, which, the thread having
-    no state of its own, creates a thread state and frees it again, per message (an mmap and
-    munmap of its frame stack each time: strace of an agent at 20 Hz). One extra
+    no state of its own, creates a thread state and frees it again, per message. One extra
     ``PyGILState_Ensure`` here, never released, keeps that state for the thread's life (the
     GIL itself is still released after every callback: the count only says the state is in
-    use). Agents at N = 50 spent about a tenth of their CPU on it.
+    use). Its cost: BENCHMARKS.md, "After the fork server and the kept thread states".
     """
     if not getattr(_pinned, "done", False):
         _pinned.done = True
@@ -175,8 +172,8 @@ def _keep_thread_state() -> None:
 
 def direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback[zenoh.Sample]:
     """A callback run on zenoh's receiving thread itself, not handed to a Python thread of
-    its own: one thread switch less per message (measured in BENCHMARKS.md). Only for
-    callbacks that copy and store, never block, and never call zenoh."""
+    its own: one thread switch less per message (BENCHMARKS.md, "After direct callbacks").
+    Only for callbacks that copy and store, never block, and never call zenoh."""
     def call(sample: zenoh.Sample) -> None:
         _keep_thread_state()
         fn(sample)

@@ -37,8 +37,8 @@ FloatArray = npt.NDArray[np.float64]
 M = TypeVar("M", bound=msgspec.Struct)
 
 # Ids, ticks and counts are never negative, and numpy holds them as int64: msgpack carries
-# integers up to 2**64 - 1, and one above this bound raised OverflowError in the world's
-# command callback (uncounted) instead of being dropped.
+# integers up to 2**64 - 1, and one above this bound would overflow a node's int64 array
+# inside its callback instead of being counted and dropped (FAULTS.md, "Wire messages").
 INT_MAX = 2**63 - 1
 
 _ENCODER = msgspec.msgpack.Encoder()

@@ -38,7 +38,7 @@ def single_integrator(q_i: Point, neighbours: Rows, offsets: Rows,
                       potential: Potential) -> FloatArray:
     """Law (5) for one agent, from its own data only, in plain floats (a handful of
     neighbours and bodies: numpy's cost per call, paid by each agent every tick, outweighed
-    the arithmetic; fig1 lockstep BENCHMARKS.md).
+    the arithmetic: BENCHMARKS.md, "plain floats on the tick's path").
 
     Args:
         q_i: own position (2,) [m].

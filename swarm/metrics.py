@@ -126,8 +126,8 @@ def beta_max(q: FloatArray) -> float:
 
 def _outside_octagon(q: FloatArray) -> FloatArray:
     """The points not strictly inside the octagon of q's extreme points along x, y and the
-    diagonals (Akl and Toussaint): no hull vertex is inside it, and of 10⁵ points spread
-    uniformly about a hundred are left for the hull's Python loop."""
+    diagonals (Akl and Toussaint): no hull vertex is inside it, and of points spread uniformly
+    few are left for the hull's Python loop."""
     if len(q) < 16:
         return q
     dirs = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]],

@@ -383,7 +383,7 @@ def place_apart(count: int, box: tuple[float, float], sep: float,
 
     A candidate is checked against the points in its 3 × 3 cells of a grid of side ``sep``
     only (O(1) expected, O(count) in all): the same decisions, with the same arithmetic, as
-    checking every point placed, so a seed gives the positions it always gave.
+    checking every point placed, so a seed's positions do not depend on the grid.
     """
     cell = sep * (1.0 + 1e-9)          # a hair over sep: rounding in p / cell cannot hide one
     grid: dict[tuple[int, int], list[npt.NDArray[np.float64]]] = {}

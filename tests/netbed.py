@@ -1,5 +1,5 @@
 """An emulated LAN for multi-host tests: one Linux network namespace per host, a bridge in a
-namespace of its own (the "switch"), hosts on 10.77.0.0/24 (see the LAN testing guide).
+namespace of its own (the "switch"), hosts on 10.77.0.0/24.
 
 Nothing is created in the root namespace. Names carry the owner's pid and a random tag, so
 concurrent runs never collide and a run killed with ``kill -9`` is reaped by the next one

@@ -1,4 +1,4 @@
-"""A rogue zenoh client, for the flood test (issue 6) and the spoof measurements in FAULTS.md.
+"""A rogue zenoh client, for the flood test and the spoof measurements in FAULTS.md.
 
     python tests/rogue.py --connect E --namespace NS --agents N --rounds R --pace-ms P
         once the run ticks (it may start before the run: it waits for the router, its readers
@@ -12,7 +12,7 @@
     python tests/rogue.py --connect E --namespace NS --agents N --spoof KIND --seconds S
         sends *valid* messages on keys other processes own (what access control prevents),
         or a storm of 5 000 unawaited bad sense queries (query-storm), for the measurements
-        of FAULTS-badinput.md; prints what it sent.
+        of FAULTS.md, "Valid but spoofed"; prints what it sent.
 
 Loopback only: the endpoint comes from the test, which runs the router on 127.0.0.1.
 """

@@ -48,9 +48,7 @@ POSE_TIMEOUT_S = 0.5            # the bridge's default
 # How close a run through ROS 2 ends to the simulated realtime run of the same scenario. Both
 # settle on the same equilibrium shape; the asynchrony of realtime moves the whole swarm a
 # little (unicycles most), so the shape (every pair distance) is held tight and the centroid
-# loosely. Seen: fig1 shape 4e-7 to 1e-6 m, centroid 0.004-0.010 m; fig3 shape 8e-4 to 1.2e-3
-# m, centroid 0.032-0.052 m (a simulated realtime fig3 run ended 0.024 m from the batch
-# run's centroid, a bridged one 0.047 m).
+# loosely, both well above what runs give (BENCHMARKS.md, "Bridge to ROS 2").
 SHAPE_TOL_M = {"fig1": 1e-3, "fig3": 0.01}
 CENTROID_TOL_M = {"fig1": 0.05, "fig3": 0.15}
 
@@ -65,10 +63,10 @@ def ros_env(request: pytest.FixtureRequest) -> dict[str, str]:
 def start_robots(zswarm: Zswarm, scenario: str, report: Path, env: dict[str, str],
                  *extra: str) -> subprocess.Popen[str]:
     """The rehearsal robots, stopping by themselves after max(0.1 s, 3 periods) without a
-    command rather than the default 0.5 s. A stall of the whole host (a CI machine's) leaves
-    every robot running on its last command until its own watchdog: at fig1's speeds 0.5 s of
-    that brought two robots to 0.038 m in CI (the world 2 s behind its clock). A real robot's
-    cmd_vel timeout bounds the same thing; README "Real robots" says how to size it."""
+    command rather than the default 0.5 s. A stall of the whole host leaves every robot
+    running on its last command until its own watchdog, long enough at fig1's speeds to
+    collide (FAULTS.md, "Seen and left alone"). A real robot's cmd_vel timeout bounds the same
+    thing; README "Real robots" says how to size it."""
     period = load_scenario(scenario).run.dt
     return zswarm.start("robots", "ros2", scenario, "--report", str(report), "--cmd-timeout",
                         f"{max(0.1, 3 * period):g}", *extra, env=env)
@@ -168,8 +166,8 @@ def test_a_ros2_robot_killed_mid_run_is_held_and_the_others_still_converge(
     start_robots(zswarm, FIG1, tmp_path / "others.json", ros_env, "--ids", others)
     lone = start_robots(zswarm, FIG1, tmp_path / "robot3.json", ros_env, "--ids", "3")
     out = tmp_path / "run"
-    # 15 s, not 8: with robot 3 fixed the others settle more slowly (max |f| 0.0056 m/s at
-    # 8 s, against the limit 0.001)
+    # 15 s, not 8: with robot 3 fixed the others settle more slowly (FAULTS.md, ROS 2 robot
+    # SIGKILL)
     proc = zswarm.start("run", FIG1, "--mode", "realtime", "--world", "ros2", "--duration",
                         "15", "--out", str(out), "--namespace", namespace, "--listen",
                         endpoint, env=ros_env)

@@ -113,8 +113,9 @@ def _role(pid: int) -> str:
 def test_children_send_from_their_rx_workers_and_the_router_does_not(
         zswarm: Zswarm, tmp_path: Path, namespace: str, user_runtime: str | None) -> None:
     """swarm.bus.CLIENT_RUNTIME: each child's zenoh runs on its RX workers alone (no TX,
-    accept, app or net thread); the embedded router keeps its own TX thread (handing it over
-    lost every token); a user's ZENOH_RUNTIME reaches every process instead."""
+    accept, app or net thread); the embedded router keeps its own TX thread (handed over, it
+    loses every token: BENCHMARKS.md, "zenoh's threads"); a user's ZENOH_RUNTIME reaches every
+    process instead."""
     env = {} if user_runtime is None else {"ZENOH_RUNTIME": user_runtime}
     proc = zswarm.start("run", str(SCENARIOS / "fig1.toml"), "--mode", "lockstep",
                         "--duration", "100", "--out", str(tmp_path / "run"),

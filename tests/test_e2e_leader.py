@@ -80,9 +80,8 @@ def test_goal_changed_mid_run_is_reached_and_the_swarm_follows(
                         "--namespace", namespace, "--listen", endpoint)
     lines = lines_once_alive(proc)
     _wait_ticking(endpoint, namespace)
-    # Beyond the first goal, so the leader never drives through its followers whenever the
-    # goal arrives (the paper's leader law has no repulsion): min pair distance >= 0.17 m
-    # for arrival ticks 0..800 in the batch simulator; toward (-1, -2.5) it fell to 0.04 m.
+    # Beyond the first goal, away from the followers, so the leader never drives through them
+    # whenever the goal arrives (the paper's leader law has no repulsion).
     r = zswarm.run("goal", "5.0", "3.5", "--epsilon", "0.02", "--connect", endpoint,
                    "--namespace", namespace)
     assert r.returncode == 0, r.stderr

@@ -1,4 +1,4 @@
-"""Bad input during a run (issue 6): a rogue client (tests/rogue.py, its own process) floods
+"""Bad input during a run: a rogue client (tests/rogue.py, its own process) floods
 every key of the wire table of a fig1 run with invalid payloads, in a bounded loop on loopback.
 Every process stays up, the run passes (lockstep: equal to the batch simulator, so nothing got
 through), and
@@ -24,7 +24,7 @@ from world.sim import simulate
 pytestmark = pytest.mark.e2e
 
 FIG1 = SCENARIOS / "fig1.toml"
-ROUNDS, PACE_MS = 40, 25          # ~1 400 payloads, 8.7 MB, in ~2.5 s of the 8 s run
+ROUNDS, PACE_MS = 40, 25          # a few seconds of the 8 s run (FAULTS.md, "Flood during a run")
 
 
 def expected_drops(sc: Scenario, flood: dict[str, Any]) -> dict[str, dict[str, int]]:
@@ -110,7 +110,7 @@ def test_flood_of_bad_input_is_dropped_counted_and_the_run_passes(
         assert np.abs(traj["q"] - simulate(sc).q).max() <= 1e-9
         return
     # Realtime: every payload is dropped, so the run passes every check, V's per-tick trend
-    # included (it failed at tick 1 now and then, rogue or not, until members held still
-    # until they had heard all of N_i: FAULTS.md).
+    # included (members hold still until they have heard all of N_i: FAULTS.md, "Seen, not
+    # bad input").
     assert code == 0, "".join(seen)
     assert report["passed"], report["checks"]

@@ -1,4 +1,4 @@
-"""Bad input on the wire (issue 6): every decoder fuzzed, and every node's handlers.
+"""Bad input on the wire: every decoder fuzzed, and every node's handlers.
 
 Codec: for every message type, near-valid messages (the right shape with one thing wrong:
 NaN/inf, an id, tick or count out of range, a wrong id, schema or tag, a wrong type, truncated
@@ -528,7 +528,7 @@ def _raw_pose(agent_id: int, tick: int) -> bytes:
     return msgspec.msgpack.encode(["pose", S, agent_id, tick, 0.0, 0.1, 0.2, 0.0])
 
 
-BIG_TICK = 2**64 - 1                # msgpack's largest integer: it overflowed the world's int64
+BIG_TICK = 2**64 - 1                # msgpack's largest integer: it overflows an int64
 
 
 NODE_SETTINGS = settings(max_examples=100)
@@ -680,7 +680,7 @@ def test_fuzz_world_cmd_and_control_handlers_count_every_reject(
     @NODE_SETTINGS
     @given(case=st.tuples(where, payloads(msgs.Cmd, MEMBER_IDS))
            | st.tuples(st.just("control"), payloads(msgs.Control, IDS)))
-    @example(case=(1, _raw_cmd(1, BIG_TICK)))      # was OverflowError, uncounted
+    @example(case=(1, _raw_cmd(1, BIG_TICK)))      # counted, not an OverflowError
     @example(case=(2, _raw_cmd(2, 2**63)))
     @example(case=(3, _raw_cmd(3, 4)))
     def check(case: tuple[int | str, bytes]) -> None:
@@ -846,7 +846,7 @@ def test_fuzz_rejects_through_real_subscriptions_are_all_counted(
 
             # Matching says some subscriber is there, not both: each node declares its token
             # after its subscribers on the same session, so once the router answers for both
-            # tokens it has both subscriptions (one observer decode was lost on CI without).
+            # tokens it has both subscriptions.
             def present(role: str) -> bool:
                 return any(r.ok is not None for r in rogue.liveliness().get(
                     keys.alive(namespace, role), timeout=1.0))
@@ -882,8 +882,8 @@ def test_fuzz_rejects_through_real_subscriptions_are_all_counted(
 def test_lockstep_member_ignores_a_valid_odom_older_than_its_tick(
         client: zenoh.Session, namespace: str, samples: Samples) -> None:
     """A second odometry source (a spoofer, a stray bridge) sends a valid odom of an older
-    tick while this member waits for its neighbours: it used to replace the odom in hand, and
-    the tick's `assert odom.tick == k` killed the agent (seen in the spoof measurements)."""
+    tick while this member waits for its neighbours: it is ignored; taken in place of the odom
+    in hand, it would break the tick in progress (FAULTS.md, "Wire messages")."""
     agent = AgentNode(_scenario(namespace).member(1), client, "lockstep")   # N_1 = {0, 2}
     scan = np.zeros((0, 2))                        # carried: no sense query on the tick
     try:

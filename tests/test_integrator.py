@@ -6,9 +6,8 @@ Euler of the same flow, so on a finite horizon its states are the flow's plus dt
 with E(t) the first-order error coefficient. On fig1 (non-stiff, metre scale) the test checks
 the three consequences of that expansion: the gap is O(dt) (at most GAP_PER_DT·dt), doubling
 dt doubles it, and Richardson's 2 q(dt) − q(2 dt), which cancels the dt·E term, agrees with
-Radau far better than either run. Measured on fig1 over its 8 s (max over samples and agents):
-4.86e-4 m at dt = 1 ms, 9.73e-4 m at 2 ms (ratio 2.00), 1.5e-6 m after Richardson; so
-GAP_PER_DT = 1 m/s allows twice the measured 0.49 m/s.
+Radau far better than either run. The gaps these bounds leave room for: BENCHMARKS.md, "The
+batch simulator against the Radau integrator".
 """
 
 from __future__ import annotations
@@ -32,10 +31,10 @@ from world.ode import ARRIVAL, INSTALL_HINT, Flow, integrate
 from world.sim import simulate
 from zswarm.cli import main
 
-GAP_PER_DT = 1.0          # [m/s]: the Euler gap's bound per unit dt (twice the measured)
+GAP_PER_DT = 1.0          # [m/s]: the Euler gap's bound per unit dt (twice fig1's)
 ORDER_SLACK = 0.1         # doubling dt multiplies the single-integrator gap by 2 ± this
-RICHARDSON_SHARE = 0.01   # the extrapolated gap, as a share of the gap at dt (measured 0.003)
-JACOBIAN_RTOL = 1e-6      # Flow.jacobian against central differences (measured 1e-10..1e-9)
+RICHARDSON_SHARE = 0.01   # the extrapolated gap, as a share of the gap at dt (3x fig1's)
+JACOBIAN_RTOL = 1e-6      # Flow.jacobian against central differences (far above their error)
 
 
 def _gap(batch: Trajectory, ref: Trajectory) -> float:
@@ -178,7 +177,7 @@ def test_integrator_jacobian_is_exact(name: str, shrink: float, max_speed: float
 def test_integrator_unicycles_agree_with_batch_simulator() -> None:
     """Laws (14)-(15) in continuous time (v's sign at θ) against the sampled loop (its sign
     at the period's mean heading): the gap is O(dt), less regular than a single integrator's
-    (the sign switches and the clamps), measured 5.9e-4 m at 1 ms and 2.4e-4 m at 0.5 ms."""
+    (the sign switches and the clamps), but it shrinks with dt."""
     fig3 = load_scenario(SCENARIOS / "fig3.toml").with_run(duration=10.0)
     ref = integrate(fig3)
     gaps = {dt: _gap(simulate(fig3.with_run(dt=dt)), ref) for dt in (1e-3, 5e-4)}

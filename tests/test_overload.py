@@ -3,8 +3,8 @@ on 2 cores, with CPU hogs beside it) must stay collision-free, the robots slowin
 stopping, and its report must say it was overloaded and how often robots were held.
 
 The rule (world.node): a command is applied only if it answers odometry at most ``max_lag``
-ticks old (5). Without it (``--max-lag 1000``) this crowd came to 0.027 m, against 0.05, at
-100 Hz beside 4 hogs when agents cost more CPU (FAULTS.md).
+ticks old (5). Without it (``--max-lag 1000``) commands that answer poses the robots have left
+can bring this crowd into collision (FAULTS.md, the overload rows).
 """
 
 from __future__ import annotations

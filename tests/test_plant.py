@@ -178,8 +178,8 @@ def test_a_stale_pose_holds_the_robot_flags_it_in_truth_and_logs_both_edges(
 def test_the_lag_bound_is_ticks_over_the_simulator_and_at_least_time_over_robots(
         router: str, client: list[zenoh.Session], namespace: str) -> None:
     """--max-lag's default: MAX_LAG_TICKS over the simulator; over a plant that cannot step,
-    at least BRIDGE_MIN_LAG_S of ticks (the bridge's own round trip is near 5 ticks at
-    100 Hz); a value given wins over both."""
+    at least BRIDGE_MIN_LAG_S of ticks (the bridge's own round trip: BENCHMARKS.md, "Bridge
+    to ROS 2"); a value given wins over both."""
     from world.node import BRIDGE_MIN_LAG_S, MAX_LAG_TICKS
     sc = _scenario(namespace)
     session = _open(router, client)

@@ -1,6 +1,6 @@
 """10⁴ agents through `zswarm simulate`, as a user would run it: the three files, the
 report's minimum distance and β_max against the all-pairs formulas on the final tick, and a
-memory footprint linear in N (the quadratic metrics took 24 GB and were OOM-killed).
+memory footprint linear in N (BENCHMARKS.md, "The batch simulator at scale").
 Speeds are BENCHMARKS.md's business (bench/batch.py), not this test's."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from swarm import metrics
 
 N = 10_000
 TICKS = 20
-RSS_LIMIT_MB = 1024          # measured 171 MB (issue 12: the old metrics went past 24 GB)
+RSS_LIMIT_MB = 1024          # [MB] several times a linear footprint, far below a quadratic one
 SCENARIO = f"""
 name = "scale"
 kinematics = "single_integrator"

@@ -146,8 +146,8 @@ def test_scenario_error_names_field(path: str, value: Any, field: str) -> None:
     assert f" {field}: " in message, message
 
 
-# The whole line after "case.toml: ", as the hand validators wrote it before the schemas were
-# msgspec Structs (issue 14): msgspec's own messages are translated to these.
+# The whole line after "case.toml: ": msgspec's own messages are translated to these words
+# (swarm.scenario._why).
 EXACT_ERRORS: list[tuple[str, Any, str]] = [
     ("run.dt", "x", "run.dt: must be a number, got str 'x'"),
     ("run.dt", True, "run.dt: must be a number, got bool True"),     # TOML true is no number
@@ -375,7 +375,7 @@ def test_agent_config_error_words_are_kept(edit: dict, line: str) -> None:
 
 def _place_apart_all_pairs(count: int, box: tuple[float, float], sep: float,
                            rng: np.random.Generator) -> np.ndarray | None:
-    """The placement as it was: every candidate checked against every point placed."""
+    """The reference placement: every candidate checked against every point placed."""
     placed: list[np.ndarray] = []
     for _ in range(200 * count):
         p = rng.uniform(box[0], box[1], size=2)
@@ -390,7 +390,7 @@ def _place_apart_all_pairs(count: int, box: tuple[float, float], sep: float,
 def test_random_placement_on_a_grid_decides_as_all_pairs_did(count: int, half: float,
                                                             sep: float, seed: int) -> None:
     """The grid only skips points that are farther than sep: the same seed gives the same
-    positions (or the same refusal) as the all-pairs check did."""
+    positions (or the same refusal) as the all-pairs check."""
     box = (-half, half)
     got = place_apart(count, box, sep, np.random.default_rng(seed))
     want = _place_apart_all_pairs(count, box, sep, np.random.default_rng(seed))

@@ -1,4 +1,4 @@
-"""Bad scenario files (issue 6): ``zswarm scenario check``, ``zswarm run`` and ``zswarm simulate``
+"""Bad scenario files: ``zswarm scenario check``, ``zswarm run`` and ``zswarm simulate``
 as real processes refuse each malformed file with exit status 2 and one stderr line naming the
 field, and start nothing (no output folder, no runs/, no router, no child process)."""
 

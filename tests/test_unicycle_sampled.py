@@ -94,7 +94,7 @@ def test_a_step_raises_v_by_at_most_its_bound_beyond_the_first_order_term(
 def _random_unicycles(seed: int, folder: Path) -> Scenario:
     """A ring with one chord of 4-8 unicycles, random placement, headings, d, k and dt.
     min_distance 0.02 m: law (5) keeps bodies apart (V bounded, so β > 0) but promises no
-    margin; one example came to 0.044 m at k 0.03-0.08 (hence k 0.05-0.1 here)."""
+    margin, and a weaker repulsion brings them closer (hence k 0.05-0.1 here)."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(4, 9))
     box, d, k = rng.uniform(1.0, 2.0), rng.uniform(0.6, 1.0), rng.uniform(0.05, 0.1)
@@ -138,8 +138,7 @@ def test_random_unicycle_swarms_keep_v_within_the_bound_and_pass(seed: int) -> N
     assert np.all(np.diff(v) <= bound + 1e-9 * max(1.0, v[0]))
     report = build_report(sc, traj, "batch", wall_s=0.0)
     # every check but converged: a random swarm may take longer than its 40 s past a saddle
-    # (seed 504833357: V still falling, 2.25 -> 2.12 from t = 20 to 40 s, while the residual
-    # grows from 0.06 to 0.19 as it leaves one); fig3's test holds that check
+    # (V still falling while the residual grows as it leaves one); fig3's test holds that check
     failed = {name for name, c in report["checks"].items() if not c["passed"]}
     assert failed <= {"converged"}, report["checks"]
     assert report["checks"]["lyapunov_nonincreasing"]["value"] <= 1e-9 * max(1.0, v[0])

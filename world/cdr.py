@@ -1,9 +1,10 @@
 """The few ROS 2 messages the bridge and the rehearsal robots exchange, as CDR bytes.
 
 rclpy turns every message into Python objects field by field; for an Odometry (two 36-double
-covariances) that was about half the CPU of receiving it (BENCHMARKS.md). rclpy takes and
-gives serialized bytes as well (``raw=True`` subscriptions; ``publish(bytes)``), so these
-functions pack and unpack exactly the fields used, with ``struct``. Pure Python: no rclpy.
+covariances) that is much of the CPU of receiving it (BENCHMARKS.md, "What one ROS 2 message
+received costs"). rclpy takes and gives serialized bytes as well (``raw=True`` subscriptions;
+``publish(bytes)``), so these functions pack and unpack exactly the fields used, with
+``struct``. Pure Python: no rclpy.
 
 Layout (XCDR1, what every ROS 2 RMW puts on the wire): a 4-byte encapsulation header (``00
 01 00 00`` little endian, ``00 00 00 00`` big endian), then the fields in order, each aligned

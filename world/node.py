@@ -63,20 +63,19 @@ from world.state import StateWriter, WorldState, snapshot
 log = logging.getLogger(__name__)
 
 MAX_LAG_TICKS = 5     # realtime: a command answering odometry older than this is not applied
-                      # (the watchdog's 5 dt, for the data a command answers; FAULTS.md)
+                      # (the watchdog's 5 dt, for the data a command answers; FAULTS.md,
+                      # "Why the overload rule's defaults")
 # [s] over real robots (a plant that cannot step) the bound is at least this much time, twice
-# the bridge's own p99 command -> pose round trip (BENCHMARKS.md), so that the normal latency
-# of real robots does not hold them
+# the bridge's own p99 command -> pose round trip, so that real robots' normal latency does not
+# hold them (BENCHMARKS.md, "Bridge to ROS 2"; FAULTS.md, "Why the overload rule's defaults")
 BRIDGE_MIN_LAG_S = 0.1
 SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
                       # restarts its clock from now instead of bursting the missed ticks
 RESUME_WAIT_S = 5.0   # [s] a resumed world waits at most this long for its subscribers
 # [bytes] lockstep: a tick whose odometry and truth took more than this is stepped on the
-# loop's thread. The command callback runs on a zenoh worker, which also sends
-# (swarm.bus.CLIENT_RUNTIME): what the callback queues leaves once it returns. A burst beyond
-# the send queue (2 batches of 64 KB) would block the callback on a queue that only zenoh's
-# workers drain. A quarter of it leaves room for a batch still in flight; fig1 takes about
-# 1.2 KB a tick.
+# loop's thread. The command callback runs on a zenoh worker that also sends
+# (swarm.bus.CLIENT_RUNTIME): a burst beyond the send queue (2 batches of 64 KB) would block it
+# on a queue only those workers drain. A quarter of it leaves room for a batch in flight.
 INLINE_BURST_MAX = 32 * 1024
 
 
@@ -182,7 +181,8 @@ class WorldNode:
         self._grid_tick = 0
 
         # Not express: a tick's odometry (and truth) leave in one burst that zenoh batches into
-        # a few writes, which the router reads at once (fig1 lockstep: BENCHMARKS.md).
+        # a few writes, which the router reads at once (BENCHMARKS.md, "lockstep after the
+        # callback-driven tick").
         self._odom_pubs = [session.declare_publisher(keys.odom(ns, i),
                                                      congestion_control=stream_congestion(mode))
                            for i in range(n)]

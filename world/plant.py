@@ -9,7 +9,7 @@ commands every robot to zero; the shell calls it on every way out.
 Commands are the wire's: a single integrator's ``(vx, vy)`` world-frame velocity [m/s], a
 unicycle's ``(v, ω)`` body-frame forward speed [m/s] and turn rate [rad/s].
 
-:class:`SimPlant` is the simulator: today's exact kinematics for a held command. The batch
+:class:`SimPlant` is the simulator: the exact kinematics for a held command. The batch
 simulator (``world.sim``) drives the same class, so there is one integration path.
 """
 

@@ -136,7 +136,7 @@ def stamp_now() -> tuple[int, int]:
 def make_executor(context: rclpy.Context, events: bool = True) -> Any:
     """rclpy's EventsExecutor where this rclpy has it (Jazzy and later; its wake-ups are
     handled in C++), else the SingleThreadedExecutor, which walks every entity of the wait
-    set in Python on each wake-up (BENCHMARKS.md: the cost per message received)."""
+    set in Python on each wake-up (BENCHMARKS.md, "What one ROS 2 message received costs")."""
     if events:
         try:
             from rclpy.experimental import EventsExecutor  # type: ignore[attr-defined]

@@ -26,7 +26,8 @@ class SpatialGrid:
         for i, c in enumerate(self._cell_of):
             self._members.setdefault(c, []).append(i)
         # Queries in plain floats: a cell holds a handful of bodies, and numpy's cost per call
-        # (six calls a query) was most of the world's share of a lockstep tick (BENCHMARKS.md).
+        # (six calls a query) outweighs the arithmetic (BENCHMARKS.md, "plain floats on the
+        # tick's path").
         self._pts: list[list[float]] = q.tolist()
 
     def _candidates(self, i: int) -> list[int]:

@@ -3,8 +3,8 @@ from where the last one was instead of from the scenario's initial positions.
 
 The file is JSON (an operator can read it), written atomically: a temporary file in the same
 folder, fsync, ``os.replace``, fsync of the folder. A reader never sees a half-written file,
-also after a power cut. :class:`StateWriter` writes on a thread of its own (an fsync took
-3.3 ms on the 2-core VM, a third of a 10 ms tick), every ``period_s`` and at
+also after a power cut. :class:`StateWriter` writes on a thread of its own (an fsync can
+take a good share of a tick: FAULTS.md, "Choices"), every ``period_s`` and at
 :meth:`StateWriter.close`, so the loop never waits for the disk.
 
 The state of tick k is what the world held when it published truth_k: q_k, theta_k; a world

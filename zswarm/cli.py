@@ -65,10 +65,9 @@ def warn_stiffness(scenario: Scenario) -> float:
     return ratio
 
 
-# CPU one agent-tick costs across all the processes of a run on one machine (agents, world,
-# observer, router), in steady state: 0.78 ms at 100 agents, 20 Hz, on a 2-core host
-# (bench/processes.py, BENCHMARKS.md; the knee there: 100 agents, as this estimate gives).
-# Past CAPACITY_SHARE of the cores a realtime run falls behind and its robots are held
+# [s] CPU one agent-tick costs across all the processes of a run on one machine (agents,
+# world, observer, router), in steady state (bench/processes.py; BENCHMARKS.md, "Processes at
+# 20 Hz"). Past CAPACITY_SHARE of the cores a realtime run falls behind and its robots are held
 # (world.node: the overload rule).
 CPU_PER_AGENT_TICK_S = 0.8e-3
 CAPACITY_SHARE = 0.8
@@ -174,14 +173,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 # ---- zswarm router ---------------------------------------------------------------------------
 # zenoh closes a dead client's TCP link on an RX thread, with SO_LINGER 10 s: the close blocks
-# that thread until the unsent bytes reach the (unreachable) peer. With zenoh's default 2 RX
-# threads, two clients lost at once stop the router for everybody (LAN partition test).
-# A router on loopback only cannot lose a client that way (the kernel closes a dead process's
-# socket at once) and 8 threads on 2 cores cost fig1 in lockstep about a fifth of its ticks/s
-# (BENCHMARKS.md), so it keeps zenoh's default of 2.
+# that thread until the unsent bytes reach the (unreachable) peer, so with zenoh's default 2 RX
+# threads two clients lost at once stop the router for everybody. A router on loopback only
+# cannot lose a client that way, and more threads slow it, so it keeps 2 (FAULTS.md, "Choices").
 ROUTER_RUNTIME = "(rx: (worker_threads: 8))"
 LOOPBACK_ROUTER_RUNTIME = "(rx: (worker_threads: 2))"
-OBSERVER_NICE = 10   # the observer yields the CPU to the control loop (BENCHMARKS.md)
+OBSERVER_NICE = 10   # the observer yields the CPU to the control loop (BENCHMARKS.md, "lockstep
+                     # after the callback-driven tick")
 
 
 def router_runtime(listen: Sequence[str]) -> str:

@@ -26,13 +26,13 @@ subscriber (queryable), and the matching status (the world's start barrier) come
 A declaration carries the *declarer's* key expression (the world's ``{ns}/agent/*/cmd`` and
 ``{ns}/sense/*``, the observer's ``{ns}/agent/*/pose``), which a rule on the published key
 does not include, so publishers and askers see every such declaration of the namespace: it
-tells who listens, never what is said. Each message type above was checked to
-be needed (removing one breaks what it is listed for) and nothing more is allowed; a
-liveliness subscriber with history needs no ``liveliness_query``, but ``zswarm goal``'s
-presence check (``liveliness().get``) does.
+tells who listens, never what is said. Each message type above is needed (removing one
+breaks what it is listed for) and nothing more is allowed; a liveliness subscriber with
+history needs no ``liveliness_query``, but ``zswarm goal``'s presence check
+(``liveliness().get``) does.
 
 Nothing else passes (``default_permission: deny``): a "reader" never gets ``put`` on ingress
-(that would let it publish as anyone; the zenoh guide's ingress/egress pitfall). The ACL binds
+(that would let it publish as anyone: a reader's ``put`` belongs on egress). The ACL binds
 only what crosses the router: every zswarm process must be a client of it.
 
 This module is pure except :func:`write_secure_dir` (files) and :func:`make_certificates`

@@ -10,10 +10,10 @@ Two ways to start a child (``zswarm run --spawn``):
   by the launcher) imports numpy, zenoh, msgspec and the agent's modules once
   (:mod:`zswarm._preload`) and forks one child per agent. The child is still its own OS process,
   in its own session, with its own zenoh session, log and exit status; what it skips is the
-  interpreter start and the imports (about 0.3 s of CPU each, 30 s for 100 agents on 2 cores),
-  and the pages of those modules stay shared with the server (Pss). The server never opens a
-  zenoh session, so no child inherits one (the fork pitfall of zenoh is a session opened
-  before fork). The child's title (``ps``, /proc/PID/cmdline) is its ``python -m`` command
+  interpreter start and the imports (BENCHMARKS.md, "After the fork server and the kept thread
+  states"), and the pages of those modules stay shared with the server (Pss). The server never
+  opens a zenoh session, so no child inherits one (the fork pitfall of zenoh is a session
+  opened before fork). The child's title (``ps``, /proc/PID/cmdline) is its ``python -m`` command
   line, as with ``exec``.
 """
 
