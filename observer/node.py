@@ -1,8 +1,23 @@
-"""ObserverNode: collects ground truth and everything public, streams it to rerun, and
-writes the run's files and verdict when the world's final tick arrives.
+"""ObserverNode: the zenoh shell of the observer. It collects ground truth and everything
+public, streams it to rerun, and writes the run's files and verdict when the world's final tick
+arrives.
 
 It only reads: truth, every pose and command (validated and counted, so spoofed or broken
 messages show in the report), and every process's drop counters.
+
+Owns: the observer's zenoh declarations (subscriptions to truth, every pose, command and stats
+key, goals and run control; its token), the history query, its loop, the journal file, the
+rerun recording, the run's files and its drop counter. Touches the protocol state (truth rows,
+a world that went back, missing ticks and when to ask for them, the final tick, goals, the
+other processes' drop counters) only through :class:`observer.logic.Observer`, which holds all
+of it and does no I/O. The shell decodes samples into that machine's events (a malformed one
+is dropped and counted) and does what it returns: journal frames, batches of ticks and goals
+to rerun, history queries (whose replies go back in as events), log lines, the report.
+
+Thread rule: the Observer belongs to the loop's thread (:meth:`ObserverNode.run`; before it,
+the constructor, which replays the journal before any subscription exists). Zenoh's callbacks
+only queue samples in the inbox, except the pose and command validators, which keep nothing
+and only count drops; the drop counter belongs to whoever holds ``_lock``, on any thread.
 
 Faults: everything it keeps is appended to its journal as it arrives (``observer.journal``);
 with ``resume`` a restarted observer reads it back, keeps the previous recording as
@@ -24,6 +39,28 @@ import numpy as np
 import zenoh
 
 from observer.journal import Frame, Journal, Kind, header_of
+from observer.logic import (
+    HISTORY_RETRY_S,
+    LOG_BATCH_S,
+    AskHistory,
+    Event,
+    Finish,
+    GoalArrived,
+    LastCall,
+    LogGoal,
+    LogTicks,
+    Note,
+    Observer,
+    Output,
+    Quiet,
+    Record,
+    ReplayDone,
+    ResumeMark,
+    StatsArrived,
+    Stop,
+    Timer,
+    TruthArrived,
+)
 from observer.recorder import Recorder, write_report, write_trajectory
 from observer.report import Series, build_report
 from swarm import codec, keys, msgs
@@ -35,14 +72,13 @@ from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
 
-log = logging.getLogger(__name__)
+__all__ = ["HISTORY_RETRY_S", "LOG_BATCH_S", "ObserverNode"]
 
-LOG_BATCH_S = 0.1     # [s] of wall time: how long a tick may wait to be sent to rerun
-HISTORY_RETRY_S = 1.0  # [s] between two requests for ticks still missing
+log = logging.getLogger(__name__)
 
 
 class ObserverNode:
-    """The observer of ``scenario``, writing to ``out``.
+    """The observer shell of ``scenario``, writing to ``out``.
 
     Args:
         scenario: the scenario being run.
@@ -68,29 +104,17 @@ class ObserverNode:
         self.drops = DropCounter("observer", log)
         self.stop_event = threading.Event()
         self._events = Inbox()
-        self._lock = threading.Lock()              # drop counters (callbacks count too)
-        self._rows: dict[int, msgs.Truth] = {}
-        self._final: msgs.Truth | None = None
-        self._remote: dict[str, dict[str, int]] = {}
-        self._log_every = log_every or max(1, round(0.02 / scenario.run.dt))
-        self._unlogged: list[msgs.Truth] = []      # ticks for rerun's next batch
-        self._logged_at = time.monotonic()
-        self._last_live: int | None = None         # tick of the last truth of the stream
-        self._first_wall: float | None = None      # wall time of the first truth [s]
-        self._asked_at = -float("inf")
-        self._live_at = time.monotonic()           # when the last live truth came
+        self._lock = threading.Lock()              # the drop counter (callbacks count too)
+        # the thread rule (the module docstring): the loop's thread only
+        self.logic = Observer(scenario, log_every=log_every, now=time.monotonic())
         self._drops_journaled = 0
-        self.resumes = self.recovered = self.superseded = 0
-        self._top = -1                             # the highest tick held
         self._journal = Journal(out / "observer.journal", header_of(scenario), resume=resume)
-        self.goals: list[tuple[float, float, float]] = []   # run-time goals, as the leader
         if self._journal.replayed:
             self._keep_previous_recording(out / "run.rrd")
         else:                                      # a new run: no parts of an earlier one
             for part in out.glob("run.part-*.rrd"):
                 part.unlink()
         self._recorder = Recorder(scenario, out / "run.rrd", serve_port=serve_port)
-        self._replaying = False
         if self._journal.replayed:
             self._replay(self._journal.replayed)
         self._subs = [
@@ -104,6 +128,33 @@ class ObserverNode:
         self._token = session.liveliness().declare_token(keys.alive(ns, "observer"))
         self.report: dict[str, Any] | None = None
 
+    # ---- the machine's state, read-only ---------------------------------------------------
+    @property
+    def goals(self) -> list[tuple[float, float, float]]:
+        """Run-time goals, as the leader had them."""
+        return self.logic.goals
+
+    @property
+    def resumes(self) -> int:
+        return self.logic.resumes
+
+    @property
+    def recovered(self) -> int:
+        return self.logic.recovered
+
+    @property
+    def superseded(self) -> int:
+        return self.logic.superseded
+
+    def missing(self) -> list[tuple[int, int]]:
+        """Ranges [a, b] of ticks not held, below the last one held."""
+        return self.logic.missing()
+
+    def trajectory(self) -> Trajectory:
+        """Everything received so far, in tick order."""
+        return self._trajectory_of(self.logic.ordered())
+
+    # ---- samples into events --------------------------------------------------------------
     def _validator(self, kind: type[msgs.Pose] | type[msgs.Cmd]
                    ) -> zenoh.handlers.Callback[zenoh.Sample]:
         """A callback that validates (and counts) a pose or command in place: the observer
@@ -122,34 +173,110 @@ class ObserverNode:
         self.stop_event.set()
         self._events.put("stop")
 
-    def _handle(self, kind: str, key: str, payload: bytes) -> None:
+    def _handle(self, kind: str, key: str, payload: bytes, *,
+                replayed: float | None = None) -> None:
+        """A sample of ``kind`` (or, ``replayed``, a journal frame of that wall time) into
+        the machine; a malformed one is dropped and counted."""
         try:
-            if kind in ("truth", "history"):
-                self._on_truth(codec.decode(payload, msgs.Truth), payload, live=kind == "truth")
-            elif kind == "stats":
-                st = codec.decode(payload, msgs.Stats)
-                # its own key only (a role off the wire is any string; the key decides)
-                if key != keys.stats(self._ns, cast(keys.Role, st.role), st.agent_id):
-                    raise Rejected("id_mismatch", f"Stats of {st.role}/{st.agent_id} on {key}")
-                self._remote[f"{st.role}/{st.agent_id}"] = dict(st.dropped)
-                self._record(Kind.STATS, payload)
-            elif kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
-                self.stop_event.set()
-            elif kind == "goal" and self.scenario.leader is not None:
-                goal = check_goal(codec.decode(payload, msgs.Goal))
-                self._record(Kind.GOAL, payload)
-                if self.scenario.leader.mode != "stationary":
-                    self.goals.append((goal.x, goal.y, goal.epsilon))
-                    self._recorder.log_goal(goal.x, goal.y, goal.epsilon)
+            event = self._event(kind, key, payload, replayed)
         except Rejected as exc:
             with self._lock:
                 self.drops.drop(exc, key)
+            return
+        if event is not None:
+            self._feed(event)
+
+    def _event(self, kind: str, key: str, payload: bytes,
+               replayed: float | None) -> Event | None:
+        """The machine's event for a sample (None: none for it; run control is the shell's).
+
+        Raises:
+            swarm.errors.Rejected: it does not decode, or is not what its key says.
+        """
+        replay = replayed is not None
+        if kind in ("truth", "history"):
+            msg = codec.decode(payload, msgs.Truth)
+            if len(msg.theta) != self.scenario.n:
+                raise Rejected("shape", f"truth has {len(msg.theta)} robots, expected "
+                                        f"{self.scenario.n}")
+            return TruthArrived(msg, payload, kind == "truth", time.monotonic(),
+                                time.time() if replayed is None else replayed, replay)
+        if kind == "stats":
+            st = codec.decode(payload, msgs.Stats)
+            # its own key only (a role off the wire is any string; the key decides)
+            if key != keys.stats(self._ns, cast(keys.Role, st.role), st.agent_id):
+                raise Rejected("id_mismatch", f"Stats of {st.role}/{st.agent_id} on {key}")
+            return StatsArrived(f"{st.role}/{st.agent_id}", dict(st.dropped), payload, replay)
+        if kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
+            self.stop_event.set()
+        elif kind == "goal" and self.scenario.leader is not None:
+            return GoalArrived(check_goal(codec.decode(payload, msgs.Goal)), payload, replay)
+        return None
+
+    # ---- outputs into I/O -----------------------------------------------------------------
+    def _feed(self, event: Event) -> Finish | None:
+        """Feed ``event`` to the machine and do what it returns (its Finish, if any, is
+        returned)."""
+        finish = None
+        for out in self.logic.handle(event):
+            if isinstance(out, Finish):
+                finish = out
+            else:
+                self._do(out)
+        return finish
+
+    def _do(self, out: Output) -> None:
+        if isinstance(out, Record):
+            self._journal.append(out.kind, out.payload)
+        elif isinstance(out, LogTicks):
+            self._log_ticks(out.rows)
+        elif isinstance(out, LogGoal):
+            self._recorder.log_goal(out.x, out.y, out.epsilon)
+        elif isinstance(out, AskHistory):
+            self._ask_history(out.gaps)
+        elif isinstance(out, Note):
+            if out.what == "went_back":
+                log.warning("observer: the world went back to tick %d (restarted from its "
+                            "state?); %d later ticks superseded", out.tick, out.count)
+            else:
+                self._recorder.event(f"observer resumed with {out.count} ticks from its "
+                                     "journal", "WARN")
+                log.warning("observer: resumed from %s: %d ticks (last %s), %d goals, "
+                            "restart %d", self._journal.path, out.count,
+                            out.tick if out.count else None, len(self.logic.goals),
+                            self.logic.resumes)
+
+    def _log_ticks(self, rows: tuple[msgs.Truth, ...]) -> None:
+        """Send ticks to rerun as one batch of columns (cheaper than a call per tick:
+        BENCHMARKS.md, "lockstep after the callback-driven tick")."""
+        traj = self._trajectory_of(list(rows))
+        series = Series.of(self.scenario, traj)
+        self._recorder.log_ticks(np.array([r.tick for r in rows]), traj.t, traj.q,
+                                 series.dmin, series.v, series.speed,
+                                 theta=traj.theta if traj.kinematics == "unicycle" else None)
+
+    def _ask_history(self, gaps: tuple[tuple[int, int], ...]) -> None:
+        """Ask the world's history for ``gaps`` (a blocking query, on the loop's thread); the
+        replies go back in as truths that are not live."""
+        before = self.logic.recovered
+        for a, b in gaps:
+            selector = zenoh.Selector(keys.history(self._ns),
+                                      f"from={a};to={b}" if b >= 0 else f"from={a}")
+            # every reply is on the same key: no consolidation, or only the last one is kept
+            for reply in self._session.get(selector, timeout=2.0,
+                                           consolidation=zenoh.ConsolidationMode.NONE):
+                if reply.ok is not None:
+                    self._handle("history", str(reply.ok.key_expr),
+                                 reply.ok.payload.to_bytes())
+        got = self.logic.recovered - before
+        if got or gaps[0][1] >= 0:                 # (a quiet world that has nothing: debug)
+            log.warning("observer: asked the world for ticks %s; recovered %d", ", ".join(
+                f"{a}-{b}" if b >= 0 else f"{a}-" for a, b in gaps), got)
+        else:
+            log.debug("observer: nothing new in the world's history after tick %d",
+                      gaps[0][0] - 1)
 
     # ---- the journal ----------------------------------------------------------------------
-    def _record(self, kind: Kind, payload: bytes) -> None:
-        if not self._replaying:
-            self._journal.append(kind, payload)
-
     def _record_drops(self) -> None:
         """The observer's own drop counters, into the journal when they changed."""
         with self._lock:
@@ -157,8 +284,8 @@ class ObserverNode:
                 return
             self._drops_journaled = self.drops.version
             counts = dict(self.drops.counts)
-        self._record(Kind.OWN_DROPS, codec.encode(msgs.Stats(msgs.SCHEMA, "observer", 0,
-                                                             counts)))
+        self._journal.append(Kind.OWN_DROPS, codec.encode(msgs.Stats(msgs.SCHEMA, "observer",
+                                                                     0, counts)))
 
     def _keep_previous_recording(self, path: Path) -> None:
         """A resumed observer writes the whole run to ``run.rrd`` again; the previous
@@ -172,122 +299,19 @@ class ObserverNode:
         log.warning("observer: resuming; the previous recording is kept as %s", kept)
 
     def _replay(self, frames: list[Frame]) -> None:
-        """Rebuild the state of the observer that wrote ``frames`` (the same handlers, not
-        journaled again), then send all of it to the new recording."""
-        self._replaying = True
+        """Rebuild the state of the observer that wrote ``frames`` (the same events, marked
+        replayed: not journaled again), then send all of it to the new recording."""
         kinds = {Kind.TRUTH: "truth", Kind.TRUTH_HISTORY: "history", Kind.GOAL: "goal",
                  Kind.STATS: "stats"}
         for f in frames:
             if f.kind in kinds:
-                if f.kind in (Kind.TRUTH, Kind.TRUTH_HISTORY) and self._first_wall is None:
-                    self._first_wall = f.wall
-                self._handle(kinds[f.kind], "journal", f.payload)
+                self._handle(kinds[f.kind], "journal", f.payload, replayed=f.wall)
             elif f.kind == Kind.OWN_DROPS:
                 with self._lock:
                     self.drops.counts = dict(codec.decode(f.payload, msgs.Stats).dropped)
             elif f.kind == Kind.RESUMED:
-                self.resumes += 1
-        self._replaying = False
-        self.resumes += 1
-        self._unlogged = [self._rows[k] for k in sorted(self._rows)
-                          if k % self._log_every == 0 or self._rows[k].final]
-        self._log_unlogged()
-        self._recorder.event(f"observer resumed with {len(self._rows)} ticks from its journal",
-                             "WARN")
-        log.warning("observer: resumed from %s: %d ticks (last %s), %d goals, restart %d",
-                    self._journal.path, len(self._rows), max(self._rows, default=None),
-                    len(self.goals), self.resumes)
-
-    # ---- truth ----------------------------------------------------------------------------
-    def _on_truth(self, msg: msgs.Truth, payload: bytes, *, live: bool) -> None:
-        """A truth from the live stream (``live``) or from the world's history."""
-        if len(msg.theta) != self.scenario.n:
-            raise Rejected("shape", f"truth has {len(msg.theta)} robots, expected "
-                                    f"{self.scenario.n}")
-        if live:
-            if self._last_live is not None and msg.tick <= self._last_live:
-                # the world went back to a persisted state: what it said after it is void
-                gone = [k for k in self._rows if k >= msg.tick]
-                for k in gone:
-                    del self._rows[k]
-                self._top = max(self._rows, default=-1)
-                self.superseded += len(gone)
-                if not self._replaying:
-                    log.warning("observer: the world went back to tick %d (restarted from its "
-                                "state?); %d later ticks superseded", msg.tick, len(gone))
-            self._last_live, self._live_at = msg.tick, time.monotonic()
-        elif msg.tick in self._rows:
-            return
-        else:
-            self.recovered += 1
-        self._record(Kind.TRUTH if live else Kind.TRUTH_HISTORY, payload)
-        if self._first_wall is None:
-            self._first_wall = time.time()
-        self._rows[msg.tick] = msg
-        self._top = max(self._top, msg.tick)
-        if msg.final:
-            self._final = msg
-        if self._replaying:
-            return                                 # sent to rerun in one go after the replay
-        if msg.tick % self._log_every == 0 or msg.final:
-            self._unlogged.append(msg)
-        if msg.final or time.monotonic() - self._logged_at >= LOG_BATCH_S:
-            self._log_unlogged()
-
-    def _log_unlogged(self) -> None:
-        """Send the ticks held for rerun as one batch of columns (cheaper than a call per
-        tick: BENCHMARKS.md, "lockstep after the callback-driven tick")."""
-        self._logged_at = time.monotonic()
-        rows, self._unlogged = self._unlogged, []
-        if not rows:
-            return
-        traj = self._trajectory_of(rows)
-        series = Series.of(self.scenario, traj)
-        self._recorder.log_ticks(np.array([r.tick for r in rows]), traj.t, traj.q,
-                                 series.dmin, series.v, series.speed,
-                                 theta=traj.theta if traj.kinematics == "unicycle" else None)
-
-    def missing(self) -> list[tuple[int, int]]:
-        """Ranges [a, b] of ticks not held, below the last one held."""
-        held = sorted(self._rows)
-        gaps, expect = [], 0
-        for k in held:
-            if k > expect:
-                gaps.append((expect, k - 1))
-            expect = k + 1
-        return gaps
-
-    def _ask_history(self, *, force: bool = False) -> None:
-        """Ask the world for the ticks missing (at most every ``HISTORY_RETRY_S``): gaps, and
-        while the live stream is quiet before the final tick, every tick after the last held
-        (the world may be done with ticks this observer never got: it was down)."""
-        now = time.monotonic()
-        quiet = self._final is None and now - self._live_at >= HISTORY_RETRY_S
-        if (len(self._rows) == self._top + 1 and not quiet) or (
-                not force and now - self._asked_at < HISTORY_RETRY_S):
-            return                                 # nothing missing, or asked just now
-        self._asked_at = now
-        gaps = self.missing() + ([(self._top + 1, -1)] if quiet else [])
-        before = self.recovered
-        for a, b in gaps:
-            selector = zenoh.Selector(keys.history(self._ns),
-                                      f"from={a};to={b}" if b >= 0 else f"from={a}")
-            # every reply is on the same key: no consolidation, or only the last one is kept
-            for reply in self._session.get(selector, timeout=2.0,
-                                           consolidation=zenoh.ConsolidationMode.NONE):
-                if reply.ok is not None:
-                    self._handle("history", str(reply.ok.key_expr),
-                                 reply.ok.payload.to_bytes())
-        got = self.recovered - before
-        if got or gaps[0][1] >= 0:                 # (a quiet world that has nothing: debug)
-            log.warning("observer: asked the world for ticks %s; recovered %d", ", ".join(
-                f"{a}-{b}" if b >= 0 else f"{a}-" for a, b in gaps), got)
-        else:
-            log.debug("observer: nothing new in the world's history after tick %d", self._top)
-
-    def trajectory(self) -> Trajectory:
-        """Everything received so far, in tick order."""
-        return self._trajectory_of([self._rows[k] for k in sorted(self._rows)])
+                self._feed(ResumeMark())
+        self._feed(ReplayDone(time.monotonic()))
 
     def _trajectory_of(self, rows: list[msgs.Truth]) -> Trajectory:
         """Truth rows as a Trajectory (in the order given)."""
@@ -318,7 +342,7 @@ class ObserverNode:
         """
         start = time.monotonic()
         start_wall = time.time()
-        while self._final is None and not self.stop_event.is_set():
+        while self.logic.final is None and not self.stop_event.is_set():
             if time.monotonic() - start > timeout_s:
                 log.error("observer: no final tick within %.0f s", timeout_s)
                 break
@@ -327,47 +351,45 @@ class ObserverNode:
                 break
             self._record_drops()
             self._journal.sync()
-            self._ask_history()
+            self._feed(Timer(time.monotonic()))
             event = self._events.get(LOG_BATCH_S)
             if event is None:
-                self._log_unlogged()               # a quiet world: show what is held
+                self._feed(Quiet(time.monotonic()))    # a quiet world: show what is held
                 continue
             self._handle(*event)
         while (event := self._events.get_nowait()) is not None:    # what is already queued
             self._handle(*event)
-        if self._final is not None:
-            self._ask_history(force=True)          # the last chance for ticks still missing
-        wall = time.time() - (self._first_wall if self._first_wall is not None else start_wall)
-        return self.finish(wall)
+        self._feed(LastCall(time.monotonic()))     # the last chance for ticks still missing
+        first = self.logic.first_wall
+        return self.finish(time.time() - (first if first is not None else start_wall))
 
     def finish(self, wall_s: float) -> int:
-        self._log_unlogged()
+        end = self._feed(Stop(time.monotonic()))
+        assert end is not None
         self._record_drops()
         self._journal.sync(force=True)
-        traj = self.trajectory()
+        traj = self._trajectory_of(list(end.rows))
         with self._lock:
-            dropped = {**self._remote, "observer/0": dict(self.drops.counts)}
+            dropped = {**self.logic.remote, "observer/0": dict(self.drops.counts)}
         dropped = {who: c for who, c in dropped.items() if c}
-        expected = self.scenario.run.ticks + 1
-        complete = self._final is not None and traj.ticks == expected
-        if self._final is not None and traj.ticks != expected:
-            log.error("observer: %d of %d ticks received; missing %s", traj.ticks, expected,
-                      self.missing())
+        if end.final and not end.complete:
+            log.error("observer: %d of %d ticks received; missing %s", traj.ticks,
+                      self.logic.expected, list(end.missing))
         series = Series.of(self.scenario, traj) if traj.ticks else None
         write_trajectory(self.out / "trajectory.npz", traj, series)
         if traj.ticks:
             self.report = build_report(self.scenario, traj, self.mode, wall_s=wall_s,
-                                       dropped=dropped, complete=complete, goals=self.goals,
-                                       series=series)
+                                       dropped=dropped, complete=end.complete,
+                                       goals=self.logic.goals, series=series)
         else:
             self.report = {"scenario": self.scenario.name, "mode": self.mode, "passed": False,
                            "complete": False, "checks": {}, "ticks": 0, "wall_s": wall_s,
                            "dropped": dropped}
         self.report["recovery"] = {
-            "observer_resumes": self.resumes,
-            "ticks_recovered_from_history": self.recovered,
-            "ticks_superseded": self.superseded,
-            "ticks_missing": [list(g) for g in self.missing()],
+            "observer_resumes": self.logic.resumes,
+            "ticks_recovered_from_history": self.logic.recovered,
+            "ticks_superseded": self.logic.superseded,
+            "ticks_missing": [list(g) for g in end.missing],
         }
         write_report(self.out / "report.json", self.report)
         verdict = "PASSED" if self.report["passed"] else "FAILED"
