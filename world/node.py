@@ -33,6 +33,28 @@ Faults (README "Faults and stale data"): the state is persisted (``state_path``,
 ``world.state``) and a world built with ``resume`` goes on from it; the last ``history_s`` of
 truth is served on ``{ns}/world/history`` for an observer that missed ticks; a robot's token
 going and coming back, and its commands going stale, are logged with the wall time.
+
+Shell and state machine: the protocol decisions above (who is alive, the commands held,
+when a lockstep tick is complete and which robots to retransmit to, the realtime clock, the
+watchdog, the overload rule and its counts) are :class:`world.logic.World`'s, which does no
+I/O. This shell owns the zenoh declarations, the plant, the poses it reports (``q``,
+``theta``), the spatial grid served to sense queries, truth's encoding and history, the state
+writer and the drop counter; it decodes samples into the machine's events (a malformed one is
+dropped and counted) and does what it returns.
+
+Thread rule: the World, the history, the grid reference, ``q``/``theta`` (for readers) and the
+drop counter belong to whoever holds ``_lock``, on any thread (a zenoh callback, the loop, the
+sense, history and state threads); every call into the machine happens under it, and nothing
+under it blocks. The tick's I/O (the plant, the odometry and truth puts, writing ``q``,
+``theta``, the grid, ``_burst``) belongs to the holder of the machine's tick token: the
+thread that got a Step or SendOdom out of it, until it feeds Stepped or Sent back, with the
+lock released (the truth's put may block). The machine hands out one token at a time.
+
+The fast path (lockstep): a Step that comes out of a command's callback is done on that
+callback's thread, unless the last tick's messages took more than ``inline_burst_max`` bytes
+(a burst beyond zenoh's send queue would block the worker that drains it): then the Step, and
+the token with it, go to the loop (``loop_steps`` counts them). The loop does the Steps of the
+start, of a token's loss and of a retransmit; in realtime it does every one.
 """
 
 from __future__ import annotations
@@ -55,22 +77,46 @@ from swarm.drops import DropCounter
 from swarm.errors import Rejected, UsageError
 from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
-from swarm.trajectory import OVERLOAD_SHARE
+from world.logic import (
+    MAX_LAG_TICKS,
+    SLIP_S,
+    Behind,
+    CmdArrived,
+    CommandsFresh,
+    Event,
+    Observed,
+    Output,
+    Overloaded,
+    Poll,
+    PoseFresh,
+    PoseStale,
+    Present,
+    RobotBack,
+    RobotLost,
+    RobotToken,
+    RunOver,
+    SendOdom,
+    Sent,
+    Start,
+    Step,
+    Stepped,
+    TickDue,
+    WatchdogStopping,
+    World,
+)
 from world.plant import Plant, SimPlant
 from world.sensing import SpatialGrid
 from world.state import StateWriter, WorldState, snapshot
 
+__all__ = ["BRIDGE_MIN_LAG_S", "INLINE_BURST_MAX", "MAX_LAG_TICKS", "RESUME_WAIT_S", "SLIP_S",
+           "BarrierTimeout", "WorldNode"]
+
 log = logging.getLogger(__name__)
 
-MAX_LAG_TICKS = 5     # realtime: a command answering odometry older than this is not applied
-                      # (the watchdog's 5 dt, for the data a command answers; FAULTS.md,
-                      # "Why the overload rule's defaults")
 # [s] over real robots (a plant that cannot step) the bound is at least this much time, twice
 # the bridge's own p99 command -> pose round trip, so that real robots' normal latency does not
 # hold them (BENCHMARKS.md, "Bridge to ROS 2"; FAULTS.md, "Why the overload rule's defaults")
 BRIDGE_MIN_LAG_S = 0.1
-SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
-                      # restarts its clock from now instead of bursting the missed ticks
 RESUME_WAIT_S = 5.0   # [s] a resumed world waits at most this long for its subscribers
 # [bytes] lockstep: a tick whose odometry and truth took more than this is stepped on the
 # loop's thread. The command callback runs on a zenoh worker that also sends
@@ -102,6 +148,7 @@ class WorldNode:
             ``world.state.STATE_PERIOD_S`` and at close); None: not persisted.
         resume: a persisted state to go on from (realtime): its tick, time and poses.
         history_s: keep this much of the latest truth for ``{ns}/world/history`` [s].
+        inline_burst_max: lockstep: the fast path's bound [bytes] (see the module docstring).
         plant: the robots (default: the simulator of ``scenario``, from ``resume``'s poses
             if given); the node closes it.
 
@@ -122,63 +169,38 @@ class WorldNode:
         self.scenario, self.mode, self._session = scenario, mode, session
         ns = self._ns = scenario.namespace
         n = self.n = scenario.n
-        self._unicycle = scenario.kinematics == "unicycle"
         self._dt = scenario.run.dt
         self._scan_in_odom, self._expect_observer = scan_in_odom, expect_observer
-        self._cmd_timeout = cmd_timeout_s if cmd_timeout_s is not None else 5 * self._dt
         if max_lag_ticks is not None and max_lag_ticks < 0:
             raise UsageError(f"--max-lag: must be >= 0 ticks, got {max_lag_ticks}")
-        self._retransmit = retransmit_s
-        self.tick = 0
         self.resumed = resume is not None
-        if resume is not None:
-            self.tick = resume.tick
         if plant is None:
             plant = SimPlant.of(scenario, *(resume.arrays() if resume is not None else ()))
         self._plant = plant
-        self._max_lag = (max_lag_ticks if max_lag_ticks is not None
-                         else MAX_LAG_TICKS if plant.steps
-                         else max(MAX_LAG_TICKS, math.ceil(BRIDGE_MIN_LAG_S / self._dt - 1e-9)))
+        max_lag = (max_lag_ticks if max_lag_ticks is not None
+                   else MAX_LAG_TICKS if plant.steps
+                   else max(MAX_LAG_TICKS, math.ceil(BRIDGE_MIN_LAG_S / self._dt - 1e-9)))
+        self.world = World(n, scenario.run.ticks, self._dt, mode,
+                           unicycle=scenario.kinematics == "unicycle",
+                           cmd_timeout_s=cmd_timeout_s, max_lag=max_lag,
+                           retransmit_s=retransmit_s,
+                           tick=resume.tick if resume is not None else 0, now=time.monotonic())
         seen = plant.observe()
-        # fresh until observed otherwise: a robot without a pose yet (a resumed bridge's)
-        # then gets its "stale" line at the first observation
-        self.q, self.theta, self.pose_fresh = seen.q, seen.theta, np.ones(n, dtype=bool)
-        self._stale_since = np.full(n, np.nan)     # wall time a robot's pose went stale
-        self.pose_stale_events = 0
+        self.q, self.theta = seen.q, seen.theta
         self._history: deque[tuple[int, bytes]] = deque(
             maxlen=max(1, round(history_s / self._dt)))
-        self._lost_at: dict[int, float] = {}       # robot -> wall time its token went
-        self._cmd_stale = np.zeros(n, dtype=bool)   # realtime watchdog holding the robot
-        self._stop_open = np.zeros(n, dtype=bool)   # a logged stop not yet over
-        self._stop_began = np.zeros((n, 2))         # (command age [s], wall time) at a stop
-        self.watchdog_stops = self.brief_stops = self._brief_logged = 0
-        # overload (realtime): robots held this tick for a late command, how late the tick
-        # was [s], and the run's counts (robot-ticks) for the summary and the warning
-        self._held = np.zeros(n, dtype=bool)
-        self._late = 0.0
-        self.overload = {"robot_ticks": 0, "held": 0, "lagging": 0, "late_ticks": 0}
-        self._window = [0, 0, time.monotonic()]    # robot-ticks, held, since
-        self._t0 = 0.0
         self._published: tuple[int, npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None
         self.drops = DropCounter("world", log)
         self.stop_event = threading.Event()
-        self.alive = np.zeros(n, dtype=bool)
         self._events = Inbox()
-        self._u = np.zeros((n, 2))
-        self._sat = np.zeros(n, dtype=bool)
-        self._cmd_tick = np.full(n, -1)
-        self._cmd_at = np.full(n, -np.inf)
-        self._lock = threading.Lock()
-        self._tick_lock = threading.RLock()       # lockstep: stepping (taken before _lock)
-        self._finished = threading.Event()        # lockstep: the final tick is out
-        self._sent_at = 0.0                       # lockstep: when odom_k last went out
-        self._started = False                     # lockstep: past the barrier
+        self._lock = threading.Lock()              # the thread rule: see the module docstring
         self._inline_burst_max = inline_burst_max
-        self._burst = 0                           # lockstep: bytes the tick in hand sent
-        self.loop_steps = 0                       # lockstep: ticks stepped on the loop's thread
-        self._ticks = scenario.run.ticks
+        self._burst = 0                            # bytes the tick in hand sent (token's)
+        self._handed: Step | None = None           # a Step handed to the loop (token's)
+        self.loop_steps = 0                        # lockstep: Steps handed to the loop's thread
         self._grid = SpatialGrid(self.q.copy(), scenario.potential.d)
         self._grid_tick = 0
+        self._parent: ParentWatch | None = None
 
         # Not express: a tick's odometry (and truth) leave in one burst that zenoh batches into
         # a few writes, which the router reads at once (BENCHMARKS.md, "lockstep after the
@@ -211,8 +233,105 @@ class WorldNode:
         self._stats = StatsReporter(session, keys.stats(ns, "world"), "world", 0, self.drops)
         self._token = session.liveliness().declare_token(keys.alive(ns, "world"))
 
+    # ---- the machine's state, read-only (tests read _cmd_tick and _max_lag) ----------------
+    @property
+    def tick(self) -> int:
+        return self.world.tick
+
+    @property
+    def alive(self) -> npt.NDArray[np.bool_]:
+        return self.world.alive
+
+    @property
+    def pose_fresh(self) -> npt.NDArray[np.bool_]:
+        return self.world.pose_fresh
+
+    @property
+    def pose_stale_events(self) -> int:
+        return self.world.pose_stale_events
+
+    @property
+    def watchdog_stops(self) -> int:
+        return self.world.watchdog_stops
+
+    @property
+    def brief_stops(self) -> int:
+        return self.world.brief_stops
+
+    @property
+    def overload(self) -> dict[str, int]:
+        return self.world.overload
+
+    @property
+    def _cmd_tick(self) -> npt.NDArray[np.int_]:
+        return self.world.cmd_tick
+
+    @property
+    def _max_lag(self) -> int:
+        return self.world.max_lag
+
+    # ---- into the machine, and out of it --------------------------------------------------
+    def _feed(self, event: Event, *, on_loop: bool) -> None:
+        """Feed ``event`` under the lock, then do what comes out (on this thread, or a Step
+        from a callback handed to the loop: see the module docstring)."""
+        with self._lock:
+            outputs = self.world.handle(event)
+        self._do(outputs, on_loop=on_loop)
+
+    def _do(self, outputs: list[Output], *, on_loop: bool) -> None:
+        """Do the machine's outputs in order; a Step or SendOdom feeds its answer back, and
+        what that returns is done next."""
+        todo = deque(outputs)
+        while todo:
+            out = todo.popleft()
+            if isinstance(out, Step):
+                if self.mode == "lockstep" and self.stop_event.is_set():
+                    return                         # stopping: the token stays out
+                if not on_loop and self._burst > self._inline_burst_max:
+                    self._handed = out             # too much to queue on zenoh's thread
+                    self._events.put("advance")
+                    return
+                todo.extend(self._step(out))
+            elif isinstance(out, SendOdom):
+                todo.extend(self._send_odom(out))
+            else:
+                self._log(out)
+
+    def _log(self, out: Output) -> None:
+        if isinstance(out, RobotLost):
+            log.warning("world: robot %d lost its token at tick %d; holding it (wall %.6f)",
+                        out.i, out.tick, out.wall)
+        elif isinstance(out, RobotBack):
+            log.warning("world: robot %d is back at tick %d after %.2f s; its odometry "
+                        "resumes (wall %.6f)", out.i, out.tick, out.after_s, out.wall)
+        elif isinstance(out, PoseStale):
+            log.warning("world: robot %d's pose is stale at tick %d; holding it (commanded "
+                        "zero) at its last pose (%.3f, %.3f) (wall %.6f)", out.i, out.tick,
+                        self.q[out.i, 0], self.q[out.i, 1], out.wall)
+        elif isinstance(out, PoseFresh):
+            log.warning("world: robot %d's pose is fresh again at tick %d after %.2f s "
+                        "(wall %.6f)", out.i, out.tick, out.after_s, out.wall)
+        elif isinstance(out, Behind):
+            log.warning("world: %.2f s behind the clock at tick %d; %s", out.late, out.tick,
+                        "going on from now" if self._plant.steps else
+                        "the robots ran on their last commands meanwhile (up to their own "
+                        "command timeout)")
+        elif isinstance(out, WatchdogStopping):
+            log.warning("world: watchdog stopping %s (> %.3f s; %d brief stop(s) before)",
+                        ", ".join(f"robot {i} (command {age:.3f} s old at wall {wall:.6f})"
+                                  for i, age, wall in out.robots),
+                        self.world.cmd_timeout, out.brief)
+        elif isinstance(out, CommandsFresh):
+            log.info("world: commands fresh again: %s (wall %.6f)", ", ".join(
+                f"robot {i} after {after:.3f} s" for i, after in out.robots), out.wall)
+        elif isinstance(out, Overloaded):
+            log.warning("world: overloaded: robots held for a late command on %.1f %% of "
+                        "robot-ticks over the last %.1f s (tick %d)", 100.0 * out.share,
+                        out.span_s, out.tick)
+
+    # ---- zenoh callbacks: decode, then feed or hand to the loop ---------------------------
     def _on_cmd(self, sample: zenoh.Sample) -> None:
-        """Decode and store a command; wake the loop only when it completes the tick."""
+        """Decode a command and feed it; the one that completes a lockstep tick steps it."""
         key = str(sample.key_expr)
         try:
             i = keys.member_of(self._ns, key, self.n)
@@ -221,22 +340,25 @@ class WorldNode:
             with self._lock:
                 self.drops.drop(exc, key)
             return
+        self._feed(CmdArrived(i, c, time.monotonic()), on_loop=False)
+
+    def _on_robot_token(self, sample: zenoh.Sample) -> None:
+        """A robot's token came or went: the robot is held (or free) from this moment, on
+        zenoh's receiving thread, whatever the loop is doing; the loop steps a tick that no
+        longer waits for it."""
+        key, up = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+        try:
+            i = keys.agent_id_of(self._ns, key)
+        except ValueError:
+            return
+        if not 0 <= i < self.n:
+            return
         with self._lock:
-            # realtime takes the latest command, whatever its tick: after a resume from an
-            # earlier state the ticks go back, and a single publisher's samples arrive in order
-            if self.mode == "lockstep" and c.tick < self._cmd_tick[i]:
-                return
-            self._cmd_tick[i], self._cmd_at[i] = c.tick, time.monotonic()
-            # single integrator: (vx, vy) world frame; unicycle: (v, ω) body frame
-            self._u[i] = (c.vx, c.wz) if self._unicycle else (c.vx, c.vy)
-            self._sat[i] = c.saturated
-            complete = self.mode == "lockstep" and not (
-                self.alive & (self._cmd_tick < self.tick)).any()
-        if complete and self._started:
-            if self._burst <= self._inline_burst_max:
-                self._advance()
-            else:                                  # too much to queue on zenoh's thread
-                self._events.put("advance")
+            outputs = self.world.handle(RobotToken(i, up, time.time()))
+        for out in outputs:
+            self._log(out)
+        if not up and self.mode == "lockstep":
+            self._events.put("robot")
 
     def request_stop(self) -> None:
         self.stop_event.set()
@@ -274,10 +396,10 @@ class WorldNode:
                 for payload in held:
                     query.reply(query.key_expr, payload)
 
-    def _snapshot(self) -> SpatialGrid:
+    def _snapshot(self, tick: int) -> SpatialGrid:
         grid = SpatialGrid(self.q.copy(), self.scenario.potential.d)
         with self._lock:
-            self._grid, self._grid_tick = grid, self.tick
+            self._grid, self._grid_tick = grid, tick
         return grid
 
     # ---- events ---------------------------------------------------------------------------
@@ -288,21 +410,20 @@ class WorldNode:
             self._handle(*event)
             event = self._events.get_nowait()
 
-    def _handle(self, kind: str, key: str, payload: bytes) -> None:
+    def _handle(self, kind: str, key: str = "", payload: bytes = b"") -> None:
         if kind == "stop":
             return
-        if kind == "advance":
+        if kind == "advance":                      # a Step (and the token) from a callback
             self.loop_steps += 1
-            self._advance()
+            step, self._handed = self._handed, None
+            if step is not None:
+                self._do([step], on_loop=True)
             return
         if kind == "alive" and key == keys.alive(self._ns, "observer"):
             self.observer_alive = payload == b"1"
             return
-        if kind == "robot":
-            up, wall = payload.split(b" ")
-            self._presence_changed(keys.agent_id_of(self._ns, key), up == b"1", float(wall))
-            if up != b"1" and self.mode == "lockstep" and self._started:
-                self._advance()                    # it is no longer waited for
+        if kind == "robot":                        # lockstep: a token gone, no longer waited for
+            self._feed(Poll(time.monotonic()), on_loop=True)
             return
         try:
             if kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
@@ -310,70 +431,6 @@ class WorldNode:
         except Rejected as exc:
             with self._lock:
                 self.drops.drop(exc, key)
-
-    def _on_robot_token(self, sample: zenoh.Sample) -> None:
-        """A robot's token came or went: the robot is held (or free) from this moment, on
-        zenoh's receiving thread, whatever the loop is doing; the loop logs it."""
-        key, up = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
-        try:
-            i = keys.agent_id_of(self._ns, key)
-        except ValueError:
-            return
-        if not 0 <= i < self.n:
-            return
-        with self._lock:
-            if up and not self.alive[i]:
-                self._cmd_at[i] = -np.inf          # no command yet: held until its first
-            self.alive[i] = up
-        self._events.put("robot", key, f"{int(up)} {time.time():.6f}".encode())
-
-    def _presence_changed(self, i: int, up: bool, wall: float) -> None:
-        """One line when robot i's token goes, and when it comes back, with the wall time it
-        was seen (so the detection latency can be measured against the fault)."""
-        if not up:
-            self._lost_at[i] = wall
-            log.warning("world: robot %d lost its token at tick %d; holding it (wall %.6f)",
-                        i, self.tick, wall)
-        elif i in self._lost_at:
-            log.warning("world: robot %d is back at tick %d after %.2f s; its odometry "
-                        "resumes (wall %.6f)", i, self.tick, wall - self._lost_at.pop(i), wall)
-
-    def _watch_commands(self, fresh: npt.NDArray[np.bool_], now: float) -> None:
-        """Log the watchdog's stops: a live robot whose last command is older than
-        ``cmd_timeout`` is stopped. The robots whose stop lasts past one tick get a line
-        (each with its command's age and the wall time when its stop began: one line for a
-        stall that stops them all), and another when their commands are fresh again. A stop
-        over by the next tick (a command a little late: a loaded machine makes them now and
-        then) is only counted, in the next line and in the run's summary."""
-        with self._lock:
-            had = np.isfinite(self._cmd_at)
-            alive = self.alive.copy()
-            stale = alive & had & ~fresh
-            age = now - self._cmd_at
-        if not stale.any() and not self._cmd_stale.any():
-            return                                 # the usual tick: nothing to say
-        self._stop_open &= alive                   # a robot gone is held for that reason
-        began = stale & ~self._cmd_stale
-        self.watchdog_stops += int(began.sum())
-        self._stop_began[began, 0] = age[began]
-        self._stop_began[began, 1] = time.time()
-        lasting = np.flatnonzero(stale & self._cmd_stale & ~self._stop_open)
-        if lasting.size:
-            log.warning("world: watchdog stopping %s (> %.3f s; %d brief stop(s) before)",
-                        ", ".join(f"robot {i} (command {self._stop_began[i, 0]:.3f} s old at "
-                                  f"wall {self._stop_began[i, 1]:.6f})" for i in lasting),
-                        self._cmd_timeout, self.brief_stops - self._brief_logged)
-            self._brief_logged = self.brief_stops
-            self._stop_open[lasting] = True
-        ended = self._cmd_stale & ~stale & alive
-        over = np.flatnonzero(ended & self._stop_open)
-        if over.size:
-            log.info("world: commands fresh again: %s (wall %.6f)", ", ".join(
-                f"robot {i} after {time.time() - self._stop_began[i, 1]:.3f} s" for i in over),
-                time.time())
-        self.brief_stops += int((ended & ~self._stop_open).sum())
-        self._stop_open &= ~ended
-        self._cmd_stale = stale
 
     # ---- the run --------------------------------------------------------------------------
     def wait_resumed(self, timeout_s: float = RESUME_WAIT_S) -> None:
@@ -391,10 +448,7 @@ class WorldNode:
                     continue
         observer = any(r.ok is not None for r in self._session.liveliness().get(
             keys.alive(ns, "observer"), timeout=2.0))
-        with self._lock:
-            for i in present:
-                if 0 <= i < self.n:
-                    self.alive[i] = True
+        self._feed(Present(tuple(sorted(i for i in present if 0 <= i < self.n))), on_loop=True)
         self.observer_alive = self.observer_alive or observer
         deadline = time.monotonic() + timeout_s
         while not self.stop_event.is_set() and time.monotonic() < deadline:
@@ -439,20 +493,14 @@ class WorldNode:
                          [i for i in range(self.n) if not self.alive[i]],
                          "" if truth_ok else " and the observer", poses)
 
-    def _publish_odom(self, i: int, grid: SpatialGrid) -> None:
-        scan = grid.offset_rows(i) if self._scan_in_odom else None
-        msg = codec.odom(i, self.tick, self.tick * self._dt, self.q[i], float(self.theta[i]),
-                         scan)
-        payload = codec.encode(msg)
-        self._burst += len(payload)
-        self._odom_pubs[i].put(payload)
-
-    def _truth(self, final: bool) -> bytes:
-        """truth_k, encoded (hold the lock: it reads the commands callbacks write)."""
-        return codec.encode(codec.truth(self.tick, self.tick * self._dt, self.q, self.theta,
-                                        self._u, self._sat, self.alive, final=final,
-                                        stale=~self.pose_fresh, held=self._held,
-                                        late=self._late))
+    def _observe(self) -> None:
+        """The barrier's observation: the plant's poses become q_k (a robot whose pose is
+        stale gets its line)."""
+        seen = self._plant.observe()
+        with self._lock:
+            self.q, self.theta = seen.q, seen.theta
+            outputs = self.world.handle(Observed(seen.fresh, time.time()))
+        self._do(outputs, on_loop=True)
 
     def run(self, *, start_timeout_s: float = 120.0, parent: ParentWatch | None = None) -> int:
         """Barrier, then the whole run, then serve until stopped. Returns the exit status."""
@@ -465,26 +513,20 @@ class WorldNode:
         except BarrierTimeout as exc:
             log.error("%s", exc)
             return 3
-        t0 = self._t0 = time.monotonic() - self.tick * self._dt
+        t0 = time.monotonic() - self.tick * self._dt
         if self._writer is not None:
             self._writer.start()
-        ticks = self.scenario.run.ticks
-        if self.mode == "realtime":
-            grid = self._snapshot()
-            for i in np.flatnonzero(self.alive):
-                self._publish_odom(int(i), grid)
+        self._feed(Start(time.monotonic()), on_loop=True)
         if self.mode == "lockstep":
             self._run_lockstep()
-        while self.mode == "realtime" and self.tick <= ticks and not self._should_stop():
-            if not self._realtime_tick(ticks, t0):
-                break
-            self._stats.poll()
+        else:
+            self._run_realtime()
         wall = time.monotonic() - t0
         log.info("world: %d ticks in %.2f s (%.0f ticks/s)", self.tick, wall,
                  self.tick / wall if wall > 0 else 0.0)
         self._plant.stop_all()                     # the run is over: every robot to zero
         if self.mode == "realtime":
-            self._judge_window(time.monotonic())
+            self._feed(RunOver(time.monotonic()), on_loop=True)
             log.info("world: the watchdog stopped a robot %d times, %d of them for one tick",
                      self.watchdog_stops, self.brief_stops)
             o = self.overload
@@ -505,98 +547,73 @@ class WorldNode:
             return True
         return self.stop_event.is_set()
 
+    def _finished(self) -> bool:
+        with self._lock:
+            return self.world.finished
+
     def _run_lockstep(self) -> None:
-        """Until the final tick is out (or stop): the ticks themselves advance in
-        :meth:`_advance`; this loop retransmits odom_k to silent robots and follows tokens."""
-        with self._tick_lock:
-            self._started = True
-            self._send_odom(self._snapshot())
-            self._advance()                        # no robot alive: nothing to wait for
-        while not self._finished.is_set() and not self._should_stop():
-            self._drain(self._retransmit / 2)
-            with self._tick_lock:
-                if self._finished.is_set():
-                    break
-                if time.monotonic() - self._sent_at > self._retransmit:
-                    with self._lock:
-                        waiting = np.flatnonzero(self.alive & (self._cmd_tick < self.tick))
-                    self._send_odom(self._grid, waiting)
+        """Until the final tick is out (or stop): the ticks themselves advance where their
+        last command lands (:meth:`_do`); this loop retransmits odom_k to silent robots and
+        follows tokens."""
+        while not self._finished() and not self._should_stop():
+            self._drain(self.world.retransmit / 2)
+            self._feed(Poll(time.monotonic()), on_loop=True)
             with self._lock:
                 self._stats.poll()
 
-    def _send_odom(self, grid: SpatialGrid, robots: npt.NDArray[np.intp] | None = None) -> None:
-        """odom_k to ``robots`` (default: every live one)."""
-        if robots is None:
+    def _run_realtime(self) -> None:
+        """Every tick when due (the machine's clock): watchdog, overload rule, step, odometry."""
+        while not self._finished() and not self._should_stop():
             with self._lock:
-                robots = np.flatnonzero(self.alive)
-        for i in robots:
-            self._publish_odom(int(i), grid)
-        self._sent_at = time.monotonic()
-
-    def _advance(self) -> None:
-        """Lockstep: while tick k has the command of every live robot, publish truth_k,
-        integrate, and send odom_{k+1} (a callback's thread or the loop's)."""
-        with self._tick_lock:
-            while not self._finished.is_set() and not self.stop_event.is_set():
-                k = self.tick
-                with self._lock:
-                    if (self.alive & (self._cmd_tick < k)).any():
-                        return
-                    still = ~self.alive | (self._cmd_tick != k)   # no token: holds still
-                self._burst = 0
-                if not self._step(still, final=k == self._ticks):
-                    self._finished.set()
+                due = self.world.due
+            while (now := time.monotonic()) < due:
+                self._drain(due - now)
+                if self._should_stop():
                     return
-                self._send_odom(self._snapshot())
+            self._drain(0.0)
+            self._feed(TickDue(now, time.time()), on_loop=True)
+            with self._lock:
+                self._stats.poll()
 
-    def _step(self, still: npt.NDArray[np.bool_], *, final: bool) -> bool:
-        """Zero the commands of the ``still`` robots (and of those whose pose is stale),
-        publish truth_k, and unless ``final`` apply the commands and let the plant advance
-        one period; then observe. Returns whether the run goes on."""
+    def _send_odom(self, out: SendOdom) -> list[Output]:
+        """odom_k to ``out.robots`` (token's), then Sent back to the machine."""
+        grid = self._grid if out.retransmit else self._snapshot(out.tick)
+        for i in out.robots:
+            scan = grid.offset_rows(i) if self._scan_in_odom else None
+            payload = codec.encode(codec.odom(i, out.tick, out.tick * self._dt, self.q[i],
+                                              float(self.theta[i]), scan))
+            self._burst += len(payload)
+            self._odom_pubs[i].put(payload)
         with self._lock:
-            still = still | ~self.alive | ~self.pose_fresh   # (a token may have gone since)
-            self._u[still] = 0.0
-            self._sat[still] = False
-            truth = self._truth(final=final)
-            self._history.append((self.tick, truth))
-            self._burst += len(truth)
-            u = self._u.copy()
+            return self.world.handle(Sent(time.monotonic()))
+
+    def _step(self, out: Step) -> list[Output]:
+        """Publish truth_k and, unless final, apply the commands and let the plant advance
+        one period, then observe (token's); then Stepped back to the machine."""
+        self._burst = 0
+        truth = codec.encode(codec.truth(out.tick, out.tick * self._dt, self.q, self.theta,
+                                         out.u, out.saturated, out.alive, final=out.final,
+                                         stale=out.stale, held=out.held, late=out.late))
+        with self._lock:
+            self._history.append((out.tick, truth))
+        self._burst += len(truth)
         # the robots first: the truth's put may block (BLOCK) while the router is congested
-        if final:
+        if out.final:
             self._plant.stop_all()
         else:
-            self._plant.apply(u)
+            self._plant.apply(out.u)
             if self._plant.steps:
                 self._plant.advance(self._dt)
         self._truth_pub.put(truth)                 # outside the lock: put may block
         with self._lock:
-            self._published = (self.tick, self.q, self.theta)   # observing makes new arrays
-            self.tick += 1
-        if not final:
-            self._observe()
-        return not final
-
-    def _observe(self) -> None:
-        """The plant's poses become q_k; a robot whose pose went stale (or fresh again) gets
-        one log line with the wall time."""
+            self._published = (out.tick, self.q, self.theta)   # observing makes new arrays
+        if out.final:
+            with self._lock:
+                return self.world.handle(Stepped(None, time.time()))
         seen = self._plant.observe()
         with self._lock:
             self.q, self.theta = seen.q, seen.theta
-            changed = seen.fresh != self.pose_fresh
-            self.pose_fresh = seen.fresh
-        if not changed.any():
-            return
-        now = time.time()
-        for i in np.flatnonzero(changed):
-            if not seen.fresh[i]:
-                self._stale_since[i] = now
-                self.pose_stale_events += 1
-                log.warning("world: robot %d's pose is stale at tick %d; holding it (commanded "
-                            "zero) at its last pose (%.3f, %.3f) (wall %.6f)", i, self.tick,
-                            seen.q[i, 0], seen.q[i, 1], now)
-            elif not np.isnan(self._stale_since[i]):   # (not a first pose)
-                log.warning("world: robot %d's pose is fresh again at tick %d after %.2f s "
-                            "(wall %.6f)", i, self.tick, now - self._stale_since[i], now)
+            return self.world.handle(Stepped(seen.fresh, time.time()))
 
     def _state(self) -> WorldState:
         """The state to persist (on the state writer's thread): that of the last truth
@@ -605,64 +622,6 @@ class WorldNode:
         with self._lock:
             tick, q, theta = self._published or (self.tick, self.q, self.theta)
             return snapshot(self.scenario, tick, q, theta, self.alive)
-
-    def _realtime_tick(self, ticks: int, _t0: float) -> bool:
-        k = self.tick
-        due = self._t0 + k * self._dt
-        while (now := time.monotonic()) < due:
-            self._drain(due - now)
-            if self._should_stop():
-                return False
-        self._late = now - due
-        if self._late > SLIP_S:                    # stopped or starved: no burst of ticks
-            log.warning("world: %.2f s behind the clock at tick %d; %s", self._late, k,
-                        "going on from now" if self._plant.steps else
-                        "the robots ran on their last commands meanwhile (up to their own "
-                        "command timeout)")
-            self._t0 += self._late
-        self._drain(0.0)
-        with self._lock:                           # watchdog: stale command, robot stops
-            answered = self.alive & (now - self._cmd_at <= self._cmd_timeout)
-            lag = k - self._cmd_tick               # (< 0: a command to the world before a
-            lagging = answered & ((lag > self._max_lag) | (lag < 0))   # resume: not ours)
-            pose_fresh = self.pose_fresh.copy()
-            started = np.isfinite(self._cmd_at)    # (not yet: the start, not a load)
-        self._watch_commands(answered, now)
-        fresh = answered & ~lagging
-        self._held = self.alive & started & ~fresh & pose_fresh
-        self._count_overload(int((self.alive & started).sum()), lagging, now)
-        if not self._step(~fresh, final=k == ticks):
-            return False
-        grid = self._snapshot()
-        for i in np.flatnonzero(self.alive):
-            self._publish_odom(int(i), grid)
-        return True
-
-    def _count_overload(self, live: int, lagging: npt.NDArray[np.bool_], now: float) -> None:
-        """Count this tick's held robots among the ``live`` ones (alive, commanding since the
-        start), and judge the second they close."""
-        held = int(self._held.sum())
-        o = self.overload
-        o["robot_ticks"] += live
-        o["held"] += held
-        o["lagging"] += int(lagging.sum())
-        o["late_ticks"] += int(self._late > self._dt)
-        w = self._window
-        w[0] += live
-        w[1] += held
-        if now - w[2] >= 1.0:
-            self._judge_window(now)
-
-    def _judge_window(self, now: float) -> None:
-        """A warning line when more than OVERLOAD_SHARE of the window's robot-ticks were held
-        (the report's bound for the whole run, so an overloaded run has at least one: the
-        windows cover every tick, the last one judged at the end of the run)."""
-        w = self._window
-        if w[0] and w[1] > OVERLOAD_SHARE * w[0]:
-            log.warning("world: overloaded: robots held for a late command on %.1f %% of "
-                        "robot-ticks over the last %.1f s (tick %d)", 100.0 * w[1] / w[0],
-                        now - w[2], self.tick)
-        self._window = [0, 0, now]
 
     def close(self) -> None:
         try:
