@@ -265,6 +265,7 @@ class World:
         self.tick = tick
         self.alive = np.zeros(n, dtype=bool)
         self.cmd_tick = np.full(n, -1)
+        self._waiting: int | None = None           # live robots without a command for tick
         self.cmd_at = np.full(n, -np.inf)
         self.u = np.zeros((n, 2))
         self.sat = np.zeros(n, dtype=bool)
@@ -307,6 +308,7 @@ class World:
             return self._on_token(event)
         if isinstance(event, Present):
             self.alive[list(event.robots)] = True
+            self._waiting = None
             return []
         if isinstance(event, Observed):
             return self._observed(event.fresh, event.wall)
@@ -333,6 +335,8 @@ class World:
         # earlier state the ticks go back, and a single publisher's samples arrive in order
         if self.mode == "lockstep" and c.tick < self.cmd_tick[i]:
             return []
+        if self._waiting is not None and self.alive[i]:   # kept per command: cheaper than a scan
+            self._waiting += int(c.tick < self.tick) - int(self.cmd_tick[i] < self.tick)
         self.cmd_tick[i], self.cmd_at[i] = c.tick, ev.at
         # single integrator: (vx, vy) world frame; unicycle: (v, ω) body frame
         self.u[i] = (c.vx, c.wz) if self._unicycle else (c.vx, c.vy)
@@ -346,6 +350,7 @@ class World:
         if ev.up and not self.alive[i]:
             self.cmd_at[i] = -np.inf               # no command yet: held until its first
         self.alive[i] = ev.up
+        self._waiting = None
         if not ev.up:
             self._lost_at[i] = ev.wall
             return [RobotLost(i, self.tick, ev.wall)]
@@ -386,6 +391,7 @@ class World:
 
     def _stepped(self, ev: Stepped) -> list[Output]:
         self.tick += 1
+        self._waiting = None
         if ev.fresh is None:                       # the final tick
             self.busy = False
             return []
@@ -396,9 +402,15 @@ class World:
     def _try_step(self) -> list[Output]:
         """Lockstep: the Step of tick k if it is complete (and the token is in)."""
         if (self.mode != "lockstep" or not self.started or self.busy or self.finished
-                or (self.alive & (self.cmd_tick < self.tick)).any()):
+                or self._waiting_count()):
             return []
         return self._step(~self.alive | (self.cmd_tick != self.tick))   # no token: still
+
+    def _waiting_count(self) -> int:
+        """How many live robots have no command for the tick in hand yet."""
+        if self._waiting is None:
+            self._waiting = int((self.alive & (self.cmd_tick < self.tick)).sum())
+        return self._waiting
 
     def _poll(self, now: float) -> list[Output]:
         out = self._try_step()                     # (a token gone: no longer waited for)
