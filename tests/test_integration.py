@@ -61,6 +61,32 @@ def _serve(node: object, results: dict[str, int], name: str) -> threading.Thread
     return t
 
 
+def _run_lockstep(sc: Scenario, router: str, sessions: list[zenoh.Session], out: Path, *,
+                  agent: dict[str, bool], world: dict[str, object]
+                  ) -> tuple[ObserverNode, WorldNode, list[AgentNode], int]:
+    """A lockstep run of ``sc`` with every node in this process (``agent`` and ``world``:
+    their options), until the observer's verdict; every node stopped and closed. Returns
+    the nodes and the observer's exit code, after checking that each node exited 0."""
+    observer = ObserverNode(sc, _client(router, sessions), out, "lockstep")
+    agents = [AgentNode(sc.member(i), _client(router, sessions), "lockstep", **agent)
+              for i in range(sc.n)]
+    world_node = WorldNode(sc, _client(router, sessions), "lockstep", **world)  # type: ignore[arg-type]
+    results: dict[str, int] = {}
+    threads = [_serve(a, results, f"agent{i}") for i, a in enumerate(agents)]
+    threads.append(_serve(world_node, results, "world"))
+    try:
+        code = observer.run(timeout_s=60)
+    finally:
+        for node in (world_node, *agents):
+            node.request_stop()
+        for t in threads:
+            t.join(timeout=10)
+        for node in (world_node, *agents, observer):
+            node.close()
+    assert results == {"world": 0, **{f"agent{i}": 0 for i in range(sc.n)}}
+    return observer, world_node, agents, code
+
+
 # inline_burst_max 0: every tick too big to send from the command callback, so each is
 # stepped on the world's loop thread (the path of a large swarm): the same numbers.
 @pytest.mark.parametrize("inline_burst_max", [None, 0], ids=["inline", "loop-thread"])
@@ -68,23 +94,9 @@ def test_lockstep_nodes_in_process_equal_the_batch_simulator(
         router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path,
         inline_burst_max: int | None) -> None:
     sc = _scenario(namespace)
-    observer = ObserverNode(sc, _client(router, sessions), tmp_path, "lockstep")
-    agents = [AgentNode(sc.member(i), _client(router, sessions), "lockstep") for i in range(sc.n)]
     extra = {} if inline_burst_max is None else {"inline_burst_max": inline_burst_max}
-    world = WorldNode(sc, _client(router, sessions), "lockstep", scan_in_odom=False, **extra)
-    results: dict[str, int] = {}
-    threads = [_serve(a, results, f"agent{i}") for i, a in enumerate(agents)]
-    threads.append(_serve(world, results, "world"))
-    try:
-        code = observer.run(timeout_s=60)
-    finally:
-        for node in (world, *agents):
-            node.request_stop()
-        for t in threads:
-            t.join(timeout=10)
-        for node in (world, *agents, observer):
-            node.close()
-    assert results == {"world": 0, **{f"agent{i}": 0 for i in range(sc.n)}}
+    observer, world, agents, code = _run_lockstep(sc, router, sessions, tmp_path, agent={},
+                                                  world={"scan_in_odom": False, **extra})
     report = observer.report
     assert report is not None
     assert report["complete"]
@@ -111,23 +123,9 @@ def test_lockstep_members_fast_path_on_and_off_equal_the_batch_simulator(
     scan in the odometry every tick runs in zenoh's callbacks, without it on the loop's
     thread, and both give the batch simulator's numbers."""
     sc = _scenario(namespace)
-    observer = ObserverNode(sc, _client(router, sessions), tmp_path, "lockstep")
-    agents = [AgentNode(sc.member(i), _client(router, sessions), "lockstep", inline=inline)
-              for i in range(sc.n)]
-    world = WorldNode(sc, _client(router, sessions), "lockstep", scan_in_odom=True)
-    results: dict[str, int] = {}
-    threads = [_serve(a, results, f"agent{i}") for i, a in enumerate(agents)]
-    threads.append(_serve(world, results, "world"))
-    try:
-        observer.run(timeout_s=60)
-    finally:
-        for node in (world, *agents):
-            node.request_stop()
-        for t in threads:
-            t.join(timeout=10)
-        for node in (world, *agents, observer):
-            node.close()
-    assert results == {"world": 0, **{f"agent{i}": 0 for i in range(sc.n)}}
+    observer, _, agents, _ = _run_lockstep(sc, router, sessions, tmp_path,
+                                           agent={"inline": inline},
+                                           world={"scan_in_odom": True})
     assert observer.report is not None
     assert observer.report["complete"]
     traj, batch = observer.trajectory(), simulate(sc)
