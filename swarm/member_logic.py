@@ -292,8 +292,7 @@ class Member:
         out = self._watch_staleness(now)
         if self._odom_stale:                       # stale odometry: stand still
             self.ticks_done += 1
-            return [*out, SendCmd(codec.cmd(self.agent_id, odom.tick, odom.time,
-                                            np.zeros(2)))]
+            return [*out, self._stand_still(odom)]
         out.append(SendPose(self._own_pose(odom)))
         offsets = self._carried(odom)
         if offsets is None:
@@ -301,12 +300,15 @@ class Member:
             return [*out, NeedScan(odom.tick)]
         return out + self._realtime_finish(odom, offsets)
 
+    def _stand_still(self, odom: msgs.Odom) -> SendCmd:
+        return SendCmd(codec.cmd(self.agent_id, odom.tick, odom.time, np.zeros(2)))
+
     def _realtime_finish(self, odom: msgs.Odom, offsets: control.Rows | None) -> list[Output]:
         self.ticks_done += 1
         # blind (no range data), or the law would run over part of N_i: stand still
         if offsets is None or not all(nb.pose is not None or not nb.alive
                                       for nb in self.nbrs.values()):
-            return [SendCmd(codec.cmd(self.agent_id, odom.tick, odom.time, np.zeros(2)))]
+            return [self._stand_still(odom)]
         return [SendCmd(self._command(odom, offsets))]
 
     def _watch_staleness(self, now: float) -> list[Output]:
