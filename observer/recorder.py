@@ -144,7 +144,8 @@ class Recorder:
 
     def _heading_vectors(self, theta: FloatArray) -> FloatArray:
         """Arrows of length d/4 along each heading, (M, 2)."""
-        return np.stack([np.cos(theta), np.sin(theta)], axis=-1) * (self.d / 4.0)
+        arrows: FloatArray = np.stack([np.cos(theta), np.sin(theta)], axis=-1) * (self.d / 4.0)
+        return arrows
 
     def event(self, text: str, level: str = "INFO") -> None:
         self._rec.log("/events", rr.TextLog(text, level=level))

@@ -354,7 +354,8 @@ class Ros2Plant:
     # ---- the plant ------------------------------------------------------------------------
     def _fresh(self) -> npt.NDArray[np.bool_]:
         """Which robots' poses are within the pose timeout now (hold the lock)."""
-        return time.monotonic() - self._at <= self.options.pose_timeout_s
+        fresh: npt.NDArray[np.bool_] = time.monotonic() - self._at <= self.options.pose_timeout_s
+        return fresh
 
     def observe(self) -> Observation:
         with self._lock:
