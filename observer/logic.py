@@ -27,8 +27,9 @@ held tick to rerun in one batch. Stop ends the run: the last batch, then Finish.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Literal
+
+import msgspec
 
 from observer.journal import Kind
 from swarm import msgs
@@ -45,8 +46,7 @@ Gap = tuple[int, int]   # ticks [a, b]; b = -1: every tick from a on
 
 
 # ---- events (what the shell feeds in) ---------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class TruthArrived:
+class TruthArrived(msgspec.Struct, frozen=True, gc=False):
     """A truth of the right shape, from the live stream (``live``) or the world's history, with
     its wire bytes (for the journal). ``at``: when it arrived [s, monotonic]; ``wall``: [s since
     the epoch] (the journal's time of it when ``replay``: read back from the journal)."""
@@ -59,8 +59,7 @@ class TruthArrived:
     replay: bool = False
 
 
-@dataclass(frozen=True, slots=True)
-class StatsArrived:
+class StatsArrived(msgspec.Struct, frozen=True, gc=False):
     """Process ``who`` (``role/id``, checked against its key) reports its drop counters."""
 
     who: str
@@ -69,8 +68,7 @@ class StatsArrived:
     replay: bool = False
 
 
-@dataclass(frozen=True, slots=True)
-class GoalArrived:
+class GoalArrived(msgspec.Struct, frozen=True, gc=False):
     """A checked run-time goal (the scenario has a leader)."""
 
     goal: msgs.Goal
@@ -78,41 +76,35 @@ class GoalArrived:
     replay: bool = False
 
 
-@dataclass(frozen=True, slots=True)
-class ResumeMark:
+class ResumeMark(msgspec.Struct, frozen=True, gc=False):
     """Replay: the journal says an earlier observer resumed here."""
 
 
-@dataclass(frozen=True, slots=True)
-class ReplayDone:
+class ReplayDone(msgspec.Struct, frozen=True, gc=False):
     """Replay: the journal is read back; ``at`` [s, monotonic]."""
 
     at: float
 
 
-@dataclass(frozen=True, slots=True)
-class Timer:
+class Timer(msgspec.Struct, frozen=True, gc=False):
     """The loop's turn, before it waits for the next event; ``now`` [s, monotonic]."""
 
     now: float
 
 
-@dataclass(frozen=True, slots=True)
-class Quiet:
+class Quiet(msgspec.Struct, frozen=True, gc=False):
     """No event within ``LOG_BATCH_S``: show what is held; ``now`` [s, monotonic]."""
 
     now: float
 
 
-@dataclass(frozen=True, slots=True)
-class LastCall:
+class LastCall(msgspec.Struct, frozen=True, gc=False):
     """The loop is over: the last chance for ticks still missing (if the final tick is held)."""
 
     now: float
 
 
-@dataclass(frozen=True, slots=True)
-class Stop:
+class Stop(msgspec.Struct, frozen=True, gc=False):
     """The run ends (final tick, stop, timeout or orphaned); ``now`` [s, monotonic]."""
 
     now: float
@@ -123,38 +115,33 @@ Event = (TruthArrived | StatsArrived | GoalArrived | ResumeMark | ReplayDone | T
 
 
 # ---- outputs (what the shell does) ------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class Record:
+class Record(msgspec.Struct, frozen=True, gc=False):
     """Append ``payload`` to the journal as a frame of ``kind``."""
 
     kind: Kind
     payload: bytes
 
 
-@dataclass(frozen=True, slots=True)
-class LogTicks:
+class LogTicks(msgspec.Struct, frozen=True, gc=False):
     """Send these rows to rerun, as one batch (in order)."""
 
     rows: tuple[msgs.Truth, ...]
 
 
-@dataclass(frozen=True, slots=True)
-class LogGoal:
+class LogGoal(msgspec.Struct, frozen=True, gc=False):
     x: float
     y: float
     epsilon: float
 
 
-@dataclass(frozen=True, slots=True)
-class AskHistory:
+class AskHistory(msgspec.Struct, frozen=True, gc=False):
     """Ask the world's history for each range (a blocking query: on the loop's thread) and
     feed every reply back as a TruthArrived that is not ``live``."""
 
     gaps: tuple[Gap, ...]
 
 
-@dataclass(frozen=True, slots=True)
-class Note:
+class Note(msgspec.Struct, frozen=True, gc=False):
     """A change worth one log line: the world ``went_back`` to ``tick`` (``count`` later ticks
     superseded), or the observer ``resumed`` from its journal."""
 
@@ -163,8 +150,7 @@ class Note:
     count: int = 0
 
 
-@dataclass(frozen=True, slots=True)
-class Finish:
+class Finish(msgspec.Struct, frozen=True, gc=False):
     """The run is over: every row held, in tick order; ``final``: the final tick came;
     ``complete``: it did, and so did every tick before it; ``missing``: the gaps left."""
 

@@ -31,6 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
+import msgspec
 import numpy as np
 
 from swarm import codec, control, msgs
@@ -44,16 +45,14 @@ Law = Callable[[codec.FloatArray, control.Rows, control.Rows], codec.FloatArray]
 
 
 # ---- events (what the shell feeds in) ---------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class OdomArrived:
+class OdomArrived(msgspec.Struct, frozen=True, gc=False):
     """The world's odometry of this robot; ``at``: when it arrived [s, monotonic]."""
 
     odom: msgs.Odom
     at: float
 
 
-@dataclass(frozen=True, slots=True)
-class PoseArrived:
+class PoseArrived(msgspec.Struct, frozen=True, gc=False):
     """Neighbour ``j``'s pose; ``at``: when it arrived [s, monotonic]."""
 
     j: int
@@ -61,23 +60,20 @@ class PoseArrived:
     at: float
 
 
-@dataclass(frozen=True, slots=True)
-class NeighbourToken:
+class NeighbourToken(msgspec.Struct, frozen=True, gc=False):
     """Neighbour ``j``'s liveliness token appeared (``up``) or went."""
 
     j: int
     up: bool
 
 
-@dataclass(frozen=True, slots=True)
-class TickDue:
+class TickDue(msgspec.Struct, frozen=True, gc=False):
     """Realtime: the member's period came round; ``now`` [s, monotonic]."""
 
     now: float
 
 
-@dataclass(frozen=True, slots=True)
-class ScanReady:
+class ScanReady(msgspec.Struct, frozen=True, gc=False):
     """The answer to :class:`NeedScan` for ``tick``: offsets (S, 2) as rows, or None when no
     usable reply came."""
 
@@ -89,18 +85,15 @@ Event = OdomArrived | PoseArrived | NeighbourToken | TickDue | ScanReady
 
 
 # ---- outputs (what the shell does) ------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class SendPose:
+class SendPose(msgspec.Struct, frozen=True, gc=False):
     pose: msgs.Pose
 
 
-@dataclass(frozen=True, slots=True)
-class SendCmd:
+class SendCmd(msgspec.Struct, frozen=True, gc=False):
     cmd: msgs.Cmd
 
 
-@dataclass(frozen=True, slots=True)
-class NeedScan:
+class NeedScan(msgspec.Struct, frozen=True, gc=False):
     """Ask the sense key for the scan of ``tick`` (a blocking query: on a thread that may
     block) and feed the answer back as :class:`ScanReady`, if :meth:`Member.scan_odom` still
     wants it."""
@@ -108,8 +101,7 @@ class NeedScan:
     tick: int
 
 
-@dataclass(frozen=True, slots=True)
-class Note:
+class Note(msgspec.Struct, frozen=True, gc=False):
     """A change worth one log line. ``what``: neighbour ``j`` gone (token), back (token),
     pose_old (realtime, ``age`` [s]) or fresh; own odometry odom_old (``age`` [s]) or
     odom_fresh (``j`` = -1)."""

@@ -36,8 +36,7 @@ counted for the run, and per window of a second; a window whose held share excee
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+import msgspec
 import numpy as np
 import numpy.typing as npt
 
@@ -60,8 +59,7 @@ SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped
 
 
 # ---- events (what the shell feeds in) ---------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class CmdArrived:
+class CmdArrived(msgspec.Struct, frozen=True, gc=False):
     """Robot ``i``'s command (decoded, its id checked); ``at``: when it arrived [s, monotonic]."""
 
     i: int
@@ -69,8 +67,7 @@ class CmdArrived:
     at: float
 
 
-@dataclass(frozen=True, slots=True)
-class RobotToken:
+class RobotToken(msgspec.Struct, frozen=True, gc=False):
     """Robot ``i``'s liveliness token came (``up``) or went; ``wall``: when [s since epoch]."""
 
     i: int
@@ -78,37 +75,32 @@ class RobotToken:
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class Present:
+class Present(msgspec.Struct, frozen=True, gc=False):
     """A resumed world's barrier: the bus says these robots are present."""
 
     robots: tuple[int, ...]
 
 
-@dataclass(frozen=True, slots=True)
-class Observed:
+class Observed(msgspec.Struct, frozen=True, gc=False):
     """The plant's pose freshness (N,) at the barrier; ``wall`` [s since the epoch]."""
 
     fresh: BoolArray
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class Start:
+class Start(msgspec.Struct, frozen=True, gc=False):
     """Past the barrier; ``now`` [s, monotonic]."""
 
     now: float
 
 
-@dataclass(frozen=True, slots=True)
-class Sent:
+class Sent(msgspec.Struct, frozen=True, gc=False):
     """The :class:`SendOdom` is out (gives the token back); ``now`` [s, monotonic]."""
 
     now: float
 
 
-@dataclass(frozen=True, slots=True)
-class Stepped:
+class Stepped(msgspec.Struct, frozen=True, gc=False):
     """The :class:`Step` is done (gives the token back unless odometry follows): the plant's
     pose freshness (N,) observed after it (None after the final tick: not observed)."""
 
@@ -116,15 +108,13 @@ class Stepped:
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class Poll:
+class Poll(msgspec.Struct, frozen=True, gc=False):
     """Lockstep: the loop's turn (retransmits, and a tick a token's loss completed)."""
 
     now: float
 
 
-@dataclass(frozen=True, slots=True)
-class TickDue:
+class TickDue(msgspec.Struct, frozen=True, gc=False):
     """Realtime: the loop's clock reached :attr:`World.due`; ``now`` [s, monotonic] and
     ``wall`` [s since the epoch]."""
 
@@ -132,8 +122,7 @@ class TickDue:
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class RunOver:
+class RunOver(msgspec.Struct, frozen=True, gc=False):
     """The run's ticks are over; ``now`` [s, monotonic]."""
 
     now: float
@@ -144,8 +133,7 @@ Event = (CmdArrived | RobotToken | Present | Observed | Start | Sent | Stepped |
 
 
 # ---- outputs (what the shell does) ------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class Step:
+class Step(msgspec.Struct, frozen=True, gc=False):
     """Publish truth ``tick`` with these commands ``u`` (N, 2) (zero where ``still``),
     ``saturated``, ``alive``, ``stale`` (poses), ``held``, ``late`` [s]; unless ``final``
     apply ``u`` and let the plant advance one period (``final``: command every robot zero).
@@ -162,8 +150,7 @@ class Step:
     late: float
 
 
-@dataclass(frozen=True, slots=True)
-class SendOdom:
+class SendOdom(msgspec.Struct, frozen=True, gc=False):
     """odom_``tick`` to ``robots``, from a new grid snapshot (from the last one for a
     ``retransmit``); then feed :class:`Sent`."""
 
@@ -172,23 +159,20 @@ class SendOdom:
     retransmit: bool = False
 
 
-@dataclass(frozen=True, slots=True)
-class RobotLost:
+class RobotLost(msgspec.Struct, frozen=True, gc=False):
     i: int
     tick: int
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class RobotBack:
+class RobotBack(msgspec.Struct, frozen=True, gc=False):
     i: int
     tick: int
     after_s: float
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class PoseStale:
+class PoseStale(msgspec.Struct, frozen=True, gc=False):
     """Robot ``i``'s pose went stale (the shell names its last pose)."""
 
     i: int
@@ -196,24 +180,21 @@ class PoseStale:
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class PoseFresh:
+class PoseFresh(msgspec.Struct, frozen=True, gc=False):
     i: int
     tick: int
     after_s: float
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class Behind:
+class Behind(msgspec.Struct, frozen=True, gc=False):
     """Realtime: ``late`` [s] behind the clock at ``tick``; the clock goes on from now."""
 
     late: float
     tick: int
 
 
-@dataclass(frozen=True, slots=True)
-class WatchdogStopping:
+class WatchdogStopping(msgspec.Struct, frozen=True, gc=False):
     """Robots whose stop lasts past one tick: (robot, command age [s] and wall time at the
     stop's start); ``brief``: stops over by the next tick since the last such line."""
 
@@ -221,16 +202,14 @@ class WatchdogStopping:
     brief: int
 
 
-@dataclass(frozen=True, slots=True)
-class CommandsFresh:
+class CommandsFresh(msgspec.Struct, frozen=True, gc=False):
     """Robots whose logged stop is over: (robot, how long it lasted [s])."""
 
     robots: tuple[tuple[int, float], ...]
     wall: float
 
 
-@dataclass(frozen=True, slots=True)
-class Overloaded:
+class Overloaded(msgspec.Struct, frozen=True, gc=False):
     """A window of ``span_s`` where ``share`` of the robot-ticks were held."""
 
     share: float
