@@ -9,7 +9,9 @@ callers count and drop it.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import operator
+import typing
+from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import msgspec
@@ -64,7 +66,55 @@ def _decoder(kind: type[M]) -> msgspec.msgpack.Decoder[M]:
     return dec
 
 
+class _Plan:
+    """What :func:`_check_values` reads of one message type: its int and float fields (msgspec
+    has already checked every field's type) and its float lists."""
+
+    def __init__(self, kind: type[msgspec.Struct]) -> None:
+        hints = typing.get_type_hints(kind)
+        names = kind.__struct_fields__[1:]         # after schema (checked as the version)
+        self.ints = _getter(tuple(n for n in names if hints[n] is int))
+        self.floats = _getter(tuple(n for n in names if hints[n] is float))
+        self.lists = _FLOAT_LISTS.get(kind, ())
+        self.exact = kind is msgs.Stats            # its dict of counts: the full check only
+
+
+def _getter(names: tuple[str, ...]) -> Callable[[Any], tuple[Any, ...]] | None:
+    if not names:
+        return None
+    if len(names) == 1:
+        return lambda msg: (getattr(msg, names[0]),)
+    return operator.attrgetter(*names)
+
+
+_PLANS: dict[type[Any], _Plan] = {}
+
+
+def _values_ok(msg: msgspec.Struct) -> bool:
+    """Every check of :func:`_check_values` passes, shown at C speed: a sum of floats is finite
+    only if every term is (False can also mean an overflow of finite values: then the full
+    check decides)."""
+    plan = _PLANS.get(type(msg))
+    if plan is None:
+        plan = _PLANS[type(msg)] = _Plan(type(msg))
+    if plan.exact:
+        return False
+    if plan.ints is not None:
+        ints = plan.ints(msg)
+        if min(ints) < 0 or max(ints) > INT_MAX:
+            return False
+    if plan.floats is not None and not math.isfinite(sum(plan.floats(msg))):
+        return False
+    for name in plan.lists:
+        values = getattr(msg, name)
+        if values is not None and not math.isfinite(sum(values)):
+            return False
+    return True
+
+
 def _check_values(msg: msgspec.Struct) -> None:
+    if _values_ok(msg):
+        return
     for name in msg.__struct_fields__[1:]:         # after schema (checked as the version)
         value = getattr(msg, name)
         if isinstance(value, float) and not math.isfinite(value):

@@ -180,6 +180,16 @@ def test_codec_nonfinite_rejected(msg: msgspec.Struct) -> None:
     assert _reason(codec.encode(msg), type(msg)) == "nonfinite"
 
 
+@pytest.mark.parametrize("msg", [
+    msgs.Pose(S, 3, 10, 0.1, 1.7e308, 1.7e308, 0.0),
+    msgs.Odom(S, 3, 10, 0.1, 0.0, 0.0, 0.0, [1.7e308, 1.7e308]),
+    msgs.Truth(S, 1, 0.01, [-1.7e308, -1.7e308], [0.0], [0.0, 0.0], [False], [True]),
+], ids=["pose", "odom-scan", "truth-q"])
+def test_codec_finite_values_whose_sum_overflows_are_accepted(msg: msgspec.Struct) -> None:
+    # decode's quick check sums the floats; an overflow of finite ones gets the full check
+    assert codec.decode(codec.encode(msg), type(msg)) == msg
+
+
 @pytest.mark.parametrize("msg", [m for m in EXAMPLES if hasattr(m, "agent_id")], ids=_id)
 def test_codec_id_mismatch_rejected(msg: msgspec.Struct) -> None:
     payload = codec.encode(msg)
