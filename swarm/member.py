@@ -166,7 +166,10 @@ class MemberNode:
         on the loop's thread (after the lock is released), else handed to the loop."""
         with self._lock:
             before = self.member.ticks_done
-            scans = self._send(self.member.handle(event))
+            outputs = self.member.handle(event)
+            if not outputs:                        # most events only store
+                return
+            scans = self._send(outputs)
             if on_loop and self.mode == "lockstep":
                 self.loop_ticks += self.member.ticks_done - before
         for tick in scans:
