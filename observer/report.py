@@ -74,7 +74,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
                  dropped: dict[str, dict[str, int]] | None = None,
                  complete: bool = True,
                  goals: list[tuple[float, float, float]] | None = None,
-                 series: Series | None = None) -> dict[str, Any]:
+                 series: Series | None = None, continuous: bool = False) -> dict[str, Any]:
     """The report.json content: ``passed``, one entry per applicable check, metrics.
 
     Args:
@@ -87,6 +87,8 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         goals: goals (x, y, epsilon) given to the leader at run time, in order; the last
             one is the goal the leader must end at.
         series: the trajectory's per-tick metrics, if already computed.
+        continuous: the trajectory samples the continuous-time loop (``--integrator
+            radau``), not the sampled one: V may not rise between samples at all.
     """
     n, edges, pot = scenario.n, scenario.edges, scenario.potential
     series = series or Series.of(scenario, traj)
@@ -121,11 +123,13 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     # Theorem 5's V̇ ≤ 0 holds in continuous time; a sampled unicycle step may raise V by its
     # second-order term, at most metrics.sampling_rise_bound (README "Unicycles in sampled
     # time"), and the check allows that much; in lockstep no robot's first-order term may be
-    # positive either. A single integrator's step gets no allowance. (A moving leader's run
-    # has no V check: _leader_checks.)
+    # positive either. A single integrator's step gets no allowance, nor does a sample of the
+    # continuous-time loop, along which V never rises. (A moving leader's run has no V check:
+    # _leader_checks.)
     rise = np.diff(v) if len(v) > 1 else np.zeros(1)
     moving_leader = scenario.leader is not None and scenario.leader.mode != "stationary"
-    unicycle = traj.kinematics == "unicycle" and len(v) > 1 and not moving_leader
+    unicycle = (traj.kinematics == "unicycle" and len(v) > 1 and not moving_leader
+                and not continuous)
     allowed = metrics.sampling_rise_bound(traj.q, edges, pot) if unicycle else 0.0
     v_rise = float(np.max(rise - allowed))
     if unicycle and lockstep:

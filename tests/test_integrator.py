@@ -174,6 +174,41 @@ def test_integrator_jacobian_is_exact(name: str, shrink: float, max_speed: float
     assert err <= JACOBIAN_RTOL
 
 
+@pytest.mark.parametrize(("name", "layer"), [
+    ("fig3", 0.0),            # clamped v and ω (max_speed, max_turn_rate)
+    ("fig3", 0.2),
+    ("paper-fig3", 0.0),      # the paper's stiff wall, unclamped
+    ("paper-fig3", 0.2),
+])
+def test_integrator_unicycle_jacobian_is_exact(name: str, layer: float) -> None:
+    s = load_scenario(SCENARIOS / f"{name}.toml")
+    flow = Flow(s, sign_layer=layer)
+    rng = np.random.default_rng(5)
+    q = _compact(s, 0.45, rng)
+    theta = rng.uniform(-math.pi, math.pi, s.n)
+    y = np.concatenate([q.ravel(), theta])
+    flow.start_heading(y)
+    p = flow.heading(y)
+    assert len(flow.pairs(q)) >= 6                       # some pairs within the repulsion
+    if layer:
+        # a robot inside the layer, its heading a little off the perpendicular to f
+        theta[0] = p.phi[0] + math.pi / 2 - 0.5 * layer
+        y = np.concatenate([q.ravel(), theta])
+        flow.start_heading(y)
+        assert flow.heading(y).layer[0]
+    jac = flow.jacobian(0.0, y)
+    h = np.full(len(y), 1e-7 * s.potential.d)
+    h[2 * s.n:] = 1e-7
+    fd = np.empty_like(jac)
+    for c in range(len(y)):
+        e = np.zeros_like(y)
+        e[c] = h[c]
+        fd[:, c] = (flow(0.0, y + e) - flow(0.0, y - e)) / (2.0 * h[c])
+    err = float(np.abs(jac - fd).max() / np.abs(jac).max())
+    print(f"{name}, layer {layer}: max |J| {np.abs(jac).max():.3g}, relative error {err:.2g}")
+    assert err <= JACOBIAN_RTOL
+
+
 def test_integrator_unicycles_agree_with_batch_simulator() -> None:
     """Laws (14)-(15) in continuous time (v's sign at θ) against the sampled loop (its sign
     at the period's mean heading): the gap is O(dt), less regular than a single integrator's
@@ -212,6 +247,51 @@ def test_simulate_radau_passes_paper_fig1_and_writes_the_three_files(
     assert r.returncode == 0, r.stdout + r.stderr
     with np.load(out_e / "trajectory.npz") as z:
         np.testing.assert_array_equal(z["q"], simulate(load_scenario(SCENARIOS / "fig1.toml")).q)
+
+
+@pytest.mark.e2e
+def test_simulate_radau_passes_paper_fig3_with_the_sign_layer(zswarm: Zswarm,
+                                                              tmp_path: Path) -> None:
+    """Six unicycles at the paper's scale: through the sliding contacts with the stiff wall
+    (boundary layer c0 = 0.2) to rest, every check passing."""
+    out = tmp_path / "out"
+    r = zswarm.run("simulate", str(SCENARIOS / "paper-fig3.toml"), "--out", str(out),
+                   "--integrator", "radau", "--sign-layer", "0.2", "--no-figure", timeout_s=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "verdict: PASSED" in r.stdout
+    report = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    assert report["sign_layer"] == 0.2
+    s = load_scenario(SCENARIOS / "paper-fig3.toml")
+    rest = report["at_rest_from"]
+    assert rest is not None
+    assert 0.0 < rest < s.run.duration
+    assert "at rest from" in r.stdout
+    for check in ("collision_free", "converged", "lyapunov_nonincreasing", "size_bound"):
+        assert report["checks"][check]["passed"], check
+    with np.load(out / "trajectory.npz") as z:
+        q = z["q"]
+    assert q.shape == (s.run.ticks + 1, s.n, 2)
+    # held at rest: the samples after it do not move, the ones before it did
+    k = math.ceil(rest / s.run.dt)
+    assert np.array_equal(q[k + 1], q[-1])
+    assert float(np.abs(q[k // 2] - q[-1]).max()) > 1e-6
+
+
+@pytest.mark.parametrize(("scenario", "args", "says"), [
+    ("fig3.toml", ["--sign-layer", "0.2"], "only with --integrator radau"),
+    ("fig1.toml", ["--integrator", "radau", "--sign-layer", "0.2"], "single integrators"),
+    ("fig3.toml", ["--integrator", "radau", "--sign-layer", "-1"], "must be in [0, 1]"),
+])
+def test_simulate_sign_layer_misuse_fails_in_one_line(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path, scenario: str, args: list[str],
+        says: str) -> None:
+    out = tmp_path / "out"
+    code = main(["simulate", str(SCENARIOS / scenario), "--out", str(out), *args])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1, err
+    assert says in err
+    assert not out.exists()
 
 
 def test_simulate_radau_without_scipy_fails_in_one_line(

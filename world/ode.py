@@ -5,9 +5,9 @@ The batch simulator (``world.sim``) is the sampled-data loop the processes run: 
 holds its command for a period, q_{k+1} = q_k + u_k dt, forward Euler of the flow. At the
 paper's own scale (d² = 1e-5 m², potential ``paper``) the flow is stiff, eigenvalues near
 −5.7e6 1/s (``metrics.stiffness``), and that loop needs dt ≲ 1e-7 s. Radau is L-stable: its
-step follows the slow motion of the swarm, not the stiff repulsion. Its Jacobian is exact for
-single integrators (:meth:`Flow.jacobian`), finite differences for unicycles; it is dense,
-(2N)² or (3N)², which suits the paper's swarms (tens of agents), not 10⁴.
+step follows the slow motion of the swarm, not the stiff repulsion. Its Jacobian is exact
+(:meth:`Flow.jacobian`) and dense, (2N)² or (3N)², which suits the paper's swarms (tens of
+agents), not 10⁴.
 
 The right-hand side is the paper's, with the batch simulator's maths (``world.sim``):
 
@@ -17,9 +17,16 @@ The right-hand side is the paper's, with the batch simulator's maths (``world.si
   sign taken at θ itself (``control.robot_command(..., dt=0.0)``, the continuous-time law).
   sgn(f·h) makes v jump between ±‖f‖² where a heading crosses the perpendicular to f. Where
   the crossing is transversal (Theorem 5's proof: |ω| = π/2 there) Radau passes it by
-  shrinking its step. Where both sides push the robot back onto f·h = 0 (a sliding mode) the
-  law has no classical solution and Radau stops (:class:`UsageError`): at the paper's scale
-  this happens on the first contact with the potential's stiff wall (paper-fig3: t = 59.8 s).
+  shrinking its step. Where both sides push the robot back onto f·h = 0 (a sliding mode:
+  moving changes f·h at ‖f‖² hᵀ(∂f/∂q)h, turning at ‖f‖ π/2) the law has no classical
+  solution and Radau stops (:class:`UsageError`): at the paper's scale this happens on the
+  first contact with the potential's stiff wall (paper-fig3: t = 59.8 s). ``sign_layer`` c0
+  (``--sign-layer``) replaces sgn(f·h) = sgn(cos δ) by cos δ / c0 clipped to ±1, a boundary
+  layer: V̇ ≤ 0 still, the same equilibria, and Filippov's sliding solution as c0 → 0.
+  φ = atan2 f is followed continuously and δ = θ − φ kept in [−π, π] by events, so that
+  Radau never steps across law (15)'s jump of ω at δ = ±π (:meth:`Flow.unicycle_events`).
+  Near rest ‖f‖ decays like 1/t (v = ‖f‖²); once every ‖f_i‖ is at :func:`rest_floor`, f's
+  direction is Radau's own error, and the robots are held from there (``at_rest_from``).
 
 Law (11) switches too, to u = 0 once ‖q_L − q_goal‖ < ε. The integration stops there (a
 terminal event, at ARRIVAL ε, so that the law's own test ``< ε`` sees the leader inside despite
@@ -32,7 +39,7 @@ new goal starts a new integration from that sample.
 
 Samples: t_k = k dt, k = 0..K as the batch simulator's (K = run.ticks); q_k and θ_k from
 Radau's dense output, u_k the law's command at that state (for unicycles (v, ω) with the sign
-at θ_k), saturated_k its saturation flags.
+at θ_k, or the layer's σ; zero once held at rest), saturated_k its saturation flags.
 
 scipy is the optional extra ``[ode]``: imported on first use; without it :func:`integrate`
 raises :class:`UsageError` saying how to install it.
@@ -68,6 +75,13 @@ ATOL_PER_D = 1e-12         # its absolute tolerance on positions, relative to d 
 ATOL_THETA = 1e-10         # and on headings [rad]
 ARRIVAL = 1.0 - 1e-6       # the leader stops at ARRIVAL ε (strictly inside the open ε ball)
 MAX_SWITCHES = 10_000      # leader branch changes (events) over a run before giving up
+# Unicycles: the tolerances that carried paper-fig3 through its wall contacts in under a
+# minute (1e-10 took 285 s for 169 s of it); tests/test_integrator.py holds them to the batch
+# simulator at fig3's scale.
+UNICYCLE_RTOL = 1e-8
+UNICYCLE_ATOL_PER_D = 1e-10
+RECENTRE = 3.0             # [rad] φ's reference is moved when φ is this far from it (< π)
+TWO_PI = 2.0 * math.pi
 
 
 def require_scipy() -> None:
@@ -87,6 +101,48 @@ def _solve_ivp() -> Callable[..., Any]:
     return solve_ivp  # type: ignore[no-any-return]
 
 
+@dataclasses.dataclass(frozen=True)
+class _Heading:
+    """Laws (14)-(15) at one unicycle state, per robot (N,) or (N, 2): f = −u (the law's u
+    before clamps), its norm and direction φ, δ = θ − φ (law (15)'s, in [−π, π]), the heading
+    h, σ (v = −σ ‖f‖²: sgn(f·h), or cos δ / c0 inside the sign layer), v and ω after their
+    clamps, and which were clamped."""
+
+    q: FloatArray
+    f: FloatArray
+    nf: FloatArray
+    phi: FloatArray
+    delta: FloatArray
+    h: FloatArray
+    sigma: FloatArray
+    layer: BoolArray
+    v: FloatArray
+    omega: FloatArray
+    v_clamped: BoolArray
+    w_clamped: BoolArray
+
+    @classmethod
+    def of(cls, scenario: Scenario, q: FloatArray, theta: FloatArray, f: FloatArray,
+           phi: FloatArray, delta: FloatArray, sign_layer: float) -> _Heading:
+        nf = np.sqrt(np.einsum("ia,ia->i", f, f))
+        cos_d = np.cos(delta)
+        if sign_layer > 0.0:
+            sigma, layer = np.clip(cos_d / sign_layer, -1.0, 1.0), np.abs(cos_d) < sign_layer
+        else:                                       # the paper's sgn, with sgn(0) = 1
+            sigma, layer = np.where(cos_d >= 0.0, 1.0, -1.0), np.zeros(len(q), dtype=bool)
+        live = nf > 0.0                             # f = 0: v = ω = 0 (control._unicycle)
+        v = np.where(live, -sigma * nf * nf, 0.0)
+        omega = np.where(live, -delta, 0.0)
+        run = scenario.run
+        none = np.zeros(len(q), dtype=bool)
+        v_clamped = np.abs(v) > run.max_speed if run.max_speed > 0.0 else none
+        w_clamped = np.abs(omega) > run.max_turn_rate if run.max_turn_rate > 0.0 else none
+        v = np.where(v_clamped, np.copysign(run.max_speed, v), v)
+        omega = np.where(w_clamped, np.copysign(run.max_turn_rate, omega), omega)
+        h = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+        return cls(q, f, nf, phi, delta, h, sigma, layer, v, omega, v_clamped, w_clamped)
+
+
 class Flow:
     """The closed loop's right-hand side y' = F(y), with the leader's goal and branch held:
     y = q.ravel() (2N,) for single integrators, (q.ravel(), θ) (3N,) for unicycles.
@@ -94,10 +150,16 @@ class Flow:
     ``tests/test_ode.py`` runs its law (5) against the batch simulator.
     """
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, sign_layer: float = 0.0) -> None:
         self.scenario = scenario
         self.n = scenario.n
         self.unicycle = scenario.kinematics == "unicycle"
+        self.sign_layer = sign_layer
+        # unicycles, law (15)'s branch: δ_i = θ_i − φ_i − 2π branch_i stays in [−π, π], with
+        # φ_i the direction of f_i followed continuously from phi_ref_i (moved by events)
+        self.phi_ref = np.zeros(self.n)
+        self.branch = np.zeros(self.n)
+        self._parts_of: tuple[bytes, _Heading] | None = None
         # unicycles: the law's u before saturation (robot_command clamps v, not u)
         self._free = scenario.replace(run=dataclasses.replace(scenario.run, max_speed=0.0))
         self._held: GoalPlan | None = None
@@ -121,6 +183,7 @@ class Flow:
         self._held = GoalPlan([(float(goal[0]), float(goal[1]))],
                               math.inf if inside else 0.0)
         self._inside = inside
+        self._parts_of = None
 
     def pairs(self, q: FloatArray) -> IntArray:
         """The ordered sensing pairs (i, j) within d at q (N, 2), (P, 2), sorted by i then j:
@@ -142,14 +205,81 @@ class Flow:
         n = self.n
         if not self.unicycle:
             return self.u(y.reshape(n, 2)).ravel()
+        p = self.heading(y)
+        dq = p.v[:, None] * p.h
+        return np.concatenate([dq.ravel(), p.omega])
+
+    def heading(self, y: FloatArray) -> _Heading:
+        """Laws (14)-(15) at the unicycles' state y, with φ followed continuously and the
+        sign layer (the last y's are kept: Radau and the events ask for the same y)."""
+        key = y.tobytes()
+        if self._parts_of is not None and self._parts_of[0] == key:
+            return self._parts_of[1]
+        n = self.n
         q, theta = y[:2 * n].reshape(n, 2), y[2 * n:]
-        v, omega = self.unicycle_command(q, theta, self._held)[0].T
-        dq = np.stack([v * np.cos(theta), v * np.sin(theta)], axis=1)
-        return np.concatenate([dq.ravel(), omega])
+        f = -swarm_command(self._free, q, self._held, self.pairs(q))[0]
+        phi = self.phi_ref + wrap_all(np.arctan2(f[:, 1], f[:, 0]) - self.phi_ref)
+        p = _Heading.of(self.scenario, q, theta, f, phi, theta - phi - TWO_PI * self.branch,
+                        self.sign_layer)
+        self._parts_of = (key, p)
+        return p
 
     def jacobian(self, _t: float, y: FloatArray) -> FloatArray:
-        """∂F/∂y (2N, 2N) of the single integrators' field, exactly (unicycles: Radau's
-        finite differences). Row block i, column block j (2 × 2 each):
+        """∂F/∂y: of the single integrators' field (2N, 2N) (:meth:`field_jacobian`), or of
+        the unicycles' (3N, 3N) (:meth:`unicycle_jacobian`); both exact."""
+        if self.unicycle:
+            return self.unicycle_jacobian(y)
+        return self.field_jacobian(y.reshape(self.n, 2), saturate=True)
+
+    def unicycle_jacobian(self, y: FloatArray) -> FloatArray:
+        """∂(x', y', θ')/∂(q, θ) (3N, 3N) by the chain rule over ∂f/∂q (the single
+        integrators' :meth:`field_jacobian`, unsaturated, negated), robot i's rows:
+
+        - v = −σ ‖f‖² with σ = sgn(f·h), or inside the layer |cos δ| < c0, σ = cos δ / c0 =
+          f·h / (c0 ‖f‖): ∂v/∂q = −2σ fᵀ∂f/∂q outside, −(‖f‖ hᵀ∂f/∂q + (f·h) ∂‖f‖/∂q) / c0
+          inside; ∂v/∂θ_i = −‖f‖ (f·h⊥) / c0 inside, 0 outside; 0 where v is clamped;
+        - ω = −δ: ∂ω/∂q = ∂φ/∂q = f⊥ᵀ∂f/∂q / ‖f‖² (f⊥ = (−f_y, f_x)), ∂ω/∂θ_i = −1; 0 where
+          clamped;
+        - (x', y') = v h: ∂/∂q = h ∂v/∂q, ∂/∂θ_i = h ∂v/∂θ_i + v h⊥;
+        - a robot with f = 0 has v = ω = 0: rows of zeros.
+        """
+        n = self.n
+        p = self.heading(y)
+        jf = -self.field_jacobian(p.q, saturate=False).reshape(n, 2, 2 * n)   # ∂f_i/∂q
+        live = p.nf > 0.0
+        nf = np.where(live, p.nf, 1.0)
+        hp = np.stack([-p.h[:, 1], p.h[:, 0]], axis=1)
+        f_jf = np.einsum("ia,iab->ib", p.f, jf)                  # ‖f‖ ∂‖f‖/∂q
+        c = np.einsum("ia,ia->i", p.f, p.h)                      # f·h
+        c0 = self.sign_layer
+        if c0 > 0.0:
+            h_jf = np.einsum("ia,iab->ib", p.h, jf)
+            dv_q = np.where(p.layer[:, None],
+                            -(nf[:, None] * h_jf + (c / nf)[:, None] * f_jf) / c0,
+                            -2.0 * p.sigma[:, None] * f_jf)
+            dv_th = np.where(p.layer, -nf * np.einsum("ia,ia->i", p.f, hp) / c0, 0.0)
+        else:
+            dv_q = -2.0 * p.sigma[:, None] * f_jf
+            dv_th = np.zeros(n)
+        free_v = live & ~p.v_clamped
+        dv_q[~free_v], dv_th[~free_v] = 0.0, 0.0
+        perp = np.stack([-p.f[:, 1], p.f[:, 0]], axis=1) / (nf * nf)[:, None]
+        dw_q = np.einsum("ia,iab->ib", perp, jf)
+        free_w = live & ~p.w_clamped
+        dw_q[~free_w] = 0.0
+        jac = np.zeros((3 * n, 3 * n))
+        jac[:2 * n, :2 * n] = (p.h[:, :, None] * dv_q[:, None, :]).reshape(2 * n, 2 * n)
+        robots = np.arange(n)
+        d_th = p.h * dv_th[:, None] + p.v[:, None] * hp
+        jac[2 * robots, 2 * n + robots] = d_th[:, 0]
+        jac[2 * robots + 1, 2 * n + robots] = d_th[:, 1]
+        jac[2 * n:, :2 * n] = dw_q
+        jac[2 * n + robots, 2 * n + robots] = np.where(free_w, -1.0, 0.0)
+        return jac
+
+    def field_jacobian(self, q: FloatArray, *, saturate: bool) -> FloatArray:
+        """∂F/∂q (2N, 2N) of the single integrators' field at q (N, 2), exactly; with
+        ``saturate`` its saturated rows too. Row block i, column block j (2 × 2 each):
 
         - each link (i, j): +I at (i, j), −I at (i, i);
         - each sensing pair (i, j), o = q_j − q_i, β = ‖o‖²: G = 2ρ(β) I + 4ρ'(β) o oᵀ at
@@ -163,7 +293,6 @@ class Flow:
         wall, where ρ′ jumps at d²/3, renew it every step or two).
         """
         n = self.n
-        q = y.reshape(n, 2)
         blocks = np.zeros((n, n, 2, 2))          # blocks[i, j] = ∂F_i/∂q_j
         eye = np.eye(2)
         close = self.pairs(q)
@@ -192,7 +321,7 @@ class Flow:
             blocks[lead.agent_id] = row
             if goal is not None and not self._inside:
                 blocks[lead.agent_id, lead.agent_id] -= eye
-        limit = self.scenario.run.max_speed
+        limit = self.scenario.run.max_speed if saturate else 0.0
         if limit > 0.0:
             raw = swarm_command(self._free, q, plan, close)[0]
             norm = np.sqrt((raw * raw).sum(axis=1))
@@ -205,9 +334,55 @@ class Flow:
     def unicycle_command(self, q: FloatArray, theta: FloatArray,
                          plan: GoalPlan | None) -> tuple[FloatArray, BoolArray]:
         """Every unicycle's (v [m/s], ω [rad/s]) (N, 2) of laws (14)-(15) with v's sign at θ
-        (the continuous-time law), and the saturation flags (N,)."""
+        (the continuous-time law; inside the sign layer, as integrated), and the saturation
+        flags (N,)."""
         u = swarm_command(self._free, q, plan, self.pairs(q))[0]
-        return unicycle_rows(self.scenario, u, theta, 0.0)
+        if self.sign_layer <= 0.0:
+            return unicycle_rows(self.scenario, u, theta, 0.0)
+        f = -u
+        phi = np.arctan2(f[:, 1], f[:, 0])
+        p = _Heading.of(self.scenario, q, theta, f, phi, wrap_all(theta - phi), self.sign_layer)
+        return np.stack([p.v, p.omega], axis=1), p.v_clamped | p.w_clamped
+
+    def unicycle_events(self, floor: float) -> list[tuple[str, int, Callable[..., float]]]:
+        """Terminal events of the unicycles' loop, (kind, robot, event): ``wrap`` at
+        δ_i = ±π (law (15)'s ω jumps by 2π; the branch moves on), ``recentre`` where φ_i is
+        RECENTRE from its reference, and ``rest`` where every ‖f_i‖ falls to ``floor``."""
+        out: list[tuple[str, int, Callable[..., float]]] = []
+        for i in range(self.n):
+            for sign in (1.0, -1.0):
+                def wrap_event(_t: float, y: FloatArray, i: int = i, sign: float = sign) -> float:
+                    return float(self.heading(y).delta[i]) - sign * math.pi
+                wrap_event.terminal, wrap_event.direction = True, sign   # type: ignore[attr-defined]
+                out.append(("wrap+" if sign > 0 else "wrap-", i, wrap_event))
+
+            def recentre(_t: float, y: FloatArray, i: int = i) -> float:
+                return abs(float(self.heading(y).phi[i] - self.phi_ref[i])) - RECENTRE
+            recentre.terminal, recentre.direction = True, 1.0           # type: ignore[attr-defined]
+            out.append(("recentre", i, recentre))
+
+        def rest(_t: float, y: FloatArray) -> float:
+            return float(self.heading(y).nf.max()) - floor
+        rest.terminal, rest.direction = True, -1.0                      # type: ignore[attr-defined]
+        out.append(("rest", -1, rest))
+        return out
+
+    def start_heading(self, y: FloatArray) -> None:
+        """φ's reference and law (15)'s branch at the start state y: δ in [−π, π]."""
+        n = self.n
+        q, theta = y[:2 * n].reshape(n, 2), y[2 * n:]
+        f = -swarm_command(self._free, q, self._held, self.pairs(q))[0]
+        self.phi_ref = np.arctan2(f[:, 1], f[:, 0])
+        self.branch = np.round((theta - self.phi_ref) / TWO_PI)
+        self._parts_of = None
+
+    def on_event(self, kind: str, i: int, y: FloatArray) -> None:
+        """A ``wrap`` or ``recentre`` event of robot i at state y."""
+        if kind == "recentre":
+            self.phi_ref[i] = self.heading(y).phi[i]
+        else:
+            self.branch[i] += 1.0 if kind == "wrap+" else -1.0
+        self._parts_of = None
 
     def command(self, q: FloatArray, theta: FloatArray,
                 plan: GoalPlan | None) -> tuple[FloatArray, BoolArray]:
@@ -248,23 +423,42 @@ def _failure(scenario: Scenario, t: float, message: str) -> str:
     if scenario.kinematics == "unicycle":
         why = (" (most likely a sliding mode of law (14): sgn(f·h) pushes a robot back onto "
                "f·h = 0 from both sides, where the continuous-time law has no classical "
-               "solution; see world/ode.py)")
+               "solution; --sign-layer 0.2 integrates the law with a boundary layer on the "
+               "sign instead, see world/ode.py)")
     return f"{scenario.source}: Radau stopped at t = {t:.6g} s: {message}{why}"
 
 
-def integrate(scenario: Scenario, rtol: float = RTOL,
-              atol_per_d: float = ATOL_PER_D) -> Trajectory:
+@dataclasses.dataclass
+class Integrated(Trajectory):
+    """:func:`integrate`'s trajectory; ``at_rest_from`` [s]: unicycles, when every ‖f_i‖ fell
+    to the floor and the robots were held from there on (None: never)."""
+
+    at_rest_from: float | None = None
+
+
+def rest_floor(scenario: Scenario, atol_q: float) -> float:
+    """[m/s] the unicycles' ‖f_i‖ below which f's direction φ is Radau's own error: a position
+    error atol_q moves f by up to stiffness · atol_q, so φ and law (15)'s ω are no longer the
+    state's. There the integration ends and the robots are held: from then on v = ‖f‖² moves
+    them less than floor² · (T − t)."""
+    return metrics.stiffness(scenario.potential, scenario.positions, scenario.edges) * atol_q
+
+
+def integrate(scenario: Scenario, rtol: float | None = None,
+              atol_per_d: float | None = None, *, sign_layer: float = 0.0) -> Integrated:
     """Integrate ``scenario``'s continuous-time closed loop with Radau over run.duration and
     sample it every run.dt (the module docstring says how).
 
     Args:
         scenario: the scenario; run.dt is the sampling period [s], not an integration step.
-        rtol: Radau's relative tolerance.
-        atol_per_d: its absolute tolerance on positions, as a share of d.
+        rtol: Radau's relative tolerance (default RTOL, UNICYCLE_RTOL for unicycles).
+        atol_per_d: its absolute tolerance on positions, as a share of d (default
+            ATOL_PER_D, UNICYCLE_ATOL_PER_D).
+        sign_layer: unicycles: c0 of the boundary layer on law (14)'s sgn (0: none).
 
     Returns:
         The :class:`Trajectory` ``world.sim.simulate`` returns for the same scenario, with
-        states 0..K at t_k = k dt.
+        states 0..K at t_k = k dt (and, for unicycles, when they were held at rest).
 
     Raises:
         UsageError: scipy is not installed; Radau failed (a unicycle's sliding mode, see the
@@ -280,28 +474,41 @@ def integrate(scenario: Scenario, rtol: float = RTOL,
     u = np.empty((k_end + 1, n, 2))
     sat = np.empty((k_end + 1, n), dtype=bool)
     start = time.perf_counter()
-    flow = Flow(scenario)
+    flow = Flow(scenario, sign_layer)
+    uni = flow.unicycle
+    rtol = rtol if rtol is not None else UNICYCLE_RTOL if uni else RTOL
+    atol_per_d = (atol_per_d if atol_per_d is not None
+                  else UNICYCLE_ATOL_PER_D if uni else ATOL_PER_D)
     lead = scenario.leader
     plan = GoalPlan.from_leader(lead) if lead is not None else None
     atol = np.full(len(flow.state(scenario.positions, scenario.headings)),
                    atol_per_d * scenario.potential.d)
     atol[2 * n:] = ATOL_THETA
+    floor = rest_floor(scenario, atol_per_d * scenario.potential.d)
 
     y = flow.state(scenario.positions, scenario.headings)
     q[0], raw = flow.pose(y)
     theta[0] = wrap_all(raw)
     u[0], sat[0] = flow.command(q[0], raw, plan)
     t0, k, switches = 0.0, 0, 0
+    rest_at: float | None = None
     inside = _inside(plan, q[0], lead)
+    new_law = True                      # f may have jumped (start, leader's branch or goal)
     while k < k_end:
         goal = plan.goal if plan is not None else None
         flow.hold(goal, inside)
-        events = None
+        events: list[tuple[str, int, Callable[..., float]]] = []
         if goal is not None and plan is not None and lead is not None:
-            events = _arrival_event(lead.agent_id, goal, plan.epsilon, inside)
+            events.append(("arrival", lead.agent_id,
+                           _arrival_event(lead.agent_id, goal, plan.epsilon, inside)))
+        if uni:
+            if new_law:
+                flow.start_heading(y)
+            events += flow.unicycle_events(floor)
+        new_law = False
         sol = solve_ivp(flow, (t0, float(t[-1])), y, method="Radau", rtol=rtol, atol=atol,
-                        jac=None if flow.unicycle else flow.jacobian, dense_output=True,
-                        events=events)
+                        jac=flow.jacobian, dense_output=True,
+                        events=[e for _, _, e in events] or None)
         if sol.status < 0:
             raise UsageError(_failure(scenario, float(sol.t[-1]), str(sol.message)))
         t_stop = float(sol.t[-1])
@@ -317,18 +524,32 @@ def integrate(scenario: Scenario, rtol: float = RTOL,
                 t0, y, new_goal = float(t[k]), y_k, True
                 break
         if new_goal:
-            inside = _inside(plan, q[k], lead)
-        elif sol.status == 1:                                # the leader's branch changed
-            t0, y, inside = t_stop, sol.y[:, -1], not inside
-            switches += 1
-            if switches > MAX_SWITCHES:
-                raise UsageError(f"{scenario.source}: the leader switched law (11)'s branch "
-                                 f"{switches} times by t = {t_stop:.6g} s (it chatters on its "
-                                 f"ε circle): use --integrator euler")
+            inside, new_law = _inside(plan, q[k], lead), True
+            continue
+        if sol.status != 1:
+            continue
+        t0, y = t_stop, sol.y[:, -1]
+        fired = [(kind, i) for (kind, i, _), te in zip(events, sol.t_events, strict=True)
+                 if len(te)]
+        for kind, i in fired:
+            if kind == "arrival":                            # the leader's branch changed
+                inside, switches, new_law = not inside, switches + 1, True
+                if switches > MAX_SWITCHES:
+                    raise UsageError(f"{scenario.source}: the leader switched law (11)'s "
+                                     f"branch {switches} times by t = {t_stop:.6g} s (it "
+                                     f"chatters on its ε circle): use --integrator euler")
+            elif kind != "rest":
+                flow.on_event(kind, i, y)
+        if any(kind == "rest" for kind, _ in fired):         # at rest: held from here on
+            rest_at = t_stop
+            q_rest, raw = flow.pose(y)
+            q[k + 1:], theta[k + 1:] = q_rest, wrap_all(raw)
+            u[k + 1:], sat[k + 1:] = 0.0, False
+            k = k_end
     wall = time.perf_counter() - start
-    return Trajectory(t, q, theta, u, sat, scenario.edges,
+    return Integrated(t, q, theta, u, sat, scenario.edges,
                       lead.agent_id if lead is not None else -1, wall,
-                      kinematics=scenario.kinematics)
+                      kinematics=scenario.kinematics, at_rest_from=rest_at)
 
 
 def _inside(plan: GoalPlan | None, q: FloatArray, lead: Leader | None) -> bool:

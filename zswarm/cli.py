@@ -115,16 +115,29 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     scenario = _load(args)
     radau = args.integrator == "radau"
+    layer = args.sign_layer
+    if layer and not radau:
+        raise UsageError("--sign-layer: only with --integrator radau (the sampled loop takes "
+                         "law (14)'s sign over each period)")
+    if layer and scenario.kinematics != "unicycle":
+        raise UsageError(f"--sign-layer: {scenario.source} has single integrators; the "
+                         "layer is on the unicycles' law (14)")
+    if not 0.0 <= layer <= 1.0:
+        raise UsageError(f"--sign-layer: c0 must be in [0, 1], got {layer:g}")
     if radau:
         ode.require_scipy()                        # one line saying how to install it
     else:
         warn_stiffness(scenario)                   # about the discrete-time loop's dt
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    traj = ode.integrate(scenario) if radau else sim.simulate(scenario)
+    traj = ode.integrate(scenario, sign_layer=layer) if radau else sim.simulate(scenario)
     series = Series.of(scenario, traj)
-    report = build_report(scenario, traj, "batch", wall_s=traj.wall_s, series=series)
+    report = build_report(scenario, traj, "batch", wall_s=traj.wall_s, series=series,
+                          continuous=radau)
     report["integrator"] = args.integrator         # euler: world.sim; radau: world.ode
+    if isinstance(traj, ode.Integrated) and traj.kinematics == "unicycle":
+        report["sign_layer"] = layer
+        report["at_rest_from"] = traj.at_rest_from
     write_trajectory(out / "trajectory.npz", traj, series)
     write_report(out / "report.json", report)
     rec = Recorder(scenario, out / "run.rrd")
@@ -132,6 +145,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     rec.close()
     print(f"simulated {traj.ticks} ticks in {traj.wall_s:.2f} s "
           f"({traj.ticks / max(traj.wall_s, 1e-9):.0f} ticks/s)")
+    if report.get("at_rest_from") is not None:
+        print(f"  at rest from t = {report['at_rest_from']:.6g} s: every |f_i| fell to "
+              f"{ode.rest_floor(scenario, ode.UNICYCLE_ATOL_PER_D * scenario.potential.d):.2g}"
+              " m/s, where f's direction is within Radau's error; held there")
     _print_verdict(report, out)
     if args.figure:
         _write_figure(out)
@@ -595,6 +612,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="euler: the sampled loop the processes run, q += u dt (default); "
                         "radau: the paper's continuous-time loop by scipy's stiff Radau, "
                         "sampled every run.dt (needs the [ode] extra)")
+    s.add_argument("--sign-layer", type=float, default=0.0, metavar="C0",
+                   help="radau, unicycles: law (14)'s sgn(f·h) as cos(θ−φ)/c0 clipped to ±1 "
+                        "(a boundary layer: dV/dt stays <= 0, the equilibria are the same; "
+                        "c0 -> 0 is Filippov's solution of the sliding mode). 0: the sign "
+                        "itself (default)")
     _figure_arg(s)
     s.set_defaults(func=cmd_simulate, namespace=None, mode=None)
 
