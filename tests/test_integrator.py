@@ -25,9 +25,9 @@ from support import SCENARIOS, Zswarm
 from observer.report import build_report
 from swarm import metrics
 from swarm.goals import GoalPlan
-from swarm.scenario import Scenario, load_scenario
+from swarm.scenario import Scenario, load_scenario, parse_scenario
 from swarm.trajectory import Trajectory
-from world.ode import ARRIVAL, INSTALL_HINT, Flow, integrate
+from world.ode import ARRIVAL, INSTALL_HINT, Flow, can_rest, integrate
 from world.sim import simulate
 from zswarm.cli import main
 
@@ -207,6 +207,30 @@ def test_integrator_unicycle_jacobian_is_exact(name: str, layer: float) -> None:
     err = float(np.abs(jac - fd).max() / np.abs(jac).max())
     print(f"{name}, layer {layer}: max |J| {np.abs(jac).max():.3g}, relative error {err:.2g}")
     assert err <= JACOBIAN_RTOL
+
+
+def test_integrator_holds_unicycles_that_start_at_rest() -> None:
+    # two linked unicycles at law (5)'s rest distance: 1 + 2ρ(β) = 0, β = 1/(1/d² + 1/(2k))
+    beta = 1.0 / (1.0 + 1.0 / (2.0 * 0.05))
+    s = parse_scenario({
+        "name": "pair", "kinematics": "unicycle", "graph": {"edges": [[0, 1]]},
+        "agents": {"positions": [[0.0, 0.0], [math.sqrt(beta), 0.0]], "headings": [0.3, -2.0]},
+        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+        "run": {"dt": 0.05, "duration": 1.0}})
+    traj = integrate(s)
+    assert traj.at_rest_from == 0.0
+    assert np.array_equal(traj.q[-1], traj.q[0])
+    assert not traj.u[1:].any()
+
+
+def test_integrator_rests_only_without_a_goal_still_ahead() -> None:
+    plan = GoalPlan([(0.0, 0.0), (1.0, 0.0)], 0.1)
+    assert can_rest(None, inside=False)
+    assert can_rest(GoalPlan([], 0.1), inside=False)            # a stationary leader
+    assert not can_rest(plan, inside=True)                      # a waypoint still ahead
+    plan.index = 1
+    assert not can_rest(plan, inside=False)                     # travelling to the last
+    assert can_rest(plan, inside=True)
 
 
 def test_integrator_unicycles_agree_with_batch_simulator() -> None:

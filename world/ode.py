@@ -25,8 +25,10 @@ The right-hand side is the paper's, with the batch simulator's maths (``world.si
   layer: V̇ ≤ 0 still, the same equilibria, and Filippov's sliding solution as c0 → 0.
   φ = atan2 f is followed continuously and δ = θ − φ kept in [−π, π] by events, so that
   Radau never steps across law (15)'s jump of ω at δ = ±π (:meth:`Flow.unicycle_events`).
-  Near rest ‖f‖ decays like 1/t (v = ‖f‖²); once every ‖f_i‖ is at :func:`rest_floor`, f's
-  direction is Radau's own error, and the robots are held from there (``at_rest_from``).
+  Near rest ‖f‖ decays like 1/t (v = ‖f‖²); once every ‖f_i‖ is at :func:`rest_floor` (and
+  no leader's goal is still ahead) the integration ends and the robots are held from there
+  (``at_rest_from``): below it φ, which law (15) steers by, is at the mercy of Radau's
+  tolerances.
 
 Law (11) switches too, to u = 0 once ‖q_L − q_goal‖ < ε. The integration stops there (a
 terminal event, at ARRIVAL ε, so that the law's own test ``< ε`` sees the leader inside despite
@@ -75,6 +77,7 @@ ATOL_PER_D = 1e-12         # its absolute tolerance on positions, relative to d 
 ATOL_THETA = 1e-10         # and on headings [rad]
 ARRIVAL = 1.0 - 1e-6       # the leader stops at ARRIVAL ε (strictly inside the open ε ball)
 MAX_SWITCHES = 10_000      # leader branch changes (events) over a run before giving up
+MAX_RESTARTS = 200_000     # unicycles: restarts at wrap and recentre events before giving up
 # Unicycles: the tolerances that carried paper-fig3 through its wall contacts in under a
 # minute (1e-10 took 285 s for 169 s of it); tests/test_integrator.py holds them to the batch
 # simulator at fig3's scale.
@@ -219,8 +222,8 @@ class Flow:
         q, theta = y[:2 * n].reshape(n, 2), y[2 * n:]
         f = -swarm_command(self._free, q, self._held, self.pairs(q))[0]
         phi = self.phi_ref + wrap_all(np.arctan2(f[:, 1], f[:, 0]) - self.phi_ref)
-        p = _Heading.of(self.scenario, q, theta, f, phi, theta - phi - TWO_PI * self.branch,
-                        self.sign_layer)
+        p = _Heading.of(self.scenario, q.copy(), theta, f, phi,
+                        theta - phi - TWO_PI * self.branch, self.sign_layer)
         self._parts_of = (key, p)
         return p
 
@@ -418,9 +421,12 @@ def _arrival_event(i: int, goal: FloatArray, epsilon: float,
     return event
 
 
-def _failure(scenario: Scenario, t: float, message: str) -> str:
+def _failure(scenario: Scenario, t: float, message: str, sign_layer: float) -> str:
     why = ""
-    if scenario.kinematics == "unicycle":
+    if scenario.kinematics == "unicycle" and sign_layer > 0.0:
+        why = (f" (with the sign layer c0 = {sign_layer:g}: a wider layer, or tighter "
+               "tolerances, may carry it further; see world/ode.py)")
+    elif scenario.kinematics == "unicycle":
         why = (" (most likely a sliding mode of law (14): sgn(f·h) pushes a robot back onto "
                "f·h = 0 from both sides, where the continuous-time law has no classical "
                "solution; --sign-layer 0.2 integrates the law with a boundary layer on the "
@@ -437,11 +443,37 @@ class Integrated(Trajectory):
 
 
 def rest_floor(scenario: Scenario, atol_q: float) -> float:
-    """[m/s] the unicycles' ‖f_i‖ below which f's direction φ is Radau's own error: a position
-    error atol_q moves f by up to stiffness · atol_q, so φ and law (15)'s ω are no longer the
-    state's. There the integration ends and the robots are held: from then on v = ‖f‖² moves
-    them less than floor² · (T − t)."""
+    """[m/s] the unicycles' ‖f_i‖ at which the integration ends and the robots are held:
+    stiffness · atol_q, the change of f that a position change of Radau's absolute tolerance
+    makes. An empirical threshold: at rest f's direction φ, which law (15) steers by, swings
+    with changes of q at Radau's tolerances, and in paper-fig3 its steps collapsed once ‖f‖
+    was near 1e-7 m/s (the floor there is 1.1e-6). Held, the robots miss less than
+    floor² · (T − t) of travel (v = ‖f‖²)."""
     return metrics.stiffness(scenario.potential, scenario.positions, scenario.edges) * atol_q
+
+
+def check_sign_layer(scenario: Scenario, sign_layer: float, *, radau: bool = True) -> None:
+    """Refuse a sign layer that does not apply.
+
+    Raises:
+        UsageError: c0 outside [0, 1], or given for single integrators or without Radau.
+    """
+    if not 0.0 <= sign_layer <= 1.0:                # (NaN too)
+        raise UsageError(f"--sign-layer: c0 must be in [0, 1], got {sign_layer:g}")
+    if sign_layer and not radau:
+        raise UsageError("--sign-layer: only with --integrator radau (the sampled loop takes "
+                         "law (14)'s sign over each period)")
+    if sign_layer and scenario.kinematics != "unicycle":
+        raise UsageError(f"--sign-layer: {scenario.source} has single integrators; the "
+                         "layer is on the unicycles' law (14)")
+
+
+def can_rest(plan: GoalPlan | None, inside: bool) -> bool:
+    """Whether the swarm may be held at rest: no leader's goal, or the leader inside its last
+    one (else ‖f_L‖ is its distance to a goal, which can be below the floor while it travels)."""
+    if plan is None or plan.goal is None:
+        return True
+    return inside and plan.index + 1 >= len(plan.waypoints)
 
 
 def integrate(scenario: Scenario, rtol: float | None = None,
@@ -461,10 +493,12 @@ def integrate(scenario: Scenario, rtol: float | None = None,
         states 0..K at t_k = k dt (and, for unicycles, when they were held at rest).
 
     Raises:
-        UsageError: scipy is not installed; Radau failed (a unicycle's sliding mode, see the
-            module docstring); or the leader switched branch more than MAX_SWITCHES times
-            (it chatters on its ε circle).
+        UsageError: scipy is not installed; a sign layer that does not apply; Radau failed
+            (a unicycle's sliding mode, see the module docstring); the leader switched branch
+            more than MAX_SWITCHES times (it chatters on its ε circle), or unicycles
+            restarted at events more than MAX_RESTARTS times.
     """
+    check_sign_layer(scenario, sign_layer)
     solve_ivp = _solve_ivp()
     run = scenario.run
     k_end, n = run.ticks, scenario.n
@@ -490,7 +524,7 @@ def integrate(scenario: Scenario, rtol: float | None = None,
     q[0], raw = flow.pose(y)
     theta[0] = wrap_all(raw)
     u[0], sat[0] = flow.command(q[0], raw, plan)
-    t0, k, switches = 0.0, 0, 0
+    t0, k, switches, restarts = 0.0, 0, 0, 0
     rest_at: float | None = None
     inside = _inside(plan, q[0], lead)
     new_law = True                      # f may have jumped (start, leader's branch or goal)
@@ -501,16 +535,24 @@ def integrate(scenario: Scenario, rtol: float | None = None,
         if goal is not None and plan is not None and lead is not None:
             events.append(("arrival", lead.agent_id,
                            _arrival_event(lead.agent_id, goal, plan.epsilon, inside)))
+        rest_now = False
         if uni:
             if new_law:
                 flow.start_heading(y)
-            events += flow.unicycle_events(floor)
+            armed = can_rest(plan, inside)
+            rest_now = armed and float(flow.heading(y).nf.max()) <= floor
+            events += flow.unicycle_events(floor if armed else -1.0)
         new_law = False
+        if rest_now:                                         # already at rest: held from here
+            rest_at = t0
+            _hold(flow, y, k, q, theta, u, sat)
+            break
         sol = solve_ivp(flow, (t0, float(t[-1])), y, method="Radau", rtol=rtol, atol=atol,
                         jac=flow.jacobian, dense_output=True,
                         events=[e for _, _, e in events] or None)
         if sol.status < 0:
-            raise UsageError(_failure(scenario, float(sol.t[-1]), str(sol.message)))
+            raise UsageError(_failure(scenario, float(sol.t[-1]), str(sol.message),
+                                      sign_layer))
         t_stop = float(sol.t[-1])
         index = plan.index if plan is not None else 0
         new_goal = False
@@ -540,16 +582,27 @@ def integrate(scenario: Scenario, rtol: float | None = None,
                                      f"chatters on its ε circle): use --integrator euler")
             elif kind != "rest":
                 flow.on_event(kind, i, y)
+                restarts += 1
+                if restarts > MAX_RESTARTS:
+                    raise UsageError(f"{scenario.source}: Radau restarted at {restarts} "
+                                     f"wrap and recentre events by t = {t_stop:.6g} s: a "
+                                     "robot's f keeps turning (near f = 0?)")
         if any(kind == "rest" for kind, _ in fired):         # at rest: held from here on
             rest_at = t_stop
-            q_rest, raw = flow.pose(y)
-            q[k + 1:], theta[k + 1:] = q_rest, wrap_all(raw)
-            u[k + 1:], sat[k + 1:] = 0.0, False
-            k = k_end
+            _hold(flow, y, k, q, theta, u, sat)
+            break
     wall = time.perf_counter() - start
     return Integrated(t, q, theta, u, sat, scenario.edges,
                       lead.agent_id if lead is not None else -1, wall,
                       kinematics=scenario.kinematics, at_rest_from=rest_at)
+
+
+def _hold(flow: Flow, y: FloatArray, k: int, q: FloatArray, theta: FloatArray,
+          u: FloatArray, sat: BoolArray) -> None:
+    """Samples k+1 on at state y, held at rest: u = 0."""
+    q_rest, raw = flow.pose(y)
+    q[k + 1:], theta[k + 1:] = q_rest, wrap_all(raw)
+    u[k + 1:], sat[k + 1:] = 0.0, False
 
 
 def _inside(plan: GoalPlan | None, q: FloatArray, lead: Leader | None) -> bool:

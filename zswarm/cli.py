@@ -116,14 +116,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     scenario = _load(args)
     radau = args.integrator == "radau"
     layer = args.sign_layer
-    if layer and not radau:
-        raise UsageError("--sign-layer: only with --integrator radau (the sampled loop takes "
-                         "law (14)'s sign over each period)")
-    if layer and scenario.kinematics != "unicycle":
-        raise UsageError(f"--sign-layer: {scenario.source} has single integrators; the "
-                         "layer is on the unicycles' law (14)")
-    if not 0.0 <= layer <= 1.0:
-        raise UsageError(f"--sign-layer: c0 must be in [0, 1], got {layer:g}")
+    ode.check_sign_layer(scenario, layer, radau=radau)
     if radau:
         ode.require_scipy()                        # one line saying how to install it
     else:
