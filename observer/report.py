@@ -128,11 +128,11 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     # _leader_checks.)
     rise = np.diff(v) if len(v) > 1 else np.zeros(1)
     moving_leader = scenario.leader is not None and scenario.leader.mode != "stationary"
-    unicycle = (traj.kinematics == "unicycle" and len(v) > 1 and not moving_leader
-                and not continuous)
-    allowed = metrics.sampling_rise_bound(traj.q, edges, pot) if unicycle else 0.0
+    sampled_unicycle = (traj.kinematics == "unicycle" and len(v) > 1 and not moving_leader
+                        and not continuous)
+    allowed = metrics.sampling_rise_bound(traj.q, edges, pot) if sampled_unicycle else 0.0
     v_rise = float(np.max(rise - allowed))
-    if unicycle and lockstep:
+    if sampled_unicycle and lockstep:
         v_rise = max(v_rise, float(metrics.first_order_rise(traj.q, edges, pot).max()))
     v_limit = rtol * max(1.0, abs(float(v[0])))
 
@@ -165,7 +165,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
             **({"measure": "max over steps of (V rise - its sampled-step bound)"
                            + (" and of the robots' positive first-order terms" if lockstep
                               else "")}
-               if unicycle else {})),
+               if sampled_unicycle else {})),
         "size_bound": _check(all(c["beta_max"] <= c["beta_max_bound"] for c in comp_rows),
                              worst["beta_max"], worst["beta_max_bound"],
                              rho_bar=worst["rho_bar"],

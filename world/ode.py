@@ -212,6 +212,10 @@ class Flow:
         dq = p.v[:, None] * p.h
         return np.concatenate([dq.ravel(), p.omega])
 
+    def field(self, q: FloatArray, plan: GoalPlan | None) -> FloatArray:
+        """The unicycles' f = −u (N, 2) at q, u the law's before clamps, with ``plan``."""
+        return -swarm_command(self._free, q, plan, self.pairs(q))[0]
+
     def heading(self, y: FloatArray) -> _Heading:
         """Laws (14)-(15) at the unicycles' state y, with φ followed continuously and the
         sign layer (the last y's are kept: Radau and the events ask for the same y)."""
@@ -220,7 +224,7 @@ class Flow:
             return self._parts_of[1]
         n = self.n
         q, theta = y[:2 * n].reshape(n, 2), y[2 * n:]
-        f = -swarm_command(self._free, q, self._held, self.pairs(q))[0]
+        f = self.field(q, self._held)
         phi = self.phi_ref + wrap_all(np.arctan2(f[:, 1], f[:, 0]) - self.phi_ref)
         p = _Heading.of(self.scenario, q.copy(), theta, f, phi,
                         theta - phi - TWO_PI * self.branch, self.sign_layer)
@@ -339,10 +343,9 @@ class Flow:
         """Every unicycle's (v [m/s], ω [rad/s]) (N, 2) of laws (14)-(15) with v's sign at θ
         (the continuous-time law; inside the sign layer, as integrated), and the saturation
         flags (N,)."""
-        u = swarm_command(self._free, q, plan, self.pairs(q))[0]
+        f = self.field(q, plan)
         if self.sign_layer <= 0.0:
-            return unicycle_rows(self.scenario, u, theta, 0.0)
-        f = -u
+            return unicycle_rows(self.scenario, -f, theta, 0.0)
         phi = np.arctan2(f[:, 1], f[:, 0])
         p = _Heading.of(self.scenario, q, theta, f, phi, wrap_all(theta - phi), self.sign_layer)
         return np.stack([p.v, p.omega], axis=1), p.v_clamped | p.w_clamped
@@ -374,7 +377,7 @@ class Flow:
         """φ's reference and law (15)'s branch at the start state y: δ in [−π, π]."""
         n = self.n
         q, theta = y[:2 * n].reshape(n, 2), y[2 * n:]
-        f = -swarm_command(self._free, q, self._held, self.pairs(q))[0]
+        f = self.field(q, self._held)
         self.phi_ref = np.arctan2(f[:, 1], f[:, 0])
         self.branch = np.round((theta - self.phi_ref) / TWO_PI)
         self._parts_of = None
@@ -437,9 +440,10 @@ def _failure(scenario: Scenario, t: float, message: str, sign_layer: float) -> s
 @dataclasses.dataclass
 class Integrated(Trajectory):
     """:func:`integrate`'s trajectory; ``at_rest_from`` [s]: unicycles, when every ‖f_i‖ fell
-    to the floor and the robots were held from there on (None: never)."""
+    to ``rest_floor`` [m/s] and the robots were held from there on (None: never)."""
 
     at_rest_from: float | None = None
+    rest_floor: float = 0.0
 
 
 def rest_floor(scenario: Scenario, atol_q: float) -> float:
@@ -594,7 +598,7 @@ def integrate(scenario: Scenario, rtol: float | None = None,
     wall = time.perf_counter() - start
     return Integrated(t, q, theta, u, sat, scenario.edges,
                       lead.agent_id if lead is not None else -1, wall,
-                      kinematics=scenario.kinematics, at_rest_from=rest_at)
+                      kinematics=scenario.kinematics, at_rest_from=rest_at, rest_floor=floor)
 
 
 def _hold(flow: Flow, y: FloatArray, k: int, q: FloatArray, theta: FloatArray,

@@ -138,10 +138,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     rec.close()
     print(f"simulated {traj.ticks} ticks in {traj.wall_s:.2f} s "
           f"({traj.ticks / max(traj.wall_s, 1e-9):.0f} ticks/s)")
-    if report.get("at_rest_from") is not None:
-        print(f"  at rest from t = {report['at_rest_from']:.6g} s: every |f_i| fell to "
-              f"{ode.rest_floor(scenario, ode.UNICYCLE_ATOL_PER_D * scenario.potential.d):.2g}"
-              " m/s, where f's direction is within Radau's error; held there")
+    if isinstance(traj, ode.Integrated) and traj.at_rest_from is not None:
+        print(f"  at rest from t = {traj.at_rest_from:.6g} s: every |f_i| fell to "
+              f"{traj.rest_floor:.2g} m/s, the integrator's floor; held there")
     _print_verdict(report, out)
     if args.figure:
         _write_figure(out)
