@@ -76,7 +76,11 @@ def test_fig2_realtime_passes(zswarm: Zswarm, tmp_path: Path, namespace: str) ->
 def test_goal_changed_mid_run_is_reached_and_the_swarm_follows(
         zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str) -> None:
     out = tmp_path / "goal"
-    proc = zswarm.start("run", FIG2, "--duration", "35", "--out", str(out),
+    # 60 s: the goal lands once `zswarm goal` has started, a few wall seconds in, which is
+    # later in simulated time on a faster host. The batch simulator's residual at the end for
+    # a goal landing at t = 15 s: 1.1e-3 by 35 s (over the 1e-3 limit), 2.3e-8 by 60 s; for
+    # one landing as late as t = 35 s, 1.3e-4 by 60 s.
+    proc = zswarm.start("run", FIG2, "--duration", "60", "--out", str(out),
                         "--namespace", namespace, "--listen", endpoint)
     lines = lines_once_alive(proc)
     _wait_ticking(endpoint, namespace)

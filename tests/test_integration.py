@@ -218,8 +218,10 @@ def test_agent_holds_until_it_hears_its_neighbours_and_on_stale_odometry(
 def test_world_watchdog_stops_a_robot_whose_commands_stop(
         router: str, sessions: list[zenoh.Session], namespace: str) -> None:
     sc = _scenario(namespace, mode="realtime", duration=30.0)
+    # the command below answers tick 0: no lag bound, so a world that has ticked on before
+    # it lands (a busy host) still applies it; this test is the watchdog's
     world = WorldNode(sc, _client(router, sessions), "realtime", expect_observer=False,
-                      cmd_timeout_s=0.1)
+                      cmd_timeout_s=0.1, max_lag_ticks=10**6)
     test = _client(router, sessions)
     tokens = [test.liveliness().declare_token(keys.alive(namespace, "agent", i))
               for i in range(sc.n)]
