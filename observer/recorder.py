@@ -93,7 +93,7 @@ class Recorder:
         for name, color in (("min_distance", [255, 0, 0]), ("V", [0, 120, 255]),
                             ("max_speed", [0, 170, 0])):
             rec.log(f"/metrics/{name}", rr.SeriesLines(colors=[color], names=name), static=True)
-        if scenario.checks.min_distance > 0:
+        if scenario.contact_distance > 0:
             rec.log("/metrics/min_distance/limit", rr.SeriesLines(colors=[[120, 0, 0]],
                                                                   names="limit"), static=True)
 
@@ -171,8 +171,8 @@ def _segments(strips: FloatArray) -> Any:
 
 def write_trajectory(path: Path, traj: Trajectory, series: Series | None = None) -> None:
     """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive, stale, held,
-    late, kinematics); with ``series`` also the per-tick V, min_distance and max_speed that
-    the report judged and the figure draws."""
+    late, filtered, kinematics); with ``series`` also the per-tick V, min_distance and
+    max_speed that the report judged and the figure draws."""
     tmp = path.with_suffix(".tmp.npz")
     extra: dict[str, Any] = ({} if series is None else
              {"V": series.v, "min_distance": series.dmin, "max_speed": series.speed})
@@ -182,7 +182,7 @@ def write_trajectory(path: Path, traj: Trajectory, series: Series | None = None)
              edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
              leader=np.int64(traj.leader), saturated=traj.saturated,
              alive=traj.alive, stale=traj.stale, held=traj.held, late=traj.late,
-             kinematics=np.str_(traj.kinematics), **extra)
+             filtered=traj.filtered, kinematics=np.str_(traj.kinematics), **extra)
     tmp.replace(path)
 
 

@@ -66,6 +66,16 @@ def overload_of(traj: Trajectory, dt: float) -> dict[str, Any]:
             "max_late_s": float(traj.late.max()) if traj.ticks else 0.0}
 
 
+def arena_room(scenario: Scenario, q: np.ndarray) -> float:
+    """The smallest gap [m] between a robot's body and a wall of the arena over positions q
+    (..., N, 2): negative once a body is past a wall; inf with no arena."""
+    arena = scenario.arena
+    if arena is None or not q.size:
+        return math.inf
+    low, high = np.asarray(arena.low), np.asarray(arena.high)
+    return float(np.minimum(q - low, high - q).min()) - scenario.robots.radius
+
+
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:
     return {"passed": bool(passed), "value": float(value), "limit": float(limit), **extra}
 
@@ -156,9 +166,11 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         final_speed = math.inf
         converged = _check(False, final_speed, scenario.checks.converged_speed,
                            measure="every member was held for a stale pose at the end")
+    contact = scenario.contact_distance             # 2 radius + min_distance: bodies
+    bodies = ({"measure": "closest centres, against 2 * robots.radius + checks.min_distance"}
+              if scenario.robots.radius > 0 else {})
     checks: dict[str, dict[str, Any]] = {
-        "collision_free": _check(dmin.min() > scenario.checks.min_distance, dmin.min(),
-                                 scenario.checks.min_distance),
+        "collision_free": _check(dmin.min() > contact, dmin.min(), contact, **bodies),
         "converged": converged,
         "lyapunov_nonincreasing": _check(
             v_rise <= v_limit, v_rise, v_limit,
@@ -174,6 +186,10 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
                                              "max |rho(beta)| beta over the final pair "
                                              "distances")),
     }
+    if scenario.arena is not None:
+        room = arena_room(scenario, traj.q)
+        checks["in_arena"] = _check(room >= 0.0, room, 0.0,
+                                    measure="smallest gap between a body and a wall [m]")
     leader_info: dict[str, Any] = {}
     lead = scenario.leader
     if lead is None:
@@ -184,6 +200,8 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
                                             CENTER_DRIFT_LIMIT)
     else:
         leader_info = _leader_checks(scenario, traj, checks, comp_rows, goals or [])
+    safety = (_safety_checks(scenario, traj, checks, dmin, members)
+              if scenario.safety.filter != "off" else {})
     passed = complete and all(c["passed"] for c in checks.values())
     return {
         "scenario": scenario.name,
@@ -207,12 +225,45 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "held_at_end": held,
         "overload": overload_of(traj, scenario.run.dt),
         **leader_info,
+        **safety,
         "dropped": dropped or {},
         "dropped_total": int(sum(sum(d.values()) for d in (dropped or {}).values())),
     }
 
 
 LEADER_FIXED_LIMIT = 1e-12  # [m]: a stationary leader's u is exactly 0
+# The paper's checks that judge the law's own equilibrium or its descent of V: a barrier that
+# changed commands makes a different loop, whose rest need not be the law's equilibrium.
+LAW_CHECKS = ("lyapunov_nonincreasing", "size_bound", "center_fixed", "aggregated")
+
+
+def _safety_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[str, Any]],
+                   dmin: np.ndarray, members: list[int]) -> dict[str, Any]:
+    """With the barrier filter on: ``converged`` becomes "at rest" (the fastest member's
+    command at the end), the law's own checks are dropped once the filter changed a command
+    (and named), and ``safety`` says how often it did and the smallest clearance."""
+    live = traj.alive & ~traj.stale
+    filtered = traj.filtered & live
+    changed = bool(filtered.any())
+    speed_end = metrics.speeds(traj.u[-1], traj.kinematics)
+    rest = float(speed_end[members].max()) if members else math.inf
+    limit = scenario.checks.converged_speed
+    checks["converged"] = _check(rest <= limit, rest, limit,
+                                 measure="max commanded speed at the end (at rest): the barrier "
+                                         "filter is on, and the law's equilibrium may be out of "
+                                         "its reach")
+    dropped = [name for name in LAW_CHECKS if changed and checks.pop(name, None) is not None]
+    clearance = float(dmin.min()) - 2.0 * scenario.robots.radius
+    return {"safety": {
+        "filter": scenario.safety.filter, "margin": scenario.safety.margin,
+        "filtered_share": float(filtered.sum() / max(int(live.sum()), 1)),
+        "filtered_ticks": int(filtered.sum()), "robot_ticks": int(live.sum()),
+        "min_clearance": clearance, "at_rest": rest <= limit,
+        "not_judged": dropped,
+        "why_not_judged": ("the filter changed commands, so the loop is not the paper's: V "
+                           "need not fall, and the rest need not be the law's equilibrium"
+                           if dropped else ""),
+    }}
 
 
 def _leader_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[str, Any]],

@@ -5,7 +5,7 @@ names the file and the field; msgspec's own messages are put in those words.
 
 Schema (docs/architecture.md, "Scenario schema"): top level ``name``, ``namespace``,
 ``kinematics``, ``seed``; tables ``[graph]``, ``[agents]``, ``[potential]``, ``[leader]``,
-``[run]``, ``[checks]``.
+``[run]``, ``[checks]``, and the robot model's ``[robots]``, ``[arena]`` and ``[safety]``.
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ from swarm import graph, pairs
 from swarm.errors import ScenarioError
 from swarm.potentials import Potential
 
-__all__ = ["AgentConfig", "Checks", "Leader", "RunConfig", "Scenario", "load_agent_config",
-           "load_scenario", "parse_agent_config", "parse_scenario", "place_apart"]
+__all__ = ["AgentConfig", "Arena", "Checks", "Leader", "RobotModel", "RunConfig", "Safety",
+           "Scenario", "load_agent_config", "load_scenario", "parse_agent_config",
+           "parse_scenario", "place_apart"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -64,6 +65,50 @@ class Checks:
 
     min_distance: float = 0.0        # a pair closer than this [m] is a collision
     converged_speed: float = 1e-3    # max ‖u‖ at the end [m/s] for "converged"
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """``[robots]``: the experiment's robots, as every plant models them (``world.base``).
+    The default is the paper's ideal points: no body, a command acting the instant it
+    arrives."""
+
+    radius: float = 0.0              # [m] body radius: bodies touch at 2·radius
+    max_accel: float = 0.0           # [m/s²] the base's acceleration limit; 0: none
+    max_turn_accel: float = 0.0      # [rad/s²] unicycles' angular one; 0: none
+    control_rate: float = 0.0        # [Hz] the base's controller; 0: a command acts on arrival
+    latency: float = 0.0             # [s] from a command's arrival to the motion it asks for
+
+    @property
+    def ideal(self) -> bool:
+        """No base dynamics: a command acts at once (a body radius changes no motion)."""
+        return not (self.max_accel or self.max_turn_accel or self.control_rate or self.latency)
+
+    @property
+    def controller_period(self) -> float:
+        """[s]: 1 / control_rate, or 0 for a base that acts on arrival."""
+        return 1.0 / self.control_rate if self.control_rate > 0 else 0.0
+
+    def loop_delay(self, dt: float) -> float:
+        """The worst delay [s] from a pose to the motion its command asks for: the base's
+        controller period, the latency, and one control period ``dt`` of the agent's."""
+        return self.controller_period + self.latency + dt
+
+
+@dataclass(frozen=True)
+class Arena:
+    """``[arena]``: walls, an axis-aligned box [m]."""
+
+    low: tuple[float, float]
+    high: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Safety:
+    """``[safety]``: the agents' command filter and the clearance it keeps [m]."""
+
+    filter: Literal["off", "barrier"] = "off"
+    margin: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -109,7 +154,15 @@ class Scenario(_Overrides):
     leader: Leader | None = None
     run: RunConfig = field(default_factory=RunConfig)
     checks: Checks = field(default_factory=Checks)
+    robots: RobotModel = field(default_factory=RobotModel)
+    arena: Arena | None = None
+    safety: Safety = field(default_factory=Safety)
     source: str = "<scenario>"
+
+    @property
+    def contact_distance(self) -> float:
+        """[m]: centres closer than this are a collision: 2·radius + checks.min_distance."""
+        return 2.0 * self.robots.radius + self.checks.min_distance
 
     @property
     def n(self) -> int:
@@ -126,7 +179,8 @@ class Scenario(_Overrides):
                                 f"(ids are 0..{self.n - 1})")
         return AgentConfig(agent_id=agent_id, neighbours=tuple(self.neighbours()[agent_id]),
                            potential=self.potential, namespace=self.namespace,
-                           kinematics=self.kinematics, run=self.run,
+                           kinematics=self.kinematics, run=self.run, robots=self.robots,
+                           arena=self.arena, safety=self.safety,
                            source=f"{self.source} (agent {agent_id})")
 
 
@@ -142,12 +196,25 @@ class AgentConfig(_Overrides):
     namespace: str = "zswarm"
     kinematics: Literal["single_integrator", "unicycle"] = "single_integrator"
     run: RunConfig = field(default_factory=RunConfig)
+    robots: RobotModel = field(default_factory=RobotModel)
+    arena: Arena | None = None
+    safety: Safety = field(default_factory=Safety)
     source: str = "<agent config>"
 
     def to_toml(self) -> str:
         """The TOML that :func:`parse_agent_config` reads back to an equal config."""
         pot = self.potential
         gain = "k" if pot.kind == "log_barrier" else "h"
+        extra: list[str] = []
+        if self.robots != RobotModel():
+            extra += ["", "[robots]", *(f"{f.name} = {getattr(self.robots, f.name)!r}"
+                                        for f in dataclasses.fields(RobotModel))]
+        if self.arena is not None:
+            (x0, y0), (x1, y1) = self.arena.low, self.arena.high
+            extra += ["", "[arena]", f"box = [[{x0!r}, {y0!r}], [{x1!r}, {y1!r}]]"]
+        if self.safety != Safety():
+            extra += ["", "[safety]", f"filter = {_toml_str(self.safety.filter)}",
+                      f"margin = {self.safety.margin!r}"]
         return "\n".join([
             f"# zswarm agent config: {self.source}",
             f"agent_id = {self.agent_id}",
@@ -158,7 +225,7 @@ class AgentConfig(_Overrides):
             f"{gain} = {pot.gain!r}",
             "", "[run]", f"mode = {_toml_str(self.run.mode)}", f"dt = {self.run.dt!r}",
             f"duration = {self.run.duration!r}", f"max_speed = {self.run.max_speed!r}",
-            f"max_turn_rate = {self.run.max_turn_rate!r}", ""])
+            f"max_turn_rate = {self.run.max_turn_rate!r}", *extra, ""])
 
 
 def _toml_str(s: str) -> str:
@@ -195,6 +262,25 @@ class _Run(_Schema):
 class _Checks(_Schema):
     min_distance: _NonNegative = Checks.min_distance
     converged_speed: _Positive = Checks.converged_speed
+
+
+class _Robots(_Schema):
+    """``[robots]``: the robot model (:class:`RobotModel`)."""
+
+    radius: _NonNegative = RobotModel.radius
+    max_accel: _NonNegative = RobotModel.max_accel
+    max_turn_accel: _NonNegative = RobotModel.max_turn_accel
+    control_rate: _NonNegative = RobotModel.control_rate
+    latency: _NonNegative = RobotModel.latency
+
+
+class _Arena(_Schema):
+    box: tuple[_Point, _Point]                          # [[x0, y0], [x1, y1]] [m]
+
+
+class _Safety(_Schema):
+    filter: Literal["off", "barrier"] = Safety.filter
+    margin: _NonNegative = Safety.margin
 
 
 class _Leader(_Schema):
@@ -254,6 +340,9 @@ class _ScenarioFile(_Schema):
     leader: _Leader | None = None
     run: _Run = msgspec.field(default_factory=_Run)
     checks: _Checks = msgspec.field(default_factory=_Checks)
+    robots: _Robots = msgspec.field(default_factory=_Robots)
+    arena: _Arena | None = None
+    safety: _Safety = msgspec.field(default_factory=_Safety)
 
 
 class _AgentFile(_Schema):
@@ -265,6 +354,9 @@ class _AgentFile(_Schema):
     namespace: _Namespace = "zswarm"
     kinematics: _Kinematics = "single_integrator"
     run: _Run = msgspec.field(default_factory=_Run)
+    robots: _Robots = msgspec.field(default_factory=_Robots)
+    arena: _Arena | None = None
+    safety: _Safety = msgspec.field(default_factory=_Safety)
 
 
 def _convert(data: Any, schema: type[T], source: str, where: str = "") -> T:
@@ -279,9 +371,10 @@ def _convert(data: Any, schema: type[T], source: str, where: str = "") -> T:
 _PATH = re.compile(r"\.(\w+)|\[(\d+)\]")                 # msgspec's $.agents.positions[1][0]
 _EXPECTED = re.compile(r"Expected `(\w+)(?: \| null)?`(.*)")
 _SCALARS = {"float": "must be a number", "int": "must be an integer", "str": "must be a string"}
-_POINT_LISTS = ("agents.positions", "leader.waypoints")  # a bad point is named by its index
+_POINT_LISTS = ("agents.positions", "leader.waypoints", "arena.box")  # a bad point: its index
 # msgspec says "Expected `array`" of a list and of a pair alike
 _LISTS = {"agents.positions": "must be a list of [x, y] pairs, got {type}",
+          "arena.box": "must be [[x0, y0], [x1, y1]], got {type}",
           "leader.waypoints": "must be a list of [x, y] pairs, got {type}",
           "graph.edges": "must be a list of [i, j] pairs",
           "neighbours": "must be a list of agent ids"}
@@ -499,17 +592,67 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     leader = _leader(f.leader, n, source) if f.leader is not None else None
     run = _run_config(f.run, source)
     checks = Checks(**msgspec.structs.asdict(f.checks))
+    robots = _robots(f.robots, f.kinematics, source)
+    arena = _arena(f.arena, positions, robots.radius, source) if f.arena is not None else None
 
-    closest = _closest_pair(positions, checks.min_distance)
+    contact = 2.0 * robots.radius + checks.min_distance
+    closest = _closest_pair(positions, contact)
     if closest is not None:
         i, j, dist = closest
+        bodies = "2 * robots.radius + " if robots.radius > 0 else ""
         raise ScenarioError(
             f"{source}: agents.positions: agents {i} and {j} collide at the "
-            f"start ({dist:.3g} m apart, checks.min_distance = {checks.min_distance})")
+            f"start ({dist:.3g} m apart, {bodies}checks.min_distance = {contact:g})")
 
     return Scenario(name=f.name, positions=positions, headings=headings, edges=edges,
                     potential=potential, namespace=f.namespace, kinematics=f.kinematics,
-                    seed=f.seed, leader=leader, run=run, checks=checks, source=source)
+                    seed=f.seed, leader=leader, run=run, checks=checks, robots=robots,
+                    arena=arena,
+                    safety=_safety(f.safety, robots, potential, f.kinematics, source),
+                    source=source)
+
+
+def _robots(r: _Robots, kinematics: str, source: str) -> RobotModel:
+    if r.max_turn_accel > 0 and kinematics != "unicycle":
+        raise ScenarioError(f"{source}: robots.max_turn_accel: only for kinematics = "
+                            f"'unicycle' (a single integrator does not turn)")
+    return RobotModel(**msgspec.structs.asdict(r))
+
+
+def _safety(t: _Safety, robots: RobotModel, potential: Potential, kinematics: str,
+            source: str) -> Safety:
+    """``[safety]``; the barrier needs room for the bodies and the margin within d."""
+    if t.filter == "barrier":
+        if kinematics == "unicycle":
+            raise ScenarioError(f"{source}: safety.filter: 'barrier' is for single integrators "
+                                f"only so far (README \"Robots, not points\")")
+        taken = 2.0 * robots.radius + t.margin
+        if taken >= potential.d:
+            raise ScenarioError(
+                f"{source}: safety.margin: the barrier needs room within the sensing range "
+                f"potential.d = {potential.d:g} m, but 2 * robots.radius + margin is "
+                f"{taken:g} m")
+    return Safety(t.filter, t.margin)
+
+
+def _box(a: _Arena, source: str) -> Arena:
+    (x0, y0), (x1, y1) = a.box
+    if not (x0 < x1 and y0 < y1):
+        raise ScenarioError(f"{source}: arena.box: must be [[x0, y0], [x1, y1]] with x0 < x1 "
+                            f"and y0 < y1, got {[list(p) for p in a.box]}")
+    return Arena((x0, y0), (x1, y1))
+
+
+def _arena(a: _Arena, q: FloatArray, radius: float, source: str) -> Arena:
+    arena = _box(a, source)
+    low, high = np.array(arena.low), np.array(arena.high)
+    room = np.minimum(q - low, high - q).min(axis=1) - radius   # < 0: the body is past a wall
+    if room.min() < 0:
+        i = int(np.argmin(room))
+        raise ScenarioError(f"{source}: agents.positions: agent {i} at "
+                            f"({q[i, 0]:g}, {q[i, 1]:g}) starts outside arena.box"
+                            + (f" (its body of radius {radius:g} m)" if radius > 0 else ""))
+    return arena
 
 
 def _closest_pair(q: FloatArray, limit: float) -> tuple[int, int, float] | None:
@@ -544,8 +687,12 @@ def parse_agent_config(data: Mapping[str, Any], source: str = "<agent config>") 
     if any(x < 0 or x == f.agent_id for x in ids) or len(set(ids)) != len(ids):
         raise ScenarioError(f"{source}: neighbours: must be distinct ids >= 0 other than "
                             f"{f.agent_id}, got {ids!r}")
-    return AgentConfig(f.agent_id, tuple(sorted(ids)), _potential(f.potential, source),
-                       f.namespace, f.kinematics, _run_config(f.run, source), source)
+    potential = _potential(f.potential, source)
+    robots = _robots(f.robots, f.kinematics, source)
+    safety = _safety(f.safety, robots, potential, f.kinematics, source)
+    arena = _box(f.arena, source) if f.arena is not None else None
+    return AgentConfig(f.agent_id, tuple(sorted(ids)), potential, f.namespace, f.kinematics,
+                       _run_config(f.run, source), robots, arena, safety, source)
 
 
 def load_agent_config(path: str | Path) -> AgentConfig:

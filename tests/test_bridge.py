@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-import zenoh
 from support import (
     ROOT,
     SCENARIOS,
+    SharedRun,
     Zswarm,
     collect_lines,
     free_port,
@@ -36,8 +36,6 @@ from support import (
     wait_until,
 )
 
-from swarm import codec, keys, msgs
-from swarm.bus import zenoh_config
 from swarm.scenario import load_scenario
 
 pytestmark = [pytest.mark.e2e, pytest.mark.ros2]
@@ -116,27 +114,26 @@ def assert_passed(r: subprocess.CompletedProcess[str], out: Path) -> dict[str, A
 ], ids=["fig1-twist-odom", "fig3-twist_stamped-pose"])
 def test_a_figure_through_the_bridge_passes_and_ends_where_the_simulated_run_does(
         zswarm: Zswarm, tmp_path: Path, namespace: str, ros_env: dict[str, str],
-        scenario: str, options: tuple[str, ...]) -> None:
+        scenario: str, options: tuple[str, ...], fig3_realtime: SharedRun) -> None:
     name = Path(scenario).stem
     robots_json = tmp_path / "robots.json"
     robot_opts = [*options, "--reliable-odom"] if "pose" in options else list(options)
     robots = start_robots(zswarm, scenario, robots_json, ros_env, *robot_opts)
     bridged, simulated = tmp_path / "bridge", tmp_path / "sim"
-    # fig3 is light (6 robots at 20 Hz): both runs at once; fig1 (9 at 100 Hz) one by one
-    sim_proc = None
+    # fig3 is light (6 robots at 20 Hz): both runs at once, the simulated one shared with
+    # test_e2e_unicycle (conftest.SharedRun); fig1 (9 at 100 Hz) one by one
     if name == "fig3":
-        sim_proc = zswarm.start("run", scenario, "--mode", "realtime", "--out", str(simulated),
-                                "--namespace", namespace + "s")
+        fig3_realtime.start()
+        simulated = fig3_realtime.out
     r = zswarm.run("run", scenario, "--mode", "realtime", "--world", "ros2", *options,
                    "--out", str(bridged), "--namespace", namespace, env=ros_env)
     assert stop(robots) == 0
     report = assert_passed(r, bridged)
-    if sim_proc is None:
+    if name == "fig3":
+        s = fig3_realtime.result()
+    else:
         s = zswarm.run("run", scenario, "--mode", "realtime", "--out", str(simulated),
                        "--namespace", namespace + "s")
-    else:
-        out, err = sim_proc.communicate(timeout=240)
-        s = subprocess.CompletedProcess(sim_proc.args, sim_proc.returncode, out, err)
     sim = assert_passed(s, simulated)
     shape, centroid = shape_and_centroid(bridged, simulated)
     print(f"{name} through ROS 2 against the simulated realtime run: shape {shape:.2e} m, "
@@ -206,7 +203,7 @@ def test_a_ros2_robot_killed_mid_run_is_held_and_the_others_still_converge(
 
 
 # ---- stopping -------------------------------------------------------------------------------
-@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "run/control stop"])
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "zswarm stop"])
 def test_a_stop_of_the_bridge_leaves_every_robot_commanded_zero(
         zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,
         ros_env: dict[str, str], how: str) -> None:
@@ -219,23 +216,24 @@ def test_a_stop_of_the_bridge_leaves_every_robot_commanded_zero(
     with tap(endpoint, namespace) as t:
         t.wait_tick(60)                                # moving fast (fig1 at t = 0.6 s)
         moving = max(math.hypot(c.vx, c.vy) for _, c in t.cmds[-9:])
-        if how == "run/control stop":                  # what zswarm run sends every process
-            with zenoh.open(zenoh_config("client", connect=[endpoint])) as s:
-                pub = s.declare_publisher(keys.control(namespace),
-                                          congestion_control=zenoh.CongestionControl.BLOCK)
-                assert wait_until(lambda: pub.matching_status.matching, 5.0)
-                pub.put(codec.encode(msgs.Control(msgs.SCHEMA, "stop")))
-                pub.undeclare()
+        before = time.time()
+        if how == "zswarm stop":                       # the operator's e-stop, from outside
+            r = zswarm.run("stop", "--connect", endpoint, "--namespace", namespace)
+            assert r.returncode == 0, r.stderr
+            assert "every robot commanded zero" in r.stdout
         else:
             os.kill(pid_of(namespace, "world.bridge"), getattr(signal, how))
+        sent = time.time()
     assert moving > 0.1, moving
     proc.wait(timeout=60)                              # the run fails: its world is gone
-    if how != "run/control stop":                      # (there every process stops at once)
+    if how != "zswarm stop":                           # (there every process stops at once)
         assert "world exited with status" in proc.stderr.read()  # type: ignore[union-attr]
     assert stop(robots) == 0
     for i, rob in robots_report(robots_json).items():
         assert rob["commands"] > 10, (i, rob)
         assert rob["last_command"] == [0.0, 0.0, 0.0], (i, rob)
+        if how == "zswarm stop":                       # zero within 0.1 s of the stop
+            assert before <= rob["zeroed_wall"] <= sent + 0.1, (i, rob, before, sent)
     log = (tmp_path / "run" / "logs" / "world.log").read_text()
     assert "every robot commanded zero" in log
 

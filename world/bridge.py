@@ -11,6 +11,8 @@ tell it from the simulated world. Realtime only.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import re
 import sys
 from dataclasses import dataclass
@@ -199,8 +201,18 @@ def build_robots_parser() -> argparse.ArgumentParser:
                    help="integration and odometry rate")
     p.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
                    help="stop by itself when no command came for S seconds")
-    p.add_argument("--latency", type=float, default=0.0, metavar="S",
-                   help="a command takes effect S seconds after it arrives")
+    p.add_argument("--latency", type=float, default=None, metavar="S",
+                   help="a command takes effect S seconds after it arrives (default: the "
+                        "scenario's robots.latency)")
+    p.add_argument("--control-rate", type=float, default=None, metavar="HZ",
+                   help="the base's controller: a command acts at its next step; 0: on "
+                        "arrival (default: the scenario's robots.control_rate)")
+    p.add_argument("--max-accel", type=float, default=None, metavar="M_S2",
+                   help="the base's acceleration limit, 0: none (default: the scenario's "
+                        "robots.max_accel)")
+    p.add_argument("--max-turn-accel", type=float, default=None, metavar="RAD_S2",
+                   help="a differential drive's angular one, 0: none (default: the "
+                        "scenario's robots.max_turn_accel)")
     p.add_argument("--pose-noise", type=float, default=0.0, metavar="M",
                    help="Gaussian noise on the published position [m, 1 sigma]")
     p.add_argument("--heading-noise", type=float, default=0.0, metavar="RAD",
@@ -228,8 +240,17 @@ def robots_main(argv: list[str] | None = None) -> int:
                else [int(x) for x in args.ids.split(",") if x.strip()])
         if not ids or any(not 0 <= i < scenario.n for i in ids):
             raise UsageError(f"--ids {args.ids}: robots are 0..{scenario.n - 1}")
-        if not (args.rate > 0 and args.cmd_timeout > 0 and args.latency >= 0):
-            raise UsageError("--rate and --cmd-timeout must be > 0, --latency >= 0")
+        if not (args.rate > 0 and args.cmd_timeout > 0):
+            raise UsageError("--rate and --cmd-timeout must be > 0")
+        model = scenario.robots
+        for flag, key in (("--latency", "latency"), ("--control-rate", "control_rate"),
+                          ("--max-accel", "max_accel"), ("--max-turn-accel", "max_turn_accel")):
+            value = getattr(args, key)
+            if value is None:
+                continue
+            if not (math.isfinite(value) and value >= 0):
+                raise UsageError(f"{flag} {value}: must be a number >= 0")
+            model = dataclasses.replace(model, **{key: value})
         require_rclpy("robots ros2")
     except ValueError as exc:                      # ScenarioError, a bad --ids
         print(f"zswarm: robots ros2: {exc}", file=sys.stderr)
@@ -243,7 +264,7 @@ def robots_main(argv: list[str] | None = None) -> int:
         cmd_type=args.cmd_type, cmd_topic=args.cmd_topic, odom_topic=args.odom_topic,
         pose_topic=(pose_template("pose", args.pose_topic) if args.pose_source == "pose"
                     else None),
-        rate_hz=args.rate, cmd_timeout_s=args.cmd_timeout, latency_s=args.latency,
+        rate_hz=args.rate, cmd_timeout_s=args.cmd_timeout, model=model,
         pose_noise_m=args.pose_noise, heading_noise_rad=args.heading_noise,
         max_speed=args.max_speed, max_turn_rate=args.max_turn_rate,
         reliable_odom=args.reliable_odom, seed=args.seed)

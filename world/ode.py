@@ -83,6 +83,7 @@ MAX_RESTARTS = 200_000     # unicycles: restarts at wrap and recentre events bef
 # simulator at fig3's scale.
 UNICYCLE_RTOL = 1e-8
 UNICYCLE_ATOL_PER_D = 1e-10
+CLOSEST = 1e-6             # [d]: field_jacobian's pairs brought closer stop this far apart
 RECENTRE = 3.0             # [rad] φ's reference is moved when φ is this far from it (< π)
 TWO_PI = 2.0 * math.pi
 
@@ -238,7 +239,7 @@ class Flow:
             return self.unicycle_jacobian(y)
         return self.field_jacobian(y.reshape(self.n, 2), saturate=True)
 
-    def unicycle_jacobian(self, y: FloatArray) -> FloatArray:
+    def unicycle_jacobian(self, y: FloatArray, closer: float = 0.0) -> FloatArray:
         """∂(x', y', θ')/∂(q, θ) (3N, 3N) by the chain rule over ∂f/∂q (the single
         integrators' :meth:`field_jacobian`, unsaturated, negated), robot i's rows:
 
@@ -252,7 +253,8 @@ class Flow:
         """
         n = self.n
         p = self.heading(y)
-        jf = -self.field_jacobian(p.q, saturate=False).reshape(n, 2, 2 * n)   # ∂f_i/∂q
+        jf = -self.field_jacobian(p.q, saturate=False,
+                                  closer=closer).reshape(n, 2, 2 * n)          # ∂f_i/∂q
         live = p.nf > 0.0
         nf = np.where(live, p.nf, 1.0)
         hp = np.stack([-p.h[:, 1], p.h[:, 0]], axis=1)
@@ -284,9 +286,12 @@ class Flow:
         jac[2 * n + robots, 2 * n + robots] = np.where(free_w, -1.0, 0.0)
         return jac
 
-    def field_jacobian(self, q: FloatArray, *, saturate: bool) -> FloatArray:
+    def field_jacobian(self, q: FloatArray, *, saturate: bool,
+                       closer: float = 0.0) -> FloatArray:
         """∂F/∂q (2N, 2N) of the single integrators' field at q (N, 2), exactly; with
-        ``saturate`` its saturated rows too. Row block i, column block j (2 × 2 each):
+        ``saturate`` its saturated rows too; with ``closer`` [m] every pair's repulsion terms
+        taken as if it were that much closer (at least :data:`CLOSEST` d apart: the loop
+        delay's overshoot, ``world.loop_delay``). Row block i, column block j (2 × 2 each):
 
         - each link (i, j): +I at (i, j), −I at (i, i);
         - each sensing pair (i, j), o = q_j − q_i, β = ‖o‖²: G = 2ρ(β) I + 4ρ'(β) o oᵀ at
@@ -302,11 +307,15 @@ class Flow:
         n = self.n
         blocks = np.zeros((n, n, 2, 2))          # blocks[i, j] = ∂F_i/∂q_j
         eye = np.eye(2)
-        close = self.pairs(q)
+        close = self.pairs(q) if closer <= 0.0 else ordered_pairs(q, self._d + closer)
         if len(close):
             i, j = close[:, 0], close[:, 1]
             off = q[j] - q[i]
             beta = np.einsum("ij,ij->i", off, off)
+            if closer > 0.0:
+                s = np.sqrt(beta)
+                near = np.maximum(s - closer, CLOSEST * self._d)
+                off, beta = off * (near / s)[:, None], near * near
             pot = self.scenario.potential
             g = (2.0 * pot.rho(beta)[:, None, None] * eye
                  + 4.0 * (pot.curvature(beta) / beta)[:, None, None]

@@ -9,8 +9,10 @@ commands every robot to zero; the shell calls it on every way out.
 Commands are the wire's: a single integrator's ``(vx, vy)`` world-frame velocity [m/s], a
 unicycle's ``(v, ω)`` body-frame forward speed [m/s] and turn rate [rad/s].
 
-:class:`SimPlant` is the simulator: the exact kinematics for a held command. The batch
-simulator (``world.sim``) drives the same class, so there is one integration path.
+:class:`SimPlant` is the simulator: the exact kinematics for a held command, behind the
+robot model's bases (``world.base``: latency, the base's controller steps, acceleration
+limits) when the scenario has one. The batch simulator (``world.sim``) drives the same class,
+so there is one integration path.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from swarm.scenario import Scenario
+from swarm.scenario import RobotModel, Scenario
+from world.base import Base
 from world.kinematics import single_integrator_step, unicycle_step
 
 FloatArray = npt.NDArray[np.float64]
@@ -74,18 +77,26 @@ class SimPlant:
     Args:
         q: initial positions (N, 2) [m]; theta: initial headings (N,) [rad].
         unicycle: unicycle kinematics (12), else single integrators.
+        model: the robots' bases; an ideal model (the default) applies a command the instant
+            it is given, with no bases in between (today's numbers, bit for bit).
     """
 
     steps = True
 
     def __init__(self, q: FloatArray, theta: FloatArray, *, unicycle: bool, max_speed: float,
-                 max_turn_rate: float) -> None:
+                 max_turn_rate: float, model: RobotModel | None = None) -> None:
         self.q = np.array(q, dtype=np.float64)
         self.theta = np.array(theta, dtype=np.float64)
         self._unicycle = unicycle
         self._max_speed, self._max_turn_rate = max_speed, max_turn_rate
         self._u = np.zeros((len(self.q), 2))
         self._fresh = np.ones(len(self.q), dtype=bool)
+        # the plant's clock: periods advanced (time = periods · dt, not a running sum)
+        self._periods = 0
+        self._dt = 0.0
+        self._base = (Base(model, len(self.q), width=2,
+                           linear=(0,) if unicycle else (0, 1), angular=1 if unicycle else None)
+                      if model is not None and not model.ideal else None)
 
     @classmethod
     def of(cls, scenario: Scenario, q: FloatArray | None = None,
@@ -95,7 +106,7 @@ class SimPlant:
         return cls(scenario.positions if q is None else q,
                    scenario.headings if theta is None else theta,
                    unicycle=scenario.kinematics == "unicycle", max_speed=run.max_speed,
-                   max_turn_rate=run.max_turn_rate)
+                   max_turn_rate=run.max_turn_rate, model=scenario.robots)
 
     def observe(self) -> Observation:
         # Integration makes new arrays, so these stay what they were when observed.
@@ -106,17 +117,32 @@ class SimPlant:
 
     def apply(self, u: FloatArray) -> None:
         self._u = np.array(u, dtype=np.float64)
+        if self._base is not None:
+            self._base.command(self._now(), self._u)
 
     def advance(self, dt: float) -> None:
+        if self._base is None:
+            self._move(self._u, dt)
+            return
+        self._dt = dt
+        self._periods += 1
+        for h, vel in self._base.segments(self._now()):
+            self._move(vel, h)
+
+    def _now(self) -> float:
+        return self._periods * self._dt
+
+    def _move(self, u: FloatArray, dt: float) -> None:
         if self._unicycle:
-            self.q, self.theta = unicycle_step(self.q, self.theta, self._u[:, 0],
-                                               self._u[:, 1], dt, self._max_speed,
-                                               self._max_turn_rate)
+            self.q, self.theta = unicycle_step(self.q, self.theta, u[:, 0], u[:, 1], dt,
+                                               self._max_speed, self._max_turn_rate)
         else:
-            self.q = single_integrator_step(self.q, self._u, dt, self._max_speed)
+            self.q = single_integrator_step(self.q, u, dt, self._max_speed)
 
     def stop_all(self) -> None:
         self._u = np.zeros_like(self._u)
+        if self._base is not None:                 # the bases brake within their limits
+            self._base.command(self._now(), self._u)
 
     def close(self) -> None:
         pass

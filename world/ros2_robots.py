@@ -4,9 +4,13 @@ Each robot is a node of its own (``robot{i}``): it takes its cmd_vel (Twist or T
 stops by itself when no command came for ``cmd_timeout_s`` (as base drivers do), integrates
 its kinematics at ``rate_hz`` and publishes ``nav_msgs/msg/Odometry`` in its own odom frame,
 starting at the origin (and, with ``pose_source="pose"``, ``geometry_msgs/msg/PoseStamped`` in
-the world frame, as a motion-capture system would). Options add command latency, pose noise
-and velocity limits. One process runs any number of robots (``--ids``), all on one executor:
-a process per robot would cost an interpreter, a DDS participant and its threads each.
+the world frame, as a motion-capture system would). Between a command and the motion stands
+the scenario's robot model (``[robots]``: latency, the base's controller rate, acceleration
+limits), run by ``world.base.Base`` as the simulator runs it, on the monotonic clock: the
+physics follows the time that really passed, so a loaded process never slows its robots down.
+Options add pose noise and velocity limits. One process runs any number of robots
+(``--ids``), all on one executor: a process per robot would cost an interpreter, a DDS
+participant and its threads each.
 
 Single integrators are holonomic bases (linear.x, linear.y and angular.z in the body frame);
 unicycles are differential drives (linear.x, angular.z; the exact arc for a held command).
@@ -20,7 +24,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +33,9 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 
 from swarm.control import wrap
-from swarm.scenario import Scenario
+from swarm.scenario import RobotModel, Scenario
 from world import cdr
+from world.base import Base
 from world.kinematics import unicycle_step
 from world.ros2 import (
     CMD_MESSAGES,
@@ -60,7 +65,8 @@ class RobotOptions:
     pose_topic: str | None = None                  # also publish PoseStamped there
     rate_hz: float = 50.0
     cmd_timeout_s: float = 0.5
-    latency_s: float = 0.0
+    # latency, controller, acceleration limits
+    model: RobotModel = field(default_factory=RobotModel)
     pose_noise_m: float = 0.0
     heading_noise_rad: float = 0.0
     max_speed: float = 0.0                         # [m/s], 0: no limit
@@ -73,10 +79,11 @@ class RobotOptions:
 class Robot:
     """One base: its node, its command, its pose in its odom frame (x, y, yaw).
 
-    The motion is exact for piecewise-constant commands: a command takes effect when it
-    arrives (``latency_s`` later with that option), and the pose is integrated up to that
-    moment under the previous one, as a real base's motors respond between two odometry
-    samples. Odometry is sampled at the process's rate.
+    A command takes effect ``model.latency`` after it arrives; the base (``world.base``)
+    turns the commands in effect into the velocity the motors hold, and the pose is
+    integrated exactly over each stretch of held velocity, as a real base's motors respond
+    between two odometry samples. Odometry is sampled at the process's rate and carries the
+    velocity the motors hold (not the command).
     """
 
     def __init__(self, ros: RosContext, i: int, start: tuple[float, float, float],
@@ -85,13 +92,17 @@ class Robot:
         self._opt, self._rng = options, rng
         self.node = ros.node(f"robot{i}")
         self.pose = (0.0, 0.0, 0.0)                # odom frame: the origin at the start
-        self.cmd = (0.0, 0.0, 0.0)                 # what the motors do now
+        self.cmd = (0.0, 0.0, 0.0)                 # the command in effect (limited)
         self.last_cmd: tuple[float, float, float] | None = None   # last command received
         self.commands = 0
         self.last_cmd_wall = 0.0
+        self.zeroed_wall = 0.0                     # when a zero last followed a motion
         self.timeouts = 0
         self._cmd_at = -math.inf                   # monotonic time the command took effect
         self._moved_at = time.monotonic()          # the pose is integrated up to here
+        self._base = Base(options.model, 1, width=3,
+                          linear=(0, 1) if holonomic else (0,),
+                          angular=None if holonomic else 2, t0=self._moved_at)
         self._pending: deque[tuple[float, tuple[float, float, float]]] = deque()
         self._stopped_for_timeout = True
         self._lock = threading.Lock()
@@ -121,9 +132,11 @@ class Robot:
             return
         now = time.monotonic()
         with self._lock:
+            if not any(v) and self.last_cmd is not None and any(self.last_cmd):
+                self.zeroed_wall = time.time()     # told to stop, after moving
             self.last_cmd, self.commands, self.last_cmd_wall = v, self.commands + 1, time.time()
-            self._pending.append((now + self._opt.latency_s, v))
-        if self._opt.latency_s == 0:
+            self._pending.append((now + self._opt.model.latency, v))
+        if self._opt.model.latency == 0:
             self._take_commands(now)
 
     def _take_commands(self, now: float) -> None:
@@ -135,8 +148,17 @@ class Robot:
         for at, cmd in due:
             self._watchdog(at)                     # (the old one may have expired first)
             self._move_to(at)
-            self.cmd, self._cmd_at, self._stopped_for_timeout = cmd, at, False
+            self._set(at, cmd)
+            self._cmd_at, self._stopped_for_timeout = at, False
         self._watchdog(now)
+
+    def _set(self, at: float, cmd: tuple[float, float, float]) -> None:
+        """The command in effect from monotonic time ``at`` (the latency is behind it)."""
+        vx, vy, wz = cmd
+        if not self._holonomic:
+            vy = 0.0                               # a differential drive cannot strafe
+        self.cmd = limited(vx, vy, wz, self._opt.max_speed, self._opt.max_turn_rate)
+        self._base.command(at, np.array([self.cmd]), delayed=False)
 
     def _watchdog(self, t: float) -> None:
         """The driver's own watchdog: zero once the command is older than cmd_timeout_s at
@@ -147,40 +169,36 @@ class Robot:
         self._move_to(stop_at)
         self._stopped_for_timeout = True
         if any(self.cmd):                          # (a robot told zero is stopped already)
-            self.cmd = (0.0, 0.0, 0.0)
+            self._set(stop_at, (0.0, 0.0, 0.0))
             self.timeouts += 1
             log.info("robots: robot %d: no command for %.2f s; stopped", self.i,
                      self._opt.cmd_timeout_s)
 
-    def _limited(self) -> tuple[float, float, float]:
-        vx, vy, wz = self.cmd
-        if not self._holonomic:
-            vy = 0.0                               # a differential drive cannot strafe
-        return limited(vx, vy, wz, self._opt.max_speed, self._opt.max_turn_rate)
-
     def _move_to(self, t: float) -> None:
-        """Integrate the pose under the current command up to monotonic time ``t``."""
-        dt = t - self._moved_at
-        if dt <= 0:
+        """Integrate the pose up to monotonic time ``t``, over each stretch of the velocity
+        the base held."""
+        if t <= self._moved_at:
             return
         self._moved_at = t
-        vx, vy, wz = self._limited()
-        x, y, yaw = self.pose
-        if self._holonomic:
-            mid = yaw + 0.5 * wz * dt
-            c, s = math.cos(mid), math.sin(mid)
-            self.pose = (x + (c * vx - s * vy) * dt, y + (s * vx + c * vy) * dt,
-                         wrap(yaw + wz * dt))
-        else:
-            q, th = unicycle_step(np.array([[x, y]]), np.array([yaw]), np.array([vx]),
-                                  np.array([wz]), dt, 0.0, 0.0)
-            self.pose = (float(q[0, 0]), float(q[0, 1]), float(th[0]))
+        for dt, vel in self._base.segments(t):
+            vx, vy, wz = (float(v) for v in vel[0])
+            x, y, yaw = self.pose
+            if self._holonomic:
+                mid = yaw + 0.5 * wz * dt
+                c, s = math.cos(mid), math.sin(mid)
+                self.pose = (x + (c * vx - s * vy) * dt, y + (s * vx + c * vy) * dt,
+                             wrap(yaw + wz * dt))
+            else:
+                q, th = unicycle_step(np.array([[x, y]]), np.array([yaw]), np.array([vx]),
+                                      np.array([wz]), dt, 0.0, 0.0)
+                self.pose = (float(q[0, 0]), float(q[0, 1]), float(th[0]))
 
     def tick(self, now: float) -> None:
         """One odometry sample at monotonic time ``now``."""
         self._take_commands(now)
         self._move_to(now)
-        self._publish(*self._limited())
+        vx, vy, wz = (float(v) for v in self._base.vel[0])
+        self._publish(vx, vy, wz)
 
     def _publish(self, vx: float, vy: float, wz: float) -> None:
         o = self._opt
@@ -202,7 +220,8 @@ class Robot:
         with self._lock:
             last = list(self.last_cmd) if self.last_cmd is not None else None
             return {"last_command": last, "commands": self.commands,
-                    "last_command_wall": self.last_cmd_wall, "timeouts": self.timeouts,
+                    "last_command_wall": self.last_cmd_wall, "zeroed_wall": self.zeroed_wall,
+                    "timeouts": self.timeouts,
                     "bad_commands": self.bad_commands,
                     "pose_odom": list(self.pose),
                     "pose_world": list(compose(self.start, *self.pose))}

@@ -8,6 +8,7 @@
     zswarm bridge ros2 SCENARIO --connect E [options]            the world, real robots
     zswarm robots ros2 SCENARIO [options]                        ROS 2 robots to rehearse
     zswarm goal X Y [--epsilon E] --connect ENDPOINT             a new goal for the leader
+    zswarm stop --connect ENDPOINT [--namespace NS]              the operator's e-stop
     zswarm scenario check|agent-config SCENARIO [--id I]         validate; one agent's part
     zswarm secure SCENARIO --out DIR --endpoint ENDPOINT [--tls|--mtls]   credentials, ACL
 """
@@ -36,6 +37,7 @@ from swarm.lifecycle import configure_logging, stop_on_signals
 from swarm.scenario import Scenario
 
 if TYPE_CHECKING:
+    from swarm.trajectory import Trajectory
     from zswarm.secure import SecureDir
 
 log = logging.getLogger("zswarm")
@@ -63,6 +65,28 @@ def warn_stiffness(scenario: Scenario) -> float:
               f"stiffness (~{lam:.3g} 1/s): dt*stiffness = {ratio:.3g}; the sampled loop "
               f"needs < 2 to be stable, and < 1 to be accurate: lower run.dt", file=sys.stderr)
     return ratio
+
+
+# robots past which the loop-delay prediction is not made (its batch run and dense Jacobians
+# grow as N and N³)
+LOOP_PREDICTION_MAX_N = 1000
+
+
+def warn_loop_delay(scenario: Scenario, traj: Trajectory | None = None) -> bool:
+    """Print a warning when the robot model's loop delay makes the law's loop unstable
+    (``world.loop_delay``); returns whether it warned. ``traj``: the batch run, if made."""
+    if scenario.robots.ideal:
+        return False
+    if scenario.n > LOOP_PREDICTION_MAX_N:
+        print(f"zswarm: note: the loop delay's stability is not predicted past "
+              f"{LOOP_PREDICTION_MAX_N} robots", file=sys.stderr)
+        return False
+    from world.loop_delay import predict
+    prediction = predict(scenario, traj)
+    if prediction is None or prediction.stable:
+        return False
+    print(f"zswarm: warning: {prediction.warning(scenario)}", file=sys.stderr)
+    return True
 
 
 # [s] CPU one agent-tick costs across all the processes of a run on one machine (agents,
@@ -124,6 +148,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     traj = ode.integrate(scenario, sign_layer=layer) if radau else sim.simulate(scenario)
+    if not radau:
+        warn_loop_delay(scenario, traj)            # the model's batch run: made already
     series = Series.of(scenario, traj)
     report = build_report(scenario, traj, "batch", wall_s=traj.wall_s, series=series,
                           continuous=radau)
@@ -258,6 +284,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     world_package, world_args = _world_of(args, scenario)
     warn_stiffness(scenario)
     warn_capacity(scenario)
+    warn_loop_delay(scenario)
     mode, ns, n = scenario.run.mode, scenario.namespace, scenario.n
     secured = _secure_dir(args, scenario)
     out: Path = args.out or Path("runs") / scenario.name
@@ -505,6 +532,37 @@ def cmd_goal(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_stop(args: argparse.Namespace) -> int:
+    """The operator's e-stop: ``{ns}/run/control`` stop, once the world listens. The world
+    (or bridge) commands every robot zero at once and the run ends; a bridge goes on holding
+    its robots. Under ``zswarm secure`` only the operator's credentials may publish it."""
+    ns = args.namespace or "zswarm"
+    try:
+        session = zenoh.open(zenoh_config("client", connect=args.connect,
+                                          config_file=args.zenoh_config))
+    except zenoh.ZError as exc:
+        print(f"zswarm: stop: {exc}", file=sys.stderr)
+        return 2
+    with session:
+        pub = session.declare_publisher(keys.control(ns),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def world_present() -> bool:
+            replies = session.liveliness().get(keys.alive_of(ns, "world"), timeout=1.0)
+            return any(r.ok is not None for r in replies)
+
+        if not (wait_until(world_present, args.timeout, poll_s=0.05)
+                and wait_until(lambda: matching(pub), args.timeout)):
+            print(f"zswarm: stop: no world in namespace {ns!r} within {args.timeout:g} s",
+                  file=sys.stderr)
+            return 3
+        pub.put(codec.encode(msgs.Control(msgs.SCHEMA, "stop")))
+        world_present()                            # a round trip: the stop has left
+        undeclare_all(pub)
+    print(f"stop sent to namespace {ns!r}: every robot commanded zero, the run ends")
+    return 0
+
+
 # ---- zswarm scenario -------------------------------------------------------------------------
 def cmd_scenario(args: argparse.Namespace) -> int:
     """``agent-config``: one member's own part of a scenario, as TOML on stdout; ``check``:
@@ -525,8 +583,28 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     print(f"{scenario.source}: ok: {scenario.name}, {scenario.n} {scenario.kinematics} agents, "
           f"{len(scenario.edges)} links, {scenario.run.mode}, dt {scenario.run.dt:g} s, "
           f"{scenario.run.ticks} ticks" + (f", leader {lead.agent_id}" if lead else ""))
+    if not scenario.robots.ideal or scenario.robots.radius > 0 or scenario.arena is not None:
+        print(f"  robots: {describe_robots(scenario)}")
     warn_stiffness(scenario)
+    warn_loop_delay(scenario)
     return 0
+
+
+def describe_robots(scenario: Scenario) -> str:
+    """The robot model, arena and filter in a few words."""
+    m = scenario.robots
+    words = [f"radius {m.radius:g} m" if m.radius else "points",
+             f"controller {m.control_rate:g} Hz" if m.control_rate else "act on arrival",
+             f"latency {m.latency:g} s" if m.latency else "",
+             f"max_accel {m.max_accel:g} m/s^2" if m.max_accel else "",
+             f"max_turn_accel {m.max_turn_accel:g} rad/s^2" if m.max_turn_accel else "",
+             f"loop delay {m.loop_delay(scenario.run.dt):.3g} s"]
+    if scenario.arena is not None:
+        a = scenario.arena
+        words.append(f"arena [{a.low[0]:g}, {a.low[1]:g}]-[{a.high[0]:g}, {a.high[1]:g}]")
+    if scenario.safety.filter != "off":
+        words.append(f"filter {scenario.safety.filter}, margin {scenario.safety.margin:g} m")
+    return ", ".join(w for w in words if w)
 
 
 # ---- the parser ------------------------------------------------------------------------------
@@ -662,6 +740,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--timeout", type=float, default=10.0, metavar="S",
                    help="wait at most S seconds for the leader")
     g.set_defaults(func=cmd_goal)
+
+    st = sub.add_parser("stop", help="the operator's e-stop: every robot zero now, the run "
+                                      "ends (the bridge keeps holding them)")
+    st.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    st.add_argument("--zenoh-config", default=None,
+                    help="the operator's config under zswarm secure (agents may not send it)")
+    st.add_argument("--namespace", default=None, help="key namespace (default zswarm)")
+    st.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                    help="wait at most S seconds for the world")
+    st.set_defaults(func=cmd_stop)
 
     for name in ("agent", "leader", "world", "observer"):
         d = sub.add_parser(name, help=f"run one {name} process (see zswarm {name} --help)",
