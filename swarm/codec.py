@@ -155,7 +155,8 @@ def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
     if isinstance(msg, msgs.Truth):
         n = len(msg.theta)
         if not (len(msg.q) == len(msg.u) == 2 * n and len(msg.saturated) == len(msg.alive) == n
-                and len(msg.stale) in (0, n)):
+                and len(msg.stale) in (0, n) and len(msg.held) in (0, n)
+                and len(msg.filtered) in (0, n)):
             raise Rejected("shape", "Truth arrays disagree in length")
     if (isinstance(msg, msgs.Scan) and len(msg.offsets) % 2) or (
         isinstance(msg, msgs.Odom) and msg.scan is not None and len(msg.scan) % 2
@@ -171,10 +172,10 @@ def pose(agent_id: int, tick: int, time: float, p: FloatArray, theta: float = 0.
 
 
 def cmd(agent_id: int, tick: int, time: float, u: FloatArray, *, wz: float = 0.0,
-        saturated: bool = False) -> msgs.Cmd:
+        saturated: bool = False, filtered: bool = False) -> msgs.Cmd:
     """A Cmd from a velocity ``u`` (2,): (vx, vy) [m/s]."""
     return msgs.Cmd(msgs.SCHEMA, agent_id, tick, float(time), float(u[0]), float(u[1]),
-                    float(wz), bool(saturated))
+                    float(wz), bool(saturated), bool(filtered))
 
 
 def odom(agent_id: int, tick: int, time: float, p: FloatArray, theta: float,
@@ -204,13 +205,15 @@ def offset_rows(flat: list[float]) -> list[tuple[float, float]]:
 def truth(tick: int, time: float, q: FloatArray, theta: FloatArray, u: FloatArray,
           saturated: npt.NDArray[np.bool_], alive: npt.NDArray[np.bool_], *,
           final: bool = False, stale: npt.NDArray[np.bool_] | None = None,
-          held: npt.NDArray[np.bool_] | None = None, late: float = 0.0) -> msgs.Truth:
-    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated, alive, stale and held
-    (N,) (``stale``, ``held`` None or all false: sent empty), ``late`` [s]."""
+          held: npt.NDArray[np.bool_] | None = None, late: float = 0.0,
+          filtered: npt.NDArray[np.bool_] | None = None) -> msgs.Truth:
+    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated, alive, stale, held and
+    filtered (N,) (``stale``, ``held``, ``filtered`` None or all false: sent empty), ``late``
+    [s]."""
     return msgs.Truth(msgs.SCHEMA, tick, float(time), q.ravel().tolist(), theta.tolist(),
                       u.ravel().tolist(), [bool(s) for s in saturated],
                       [bool(a) for a in alive], final, _flags(stale), _flags(held),
-                      float(late))
+                      float(late), _flags(filtered))
 
 
 def _flags(flags: npt.NDArray[np.bool_] | None) -> list[bool]:

@@ -35,6 +35,7 @@ import msgspec
 import numpy as np
 
 from swarm import codec, control, msgs
+from swarm.safety import Barrier
 from swarm.scenario import AgentConfig
 
 __all__ = ["Event", "Law", "Member", "NeedScan", "Neighbour", "NeighbourToken", "Note",
@@ -130,7 +131,8 @@ class Member:
         mode: ``lockstep`` or ``realtime``.
         neighbours: the ids whose poses the law uses, in the law's order.
         law: u_i before saturation (the shell's ``law``).
-        uses_scan: whether the law needs the range scan (else no NeedScan).
+        uses_scan: whether the law needs the range scan (else no NeedScan; the barrier
+            filter, when ``config.safety`` has one, always does).
         stale_s: realtime: odometry or a neighbour pose older than this [s] is stale.
     """
 
@@ -140,7 +142,10 @@ class Member:
         self.agent_id, self.mode, self._law = config.agent_id, mode, law
         self._dt, self._max_speed = config.run.dt, config.run.max_speed
         self._max_turn_rate, self._kinematics = config.run.max_turn_rate, config.kinematics
-        self._uses_scan, self._stale_s = uses_scan, stale_s
+        self._barrier = Barrier.of(config.robots, config.safety, config.arena,
+                                   config.potential.d, config.run.dt, config.run.max_speed)
+        self._uses_scan = uses_scan or self._barrier is not None
+        self._law_scan, self._stale_s = uses_scan, stale_s
         self.nbrs = {j: Neighbour() for j in neighbours}
         self.odom: msgs.Odom | None = None
         self._odom_at = -float("inf")
@@ -209,9 +214,13 @@ class Member:
     def _command(self, odom: msgs.Odom, offsets: control.Rows) -> msgs.Cmd:
         nbr_q = [(nb.pose.x, nb.pose.y) for nb in self.nbrs.values() if nb.pose is not None]
         u, wz, saturated = control.robot_command(
-            self._law(np.array([odom.x, odom.y]), nbr_q, offsets), odom.theta,
-            self._kinematics, self._max_speed, self._max_turn_rate, self._dt)
-        return codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz, saturated=saturated)
+            self._law(np.array([odom.x, odom.y]), nbr_q, offsets if self._law_scan else []),
+            odom.theta, self._kinematics, self._max_speed, self._max_turn_rate, self._dt)
+        filtered = False
+        if self._barrier is not None:              # after the law, whichever it is
+            u, filtered = self._barrier.command(odom.x, odom.y, offsets, u)
+        return codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz, saturated=saturated,
+                         filtered=filtered)
 
     def _carried(self, odom: msgs.Odom) -> control.Rows | None:
         """The tick's offsets without a query ([] when the law needs none), else None."""
@@ -317,3 +326,4 @@ class Member:
                 nb.stale = now_stale
                 out.append(Note("pose_old", j, now - nb.at) if now_stale else Note("fresh", j))
         return out
+

@@ -33,7 +33,8 @@ class Cmd(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="cmd"):
 
     Single integrator: ``(vx, vy)`` world-frame velocity [m/s], ``wz = 0``.
     Unicycle: ``vx`` forward speed in the body frame [m/s], ``vy = 0``, ``wz`` turn rate [rad/s].
-    ``saturated`` is true when the law's output was scaled down to ``max_speed``.
+    ``saturated`` is true when the law's output was scaled down to ``max_speed``;
+    ``filtered`` when the barrier filter (``[safety]``) changed it.
     """
 
     schema: int
@@ -44,6 +45,7 @@ class Cmd(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="cmd"):
     vy: float
     wz: float = 0.0
     saturated: bool = False
+    filtered: bool = False
 
 
 class Odom(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="odom"):
@@ -86,6 +88,7 @@ class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth")
     none) marks a live robot the world held at this tick (realtime) because its command was
     late: none fresh (the watchdog), or computed from odometry more than the world's
     ``max_lag`` ticks old. ``late`` is how far behind its clock the world was at this tick [s].
+    ``filtered`` (per robot, or empty: none) marks a command the barrier filter changed.
     """
 
     schema: int
@@ -100,6 +103,7 @@ class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth")
     stale: list[bool] = []
     held: list[bool] = []
     late: float = 0.0
+    filtered: list[bool] = []
 
 
 class Goal(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="goal"):

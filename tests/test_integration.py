@@ -16,7 +16,7 @@ from agent.node import AgentNode
 from observer.node import ObserverNode
 from swarm import codec, keys, msgs
 from swarm.bus import zenoh_config
-from swarm.scenario import Scenario, parse_scenario
+from swarm.scenario import RobotModel, Safety, Scenario, parse_scenario
 from world.node import BarrierTimeout, WorldNode
 from world.sensing import SpatialGrid
 from world.sim import simulate
@@ -133,6 +133,27 @@ def test_lockstep_members_fast_path_on_and_off_equal_the_batch_simulator(
     assert np.abs(traj.q - batch.q).max() <= 1e-12
     assert all(a.ticks_done == sc.run.ticks + 1 for a in agents)
     assert all(a.loop_ticks == (0 if inline else sc.run.ticks + 1) for a in agents)
+
+
+def test_lockstep_with_bases_bodies_and_the_barrier_equals_the_batch_simulator(
+        router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path) -> None:
+    """The robot model behind the world's SimPlant and the barrier in each agent: lockstep
+    gives the batch simulator's numbers, the filter's flags included, and the bodies stay
+    the margin apart where the law alone would bring them together."""
+    sc = _scenario(namespace, duration=2.0).replace(
+        robots=RobotModel(radius=0.3, max_accel=2.0, control_rate=30.0, latency=0.02),
+        safety=Safety("barrier", 0.05))
+    observer, _, _, _ = _run_lockstep(sc, router, sessions, tmp_path, agent={},
+                                      world={"scan_in_odom": True})
+    report = observer.report
+    assert report is not None
+    assert report["complete"]
+    traj, batch = observer.trajectory(), simulate(sc)
+    assert np.abs(traj.q - batch.q).max() <= 1e-9
+    np.testing.assert_array_equal(traj.filtered, batch.filtered)
+    assert traj.filtered.any()
+    assert report["safety"]["min_clearance"] >= 0.05
+    assert report["checks"]["collision_free"]["passed"]
 
 
 def test_world_serves_the_range_scan_of_the_asking_robot(

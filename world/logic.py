@@ -135,7 +135,8 @@ Event = (CmdArrived | RobotToken | Present | Observed | Start | Sent | Stepped |
 # ---- outputs (what the shell does) ------------------------------------------------------------
 class Step(msgspec.Struct, frozen=True, gc=False):
     """Publish truth ``tick`` with these commands ``u`` (N, 2) (zero where ``still``),
-    ``saturated``, ``alive``, ``stale`` (poses), ``held``, ``late`` [s]; unless ``final``
+    ``saturated``, ``alive``, ``stale`` (poses), ``held``, ``late`` [s], ``filtered`` (the
+    barrier changed the command); unless ``final``
     apply ``u`` and let the plant advance one period (``final``: command every robot zero).
     Then observe the plant (unless ``final``) and feed :class:`Stepped`."""
 
@@ -148,6 +149,7 @@ class Step(msgspec.Struct, frozen=True, gc=False):
     stale: BoolArray
     held: BoolArray
     late: float
+    filtered: BoolArray
 
 
 class SendOdom(msgspec.Struct, frozen=True, gc=False):
@@ -248,6 +250,7 @@ class World:
         self.cmd_at = np.full(n, -np.inf)
         self.u = np.zeros((n, 2))
         self.sat = np.zeros(n, dtype=bool)
+        self.filtered = np.zeros(n, dtype=bool)
         # fresh until observed otherwise: a robot without a pose yet (a resumed bridge's)
         # then gets its PoseStale at the first observation
         self.pose_fresh = np.ones(n, dtype=bool)
@@ -319,7 +322,7 @@ class World:
         self.cmd_tick[i], self.cmd_at[i] = c.tick, ev.at
         # single integrator: (vx, vy) world frame; unicycle: (v, ω) body frame
         self.u[i] = (c.vx, c.wz) if self._unicycle else (c.vx, c.vy)
-        self.sat[i] = c.saturated
+        self.sat[i], self.filtered[i] = c.saturated, c.filtered
         return self._try_step()
 
     def _on_token(self, ev: RobotToken) -> list[Output]:
@@ -363,10 +366,11 @@ class World:
         stale pose) commanded zero, from now on."""
         still = still | ~self.alive | ~self.pose_fresh
         self.u[still] = 0.0
-        self.sat[still] = False
+        self.sat[still] = self.filtered[still] = False
         self.busy = True
         return [Step(self.tick, self.tick == self.ticks, still, self.u.copy(), self.sat.copy(),
-                     self.alive.copy(), ~self.pose_fresh, self.held.copy(), self.late)]
+                     self.alive.copy(), ~self.pose_fresh, self.held.copy(), self.late,
+                     self.filtered.copy())]
 
     def _stepped(self, ev: Stepped) -> list[Output]:
         self.tick += 1

@@ -593,7 +593,8 @@ class WorldNode:
         self._burst = 0
         truth = codec.encode(codec.truth(out.tick, out.tick * self._dt, self.q, self.theta,
                                          out.u, out.saturated, out.alive, final=out.final,
-                                         stale=out.stale, held=out.held, late=out.late))
+                                         stale=out.stale, held=out.held, late=out.late,
+                                         filtered=out.filtered))
         with self._lock:
             self._history.append((out.tick, truth))
         self._burst += len(truth)

@@ -17,6 +17,7 @@ from swarm import metrics
 from swarm.control import robot_command, saturate_all, single_integrator, single_integrator_swarm
 from swarm.goals import GoalPlan, leader_command
 from swarm.pairs import ordered_pairs
+from swarm.safety import Barrier
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
 from world.plant import SimPlant
@@ -89,11 +90,14 @@ def simulate(scenario: Scenario) -> Trajectory:
     q = np.empty((k_end + 1, n, 2))
     u = np.empty((k_end + 1, n, 2))
     sat = np.empty((k_end + 1, n), dtype=bool)
+    filtered = np.zeros((k_end + 1, n), dtype=bool)
     theta = np.empty((k_end + 1, n))
+    unicycle = scenario.kinematics == "unicycle"
+    barrier = Barrier.of(scenario.robots, scenario.safety, scenario.arena,
+                         scenario.potential.d, run.dt, run.max_speed)
     start = time.perf_counter()
     plant = SimPlant.of(scenario)
     plan = GoalPlan.from_leader(scenario.leader) if scenario.leader is not None else None
-    unicycle = scenario.kinematics == "unicycle"
     # past ALL_PAIRS_MAX agents the metrics come from the pairs within d: the step's search
     # for them serves both (the report's series would search again, tick by tick)
     cached = n > metrics.ALL_PAIRS_MAX
@@ -111,6 +115,8 @@ def simulate(scenario: Scenario) -> Trajectory:
             u[k], sat[k] = unicycle_command(scenario, q[k], theta[k], plan)
         else:
             u[k], sat[k] = swarm_command(scenario, q[k], plan, close)
+        if barrier is not None:                    # single integrators (the scenario's rule)
+            filtered[k] = barrier_all(barrier, q[k], u[k], scenario.potential.d)
         if k == k_end:
             break
         plant.apply(u[k])
@@ -119,4 +125,17 @@ def simulate(scenario: Scenario) -> Trajectory:
     t = np.arange(k_end + 1, dtype=np.float64) * run.dt
     leader = scenario.leader.agent_id if scenario.leader is not None else -1
     return Trajectory(t, q, theta, u, sat, scenario.edges, leader, wall,
-                      kinematics=scenario.kinematics, dmin=dmin, v=v)
+                      kinematics=scenario.kinematics, dmin=dmin, v=v, filtered=filtered)
+
+
+def barrier_all(barrier: Barrier, q: FloatArray, u: FloatArray,
+                d: float) -> npt.NDArray[np.bool_]:
+    """Every robot's command u (N, 2) through its barrier, in place, robot by robot with the
+    agent's own arithmetic and its scan (``SpatialGrid.offsets``, as the world serves it);
+    returns which changed (N,)."""
+    grid = SpatialGrid(q, d)
+    changed = np.zeros(len(q), dtype=bool)
+    for i in range(len(q)):
+        u[i], changed[i] = barrier.command(float(q[i, 0]), float(q[i, 1]), grid.offsets(i),
+                                           u[i])
+    return changed
