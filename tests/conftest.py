@@ -36,7 +36,7 @@ import os  # noqa: E402
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 from collections.abc import Iterator  # noqa: E402
 
-from support import Zswarm, free_port  # noqa: E402
+from support import SharedRun, Zswarm, free_port  # noqa: E402
 
 
 @pytest.fixture
@@ -57,3 +57,17 @@ def zswarm() -> Iterator[Zswarm]:
         yield z
     finally:
         z.close()
+
+
+@pytest.fixture(scope="session")
+def fig3_realtime(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedRun]:
+    """fig3 in realtime, simulated world: the unicycle test's verdict and the bridge test's
+    reference (60 s of wall time, once)."""
+    from support import SCENARIOS
+    run = SharedRun(("run", str(SCENARIOS / "fig3.toml"), "--mode", "realtime",
+                     "--namespace", f"t{os.getpid()}fig3rt"),
+                    tmp_path_factory.mktemp("fig3-realtime") / "rt")
+    try:
+        yield run
+    finally:
+        run.close()

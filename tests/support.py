@@ -235,3 +235,32 @@ def pid_of(ns: str, package: str, agent_id: int | None = None) -> int:
             found.append(pid)
     assert len(found) == 1, (package, agent_id, found)
     return found[0]
+
+
+class SharedRun:
+    """One ``zswarm run`` that several tests judge (issue 20: the suite's wall time): started
+    by the first test that asks, in the background, and waited for by whoever needs its
+    result; killed at the session's end if nobody did."""
+
+    def __init__(self, args: tuple[str, ...], out: Path) -> None:
+        self.args, self.out = args, out
+        self._z = Zswarm()
+        self._proc: subprocess.Popen[str] | None = None
+        self._done: subprocess.CompletedProcess[str] | None = None
+
+    def start(self) -> None:
+        if self._proc is None:
+            self._proc = self._z.start(*self.args, "--out", str(self.out))
+
+    def result(self, timeout_s: float = 240.0) -> subprocess.CompletedProcess[str]:
+        self.start()
+        if self._done is None:
+            assert self._proc is not None
+            out, err = self._proc.communicate(timeout=timeout_s)
+            self._done = subprocess.CompletedProcess(self._proc.args, self._proc.returncode,
+                                                     out, err)
+        return self._done
+
+    def close(self) -> None:
+        self._z.close()
+

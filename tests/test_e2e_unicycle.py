@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import ROOT, SCENARIOS, Zswarm, read_report
+from support import ROOT, SCENARIOS, SharedRun, Zswarm, read_report
 
 pytestmark = pytest.mark.e2e
 
@@ -35,13 +35,11 @@ def test_fig3_lockstep_equals_simulate_and_passes(zswarm: Zswarm, tmp_path: Path
     assert (run["u"][:, :, 0] < 0).any()
 
 
-def test_fig3_realtime_converges_without_collision(zswarm: Zswarm, tmp_path: Path,
-                                                   namespace: str) -> None:
-    out = tmp_path / "rt"
-    r = zswarm.run("run", FIG3, "--mode", "realtime", "--out", str(out),
-                   "--namespace", namespace)
+def test_fig3_realtime_converges_without_collision(fig3_realtime: SharedRun) -> None:
+    """The run the bridge test compares with (conftest.SharedRun: made once)."""
+    r = fig3_realtime.result()
     assert r.returncode == 0, r.stdout + r.stderr
-    report = read_report(out)
+    report = read_report(fig3_realtime.out)
     assert report["checks"]["collision_free"]["passed"]
     assert report["checks"]["converged"]["passed"]
 
