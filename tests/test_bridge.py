@@ -152,6 +152,69 @@ def test_a_figure_through_the_bridge_passes_and_ends_where_the_simulated_run_doe
     assert "0.000 m off" in world_log                  # the frames check saw each start
 
 
+# ---- robots, not points ---------------------------------------------------------------------
+FIG1_BASES = str(SCENARIOS / "fig1-bases.toml")
+# How close zswarm simulate's prediction of fig1-bases is to the rehearsal through the bridge:
+# both rest at the law's equilibrium (the barrier's cap only slows the way there), so the
+# shape is held as tight as fig1's, and the closest pair to the same.
+PREDICTED_SHAPE_TOL_M = 1e-3
+
+
+def test_fig1_behind_slow_bases_with_the_barrier_keeps_bodies_apart_as_predicted(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, ros_env: dict[str, str]) -> None:
+    """Rehearsal robots with a 30 Hz controller, 40 ms of latency and 3 m/s² (the scenario
+    states 80 ms: the base's plus the odometry's age and the bridge's hold) run fig1 with
+    bodies of radius 0.15 in an arena, the barrier on: no bodies touch, none leaves the
+    arena, every robot's last command is zero, and the verdict is what the run did. zswarm
+    simulate of the same scenario predicts where they end."""
+    robots_json = tmp_path / "robots.json"
+    robots = start_robots(zswarm, FIG1_BASES, robots_json, ros_env, "--rate", "30",
+                          "--latency", "0.04")
+    bridged, predicted = tmp_path / "bridge", tmp_path / "simulate"
+    r = zswarm.run("run", FIG1_BASES, "--mode", "realtime", "--world", "ros2", "--out",
+                   str(bridged), "--namespace", namespace, env=ros_env)
+    assert stop(robots) == 0
+    assert "loop is too fast" not in r.stderr
+    report = read_report(bridged)
+    assert report["complete"], report
+    checks = report["checks"]
+    assert checks["collision_free"]["passed"], (checks, world_warnings(bridged))
+    assert checks["in_arena"]["passed"], checks
+    assert report["safety"]["min_clearance"] >= 0.05, report["safety"]
+    assert report["safety"]["filtered_share"] > 0.0
+    # the verdict is the run's own: at rest exactly when the fastest final command is slow
+    with np.load(bridged / "trajectory.npz") as z:
+        fastest = float(np.linalg.norm(z["u"][-1], axis=1).max())
+    assert checks["converged"]["passed"] == (fastest <= 1e-3)
+    assert (r.returncode == 0) == report["passed"]
+    for i, rob in robots_report(robots_json).items():
+        assert rob["commands"] > 100, (i, rob)
+        assert rob["last_command"] == [0.0, 0.0, 0.0], (i, rob)
+    s = zswarm.run("simulate", FIG1_BASES, "--out", str(predicted), "--no-figure")
+    assert s.returncode == 0, s.stdout + s.stderr
+    shape, _ = shape_and_centroid(bridged, predicted)
+    sim = read_report(predicted)
+    print(f"fig1-bases through ROS 2 against zswarm simulate: shape {shape:.2e} m, closest "
+          f"pair {report['min_distance']:.4f} against {sim['min_distance']:.4f} m")
+    assert shape <= PREDICTED_SHAPE_TOL_M
+    assert abs(report["min_distance"] - sim["min_distance"]) <= PREDICTED_SHAPE_TOL_M
+
+
+def test_without_the_barrier_fig1_behind_slow_bases_warns_before_the_start(
+        zswarm: Zswarm, tmp_path: Path, namespace: str) -> None:
+    """The same robots with the filter off and fig1's own 3.3 m/s: zswarm run says, before
+    anything starts, that the loop is too fast for them (here on the simulated world)."""
+    text = Path(FIG1_BASES).read_text(encoding="utf-8").replace('filter = "barrier"',
+                                                               'filter = "off"')
+    scenario = tmp_path / "fig1-bases-off.toml"
+    scenario.write_text(text, encoding="utf-8")
+    r = zswarm.run("run", str(scenario), "--duration", "1", "--out", str(tmp_path / "run"),
+                   "--namespace", namespace)
+    warnings = [line for line in r.stderr.splitlines() if "loop is too fast" in line]
+    assert len(warnings) == 1, r.stderr
+    assert "run.max_speed to at most" in warnings[0]
+
+
 # ---- a robot lost ---------------------------------------------------------------------------
 def test_a_ros2_robot_killed_mid_run_is_held_and_the_others_still_converge(
         zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,
