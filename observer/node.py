@@ -333,7 +333,8 @@ class ObserverNode:
             stale=np.array([r.stale or [False] * n for r in rows], dtype=bool),
             held=np.array([r.held or [False] * n for r in rows], dtype=bool),
             late=np.array([r.late for r in rows], dtype=np.float64),
-            filtered=np.array([r.filtered or [False] * n for r in rows], dtype=bool))
+            filtered=np.array([r.filtered or [False] * n for r in rows], dtype=bool),
+            guarded=np.array([r.guarded or [False] * n for r in rows], dtype=bool))
 
     def run(self, *, timeout_s: float = 600.0, parent: ParentWatch | None = None) -> int:
         """Collect until the final tick (or stop, or ``timeout_s``), then write the files.

@@ -171,7 +171,7 @@ def _segments(strips: FloatArray) -> Any:
 
 def write_trajectory(path: Path, traj: Trajectory, series: Series | None = None) -> None:
     """``trajectory.npz``: t, q, theta, u, edges, leader (and saturated, alive, stale, held,
-    late, filtered, kinematics); with ``series`` also the per-tick V, min_distance and
+    late, filtered, guarded, kinematics); with ``series`` also the per-tick V, min_distance and
     max_speed that the report judged and the figure draws."""
     tmp = path.with_suffix(".tmp.npz")
     extra: dict[str, Any] = ({} if series is None else
@@ -182,7 +182,8 @@ def write_trajectory(path: Path, traj: Trajectory, series: Series | None = None)
              edges=np.asarray(traj.edges, dtype=np.int64).reshape(-1, 2),
              leader=np.int64(traj.leader), saturated=traj.saturated,
              alive=traj.alive, stale=traj.stale, held=traj.held, late=traj.late,
-             filtered=traj.filtered, kinematics=np.str_(traj.kinematics), **extra)
+             filtered=traj.filtered, guarded=traj.guarded,
+             kinematics=np.str_(traj.kinematics), **extra)
     tmp.replace(path)
 
 

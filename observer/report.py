@@ -201,7 +201,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     else:
         leader_info = _leader_checks(scenario, traj, checks, comp_rows, goals or [])
     safety = (_safety_checks(scenario, traj, checks, dmin, members)
-              if scenario.safety.filter != "off" else {})
+              if scenario.safety.filter != "off" or scenario.safety.guarded else {})
     passed = complete and all(c["passed"] for c in checks.values())
     return {
         "scenario": scenario.name,
@@ -239,30 +239,37 @@ LAW_CHECKS = ("lyapunov_nonincreasing", "size_bound", "center_fixed", "aggregate
 
 def _safety_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[str, Any]],
                    dmin: np.ndarray, members: list[int]) -> dict[str, Any]:
-    """With the barrier filter on: ``converged`` becomes "at rest" (the fastest member's
-    command at the end), the law's own checks are dropped once the filter changed a command
-    (and named), and ``safety`` says how often it did and the smallest clearance."""
+    """With the barrier filter or the world's guard on: ``safety`` says how often each acted
+    and the smallest clearance. With the filter, ``converged`` becomes "at rest" (the fastest
+    member's command at the end). Once either changed a command the law's own checks are
+    dropped (and named)."""
     live = traj.alive & ~traj.stale
-    filtered = traj.filtered & live
-    changed = bool(filtered.any())
+    filtered, guarded = traj.filtered & live, traj.guarded & live
+    changed = bool(filtered.any() or guarded.any())
     speed_end = metrics.speeds(traj.u[-1], traj.kinematics)
     rest = float(speed_end[members].max()) if members else math.inf
     limit = scenario.checks.converged_speed
-    checks["converged"] = _check(rest <= limit, rest, limit,
-                                 measure="max commanded speed at the end (at rest): the barrier "
-                                         "filter is on, and the law's equilibrium may be out of "
-                                         "its reach")
+    if scenario.safety.filter != "off":
+        checks["converged"] = _check(
+            rest <= limit, rest, limit,
+            measure="max commanded speed at the end (at rest): the barrier filter is on, and "
+                    "the law's equilibrium may be out of its reach")
     dropped = [name for name in LAW_CHECKS if changed and checks.pop(name, None) is not None]
     clearance = float(dmin.min()) - 2.0 * scenario.robots.radius
+    robot_ticks = max(int(live.sum()), 1)
     return {"safety": {
         "filter": scenario.safety.filter, "margin": scenario.safety.margin,
-        "filtered_share": float(filtered.sum() / max(int(live.sum()), 1)),
+        "guard": scenario.safety.guarded,
+        "filtered_share": float(filtered.sum() / robot_ticks),
         "filtered_ticks": int(filtered.sum()), "robot_ticks": int(live.sum()),
+        "guarded_share": float(guarded.sum() / robot_ticks),
+        "guarded_ticks": int(guarded.sum()),
+        "guard_events": int((guarded[1:] & ~guarded[:-1]).sum() + guarded[:1].sum()),
         "min_clearance": clearance, "at_rest": rest <= limit,
         "not_judged": dropped,
-        "why_not_judged": ("the filter changed commands, so the loop is not the paper's: V "
-                           "need not fall, and the rest need not be the law's equilibrium"
-                           if dropped else ""),
+        "why_not_judged": ("the filter or the guard changed commands, so the loop is not the "
+                           "paper's: V need not fall, and the rest need not be the law's "
+                           "equilibrium" if dropped else ""),
     }}
 
 

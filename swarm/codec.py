@@ -156,7 +156,7 @@ def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
         n = len(msg.theta)
         if not (len(msg.q) == len(msg.u) == 2 * n and len(msg.saturated) == len(msg.alive) == n
                 and len(msg.stale) in (0, n) and len(msg.held) in (0, n)
-                and len(msg.filtered) in (0, n)):
+                and len(msg.filtered) in (0, n) and len(msg.guarded) in (0, n)):
             raise Rejected("shape", "Truth arrays disagree in length")
     if (isinstance(msg, msgs.Scan) and len(msg.offsets) % 2) or (
         isinstance(msg, msgs.Odom) and msg.scan is not None and len(msg.scan) % 2
@@ -206,14 +206,14 @@ def truth(tick: int, time: float, q: FloatArray, theta: FloatArray, u: FloatArra
           saturated: npt.NDArray[np.bool_], alive: npt.NDArray[np.bool_], *,
           final: bool = False, stale: npt.NDArray[np.bool_] | None = None,
           held: npt.NDArray[np.bool_] | None = None, late: float = 0.0,
-          filtered: npt.NDArray[np.bool_] | None = None) -> msgs.Truth:
-    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated, alive, stale, held and
-    filtered (N,) (``stale``, ``held``, ``filtered`` None or all false: sent empty), ``late``
-    [s]."""
+          filtered: npt.NDArray[np.bool_] | None = None,
+          guarded: npt.NDArray[np.bool_] | None = None) -> msgs.Truth:
+    """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated, alive, stale, held,
+    filtered and guarded (N,) (the last four None or all false: sent empty), ``late`` [s]."""
     return msgs.Truth(msgs.SCHEMA, tick, float(time), q.ravel().tolist(), theta.tolist(),
                       u.ravel().tolist(), [bool(s) for s in saturated],
                       [bool(a) for a in alive], final, _flags(stale), _flags(held),
-                      float(late), _flags(filtered))
+                      float(late), _flags(filtered), _flags(guarded))
 
 
 def _flags(flags: npt.NDArray[np.bool_] | None) -> list[bool]:

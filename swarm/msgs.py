@@ -88,7 +88,8 @@ class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth")
     none) marks a live robot the world held at this tick (realtime) because its command was
     late: none fresh (the watchdog), or computed from odometry more than the world's
     ``max_lag`` ticks old. ``late`` is how far behind its clock the world was at this tick [s].
-    ``filtered`` (per robot, or empty: none) marks a command the barrier filter changed.
+    ``filtered`` (per robot, or empty: none) marks a command the barrier filter changed,
+    ``guarded`` one the world's guard watched (and zeroed where it approached).
     """
 
     schema: int
@@ -104,6 +105,7 @@ class Truth(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="truth")
     held: list[bool] = []
     late: float = 0.0
     filtered: list[bool] = []
+    guarded: list[bool] = []
 
 
 class Goal(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="goal"):

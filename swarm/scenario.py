@@ -105,10 +105,16 @@ class Arena:
 
 @dataclass(frozen=True)
 class Safety:
-    """``[safety]``: the agents' command filter and the clearance it keeps [m]."""
+    """``[safety]``: the agents' command filter, the clearance it keeps [m], and the world's
+    guard (``world.guard``; None: on exactly when the filter is)."""
 
     filter: Literal["off", "barrier"] = "off"
     margin: float = 0.05
+    guard: bool | None = None
+
+    @property
+    def guarded(self) -> bool:
+        return self.filter != "off" if self.guard is None else self.guard
 
 
 @dataclass(frozen=True)
@@ -215,6 +221,8 @@ class AgentConfig(_Overrides):
         if self.safety != Safety():
             extra += ["", "[safety]", f"filter = {_toml_str(self.safety.filter)}",
                       f"margin = {self.safety.margin!r}"]
+            if self.safety.guard is not None:
+                extra.append(f"guard = {'true' if self.safety.guard else 'false'}")
         return "\n".join([
             f"# zswarm agent config: {self.source}",
             f"agent_id = {self.agent_id}",
@@ -281,6 +289,7 @@ class _Arena(_Schema):
 class _Safety(_Schema):
     filter: Literal["off", "barrier"] = Safety.filter
     margin: _NonNegative = Safety.margin
+    guard: bool | None = None
 
 
 class _Leader(_Schema):
@@ -632,7 +641,7 @@ def _safety(t: _Safety, robots: RobotModel, potential: Potential, kinematics: st
                 f"{source}: safety.margin: the barrier needs room within the sensing range "
                 f"potential.d = {potential.d:g} m, but 2 * robots.radius + margin is "
                 f"{taken:g} m")
-    return Safety(t.filter, t.margin)
+    return Safety(t.filter, t.margin, t.guard)
 
 
 def _box(a: _Arena, source: str) -> Arena:

@@ -26,7 +26,7 @@ class Trajectory:
     held (K, N): the world held the live robot for a late command (realtime: no fresh one,
     or one computed from odometry over ``max_lag`` ticks old); late (K,): how far behind its
     clock the world was at the tick [s]; filtered (K, N): the barrier filter changed the
-    robot's command."""
+    robot's command; guarded (K, N): the world's guard watched it (world.guard)."""
 
     t: FloatArray
     q: FloatArray
@@ -42,6 +42,7 @@ class Trajectory:
     held: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
     late: FloatArray = field(default_factory=lambda: np.zeros(0))
     filtered: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
+    guarded: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros((0, 0), bool))
     # the minimum pair distance and V of each tick (K,), when the producer computed them on
     # the way (the batch simulator past metrics.ALL_PAIRS_MAX agents); empty otherwise
     dmin: FloatArray = field(default_factory=lambda: np.zeros(0))
@@ -58,6 +59,8 @@ class Trajectory:
             self.late = np.zeros(len(self.t))
         if self.filtered.size == 0:
             self.filtered = np.zeros(self.saturated.shape, dtype=bool)
+        if self.guarded.size == 0:
+            self.guarded = np.zeros(self.saturated.shape, dtype=bool)
 
     @property
     def ticks(self) -> int:

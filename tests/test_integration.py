@@ -156,6 +156,26 @@ def test_lockstep_with_bases_bodies_and_the_barrier_equals_the_batch_simulator(
     assert report["checks"]["collision_free"]["passed"]
 
 
+def test_lockstep_with_the_worlds_guard_acting_equals_the_batch_simulator(
+        router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path) -> None:
+    """No filter, bodies the law would press together, and the world's guard: it acts
+    (robots guarded, their closing commands zeroed) in the world exactly as in the batch
+    simulator, and keeps half the margin between the bodies."""
+    sc = _scenario(namespace, duration=2.0).replace(
+        robots=RobotModel(radius=0.3, max_accel=2.0, control_rate=30.0, latency=0.02),
+        safety=Safety("off", 0.1, guard=True))
+    observer, _, _, _ = _run_lockstep(sc, router, sessions, tmp_path, agent={},
+                                      world={"scan_in_odom": True})
+    report = observer.report
+    assert report is not None
+    traj, batch = observer.trajectory(), simulate(sc)
+    assert np.abs(traj.q - batch.q).max() <= 1e-9
+    np.testing.assert_array_equal(traj.guarded, batch.guarded)
+    assert report["safety"]["guard_events"] > 0
+    assert report["safety"]["min_clearance"] >= 0.05
+    assert "lyapunov_nonincreasing" in report["safety"]["not_judged"]
+
+
 def test_world_serves_the_range_scan_of_the_asking_robot(
         router: str, sessions: list[zenoh.Session], namespace: str) -> None:
     sc = _scenario(namespace)

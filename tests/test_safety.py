@@ -7,8 +7,10 @@ member runs."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from support import SCENARIOS
 from swarm.errors import ScenarioError
 from swarm.safety import Barrier, project
 from swarm.scenario import Arena, RobotModel, Safety, load_scenario, parse_scenario
+from world.guard import Guard
 from world.plant import SimPlant
 from world.sensing import SpatialGrid
 from world.sim import simulate
@@ -169,3 +172,84 @@ def test_the_barrier_is_refused_where_it_cannot_hold() -> None:
     with pytest.raises(ScenarioError, match=r"2 \* robots.radius \+ margin is 1.05 m"):
         parse_scenario({**fig1, "robots": {"radius": 0.45}, "safety": {"filter": "barrier",
                                                                        "margin": 0.15}})
+
+
+# ---- the world's guard ------------------------------------------------------------------------
+def _guarded_run(q0: np.ndarray, model: RobotModel, margin: float, dt: float, steps: int,
+                 aim: Callable[[int, np.ndarray], np.ndarray],
+                 arena: Arena | None = None) -> tuple[float, float, np.ndarray]:
+    """Wrong agents (``aim``: tick, positions -> commands), the guard in between, SimPlant
+    behind it: (smallest clearance between bodies, smallest to a wall, guarded (K, N))."""
+    n = len(q0)
+    sc = parse_scenario({
+        "name": "g", "graph": {"edges": [[0, 1]]}, "agents": {"positions": q0.tolist()},
+        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+        "run": {"dt": dt, "duration": steps * dt},
+        "robots": {f.name: getattr(model, f.name) for f in dataclasses.fields(RobotModel)},
+        "safety": {"margin": margin, "guard": True},
+        **({"arena": {"box": [list(arena.low), list(arena.high)]}} if arena else {})})
+    guard = Guard.of(sc)
+    assert guard is not None
+    plant = SimPlant.of(sc)
+    worst, wall, flags = math.inf, math.inf, []
+    for k in range(steps):
+        q = plant.observe().q
+        u, g = guard.step(q, aim(k, q))
+        flags.append(g)
+        plant.apply(u)
+        for _ in range(4):
+            plant.advance(dt / 4)
+            now = plant.observe().q
+            gaps = np.linalg.norm(now[:, None] - now[None], axis=2) + np.eye(n) * 1e9
+            worst = min(worst, float(gaps.min()) - 2 * model.radius)
+            if arena is not None:
+                room = np.minimum(now - np.array(arena.low), np.array(arena.high) - now)
+                wall = min(wall, float(room.min()) - model.radius)
+    return worst, wall, np.array(flags)
+
+
+@settings(max_examples=60, deadline=None)
+@given(speed=st.sampled_from([0.3, 1.0, 2.0]), accel=st.sampled_from([0.0, 1.0, 3.0]),
+       rate=st.sampled_from([0.0, 30.0]), latency=st.sampled_from([0.0, 0.04]),
+       dt=st.sampled_from([0.01, 0.05]), radius=st.sampled_from([0.0, 0.15]),
+       gap=st.floats(0.2, 2.0))
+def test_the_guard_stops_two_robots_driven_into_each_other(
+        speed: float, accel: float, rate: float, latency: float, dt: float, radius: float,
+        gap: float) -> None:
+    """Agents that are wrong (full speed straight at each other, no filter): the guard holds
+    them in time, so no clearance falls below half the margin."""
+    margin = 0.1
+    q0 = np.array([[0.0, 0.0], [2 * radius + margin + gap, 0.0]])
+    model = RobotModel(radius=radius, max_accel=accel, control_rate=rate, latency=latency)
+
+    def rush(_k: int, q: np.ndarray) -> np.ndarray:
+        return np.array([[speed, 0.0], [-speed, 0.0]])
+
+    worst, _, flags = _guarded_run(q0, model, margin, dt, round(4.0 / dt), rush)
+    assert worst >= 0.5 * margin - ROUNDING, worst
+    assert flags.any()
+
+
+def test_the_guard_stops_a_robot_at_a_wall_and_releases_it_when_it_turns_back() -> None:
+    model = RobotModel(radius=0.15, max_accel=2.0, control_rate=30.0, latency=0.04)
+    arena = Arena((-1.0, -1.0), (1.0, 1.0))
+    q0 = np.array([[0.0, 0.0], [-0.6, -0.6]])
+
+    def east_then_west(k: int, q: np.ndarray) -> np.ndarray:
+        return np.array([[1.0 if k < 150 else -1.0, 0.0], [0.0, 0.0]])
+
+    _, wall, flags = _guarded_run(q0, model, 0.1, 0.01, 250, east_then_west, arena)
+    assert wall >= 0.05 - ROUNDING, wall
+    assert flags[100:150, 0].any()                  # held at the wall
+    assert not flags[-1, 0]                         # released once it went back
+
+
+def test_the_guard_leaves_a_safe_swarm_alone() -> None:
+    """fig1-bases: the barrier keeps every clearance at the margin or more, so the guard
+    never acts, and the run is the filter's alone."""
+    s = load_scenario(SCENARIOS / "fig1-bases.toml")
+    assert s.safety.guarded
+    traj = simulate(s)
+    assert not traj.guarded.any()
+    np.testing.assert_array_equal(
+        traj.q, simulate(s.replace(safety=Safety("barrier", 0.05, guard=False))).q)

@@ -77,6 +77,7 @@ from swarm.drops import DropCounter
 from swarm.errors import Rejected, UsageError
 from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
+from world.guard import Guard
 from world.logic import (
     MAX_LAG_TICKS,
     SLIP_S,
@@ -177,6 +178,8 @@ class WorldNode:
         if plant is None:
             plant = SimPlant.of(scenario, *(resume.arrays() if resume is not None else ()))
         self._plant = plant
+        self._guard = Guard.of(scenario)           # the last line ([safety] guard)
+        self._guarded_ids: set[int] = set()
         max_lag = (max_lag_ticks if max_lag_ticks is not None
                    else MAX_LAG_TICKS if plant.steps
                    else max(MAX_LAG_TICKS, math.ceil(BRIDGE_MIN_LAG_S / self._dt - 1e-9)))
@@ -591,10 +594,14 @@ class WorldNode:
         """Publish truth_k and, unless final, apply the commands and let the plant advance
         one period, then observe (token's); then Stepped back to the machine."""
         self._burst = 0
+        u, guarded = out.u, None
+        if self._guard is not None and not out.final:   # the last line: before anything
+            u, guarded = self._guard.step(self.q, out.u)
+            self._log_guard(out.tick, guarded)
         truth = codec.encode(codec.truth(out.tick, out.tick * self._dt, self.q, self.theta,
-                                         out.u, out.saturated, out.alive, final=out.final,
+                                         u, out.saturated, out.alive, final=out.final,
                                          stale=out.stale, held=out.held, late=out.late,
-                                         filtered=out.filtered))
+                                         filtered=out.filtered, guarded=guarded))
         with self._lock:
             self._history.append((out.tick, truth))
         self._burst += len(truth)
@@ -602,7 +609,7 @@ class WorldNode:
         if out.final:
             self._plant.stop_all()
         else:
-            self._plant.apply(out.u)
+            self._plant.apply(u)
             if self._plant.steps:
                 self._plant.advance(self._dt)
         self._truth_pub.put(truth)                 # outside the lock: put may block
@@ -615,6 +622,18 @@ class WorldNode:
         with self._lock:
             self.q, self.theta = seen.q, seen.theta
             return self.world.handle(Stepped(seen.fresh, time.time()))
+
+    def _log_guard(self, tick: int, guarded: npt.NDArray[np.bool_]) -> None:
+        """One line when robots start or stop being guarded (on the tick token's thread)."""
+        now = {int(i) for i in np.flatnonzero(guarded)}
+        before = self._guarded_ids
+        if now - before:
+            log.warning("world: guard: robots %s too close to a body or a wall at tick %d; "
+                        "holding any command that closes in", sorted(now - before), tick)
+        if before - now:
+            log.info("world: guard: robots %s clear again at tick %d", sorted(before - now),
+                     tick)
+        self._guarded_ids = now
 
     def _state(self) -> WorldState:
         """The state to persist (on the state writer's thread): that of the last truth

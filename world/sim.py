@@ -20,6 +20,7 @@ from swarm.pairs import ordered_pairs
 from swarm.safety import Barrier
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
+from world.guard import Guard
 from world.plant import SimPlant
 from world.sensing import SpatialGrid
 
@@ -91,6 +92,8 @@ def simulate(scenario: Scenario) -> Trajectory:
     u = np.empty((k_end + 1, n, 2))
     sat = np.empty((k_end + 1, n), dtype=bool)
     filtered = np.zeros((k_end + 1, n), dtype=bool)
+    guarded = np.zeros((k_end + 1, n), dtype=bool)
+    guard = Guard.of(scenario)
     theta = np.empty((k_end + 1, n))
     unicycle = scenario.kinematics == "unicycle"
     barrier = Barrier.of(scenario.robots, scenario.safety, scenario.arena,
@@ -119,13 +122,16 @@ def simulate(scenario: Scenario) -> Trajectory:
             filtered[k] = barrier_all(barrier, q[k], u[k], scenario.potential.d)
         if k == k_end:
             break
+        if guard is not None:                      # the world's last line, as it runs it
+            u[k], guarded[k] = guard.step(q[k], u[k])
         plant.apply(u[k])
         plant.advance(run.dt)
     wall = time.perf_counter() - start
     t = np.arange(k_end + 1, dtype=np.float64) * run.dt
     leader = scenario.leader.agent_id if scenario.leader is not None else -1
     return Trajectory(t, q, theta, u, sat, scenario.edges, leader, wall,
-                      kinematics=scenario.kinematics, dmin=dmin, v=v, filtered=filtered)
+                      kinematics=scenario.kinematics, dmin=dmin, v=v, filtered=filtered,
+                      guarded=guarded)
 
 
 def barrier_all(barrier: Barrier, q: FloatArray, u: FloatArray,
