@@ -24,7 +24,7 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -504,62 +504,51 @@ def cmd_goal(args: argparse.Namespace) -> int:
     if not all(math.isfinite(v) for v in (args.x, args.y, args.epsilon)) or args.epsilon <= 0:
         print("zswarm: goal: x, y must be finite and --epsilon > 0", file=sys.stderr)
         return 2
-    ns = args.namespace or "zswarm"
-    try:
-        session = zenoh.open(zenoh_config("client", connect=args.connect,
-                                          config_file=args.zenoh_config))
-    except zenoh.ZError as exc:
-        print(f"zswarm: goal: {exc}", file=sys.stderr)
-        return 2
-    with session:
-        pub = session.declare_publisher(keys.goal(ns),
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
-
-        def leader_present() -> bool:
-            replies = session.liveliness().get(keys.alive_of(ns, "leader"), timeout=1.0)
-            return any(r.ok is not None for r in replies)
-
-        if not (wait_until(leader_present, args.timeout, poll_s=0.1)
-                and wait_until(lambda: matching(pub), args.timeout)):
-            print(f"zswarm: goal: no leader in namespace {ns!r} within {args.timeout:g} s",
-                  file=sys.stderr)
-            return 3
-        pub.put(codec.encode(goal))
-        # A round trip through the router after the put: the goal has left this process.
-        leader_present()
-        undeclare_all(pub)
-    print(f"goal ({args.x:g}, {args.y:g}), epsilon {args.epsilon:g} sent to the leader")
-    return 0
+    code = _deliver(args, "goal", keys.goal, "leader", codec.encode(goal))
+    if code == 0:
+        print(f"goal ({args.x:g}, {args.y:g}), epsilon {args.epsilon:g} sent to the leader")
+    return code
 
 
 def cmd_stop(args: argparse.Namespace) -> int:
     """The operator's e-stop: ``{ns}/run/control`` stop, once the world listens. The world
     (or bridge) commands every robot zero at once and the run ends; a bridge goes on holding
     its robots. Under ``zswarm secure`` only the operator's credentials may publish it."""
+    code = _deliver(args, "stop", keys.control, "world",
+                    codec.encode(msgs.Control(msgs.SCHEMA, "stop")))
+    if code == 0:
+        print(f"stop sent to namespace {args.namespace or 'zswarm'!r}: every robot commanded "
+              f"zero, the run ends")
+    return code
+
+
+def _deliver(args: argparse.Namespace, command: str, key_of: Callable[[str], str],
+             role: keys.Role, payload: bytes) -> int:
+    """Put ``payload`` once on ``key_of(ns)``, once a process of ``role`` is present and a
+    subscriber matches (each within ``--timeout``): 0 delivered, 2 no session, 3 nobody."""
     ns = args.namespace or "zswarm"
     try:
         session = zenoh.open(zenoh_config("client", connect=args.connect,
                                           config_file=args.zenoh_config))
     except zenoh.ZError as exc:
-        print(f"zswarm: stop: {exc}", file=sys.stderr)
+        print(f"zswarm: {command}: {exc}", file=sys.stderr)
         return 2
     with session:
-        pub = session.declare_publisher(keys.control(ns),
+        pub = session.declare_publisher(key_of(ns),
                                         congestion_control=zenoh.CongestionControl.BLOCK)
 
-        def world_present() -> bool:
-            replies = session.liveliness().get(keys.alive_of(ns, "world"), timeout=1.0)
+        def present() -> bool:
+            replies = session.liveliness().get(keys.alive_of(ns, role), timeout=1.0)
             return any(r.ok is not None for r in replies)
 
-        if not (wait_until(world_present, args.timeout, poll_s=0.05)
+        if not (wait_until(present, args.timeout, poll_s=0.05)
                 and wait_until(lambda: matching(pub), args.timeout)):
-            print(f"zswarm: stop: no world in namespace {ns!r} within {args.timeout:g} s",
-                  file=sys.stderr)
+            print(f"zswarm: {command}: no {role} in namespace {ns!r} within "
+                  f"{args.timeout:g} s", file=sys.stderr)
             return 3
-        pub.put(codec.encode(msgs.Control(msgs.SCHEMA, "stop")))
-        world_present()                            # a round trip: the stop has left
+        pub.put(payload)
+        present()                # a round trip through the router: the put has left us
         undeclare_all(pub)
-    print(f"stop sent to namespace {ns!r}: every robot commanded zero, the run ends")
     return 0
 
 
