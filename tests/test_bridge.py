@@ -198,6 +198,13 @@ def test_fig1_behind_slow_bases_with_the_barrier_keeps_bodies_apart_as_predicted
           f"pair {report['min_distance']:.4f} against {sim['min_distance']:.4f} m")
     assert shape <= PREDICTED_SHAPE_TOL_M
     assert abs(report["min_distance"] - sim["min_distance"]) <= PREDICTED_SHAPE_TOL_M
+    # the bridge measured the link: the robots' 30 Hz odometry, stamped on this clock
+    links = [x for x in (bridged / "logs" / "world.log").read_text().splitlines()
+             if "bridge: link: pose period" in x or "bridge: at the end, link:" in x]
+    assert len(links) >= 2, links                      # once all reported, and at the end
+    period = float(links[-1].split("pose period p50 ")[1].split(" ms")[0])
+    assert 25.0 <= period <= 45.0, links[-1]
+    assert "pose age p50 ?" not in links[-1]
 
 
 def test_without_the_barrier_fig1_behind_slow_bases_warns_before_the_start(

@@ -18,6 +18,7 @@ from observer.report import build_report
 from swarm.errors import ScenarioError
 from swarm.scenario import RobotModel, Scenario, load_scenario, parse_scenario
 from world.base import CONTINUOUS_PERIOD, Base
+from world.link import LinkStats
 from world.loop_delay import STABLE, predict
 from world.plant import SimPlant
 from world.sim import simulate
@@ -247,3 +248,23 @@ def test_scenario_check_warns_in_one_line(capsys: pytest.CaptureFixture[str],
     warnings = [line for line in err.splitlines() if "loop is too fast" in line]
     assert len(warnings) == 1
     assert "run.max_speed to at most" in warnings[0]
+
+
+# ---- the link a bridge measures ---------------------------------------------------------------
+def test_link_stats_measure_periods_and_ages_where_the_clocks_agree() -> None:
+    link = LinkStats(2)
+    for k in range(50):
+        t = 10.0 + k / 30.0                            # robot 0: 30 Hz, stamped 20 ms before
+        link.pose(0, t, 1000.0 + t, 1000.0 + t - 0.02)
+        link.pose(1, t + 0.005, 5.0 + t, 1000.0 + t)   # robot 1: stamps on another clock
+    assert link.ready()
+    s = link.summary()
+    assert s["pose_period_p50"] == pytest.approx(1 / 30)
+    assert s["pose_age_p50"] == pytest.approx(0.02)
+    assert link.unsynced == [0, 50]
+    line = link.line()
+    assert "pose period p50 33.3 ms" in line
+    assert "pose age p50 20.0 ms" in line
+    assert "robots [1] stamp on another clock" in line
+    assert not LinkStats(1).ready()
+    assert math.isnan(LinkStats(1).summary()["pose_age_p99"])

@@ -94,6 +94,15 @@ def velocity_of_twist_stamped(buf: bytes) -> tuple[float, float, float]:
     return lx, ly, az
 
 
+def stamp_of(buf: bytes) -> float:
+    """The header stamp [s] of a stamped message (Odometry, PoseStamped, TwistStamped)."""
+    try:
+        sec, nanosec = struct.unpack_from(_endian(buf) + "iI", buf, 4)
+    except struct.error:
+        raise CdrError("truncated header") from None
+    return float(sec) + 1e-9 * float(nanosec)
+
+
 def pose_of_odometry(buf: bytes) -> tuple[float, ...]:
     """(x, y, z, qx, qy, qz, qw) of a nav_msgs/msg/Odometry's pose.pose."""
     e = _endian(buf)

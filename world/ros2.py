@@ -50,6 +50,7 @@ from rclpy.signals import SignalHandlerOptions
 from swarm.control import clamp, saturate, wrap
 from swarm.scenario import Scenario
 from world import cdr
+from world.link import LinkStats
 from world.plant import FloatArray, Observation
 
 if TYPE_CHECKING:
@@ -75,6 +76,7 @@ ZERO_ACK_S = 1.0   # [s] the last zero waits at most this long for the robots' a
 NO_EVENTS_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 NO_EVENTS_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 GRAPH_CHECK_S = 1.0  # [s] between two looks at who publishes and subscribes on our topics
+LINK_LOG_S = 60.0    # [s] between two link lines (the first once every robot has reported)
 UNNAMED_LOOKS = 3    # looks to wait for an endpoint's node name before reporting it
 
 
@@ -231,6 +233,8 @@ class Ros2Plant:
         self._last_dry_log = 0.0
         self._reported: set[str] = set()
         self._unnamed: dict[str, int] = {}
+        self._link = LinkStats(n)                  # pose periods and ages (world.link)
+        self._link_logged = -math.inf
         self._ros = RosContext()
         try:
             self._declare(options)
@@ -270,7 +274,17 @@ class Ros2Plant:
                      ROS_TYPE_NAMES[pose_msg], self._pose_topics[i],
                      "its odom frame, from its start pose" if options.pose_source == "odom"
                      else "world frame")
-        self._ros.spin_in_background(self._check_graph, GRAPH_CHECK_S)
+        self._ros.spin_in_background(self._each_second, GRAPH_CHECK_S)
+
+    def _each_second(self) -> None:
+        self._check_graph()
+        now = time.monotonic()
+        with self._lock:
+            due = self._link.ready() and now - self._link_logged >= LINK_LOG_S
+            line = self._link.line() if due else ""
+        if due:
+            self._link_logged = now
+            log.info("bridge: %s", line)
 
     # ---- poses (the executor's thread) ----------------------------------------------------
     def _on_pose_of(self, i: int) -> Callable[[bytes], None]:
@@ -289,12 +303,14 @@ class Ros2Plant:
                 self._bad_pose(i, "a non-finite value")
                 return
             xw, yw, tw = compose(start, x, y, yaw) if odom else (x, y, yaw)
+            arrived, wall = time.monotonic(), time.time()
             with self._lock:
                 first = self._poses[i] == 0
                 self._q[i] = (xw, yw)
                 self._theta[i] = tw
-                self._at[i] = time.monotonic()
+                self._at[i] = arrived
                 self._poses[i] += 1
+                self._link.pose(i, arrived, wall, cdr.stamp_of(raw))
             if first:
                 self._check_frame(i, (x, y, yaw), (xw, yw, tw))
         return on_pose
@@ -434,6 +450,8 @@ class Ros2Plant:
                 Duration(nanoseconds=int(max(0.0, deadline - time.monotonic()) * 1e9)))]
             log.info("bridge: %d commands published, %d withheld by the dry run, %d poses "
                      "dropped", self.commands_sent, self.commands_withheld, self.bad_poses)
+            with self._lock:
+                log.info("bridge: at the end, %s", self._link.line())
             if unacked:                            # sent all the same (synchronously)
                 log.info("bridge: the last zero command not yet acknowledged after %g s by "
                          "robots %s (gone, or acknowledging on DDS's heartbeat)", ZERO_ACK_S,
