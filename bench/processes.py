@@ -95,12 +95,17 @@ GRACE_S = 20.0              # SIGINT to SIGKILL when a run overruns
 
 
 
-def write_scenario(folder: Path, n: int, dt: float, duration: float, layout: str) -> Path:
-    path = folder / f"bench_processes_{n}.toml"
+def write_scenario(folder: Path, n: int, dt: float, duration: float, layout: str,
+                   safety: str = "off") -> Path:
+    path = folder / f"bench_processes_{n}_{safety}.toml"
     if layout == "ring":
-        return c.write_ring_scenario(path, n, mode="realtime", dt=dt, duration=duration)
-    return c.write_scale_scenario(path, n, mode="realtime", dt=dt, duration=duration,
-                                  spread=2.0)
+        c.write_ring_scenario(path, n, mode="realtime", dt=dt, duration=duration)
+    else:
+        c.write_scale_scenario(path, n, mode="realtime", dt=dt, duration=duration, spread=2.0)
+    if safety != "off":                             # every agent's barrier filter on
+        with path.open("a", encoding="utf-8") as f:
+            f.write(f'\n[safety]\nfilter = "{safety}"\n')
+    return path
 
 
 # ---- the processes of a run -----------------------------------------------------------------
@@ -349,9 +354,11 @@ def render(summary: dict[str, Any]) -> str:
             f"(held at N = {held})")
 
 
-def _label(spawn: str) -> str:
-    return (f"tree {spawn.removeprefix('tree:')}" if spawn.startswith("tree:")
-            else f"--spawn {spawn}")
+def _label(key: str) -> str:
+    spawn, _, safety = key.partition("+")
+    label = (f"tree {spawn.removeprefix('tree:')}" if spawn.startswith("tree:")
+             else f"--spawn {spawn}")
+    return f"{label}, [safety] filter = {safety}" if safety else label
 
 
 def _ints(s: str) -> list[int]:
@@ -376,12 +383,16 @@ def main(argv: list[str] | None = None) -> int:
                    "pass); random: issue 12's random placement (collides at 20 Hz, batch too)")
     p.add_argument("--spawn", default="fork", help="zswarm run --spawn: fork, exec or "
                    "fork,exec (both, interleaved run by run)")
+    p.add_argument("--safety", default="off", help="the scenario's [safety] filter: off, "
+                   "barrier, or off,barrier (both, interleaved run by run)")
     p.add_argument("--tree", type=Path, action="append", default=[],
                    help="also run from this source tree (a git worktree of an earlier "
                    "commit, its own defaults), interleaved; repeatable")
     args = p.parse_args(argv)
     spawns = [x.strip() for x in args.spawn.split(",") if x.strip()]
     spawns += [f"tree:{t.resolve()}" for t in args.tree]
+    safeties = [x.strip() for x in args.safety.split(",") if x.strip()]
+    keys = [sp if sf == "off" else f"{sp}+{sf}" for sp in spawns for sf in safeties]
     command = "python bench/processes.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     mach = c.machine()
     gate = ({"load_at_start": c.load_now(), "waited_s": 0.0} if args.no_load_wait
@@ -389,15 +400,17 @@ def main(argv: list[str] | None = None) -> int:
     runs: list[dict[str, Any]] = []
     t_start = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="zswarm-bench-processes-scen-") as tmp:
-        files = {n: write_scenario(Path(tmp), n, args.dt, args.duration, args.layout)
-                 for n in args.sizes}
+        files = {(n, sf): write_scenario(Path(tmp), n, args.dt, args.duration, args.layout,
+                                         sf)
+                 for n in args.sizes for sf in safeties}
         for rnd in range(args.rounds):
-            for n, spawn in [(n, sp) for n in args.sizes for sp in spawns]:
-                r = run_one(n, files[n], args.duration, args.dt, args.timeout, args.keep,
-                            spawn)
-                r["round"] = rnd
+            for n, key in [(n, k) for n in args.sizes for k in keys]:
+                spawn, _, safety = key.partition("+")
+                r = run_one(n, files[(n, safety or "off")], args.duration, args.dt,
+                            args.timeout, args.keep, spawn)
+                r["spawn"], r["round"] = key, rnd
                 runs.append(r)
-                print(f"processes: round {rnd + 1}/{args.rounds} N={n} {_label(spawn)}: "
+                print(f"processes: round {rnd + 1}/{args.rounds} N={n} {_label(key)}: "
                       f"alive after "
                       f"{r.get('alive_after_s')} s, world {r.get('world_tps', float('nan')):.2f}"
                       f" ticks/s, on time {_pct(r.get('on_time_share'))}, fresh "
@@ -407,8 +420,8 @@ def main(argv: list[str] | None = None) -> int:
                       + (f", leftovers {r['leftovers']}" if r["leftovers"] else "")
                       + (f"  ERROR {r['error']}" if "error" in r else ""),
                       file=sys.stderr, flush=True)
-    summaries = {sp: summarise([r for r in runs if r["spawn"] == sp], args.sizes, args.dt)
-                 for sp in spawns}
+    summaries = {k: summarise([r for r in runs if r["spawn"] == k], args.sizes, args.dt)
+                 for k in keys}
     print(f"\ncommand: {command}")
     print("machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()))
     print(f"load average at start {gate['load_at_start']}, now {c.load_now()}; "
