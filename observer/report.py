@@ -72,8 +72,7 @@ def arena_room(scenario: Scenario, q: np.ndarray) -> float:
     arena = scenario.arena
     if arena is None or not q.size:
         return math.inf
-    low, high = np.asarray(arena.low), np.asarray(arena.high)
-    return float(np.minimum(q - low, high - q).min()) - scenario.robots.radius
+    return float(arena.room(q, scenario.robots.radius).min())
 
 
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:

@@ -51,7 +51,7 @@ def single_integrator(q_i: Point, neighbours: Rows, offsets: Rows,
     """
     qx, qy = float(q_i[0]), float(q_i[1])
     ax = ay = 0.0
-    for x, y in _rows(neighbours):                             # −Σ (q_i − q_j)
+    for x, y in as_rows(neighbours):                             # −Σ (q_i − q_j)
         ax += x - qx
         ay += y - qy
     rx, ry = _repulsion(offsets, potential)
@@ -66,14 +66,15 @@ def repulsion(offsets: Rows, potential: Potential) -> FloatArray:
 
 def _repulsion(offsets: Rows, potential: Potential) -> tuple[float, float]:
     rx = ry = 0.0
-    for ox, oy in _rows(offsets):
+    for ox, oy in as_rows(offsets):
         rho = potential.rho_one(ox * ox + oy * oy)
         rx += rho * ox
         ry += rho * oy
     return 2.0 * rx, 2.0 * ry
 
 
-def _rows(a: Rows) -> Sequence[Sequence[float]]:
+def as_rows(a: Rows) -> Sequence[Sequence[float]]:
+    """(K, 2) as plain-float rows: an array's ``tolist()``, rows as they are."""
     return a.tolist() if isinstance(a, np.ndarray) else a
 
 

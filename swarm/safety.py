@@ -36,16 +36,15 @@ clearance to the others' points ahead, which the anonymous scan of centres does 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from swarm.control import Rows, as_rows
 from swarm.scenario import Arena, RobotModel, Safety
 
 FloatArray = npt.NDArray[np.float64]
-Rows = FloatArray | Sequence[Sequence[float]]        # (S, 2): an array or rows
 
 GAIN = 1.0 / 8.0           # κ τ: a pair closes at most 2κh, a quarter of h per loop delay
 _TOL = 1e-12               # [m/s] a candidate this far outside a constraint is feasible
@@ -104,7 +103,7 @@ class Barrier:
         bodies (S, 2) [m]."""
         out: list[tuple[float, float, float]] = []
         reach = 2.0 * self.radius + self.margin + SLACK
-        for ox, oy in _rows(offsets):
+        for ox, oy in as_rows(offsets):
             s = math.hypot(ox, oy)
             if s > 0.0:
                 out.append((ox / s, oy / s, self.kappa * max(s - reach, 0.0)))
@@ -173,6 +172,3 @@ def _feasible(cx: float, cy: float, cons: list[tuple[float, float, float]],
         return False
     return all(nx * cx + ny * cy <= b + _TOL for nx, ny, b in cons)
 
-
-def _rows(a: Rows) -> Sequence[Sequence[float]]:
-    return a.tolist() if isinstance(a, np.ndarray) else a

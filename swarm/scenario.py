@@ -102,6 +102,12 @@ class Arena:
     low: tuple[float, float]
     high: tuple[float, float]
 
+    def room(self, q: FloatArray, radius: float) -> FloatArray:
+        """The gap [m] between each body of ``radius`` at q (..., 2) and its nearest wall
+        (...): negative once a body is past a wall."""
+        gaps = np.minimum(q - np.asarray(self.low), np.asarray(self.high) - q)
+        return np.asarray(gaps.min(axis=-1) - radius, dtype=np.float64)
+
 
 @dataclass(frozen=True)
 class Safety:
@@ -654,8 +660,7 @@ def _box(a: _Arena, source: str) -> Arena:
 
 def _arena(a: _Arena, q: FloatArray, radius: float, source: str) -> Arena:
     arena = _box(a, source)
-    low, high = np.array(arena.low), np.array(arena.high)
-    room = np.minimum(q - low, high - q).min(axis=1) - radius   # < 0: the body is past a wall
+    room = arena.room(q, radius)
     if room.min() < 0:
         i = int(np.argmin(room))
         raise ScenarioError(f"{source}: agents.positions: agent {i} at "

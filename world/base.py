@@ -22,7 +22,6 @@ clock (time comes in the calls), no ROS, no zenoh.
 from __future__ import annotations
 
 import bisect
-import math
 
 import numpy as np
 import numpy.typing as npt
@@ -59,6 +58,13 @@ class Base:
         self._target = np.zeros((n, width))           # the latest command in effect
         self._due: list[tuple[float, int, FloatArray]] = []   # (effect time, order, command)
         self._order = 0
+
+    @classmethod
+    def of_wire(cls, model: RobotModel, n: int, *, unicycle: bool) -> Base:
+        """Bases for the wire's commands (N, 2): a single integrator's (vx, vy), one vector,
+        or a unicycle's (v, ω)."""
+        return cls(model, n, width=2, linear=(0,) if unicycle else (0, 1),
+                   angular=1 if unicycle else None)
 
     def command(self, t: float, u: FloatArray, *, delayed: bool = True) -> None:
         """Commands ``u`` (n, width) that arrived at ``t`` [s]: in effect at t + latency
@@ -110,17 +116,3 @@ class Base:
             out[:, a] = vel[:, a] + np.clip(target[:, a] - vel[:, a], -cap, cap)
         return out
 
-
-def braking_distance(speed: float, model: RobotModel) -> float:
-    """[m] to stop from ``speed`` [m/s] at the model's acceleration limit (0 with none)."""
-    return speed * speed / (2.0 * model.max_accel) if model.max_accel > 0.0 else 0.0
-
-
-def ramp_time(speed: float, model: RobotModel) -> float:
-    """[s] a base needs to change its velocity by ``speed`` [m/s] (0 with no limit), rounded
-    up to whole controller steps."""
-    if model.max_accel <= 0.0:
-        return 0.0
-    t = speed / model.max_accel
-    period = model.controller_period
-    return math.ceil(t / period - 1e-9) * period if period > 0 else t

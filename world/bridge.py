@@ -187,6 +187,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 # ---- zswarm robots ros2 --------------------------------------------------------------------
+# The robot model's flags: (RobotModel field, metavar, what it is); each defaults to the
+# scenario's [robots] value.
+MODEL_FLAGS = (
+    ("latency", "S", "a command takes effect S seconds after it arrives"),
+    ("control_rate", "HZ", "the base's controller: a command acts at its next step; 0: on "
+                           "arrival"),
+    ("max_accel", "M_S2", "the base's acceleration limit, 0: none"),
+    ("max_turn_accel", "RAD_S2", "a differential drive's angular one, 0: none"),
+)
 def build_robots_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zswarm robots",
                                 description="ROS 2 robots for rehearsal, without hardware.")
@@ -201,18 +210,9 @@ def build_robots_parser() -> argparse.ArgumentParser:
                    help="integration and odometry rate")
     p.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
                    help="stop by itself when no command came for S seconds")
-    p.add_argument("--latency", type=float, default=None, metavar="S",
-                   help="a command takes effect S seconds after it arrives (default: the "
-                        "scenario's robots.latency)")
-    p.add_argument("--control-rate", type=float, default=None, metavar="HZ",
-                   help="the base's controller: a command acts at its next step; 0: on "
-                        "arrival (default: the scenario's robots.control_rate)")
-    p.add_argument("--max-accel", type=float, default=None, metavar="M_S2",
-                   help="the base's acceleration limit, 0: none (default: the scenario's "
-                        "robots.max_accel)")
-    p.add_argument("--max-turn-accel", type=float, default=None, metavar="RAD_S2",
-                   help="a differential drive's angular one, 0: none (default: the "
-                        "scenario's robots.max_turn_accel)")
+    for key, metavar, what in MODEL_FLAGS:
+        p.add_argument("--" + key.replace("_", "-"), type=float, default=None, metavar=metavar,
+                       help=f"{what} (default: the scenario's robots.{key})")
     p.add_argument("--pose-noise", type=float, default=0.0, metavar="M",
                    help="Gaussian noise on the published position [m, 1 sigma]")
     p.add_argument("--heading-noise", type=float, default=0.0, metavar="RAD",
@@ -243,13 +243,12 @@ def robots_main(argv: list[str] | None = None) -> int:
         if not (args.rate > 0 and args.cmd_timeout > 0):
             raise UsageError("--rate and --cmd-timeout must be > 0")
         model = scenario.robots
-        for flag, key in (("--latency", "latency"), ("--control-rate", "control_rate"),
-                          ("--max-accel", "max_accel"), ("--max-turn-accel", "max_turn_accel")):
+        for key, _, _ in MODEL_FLAGS:
             value = getattr(args, key)
             if value is None:
                 continue
             if not (math.isfinite(value) and value >= 0):
-                raise UsageError(f"{flag} {value}: must be a number >= 0")
+                raise UsageError(f"--{key.replace('_', '-')} {value}: must be a number >= 0")
             model = dataclasses.replace(model, **{key: value})
         require_rclpy("robots ros2")
     except ValueError as exc:                      # ScenarioError, a bad --ids

@@ -27,6 +27,7 @@ from collections import deque
 import numpy as np
 import numpy.typing as npt
 
+from swarm import metrics
 from swarm.pairs import ordered_pairs
 from swarm.scenario import Scenario
 from world.base import Base
@@ -43,14 +44,14 @@ class Guard:
         self.radius, self.margin = m.radius, scenario.safety.margin
         self.delay = m.loop_delay(scenario.run.dt)   # [s] from the world's zero to its effect
         self.max_accel, self.controller = m.max_accel, m.controller_period
-        self.unicycle = scenario.kinematics == "unicycle"
+        self.kinematics = scenario.kinematics
+        self.unicycle = self.kinematics == "unicycle"
         self.dt = scenario.run.dt
         self.low = None if arena is None else np.array(arena.low)
         self.high = None if arena is None else np.array(arena.high)
         n = scenario.n
         self.guarded = np.zeros(n, dtype=bool)
-        self._base = Base(m, n, width=2, linear=(0,) if self.unicycle else (0, 1),
-                          angular=1 if self.unicycle else None)
+        self._base = Base.of_wire(m, n, unicycle=self.unicycle)
         self._ticks = 0
         self._sent: deque[FloatArray] = deque(maxlen=max(1, math.ceil(self.delay / self.dt)))
 
@@ -61,8 +62,8 @@ class Guard:
     def _reach(self, u: FloatArray) -> FloatArray:
         """[m] each robot may still cover if commanded ``u`` now and zero from the next
         tick: at the fastest it can be going by then, for τ, then braking."""
-        now = self._speeds(self._base.vel)
-        ask = np.max([self._speeds(u), *(self._speeds(c) for c in self._sent)], axis=0)
+        now = metrics.speeds(self._base.vel, self.kinematics)
+        ask = np.max([metrics.speeds(c, self.kinematics) for c in (u, *self._sent)], axis=0)
         a = self.max_accel
         if a > 0.0:
             v = np.maximum(now, np.minimum(ask, now + a * self.delay))
@@ -108,7 +109,3 @@ class Guard:
         self._sent.append(out)
         return out, guarded
 
-    def _speeds(self, u: FloatArray) -> FloatArray:
-        if self.unicycle:
-            return np.asarray(np.abs(u[:, 0]), dtype=np.float64)
-        return np.asarray(np.hypot(u[:, 0], u[:, 1]), dtype=np.float64)

@@ -90,7 +90,7 @@ def predict(scenario: Scenario, traj: Trajectory | None = None) -> LoopPredictio
     ks = range(0, len(traj.t), step)
     flow = Flow(scenario)
     unicycle = scenario.kinematics == "unicycle"
-    speeds = np.abs(traj.u[:, :, 0]) if unicycle else np.linalg.norm(traj.u, axis=2)
+    speeds = metrics.speeds(traj.u, traj.kinematics)
     peak = float(speeds.max()) if speeds.size else 0.0
 
     def rate(speed: float) -> float:

@@ -94,8 +94,7 @@ class SimPlant:
         # the plant's clock: periods advanced (time = periods · dt, not a running sum)
         self._periods = 0
         self._dt = 0.0
-        self._base = (Base(model, len(self.q), width=2,
-                           linear=(0,) if unicycle else (0, 1), angular=1 if unicycle else None)
+        self._base = (Base.of_wire(model, len(self.q), unicycle=unicycle)
                       if model is not None and not model.ideal else None)
 
     @classmethod
