@@ -143,7 +143,9 @@ class Member:
         self._dt, self._max_speed = config.run.dt, config.run.max_speed
         self._max_turn_rate, self._kinematics = config.run.max_turn_rate, config.kinematics
         self._barrier = Barrier.of(config.robots, config.safety, config.arena,
-                                   config.potential.d, config.run.dt, config.run.max_speed)
+                                   config.potential.d, config.run.dt, config.run.max_speed,
+                                   unicycle=config.kinematics == "unicycle",
+                                   max_turn_rate=config.run.max_turn_rate)
         self._uses_scan = uses_scan or self._barrier is not None
         self._law_scan, self._stale_s = uses_scan, stale_s
         self.nbrs = {j: Neighbour() for j in neighbours}
@@ -218,7 +220,7 @@ class Member:
             odom.theta, self._kinematics, self._max_speed, self._max_turn_rate, self._dt)
         filtered = False
         if self._barrier is not None:              # after the law, whichever it is
-            u, filtered = self._barrier.command(odom.x, odom.y, offsets, u)
+            u, filtered = self._barrier.command(odom.x, odom.y, offsets, u, odom.theta)
         return codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz, saturated=saturated,
                          filtered=filtered)
 

@@ -27,10 +27,15 @@ the meeting points of two) that is feasible and closest to u: exact, in plain fl
 bodies per agent; numpy's cost per call would outweigh the arithmetic), with no solver and no
 iteration. The origin is always feasible (every bound is ≥ 0), so there is always an answer.
 
-Single integrators only, for now: a unicycle's filter would act on the point ahead of its
-axle (the Robotarium's near-identity map), and the pair argument then needs each robot's
-clearance to the others' points ahead, which the anonymous scan of centres does not carry
-(the scenario refuses the barrier for unicycles; README "Robots, not points").
+Unicycles: the centre moves at v e_θ, a single integrator's velocity restricted to the
+heading's line, so the same constraints on the centre hold the same guarantee, and the scan
+of centres is all it needs (no point ahead, no one else's heading). What changes is that
+the heading turns while a command is on its way: by at most Δ = max_turn_rate · τ (π with
+no turn limit) between the scan and the end of the command's effect. So each constraint
+n·ċ ≤ b bounds v by the worst heading within Δ of the one seen: v ≤ b / cos(max(α − Δ, 0))
+forward and −v ≤ b / cos(max(π − α − Δ, 0)) in reverse, α the angle from the heading to n
+(no bound where the cosine is ≤ 0). With |v| ≤ v̄ that is an interval holding 0; the filter
+clips v into it and leaves ω alone (turning does not move the centre).
 """
 
 from __future__ import annotations
@@ -68,11 +73,15 @@ class Barrier:
     delay: float
     low: tuple[float, float] | None = None
     high: tuple[float, float] | None = None
+    unicycle: bool = False
+    turn: float = math.pi          # [rad] Δ: how far a unicycle's heading turns within delay
 
     @classmethod
     def of(cls, robots: RobotModel, safety: Safety, arena: Arena | None, d: float, dt: float,
-           max_speed: float) -> Barrier | None:
-        """The filter of these tables, or None when ``safety.filter`` is off.
+           max_speed: float, *, unicycle: bool = False,
+           max_turn_rate: float = 0.0) -> Barrier | None:
+        """The filter of these tables, or None when ``safety.filter`` is off; ``unicycle``
+        with its ``max_turn_rate`` [rad/s] (0: no limit).
 
         Raises:
             ValueError: the bodies and the margin leave no room within the sensing range
@@ -95,7 +104,9 @@ class Barrier:
             cap = min(cap, max_speed)
         delay = tau + (2.0 * cap / a if a > 0.0 else 0.0)
         low, high = (arena.low, arena.high) if arena is not None else (None, None)
-        return cls(robots.radius, safety.margin, GAIN / delay, cap, delay, low, high)
+        turn = min(math.pi, max_turn_rate * delay) if max_turn_rate > 0.0 else math.pi
+        return cls(robots.radius, safety.margin, GAIN / delay, cap, delay, low, high,
+                   unicycle, turn)
 
     def constraints(self, x: float, y: float,
                     offsets: Rows) -> list[tuple[float, float, float]]:
@@ -117,13 +128,32 @@ class Barrier:
                     (0.0, -1.0, wall * max(y - y0 - keep, 0.0))]
         return out
 
-    def command(self, x: float, y: float, offsets: Rows,
-                u: FloatArray) -> tuple[FloatArray, bool]:
-        """A single integrator's command u (2,) [m/s] as the wire carries it
-        (``control.robot_command``), filtered at (x, y) with this scan: (u, whether it
-        changed). The member and the batch simulator both call it."""
+    def command(self, x: float, y: float, offsets: Rows, u: FloatArray,
+                theta: float = 0.0) -> tuple[FloatArray, bool]:
+        """A robot's command u (2,) as ``control.robot_command`` gives it, filtered at (x,
+        y) (heading ``theta``) with this scan: (u, whether it changed). A single integrator's
+        (vx, vy) [m/s]; a unicycle's v [m/s] first, the second entry (0, or ω) kept. The
+        member and the batch simulator both call it."""
+        if self.unicycle:
+            v = self.speed(x, y, theta, offsets, float(u[0]))
+            return np.array([v, float(u[1])]), v != float(u[0])
         cx, cy, changed = self.filter(x, y, offsets, float(u[0]), float(u[1]))
         return np.array([cx, cy]), changed
+
+    def speed(self, x: float, y: float, theta: float, offsets: Rows, v: float) -> float:
+        """A unicycle's forward speed v [m/s] at (x, y) heading ``theta``, filtered (see
+        the module docstring)."""
+        hx, hy = math.cos(theta), math.sin(theta)
+        hi, lo = self.cap, -self.cap
+        for nx, ny, b in self.constraints(x, y, offsets):
+            alpha = math.acos(max(-1.0, min(1.0, hx * nx + hy * ny)))
+            ahead = math.cos(max(alpha - self.turn, 0.0))
+            behind = math.cos(max(math.pi - alpha - self.turn, 0.0))
+            if ahead > 0.0:
+                hi = min(hi, b / ahead)
+            if behind > 0.0:
+                lo = max(lo, -b / behind)
+        return min(max(v, lo), hi)
 
     def filter(self, x: float, y: float, offsets: Rows, ux: float,
                uy: float) -> tuple[float, float, bool]:

@@ -623,7 +623,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
                     potential=potential, namespace=f.namespace, kinematics=f.kinematics,
                     seed=f.seed, leader=leader, run=run, checks=checks, robots=robots,
                     arena=arena,
-                    safety=_safety(f.safety, robots, potential, f.kinematics, source),
+                    safety=_safety(f.safety, robots, potential, source),
                     source=source)
 
 
@@ -634,13 +634,10 @@ def _robots(r: _Robots, kinematics: str, source: str) -> RobotModel:
     return RobotModel(**msgspec.structs.asdict(r))
 
 
-def _safety(t: _Safety, robots: RobotModel, potential: Potential, kinematics: str,
+def _safety(t: _Safety, robots: RobotModel, potential: Potential,
             source: str) -> Safety:
     """``[safety]``; the barrier needs room for the bodies and the margin within d."""
     if t.filter == "barrier":
-        if kinematics == "unicycle":
-            raise ScenarioError(f"{source}: safety.filter: 'barrier' is for single integrators "
-                                f"only so far (README \"Robots, not points\")")
         taken = 2.0 * robots.radius + t.margin
         if taken >= potential.d:
             raise ScenarioError(
@@ -703,7 +700,7 @@ def parse_agent_config(data: Mapping[str, Any], source: str = "<agent config>") 
                             f"{f.agent_id}, got {ids!r}")
     potential = _potential(f.potential, source)
     robots = _robots(f.robots, f.kinematics, source)
-    safety = _safety(f.safety, robots, potential, f.kinematics, source)
+    safety = _safety(f.safety, robots, potential, source)
     arena = _box(f.arena, source) if f.arena is not None else None
     return AgentConfig(f.agent_id, tuple(sorted(ids)), potential, f.namespace, f.kinematics,
                        _run_config(f.run, source), robots, arena, safety, source)

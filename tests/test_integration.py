@@ -24,9 +24,9 @@ from world.sim import simulate
 pytestmark = pytest.mark.integration
 
 
-def _scenario(namespace: str, **run: object) -> Scenario:
+def _scenario(namespace: str, kinematics: str = "single_integrator", **run: object) -> Scenario:
     return parse_scenario({
-        "name": "tri", "namespace": namespace,
+        "name": "tri", "namespace": namespace, "kinematics": kinematics,
         "graph": {"kind": "path"},
         "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4]]},
         "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
@@ -135,12 +135,15 @@ def test_lockstep_members_fast_path_on_and_off_equal_the_batch_simulator(
     assert all(a.loop_ticks == (0 if inline else sc.run.ticks + 1) for a in agents)
 
 
+@pytest.mark.parametrize("kinematics", ["single_integrator", "unicycle"])
 def test_lockstep_with_bases_bodies_and_the_barrier_equals_the_batch_simulator(
-        router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path) -> None:
+        router: str, sessions: list[zenoh.Session], namespace: str, tmp_path: Path,
+        kinematics: str) -> None:
     """The robot model behind the world's SimPlant and the barrier in each agent: lockstep
     gives the batch simulator's numbers, the filter's flags included, and the bodies stay
     the margin apart where the law alone would bring them together."""
-    sc = _scenario(namespace, duration=2.0).replace(
+    turn = {"max_turn_rate": 3.0} if kinematics == "unicycle" else {}
+    sc = _scenario(namespace, kinematics, duration=2.0, **turn).replace(
         robots=RobotModel(radius=0.3, max_accel=2.0, control_rate=30.0, latency=0.02),
         safety=Safety("barrier", 0.05))
     observer, _, _, _ = _run_lockstep(sc, router, sessions, tmp_path, agent={},

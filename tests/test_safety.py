@@ -75,41 +75,54 @@ def _crowd(rng: np.random.Generator, n: int, radius: float, margin: float,
        rate=st.sampled_from([0.0, 20.0, 30.0, 100.0]), latency=st.sampled_from([0.0, 0.02, 0.04]),
        accel=st.sampled_from([0.0, 1.0, 3.0]), dt=st.sampled_from([0.01, 0.02, 0.05]),
        lag=st.sampled_from([0, 1]), speed=st.sampled_from([0.5, 1.0, 3.0]),
-       true_share=st.sampled_from([0.0, 0.5, 1.0]), rush=st.booleans())
+       true_share=st.sampled_from([0.0, 0.5, 1.0]), rush=st.booleans(),
+       unicycle=st.booleans(), turn=st.sampled_from([0.0, 1.0, 4.0, 10.0]),
+       turn_accel=st.sampled_from([0.0, 5.0]))
 def test_no_two_bodies_ever_come_within_the_margin(
         seed: int, n: int, radius: float, margin: float, rate: float, latency: float,
         accel: float, dt: float, lag: int, speed: float, true_share: float,
-        rush: bool) -> None:
+        rush: bool, unicycle: bool, turn: float, turn_accel: float) -> None:
     """The guarantee (README "Robots, not points"): a robot model whose loop delay bounds
     the real one (the bases' latency is ``true_share`` of the stated one; poses ``lag``
     ticks old, which the stated latency covers), every robot's desired command at full speed
     towards the crowd's centre (``rush``) or in a random direction each tick, and the
-    filter: no clearance ever falls below the margin, and no body crosses a wall's."""
+    filter: no clearance ever falls below the margin, and no body crosses a wall's.
+    Unicycles: random headings, and each tick a full-speed v ahead or back (towards the
+    centre with ``rush``) with a random turn rate up to ``turn`` (0: a random one up to 10
+    rad/s, the plant unlimited, the filter told of no limit)."""
     rng = np.random.default_rng(seed)
     d, half = 1.0, 1.2
     q0 = _crowd(rng, n, radius, margin, half)
     if q0 is None:
         return                                          # no room for this crowd
+    turn_accel = turn_accel if unicycle else 0.0
     stated = RobotModel(radius=radius, max_accel=accel, control_rate=rate,
-                        latency=latency + lag * dt)
+                        latency=latency + lag * dt, max_turn_accel=turn_accel)
     real = RobotModel(radius=radius, max_accel=accel, control_rate=rate,
-                      latency=latency * true_share)
+                      latency=latency * true_share, max_turn_accel=turn_accel)
     arena = Arena((-half, -half), (half, half))
-    barrier = Barrier.of(stated, Safety("barrier", margin), arena, d, dt, speed)
+    barrier = Barrier.of(stated, Safety("barrier", margin), arena, d, dt, speed,
+                         unicycle=unicycle, max_turn_rate=turn)
     assert barrier is not None
-    plant = SimPlant(q0, np.zeros(n), unicycle=False, max_speed=0.0, max_turn_rate=0.0,
+    theta0 = rng.uniform(-math.pi, math.pi, n)
+    plant = SimPlant(q0, theta0, unicycle=unicycle, max_speed=0.0, max_turn_rate=turn,
                      model=real)
-    seen = [q0.copy()] * (lag + 1)
+    seen = [(q0.copy(), theta0.copy())] * (lag + 1)
     worst, wall = math.inf, math.inf
     for _ in range(round(3.0 / dt)):
-        q = seen[0]                                     # what the agents see: lag ticks old
+        q, theta = seen[0]                              # what the agents see: lag ticks old
         grid = SpatialGrid(q, d)
         u = np.zeros((n, 2))
         centre = q.mean(axis=0)
         for i in range(n):
             aim = centre - q[i] if rush else rng.normal(size=2)
             aim = aim / max(float(np.hypot(*aim)), 1e-12) * speed
-            u[i], _ = barrier.command(float(q[i, 0]), float(q[i, 1]), grid.offsets(i), aim)
+            if unicycle:                                # (v, ω): ahead or back, turning
+                ahead = math.cos(theta[i]) * aim[0] + math.sin(theta[i]) * aim[1]
+                v = speed * (1.0 if (ahead >= 0.0 if rush else rng.random() < 0.5) else -1.0)
+                aim = np.array([v, rng.uniform(-1.0, 1.0) * (turn or 10.0)])
+            u[i], _ = barrier.command(float(q[i, 0]), float(q[i, 1]), grid.offsets(i), aim,
+                                      float(theta[i]))
         plant.apply(u)
         for _ in range(4):                              # the bodies between two ticks too
             plant.advance(dt / 4)
@@ -117,7 +130,7 @@ def test_no_two_bodies_ever_come_within_the_margin(
             gaps = np.linalg.norm(now[:, None] - now[None], axis=2) + np.eye(n) * 1e9
             worst = min(worst, float(gaps.min()) - 2 * radius)
             wall = min(wall, float(np.minimum(now + half, half - now).min()) - radius)
-        seen = [*seen[1:], plant.observe().q.copy()]
+        seen = [*seen[1:], (plant.observe().q.copy(), plant.observe().theta.copy())]
     assert worst >= margin - ROUNDING, worst
     assert wall >= margin - ROUNDING, wall
 
@@ -165,9 +178,6 @@ def test_speed_cap_comes_from_the_delay_the_range_and_the_brakes() -> None:
 
 
 def test_the_barrier_is_refused_where_it_cannot_hold() -> None:
-    fig3 = (SCENARIOS / "fig3.toml").read_text(encoding="utf-8")
-    with pytest.raises(ScenarioError, match="'barrier' is for single integrators only"):
-        parse_scenario({**tomllib.loads(fig3), "safety": {"filter": "barrier"}})
     fig1 = tomllib.loads((SCENARIOS / "fig1.toml").read_text(encoding="utf-8"))
     with pytest.raises(ScenarioError, match=r"2 \* robots.radius \+ margin is 1.05 m"):
         parse_scenario({**fig1, "robots": {"radius": 0.45}, "safety": {"filter": "barrier",

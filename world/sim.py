@@ -97,7 +97,8 @@ def simulate(scenario: Scenario) -> Trajectory:
     theta = np.empty((k_end + 1, n))
     unicycle = scenario.kinematics == "unicycle"
     barrier = Barrier.of(scenario.robots, scenario.safety, scenario.arena,
-                         scenario.potential.d, run.dt, run.max_speed)
+                         scenario.potential.d, run.dt, run.max_speed, unicycle=unicycle,
+                         max_turn_rate=run.max_turn_rate)
     start = time.perf_counter()
     plant = SimPlant.of(scenario)
     plan = GoalPlan.from_leader(scenario.leader) if scenario.leader is not None else None
@@ -118,8 +119,8 @@ def simulate(scenario: Scenario) -> Trajectory:
             u[k], sat[k] = unicycle_command(scenario, q[k], theta[k], plan)
         else:
             u[k], sat[k] = swarm_command(scenario, q[k], plan, close)
-        if barrier is not None:                    # single integrators (the scenario's rule)
-            filtered[k] = barrier_all(barrier, q[k], u[k], scenario.potential.d)
+        if barrier is not None:                    # after the law, as each agent runs it
+            filtered[k] = barrier_all(barrier, q[k], theta[k], u[k], scenario.potential.d)
         if k == k_end:
             break
         if guard is not None:                      # the world's last line, as it runs it
@@ -134,7 +135,7 @@ def simulate(scenario: Scenario) -> Trajectory:
                       guarded=guarded)
 
 
-def barrier_all(barrier: Barrier, q: FloatArray, u: FloatArray,
+def barrier_all(barrier: Barrier, q: FloatArray, theta: FloatArray, u: FloatArray,
                 d: float) -> npt.NDArray[np.bool_]:
     """Every robot's command u (N, 2) through its barrier, in place, robot by robot with the
     agent's own arithmetic and its scan (``SpatialGrid.offsets``, as the world serves it);
@@ -143,5 +144,5 @@ def barrier_all(barrier: Barrier, q: FloatArray, u: FloatArray,
     changed = np.zeros(len(q), dtype=bool)
     for i in range(len(q)):
         u[i], changed[i] = barrier.command(float(q[i, 0]), float(q[i, 1]), grid.offsets(i),
-                                           u[i])
+                                           u[i], float(theta[i]))
     return changed
