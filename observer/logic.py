@@ -66,6 +66,7 @@ class StatsArrived(msgspec.Struct, frozen=True, gc=False):
     dropped: dict[str, int]
     payload: bytes
     replay: bool = False
+    link: dict[str, float] | None = None           # a bridge's world: its link's measures
 
 
 class GoalArrived(msgspec.Struct, frozen=True, gc=False):
@@ -180,6 +181,7 @@ class Observer:
         self.rows: dict[int, msgs.Truth] = {}
         self.final: msgs.Truth | None = None
         self.remote: dict[str, dict[str, int]] = {}   # role/id → drop counts
+        self.link: dict[str, float] | None = None  # the world's (a bridge's) link measures
         self.goals: list[tuple[float, float, float]] = []   # run-time goals, as the leader
         self.first_wall: float | None = None       # wall time of the first truth [s]
         self.resumes = self.recovered = self.superseded = 0
@@ -196,6 +198,8 @@ class Observer:
             return self._on_truth(event)
         if isinstance(event, StatsArrived):
             self.remote[event.who] = dict(event.dropped)
+            if event.who == "world/0" and event.link is not None:
+                self.link = event.link
             return [] if event.replay else [Record(Kind.STATS, event.payload)]
         if isinstance(event, GoalArrived):
             return self._on_goal(event)

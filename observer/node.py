@@ -206,7 +206,8 @@ class ObserverNode:
             # its own key only (a role off the wire is any string; the key decides)
             if key != keys.stats(self._ns, cast(keys.Role, st.role), st.agent_id):
                 raise Rejected("id_mismatch", f"Stats of {st.role}/{st.agent_id} on {key}")
-            return StatsArrived(f"{st.role}/{st.agent_id}", dict(st.dropped), payload, replay)
+            return StatsArrived(f"{st.role}/{st.agent_id}", dict(st.dropped), payload, replay,
+                                link=st.link)
         if kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
             self.stop_event.set()
         elif kind == "goal" and self.scenario.leader is not None:
@@ -373,6 +374,7 @@ class ObserverNode:
         traj = self._trajectory_of(list(end.rows))
         with self._lock:
             dropped = {**self.logic.remote, "observer/0": dict(self.drops.counts)}
+            link = self.logic.link
         dropped = {who: c for who, c in dropped.items() if c}
         if end.final and not end.complete:
             log.error("observer: %d of %d ticks received; missing %s", traj.ticks,
@@ -382,7 +384,7 @@ class ObserverNode:
         if traj.ticks:
             self.report = build_report(self.scenario, traj, self.mode, wall_s=wall_s,
                                        dropped=dropped, complete=end.complete,
-                                       goals=self.logic.goals, series=series)
+                                       goals=self.logic.goals, series=series, link=link)
         else:
             self.report = {"scenario": self.scenario.name, "mode": self.mode, "passed": False,
                            "complete": False, "checks": {}, "ticks": 0, "wall_s": wall_s,

@@ -75,6 +75,23 @@ def arena_room(scenario: Scenario, q: np.ndarray) -> float:
     return float(arena.room(q, scenario.robots.radius).min())
 
 
+def link_of(wire: dict[str, float] | None) -> dict[str, Any] | None:
+    """The report's ``link`` from what a bridge's world sent (``msgs.Stats.link``): by
+    measure, in seconds (None: not measured), and how many robots the command-to-motion lag
+    was measured on; None for a simulated world."""
+    if wire is None:
+        return None
+
+    def of(name: str, *keys: str) -> dict[str, float | None]:
+        return {k: wire.get(f"{name}_{k}") for k in keys}
+
+    return {"pose_period_s": of("pose_period", "p50", "p99", "p99_worst"),
+            "pose_age_s": of("pose_age", "p50", "p99", "p99_worst"),
+            "cmd_to_motion_s": of("cmd_to_motion", "p50", "p99", "worst"),
+            "robots": int(wire.get("robots", 0)),
+            "cmd_to_motion_robots": int(wire.get("cmd_to_motion_robots", 0))}
+
+
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:
     return {"passed": bool(passed), "value": float(value), "limit": float(limit), **extra}
 
@@ -83,7 +100,8 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
                  dropped: dict[str, dict[str, int]] | None = None,
                  complete: bool = True,
                  goals: list[tuple[float, float, float]] | None = None,
-                 series: Series | None = None, continuous: bool = False) -> dict[str, Any]:
+                 series: Series | None = None, continuous: bool = False,
+                 link: dict[str, float] | None = None) -> dict[str, Any]:
     """The report.json content: ``passed``, one entry per applicable check, metrics.
 
     Args:
@@ -98,6 +116,8 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         series: the trajectory's per-tick metrics, if already computed.
         continuous: the trajectory samples the continuous-time loop (``--integrator
             radau``), not the sampled one: V may not rise between samples at all.
+        link: what a bridge measured of its link to the robots (``msgs.Stats.link``); None
+            for a simulated world.
     """
     n, edges, pot = scenario.n, scenario.edges, scenario.potential
     series = series or Series.of(scenario, traj)
@@ -223,6 +243,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "components": comp_rows,
         "held_at_end": held,
         "overload": overload_of(traj, scenario.run.dt),
+        "link": link_of(link),
         **leader_info,
         **safety,
         "dropped": dropped or {},

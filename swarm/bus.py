@@ -121,16 +121,19 @@ class StatsReporter:
             key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._role, self._id, self._drops, self._period = role, agent_id, drops, period_s
         self._sent_version, self._last = 0, -float("inf")
+        self._link: dict[str, float] | None = None
 
-    def poll(self, *, force: bool = False) -> None:
-        """Publish if the counters changed and the period passed (or ``force``)."""
+    def poll(self, *, force: bool = False, link: dict[str, float] | None = None) -> None:
+        """Publish if the counters changed and the period passed (or ``force``); ``link``:
+        a bridge's measures of its link to the robots, sent with them (and so always)."""
         now = time.monotonic()
-        if self._drops.version == self._sent_version or (not force and
-                                                          now - self._last < self._period):
+        if link is None and (self._drops.version == self._sent_version
+                             or (not force and now - self._last < self._period)):
             return
         self._sent_version, self._last = self._drops.version, now
+        self._link = link if link is not None else self._link
         self._pub.put(codec.encode(msgs.Stats(msgs.SCHEMA, self._role, self._id,
-                                              dict(self._drops.counts))))
+                                              dict(self._drops.counts), self._link)))
 
 
 Event = tuple[str, str, bytes]

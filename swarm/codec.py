@@ -76,7 +76,7 @@ class _Plan:
         self.ints = _getter(tuple(n for n in names if hints[n] is int))
         self.floats = _getter(tuple(n for n in names if hints[n] is float))
         self.lists = _FLOAT_LISTS.get(kind, ())
-        self.exact = kind is msgs.Stats            # its dict of counts: the full check only
+        self.exact = kind is msgs.Stats            # its dicts: the full check only
 
 
 def _getter(names: tuple[str, ...]) -> Callable[[Any], tuple[Any, ...]] | None:
@@ -125,8 +125,11 @@ def _check_values(msg: msgspec.Struct) -> None:
         values = getattr(msg, name)
         if values is not None and not all(math.isfinite(v) for v in values):
             raise Rejected("nonfinite", f"{type(msg).__name__}.{name} has a non-finite value")
-    if isinstance(msg, msgs.Stats) and not all(0 <= c <= INT_MAX for c in msg.dropped.values()):
-        raise Rejected("range", "Stats.dropped has a count out of range")
+    if isinstance(msg, msgs.Stats):
+        if not all(0 <= c <= INT_MAX for c in msg.dropped.values()):
+            raise Rejected("range", "Stats.dropped has a count out of range")
+        if msg.link is not None and not all(math.isfinite(v) for v in msg.link.values()):
+            raise Rejected("nonfinite", "Stats.link has a non-finite value")
 
 
 def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:

@@ -125,9 +125,12 @@ class Control(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="contr
 
 
 class Stats(msgspec.Struct, frozen=True, array_like=True, gc=False, tag="stats"):
-    """Counters of rejected messages of one process, by reason."""
+    """Counters of rejected messages of one process, by reason; a bridge's world adds what
+    it measured of the link to its robots (``world.link.LinkStats.wire``: measure → value,
+    finite; a measure not taken is absent)."""
 
     schema: int
     role: str
     agent_id: int
     dropped: dict[str, int]
+    link: dict[str, float] | None = None

@@ -75,6 +75,9 @@ def _field_kind(t: mi.Type) -> str:
             return "floats_or_none"
         case mi.DictType(key_type=mi.StrType(), value_type=mi.IntType()):
             return "counts"
+        case mi.UnionType(types=(mi.DictType(key_type=mi.StrType(), value_type=mi.FloatType()),
+                                 mi.NoneType())):
+            return "measures_or_none"
     raise AssertionError(f"no fuzz strategy for field type {t}: add one")
 
 
@@ -123,6 +126,8 @@ def assert_valid(msg: Any, kind: type[Any], key_id: int | None = None) -> None:
                 type(v) is list and len(v) % 2 == 0 and all(_finite(x) for x in v)),
             "counts": lambda v: type(v) is dict and all(
                 type(k) is str and _in_range(c) for k, c in v.items()),
+            "measures_or_none": lambda v: v is None or (type(v) is dict and all(
+                type(k) is str and _finite(x) for k, x in v.items())),
         }[f.kind](v)
         assert ok, f"{kind.__name__}.{f.name} = {v!r}"
     if key_id is not None and hasattr(msg, "agent_id"):
@@ -184,7 +189,9 @@ def valid(kind: type[Any], floats: st.SearchStrategy[float] = FINITE,
         msgs.Goal: st.builds(msgs.Goal, st.just(S), f, f, f),
         msgs.Control: st.builds(msgs.Control, st.just(S), st.sampled_from(["start", "stop"])),
         msgs.Stats: st.builds(msgs.Stats, st.just(S), st.text(max_size=10), IDS,
-                              st.dictionaries(st.text(max_size=10), TICKS, max_size=4)),
+                              st.dictionaries(st.text(max_size=10), TICKS, max_size=4),
+                              st.none() | st.dictionaries(st.text(max_size=10), f,
+                                                          max_size=4)),
     }[kind]
 
 
@@ -225,6 +232,9 @@ WRONG_TYPE: dict[str, st.SearchStrategy[Any]] = {
     | st.dictionaries(st.text(max_size=3), st.floats() | st.text(max_size=2) | st.none(),
                       min_size=1, max_size=2)
     | st.dictionaries(st.integers(0, 9), st.integers(0, 9), min_size=1, max_size=2),
+    "measures_or_none": st.lists(FINITE, max_size=2) | st.text(max_size=4) | MSGPACK_INT
+    | st.dictionaries(st.text(max_size=3), _NOT_NUMBER, min_size=1, max_size=2)
+    | st.dictionaries(st.integers(0, 9), FINITE, min_size=1, max_size=2),
 }
 OUT_OF_RANGE = st.integers(INT_MAX + 1, 2**64 - 1) | st.integers(-2**63, -1)
 
@@ -248,7 +258,8 @@ def _mutations(kind: type[Any]) -> list[str]:
     out = ["valid", "wrong_type", "version", "tag", "truncate_fields", "extra_fields",
            "truncate_bytes", "trailing_bytes", "other_kind"]
     fields = FIELDS[kind]
-    if any(f.kind in ("float", "floats", "floats_or_none") for f in fields):
+    if any(f.kind in ("float", "floats", "floats_or_none", "measures_or_none")
+           for f in fields):
         out.append("nonfinite")
     if any(f.kind in ("int", "counts") for f in fields[1:]):
         out.append("range")
@@ -274,20 +285,23 @@ def near_valid(draw: st.DrawFn, kind: type[Any], own: int | None = None,
     m = draw(st.sampled_from(_mutations(kind)))
     expected = VALID_
     if m == "nonfinite":
-        spots: list[tuple[int, int | None]] = []
+        spots: list[tuple[int, int | str | None]] = []
         for i, f in enumerate(fields):
             v = raw[1 + i]
             if f.kind == "float":
                 spots.append((1 + i, None))
             elif f.kind in ("floats", "floats_or_none") and v:
                 spots.extend((1 + i, j) for j in range(len(v)))
-        where, j = draw(st.sampled_from(spots))
-        bad = draw(NONFINITE)
-        if j is None:
-            raw[where] = bad
-        else:
-            raw[where][j] = bad
-        expected = "nonfinite"
+            elif f.kind == "measures_or_none" and v:
+                spots.extend((1 + i, k) for k in v)
+        if spots:                                  # (a Stats without link measures has none)
+            where, j = draw(st.sampled_from(spots))
+            bad = draw(NONFINITE)
+            if j is None:
+                raw[where] = bad
+            else:
+                raw[where][j] = bad
+            expected = "nonfinite"
     elif m == "range":
         i = draw(st.sampled_from([i for i, f in enumerate(fields[1:], 1)
                                   if f.kind in ("int", "counts")]))

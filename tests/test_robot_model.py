@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from support import SCENARIOS
 
-from observer.report import build_report
+from observer.report import build_report, link_of
 from swarm.errors import ScenarioError
 from swarm.scenario import RobotModel, Scenario, load_scenario, parse_scenario
 from world.base import CONTINUOUS_PERIOD, Base
@@ -268,3 +268,54 @@ def test_link_stats_measure_periods_and_ages_where_the_clocks_agree() -> None:
     assert "robots [1] stamp on another clock" in line
     assert not LinkStats(1).ready()
     assert math.isnan(LinkStats(1).summary()["pose_age_p99"])
+
+
+def _followed(delay: float, pose_hz: float, cmd_hz: float, seed: int) -> LinkStats:
+    """A robot whose velocity is its command ``delay`` late, seen at ``pose_hz`` (stamped
+    when measured) and commanded a random walk at ``cmd_hz``, for 12 s."""
+    rng = np.random.default_rng(seed)
+    link = LinkStats(1)
+    sent = np.arange(0.0, 12.0, 1.0 / cmd_hz)
+    vel = 0.1 * rng.normal(size=(sent.size, 2)).cumsum(axis=0)
+    for t, v in zip(sent, vel, strict=True):
+        link.command(0, float(t), float(v[0]), float(v[1]))
+    # the position is the integral of the held command, delay late: exact per piece
+    seen = np.arange(0.0, 12.0, 1.0 / pose_hz)
+    edges = np.append(sent + delay, np.inf)
+    pos = np.zeros(2)
+    last = 0.0
+    for t in seen:
+        for k in range(sent.size):               # the pieces between last and t
+            a, b = max(last, edges[k]), min(t, edges[k + 1])
+            if b > a:
+                pos = pos + vel[k] * (b - a)
+        last = t
+        link.pose(0, t + 0.01, 1000.0 + t + 0.01, 1000.0 + t, (float(pos[0]), float(pos[1])))
+    return link
+
+
+@settings(max_examples=25, deadline=None)
+@given(delay=st.floats(0.0, 0.3), pose_hz=st.floats(20.0, 100.0),
+       cmd_hz=st.floats(10.0, 50.0), seed=st.integers(0, 2**16))
+def test_link_stats_find_the_command_to_motion_lag(delay: float, pose_hz: float,
+                                                    cmd_hz: float, seed: int) -> None:
+    """Whatever the rates, the fit finds a pure delay to within half a pose period (the
+    poses' differences average the motion over one) and the fit's step."""
+    lag = _followed(delay, pose_hz, cmd_hz, seed).motion_lag(0)
+    assert abs(lag - delay) <= 0.5 / pose_hz + 0.004, (lag, delay)
+
+
+def test_link_report_has_no_lag_where_the_commands_did_not_change() -> None:
+    """Robot 0 stands still, robot 1 drives steadily at 0.3 m/s: any lag fits both."""
+    link = LinkStats(2)
+    for k in range(300):
+        for i, v in ((0, 0.0), (1, 0.3)):
+            link.command(i, k / 20, v, 0.0)
+            link.pose(i, k / 30, 1000.0 + k / 30, None, (1.0 + v * k / 30, 2.0))
+    report = link_of(link.wire())
+    assert report is not None
+    assert report["cmd_to_motion_s"] == {"p50": None, "p99": None, "worst": None}
+    assert report["cmd_to_motion_robots"] == 0
+    assert report["pose_period_s"]["p50"] == pytest.approx(1 / 30)
+    assert report["pose_age_s"]["p50"] is None        # no stamps
+    assert report["robots"] == 2

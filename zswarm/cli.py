@@ -123,6 +123,15 @@ def _print_verdict(report: dict[str, Any], out: Path | None) -> None:
         print(f"  {'OVERLOADED' if load['overloaded'] else 'load'}: robots held for a late "
               f"command on {100 * load['held_share']:.2f} % of robot-ticks, the world a "
               f"period late on {100 * load['late_share']:.2f} % of ticks")
+    link = report.get("link")
+    if link is not None:
+        def ms(x: float | None) -> str:
+            return "?" if x is None else f"{1e3 * x:.1f}"
+        pp, pa, cm = link["pose_period_s"], link["pose_age_s"], link["cmd_to_motion_s"]
+        print(f"  link: pose period p50 {ms(pp['p50'])} / p99 {ms(pp['p99'])} ms, pose age "
+              f"{ms(pa['p50'])} / {ms(pa['p99'])} ms, command to motion {ms(cm['p50'])} / "
+              f"{ms(cm['p99'])} ms ({link['cmd_to_motion_robots']} of {link['robots']} "
+              f"robots)")
     if report.get("dropped_total"):
         print(f"  dropped messages: {report['dropped']}")
     if out is not None:
