@@ -149,6 +149,9 @@ def test_a_figure_through_the_bridge_passes_and_ends_where_the_simulated_run_doe
         assert rob["bad_commands"] == 0, (i, rob)
     world_log = (bridged / "logs" / "world.log").read_text()
     assert "pose is stale" not in world_log
+    forwarded = int(world_log.split(" commands forwarded to the robots as they arrived")[0]
+                    .rsplit(" ", 1)[1])
+    assert forwarded > 100 * load_scenario(scenario).n   # each as it came, not at the tick
     assert "0.000 m off" in world_log                  # the frames check saw each start
 
 
@@ -205,6 +208,12 @@ def test_fig1_behind_slow_bases_with_the_barrier_keeps_bodies_apart_as_predicted
     period = float(links[-1].split("pose period p50 ")[1].split(" ms")[0])
     assert 25.0 <= period <= 45.0, links[-1]
     assert "pose age p50 ?" not in links[-1]
+    # and put it in the report: the base's 40 ms and up to a controller step (33 ms) from a
+    # command to its motion, in every robot the fit could see moving
+    link = report["link"]
+    assert 0.025 <= link["pose_period_s"]["p50"] <= 0.045, link
+    assert link["cmd_to_motion_robots"] >= 1, link
+    assert 0.04 <= link["cmd_to_motion_s"]["p50"] <= 0.04 + 1 / 30 + 0.02, link
 
 
 def test_without_the_barrier_fig1_behind_slow_bases_warns_before_the_start(

@@ -9,6 +9,7 @@ import threading
 from collections.abc import Iterator
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 import zenoh
 from support import wait_until
@@ -40,6 +41,7 @@ class ScriptedPlant:
     STALE_FROM..STALE_TO-1; ``never`` robots never report a pose."""
 
     steps = False
+    forwards = False
 
     def __init__(self, sc: Scenario, never: tuple[int, ...] = ()) -> None:
         self.q, self.theta = sc.positions.copy(), sc.headings.copy()
@@ -58,8 +60,14 @@ class ScriptedPlant:
     def missing(self) -> list[int]:
         return self.never
 
-    def apply(self, u: FloatArray) -> None:
+    def apply(self, u: FloatArray, only: npt.NDArray[np.bool_] | None = None) -> None:
         self.applied.append((self.observed, u.copy()))
+
+    def forward(self, i: int, u: FloatArray) -> None:
+        raise AssertionError("a plant that does not forward was asked to")
+
+    def link_report(self) -> dict[str, float] | None:
+        return None
 
     def advance(self, dt: float) -> None:
         raise AssertionError("a plant that does not step was asked to")

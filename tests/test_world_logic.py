@@ -17,6 +17,7 @@ from world.logic import (
     Behind,
     CmdArrived,
     CommandsFresh,
+    Forward,
     Observed,
     Output,
     Overloaded,
@@ -201,9 +202,9 @@ def test_stale_pose_is_stepped_still_and_noted_with_its_wall_time() -> None:
 
 # ---- realtime --------------------------------------------------------------------------------
 def _realtime(*, tick: int = 0, ticks: int = 1000, cmd_timeout_s: float = 0.05,
-              max_lag: int = 5, now: float = 0.0) -> World:
+              max_lag: int = 5, now: float = 0.0, forward: bool = False) -> World:
     w = World(N, ticks, DT, "realtime", cmd_timeout_s=cmd_timeout_s, max_lag=max_lag,
-              tick=tick, now=now)
+              tick=tick, now=now, forward=forward)
     for i in range(N):
         w.handle(RobotToken(i, True, 0.0))
     odom = _one(w.handle(Start(now)), SendOdom)
@@ -231,6 +232,44 @@ def test_realtime_commands_do_not_step_and_are_applied_at_the_tick() -> None:
     assert step.u[0, 0] == 0.2
     assert step.still.tolist() == [False, True, True]
     assert not step.held.any()                     # 1 and 2 never commanded: not a load
+
+
+def test_forwarding_sends_a_command_on_arrival_under_the_rules_of_the_tick() -> None:
+    """A bridge's world forwards each command the moment it arrives, but only where the tick
+    would apply it; every decision is numbered, a Step with the last arrival it has seen."""
+    before = World(N, 1000, DT, "realtime", max_lag=2, forward=True)
+    for i in range(N):
+        before.handle(RobotToken(i, True, 0.0))
+    assert before.handle(_cmd(0, 0, 0.2)) == []    # not started: nothing moves yet
+    w = _realtime(max_lag=2, forward=True)
+    fwd = _one(w.handle(_cmd(0, 0, 0.2)), Forward)
+    assert (fwd.i, fwd.u.tolist(), fwd.seq) == (0, [0.2, -0.2], 1)
+    step, _ = _tick(w)
+    assert step.seq == 1
+    assert step.u[0, 0] == 0.2                     # the tick still applies it
+    for _ in range(3):
+        _tick(w)
+    assert w.handle(_cmd(1, w.tick - 3)) == []     # lagging: held at the tick, not sent
+    assert w.handle(_cmd(1, w.tick + 1)) == []     # a tick ahead (before a resume): not ours
+    assert _one(w.handle(_cmd(1, w.tick - 2)), Forward).seq == 4
+    w.handle(RobotToken(2, False, 0.0))
+    assert w.handle(_cmd(2, w.tick)) == []         # gone
+    w.handle(Observed(np.array([True, False, True]), 0.0))
+    assert w.handle(_cmd(1, w.tick)) == []         # its pose stale
+    step, _ = _tick(w)
+    assert step.seq == 6
+
+
+def test_forwarding_stops_before_the_final_tick_and_is_off_in_lockstep() -> None:
+    w = _realtime(ticks=2, forward=True)
+    _one(w.handle(_cmd(0, 0)), Forward)
+    _tick(w)
+    _one(w.handle(_cmd(0, 1)), Forward)
+    _tick(w)
+    assert w.handle(_cmd(0, 2)) == []              # the final tick is the zero: nothing after
+    assert _tick(w)[0].final
+    lock = World(N, 10, DT, "lockstep", forward=True)
+    assert not lock.forward
 
 
 def test_realtime_stale_command_is_stopped_by_the_watchdog_and_brief_stop_counted() -> None:

@@ -37,6 +37,7 @@ class BridgeOptions:
     dry_run: bool = False
     cmd_frame: str = "base_link"
     frame_tolerance_m: float = 0.1
+    forward: Literal["arrival", "tick"] = "arrival"
 
     @property
     def pose_template(self) -> str:
@@ -84,6 +85,9 @@ def add_bridge_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--frame-tolerance", type=float, default=0.1, metavar="M",
                    help="warn when a robot's first pose is more than M metres from where the "
                         "scenario starts it")
+    g.add_argument("--forward", choices=["arrival", "tick"], default="arrival",
+                   help="when a command goes to its robot: as it arrives (default), or held "
+                        "to the bridge's next tick (up to a period more of loop delay)")
 
 
 def bridge_options(args: argparse.Namespace) -> BridgeOptions:
@@ -98,14 +102,16 @@ def bridge_options(args: argparse.Namespace) -> BridgeOptions:
     return BridgeOptions(cmd_type=args.cmd_type, cmd_topic=args.cmd_topic,
                          pose_source=args.pose_source, pose_topic=args.pose_topic,
                          pose_timeout_s=args.pose_timeout, dry_run=args.dry_run,
-                         cmd_frame=args.cmd_frame, frame_tolerance_m=args.frame_tolerance)
+                         cmd_frame=args.cmd_frame, frame_tolerance_m=args.frame_tolerance,
+                         forward=args.forward)
 
 
 def bridge_argv(args: argparse.Namespace) -> list[str]:
     """The flags of ``add_bridge_args`` as given, to pass on to a bridge process."""
     out = ["--cmd-type", args.cmd_type, "--cmd-topic", args.cmd_topic, "--pose-source",
            args.pose_source, "--pose-timeout", str(args.pose_timeout), "--cmd-frame",
-           args.cmd_frame, "--frame-tolerance", str(args.frame_tolerance)]
+           args.cmd_frame, "--frame-tolerance", str(args.frame_tolerance), "--forward",
+           args.forward]
     if args.pose_topic is not None:
         out += ["--pose-topic", args.pose_topic]
     if args.dry_run:

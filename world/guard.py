@@ -17,6 +17,12 @@ keeps its command only if that does not approach the other (c·ê ≤ 0; a wall:
 it is commanded zero, and its base brakes within max_accel. A robot is released as soon as
 no clearance is that tight, with the commands still on their way counted. A unicycle's
 command is along its heading, so the guard holds a guarded unicycle whatever it asks.
+
+A bridge that forwards each command as it arrives (``world.logic``) changes commands between
+the guard's ticks. So each tick the guard also says which robots *may be forwarded to*: those
+whose clearances pass the same test with the fastest command a robot can get (``run.max_speed``)
+on its way. Any command forwarded before the next tick is then one the guard has allowed for;
+the others wait for the tick and its judgement. Without a speed limit nothing is forwarded.
 """
 
 from __future__ import annotations
@@ -51,6 +57,8 @@ class Guard:
         self.high = None if arena is None else np.array(arena.high)
         n = scenario.n
         self.guarded = np.zeros(n, dtype=bool)
+        self.may_forward = np.zeros(n, dtype=bool)  # (forwarding: see the module docstring)
+        self._fastest = scenario.run.max_speed       # [m/s] (0: no limit)
         self._base = Base.of_wire(m, n, unicycle=self.unicycle)
         self._ticks = 0
         self._sent: deque[FloatArray] = deque(maxlen=max(1, math.ceil(self.delay / self.dt)))
@@ -59,11 +67,13 @@ class Guard:
     def of(cls, scenario: Scenario) -> Guard | None:
         return cls(scenario) if scenario.safety.guarded else None
 
-    def _reach(self, u: FloatArray) -> FloatArray:
-        """[m] each robot may still cover if commanded ``u`` now and zero from the next
-        tick: at the fastest it can be going by then, for τ, then braking."""
+    def _reach(self, u: FloatArray, floor: float = 0.0) -> FloatArray:
+        """[m] each robot may still cover if commanded ``u`` now (at least ``floor`` [m/s]
+        fast) and zero from the next tick: at the fastest it can be going by then, for τ,
+        then braking."""
         now = metrics.speeds(self._base.vel, self.kinematics)
         ask = np.max([metrics.speeds(c, self.kinematics) for c in (u, *self._sent)], axis=0)
+        ask = np.maximum(ask, floor)
         a = self.max_accel
         if a > 0.0:
             v = np.maximum(now, np.minimum(ask, now + a * self.delay))
@@ -72,12 +82,11 @@ class Guard:
             return np.asarray(v * self.delay + brake, dtype=np.float64)
         return np.asarray(np.maximum(now, ask) * self.delay, dtype=np.float64)
 
-    def step(self, q: FloatArray, u: FloatArray) -> tuple[FloatArray, BoolArray]:
-        """The commands u (N, 2) the robots at q (N, 2) are about to get, guarded: (u with
-        the guarded robots' approaching commands zeroed, which robots are guarded (N,))."""
+    def _tight(self, q: FloatArray, u: FloatArray,
+               reach: FloatArray) -> tuple[BoolArray, BoolArray]:
+        """(the robots with a clearance under margin/2 once ``reach`` is counted, those of
+        them whose command ``u`` closes in)."""
         n = len(q)
-        reach = self._reach(u)
-        out = np.array(u, dtype=np.float64)
         hold = np.zeros(n, dtype=bool)
         guarded = np.zeros(n, dtype=bool)
         look = 2.0 * self.radius + self.margin + 2.0 * float(reach.max(initial=0.0))
@@ -89,7 +98,7 @@ class Guard:
                 continue
             guarded[i] = True
             e = off / dist if dist > 0.0 else np.zeros(2)
-            if self.unicycle or float(out[i] @ e) > 0.0:
+            if self.unicycle or float(u[i] @ e) > 0.0:
                 hold[i] = True
         if self.low is not None and self.high is not None:
             for i in range(n):
@@ -99,10 +108,23 @@ class Guard:
                         if float(gap) - self.radius - reach[i] >= 0.5 * self.margin:
                             continue
                         guarded[i] = True
-                        if self.unicycle or sign * float(out[i, axis]) > 0.0:
+                        if self.unicycle or sign * float(u[i, axis]) > 0.0:
                             hold[i] = True
+        return guarded, hold
+
+    def step(self, q: FloatArray, u: FloatArray, *,
+             forwarding: bool = False) -> tuple[FloatArray, BoolArray]:
+        """The commands u (N, 2) the robots at q (N, 2) are about to get, guarded: (u with
+        the guarded robots' approaching commands zeroed, which robots are guarded (N,)).
+        ``forwarding``: also judge :attr:`may_forward` (see the module docstring)."""
+        out = np.array(u, dtype=np.float64)
+        guarded, hold = self._tight(q, out, self._reach(out))
         out[hold] = 0.0
         self.guarded = guarded
+        if forwarding and self._fastest > 0.0:
+            self.may_forward = ~self._tight(q, out, self._reach(out, self._fastest))[0]
+        else:
+            self.may_forward = np.zeros(len(q), dtype=bool)
         self._base.command(self._ticks * self.dt, out)
         self._ticks += 1
         self._base.segments(self._ticks * self.dt)

@@ -29,6 +29,14 @@ not lagging. The robots not fresh, gone or with a stale pose are stepped still; 
 commanding since the start, not fresh and with a fresh pose are *held* (the overload rule).
 Commands are taken whatever their tick: a resumed world's ticks go back.
 
+Forwarding (realtime, ``forward``: a bridge to real robots): a command is also sent to its
+robot the moment it arrives (a :class:`Forward`), under the tick's own rules: only for a live
+robot with a fresh pose, once started and before the final tick's zero, and only if it answers
+odometry at most ``max_lag`` ticks old (of no tick ahead). The tick still applies every
+robot's command (the holds, the watchdog). Every decision carries a sequence number, a Step
+the one of the last arrival it has seen, so the shell sends a robot only decisions newer
+than the last one it sent: a Step decided before a command arrived never overwrites it.
+
 Overload: every tick's live robot-ticks, held robots, lagging commands and late ticks are
 counted for the run, and per window of a second; a window whose held share exceeds
 ``OVERLOAD_SHARE`` (the report's bound) gets a warning. RunOver judges the last window.
@@ -44,9 +52,9 @@ from swarm import msgs
 from swarm.trajectory import OVERLOAD_SHARE
 
 __all__ = ["MAX_LAG_TICKS", "SLIP_S", "Behind", "CmdArrived", "CommandsFresh", "Event",
-           "Observed", "Output", "Overloaded", "Poll", "PoseFresh", "PoseStale", "Present",
-           "RobotBack", "RobotLost", "RobotToken", "RunOver", "SendOdom", "Sent", "Start",
-           "Step", "Stepped", "TickDue", "WatchdogStopping", "World"]
+           "Forward", "Observed", "Output", "Overloaded", "Poll", "PoseFresh", "PoseStale",
+           "Present", "RobotBack", "RobotLost", "RobotToken", "RunOver", "SendOdom", "Sent",
+           "Start", "Step", "Stepped", "TickDue", "WatchdogStopping", "World"]
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -150,6 +158,16 @@ class Step(msgspec.Struct, frozen=True, gc=False):
     held: BoolArray
     late: float
     filtered: BoolArray
+    seq: int = 0
+
+
+class Forward(msgspec.Struct, frozen=True, gc=False):
+    """Realtime, forwarding: send robot ``i`` its command ``u`` (2,) now; ``seq``: this
+    decision's number (see the module docstring)."""
+
+    i: int
+    u: FloatArray
+    seq: int
 
 
 class SendOdom(msgspec.Struct, frozen=True, gc=False):
@@ -219,7 +237,7 @@ class Overloaded(msgspec.Struct, frozen=True, gc=False):
     tick: int
 
 
-Output = (Step | SendOdom | RobotLost | RobotBack | PoseStale | PoseFresh | Behind
+Output = (Step | Forward | SendOdom | RobotLost | RobotBack | PoseStale | PoseFresh | Behind
           | WatchdogStopping | CommandsFresh | Overloaded)
 
 
@@ -235,12 +253,16 @@ class World:
         retransmit_s: lockstep: resend odom_k to robots silent this long [s].
         tick: the first tick (a resumed world's).
         now: when it is built [s, monotonic] (the first overload window's start).
+        forward: realtime: forward each command as it arrives (see the module docstring).
     """
 
     def __init__(self, n: int, ticks: int, dt: float, mode: str, *, unicycle: bool = False,
                  cmd_timeout_s: float | None = None, max_lag: int = MAX_LAG_TICKS,
-                 retransmit_s: float = 0.25, tick: int = 0, now: float = 0.0) -> None:
+                 retransmit_s: float = 0.25, tick: int = 0, now: float = 0.0,
+                 forward: bool = False) -> None:
         self.n, self.ticks, self.dt, self.mode, self._unicycle = n, ticks, dt, mode, unicycle
+        self.forward = forward and mode == "realtime"
+        self.seq = 0                               # decisions taken (commands arrived)
         self.cmd_timeout = cmd_timeout_s if cmd_timeout_s is not None else 5 * dt
         self.max_lag, self.retransmit = max_lag, retransmit_s
         self.tick = tick
@@ -323,6 +345,13 @@ class World:
         # single integrator: (vx, vy) world frame; unicycle: (v, ω) body frame
         self.u[i] = (c.vx, c.wz) if self._unicycle else (c.vx, c.vy)
         self.sat[i], self.filtered[i] = c.saturated, c.filtered
+        self.seq += 1
+        if self.forward:
+            lag = self.tick - c.tick
+            if (self.started and self.tick < self.ticks and self.alive[i]
+                    and self.pose_fresh[i] and 0 <= lag <= self.max_lag):
+                return [Forward(i, self.u[i].copy(), self.seq)]
+            return []
         return self._try_step()
 
     def _on_token(self, ev: RobotToken) -> list[Output]:
@@ -370,7 +399,7 @@ class World:
         self.busy = True
         return [Step(self.tick, self.tick == self.ticks, still, self.u.copy(), self.sat.copy(),
                      self.alive.copy(), ~self.pose_fresh, self.held.copy(), self.late,
-                     self.filtered.copy())]
+                     self.filtered.copy(), self.seq)]
 
     def _stepped(self, ev: Stepped) -> list[Output]:
         self.tick += 1

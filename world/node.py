@@ -21,6 +21,17 @@ pose the plant reports stale), let the plant advance where it steps, then publis
 that cannot step (real robots) runs in realtime only. Every robot is commanded zero when the
 run ends and at close.
 
+Forwarding (realtime, a plant that ``forwards``: the bridge unless ``--forward tick``): a
+command also goes to its robot the moment it arrives, so a robot acts on it without waiting
+up to a period for the next tick. The command's callback only hands the machine's
+:class:`world.logic.Forward` to a sender thread (a publish there would hold up every later
+sample behind it); the sender sends each robot its latest one unless a newer decision went
+out or the guard watches that robot. The tick then resends only the robots whose command
+changed (the watchdog's zeros, the holds, the guard's) or was last sent ``KEEPALIVE_S`` ago
+(a base's command timeout stops a robot whose command is not repeated). ``_plant_lock``
+orders the sender and the tick: the newest decision wins, and nothing is sent after the last
+zero (``_halted``).
+
 Overload (realtime): a command is applied only if it was computed from odometry at most
 ``max_lag`` ticks old (a command carries the tick of the odometry it answers). On a machine
 that cannot keep up, agents answer late, from poses the robots have left: such a command is
@@ -85,6 +96,7 @@ from world.logic import (
     CmdArrived,
     CommandsFresh,
     Event,
+    Forward,
     Observed,
     Output,
     Overloaded,
@@ -109,8 +121,8 @@ from world.plant import Plant, SimPlant
 from world.sensing import SpatialGrid
 from world.state import StateWriter, WorldState, snapshot
 
-__all__ = ["BRIDGE_MIN_LAG_S", "INLINE_BURST_MAX", "MAX_LAG_TICKS", "RESUME_WAIT_S", "SLIP_S",
-           "BarrierTimeout", "WorldNode"]
+__all__ = ["BRIDGE_MIN_LAG_S", "INLINE_BURST_MAX", "KEEPALIVE_S", "MAX_LAG_TICKS",
+           "RESUME_WAIT_S", "SLIP_S", "BarrierTimeout", "WorldNode"]
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +130,11 @@ log = logging.getLogger(__name__)
 # the bridge's own p99 command -> pose round trip, so that real robots' normal latency does not
 # hold them (BENCHMARKS.md, "Bridge to ROS 2"; FAULTS.md, "Why the overload rule's defaults")
 BRIDGE_MIN_LAG_S = 0.1
+# [s] forwarding: a tick resends a robot's unchanged command once it was last sent this long
+# ago. A base's command timeout (ROS 2 diff_drive_controller's cmd_vel_timeout: 0.5 s by
+# default; the rehearsal robots' --cmd-timeout 0.5 s) zeroes a command not repeated, so a
+# steady command (a saturated one, a robot at rest) must go on arriving well within it
+KEEPALIVE_S = 0.1
 RESUME_WAIT_S = 5.0   # [s] a resumed world waits at most this long for its subscribers
 # [bytes] lockstep: a tick whose odometry and truth took more than this is stepped on the
 # loop's thread. The command callback runs on a zenoh worker that also sends
@@ -183,11 +200,32 @@ class WorldNode:
         max_lag = (max_lag_ticks if max_lag_ticks is not None
                    else MAX_LAG_TICKS if plant.steps
                    else max(MAX_LAG_TICKS, math.ceil(BRIDGE_MIN_LAG_S / self._dt - 1e-9)))
+        self._forwards = mode == "realtime" and plant.forwards
         self.world = World(n, scenario.run.ticks, self._dt, mode,
                            unicycle=scenario.kinematics == "unicycle",
                            cmd_timeout_s=cmd_timeout_s, max_lag=max_lag,
                            retransmit_s=retransmit_s,
-                           tick=resume.tick if resume is not None else 0, now=time.monotonic())
+                           tick=resume.tick if resume is not None else 0, now=time.monotonic(),
+                           forward=self._forwards)
+        # forwarding: the plant's commands, the newest decision first (world.logic): what
+        # each robot was last sent and the number of that decision, under _plant_lock
+        self._plant_lock = threading.Lock()
+        self._sent_u = np.zeros((n, 2))
+        self._sent_seq = np.zeros(n, dtype=np.int64)
+        self._sent_at = np.full(n, -math.inf)      # [s, monotonic] when each was last sent
+        self._halted = False                       # every robot commanded zero for good
+        self.forwarded = 0                         # commands sent on arrival
+        # forwarding: the latest Forward of each robot not yet sent, for the sender thread
+        # (a command's callback only hands it over: a publish there, releasing and taking
+        # the GIL back once per command, would hold up every later sample behind it)
+        self._outbox: dict[int, Forward] = {}
+        self._outbox_ready = threading.Condition()
+        self._sender: threading.Thread | None = None
+        if self._forwards:
+            self._sender = threading.Thread(target=self._send_forwards, name="forward",
+                                            daemon=True)
+            self._sender.start()
+        self._link_sent = False
         seen = plant.observe()
         self.q, self.theta = seen.q, seen.theta
         self._history: deque[tuple[int, bytes]] = deque(
@@ -297,6 +335,8 @@ class WorldNode:
                 todo.extend(self._step(out))
             elif isinstance(out, SendOdom):
                 todo.extend(self._send_odom(out))
+            elif isinstance(out, Forward):
+                self._forward(out)
             else:
                 self._log(out)
 
@@ -527,7 +567,11 @@ class WorldNode:
         wall = time.monotonic() - t0
         log.info("world: %d ticks in %.2f s (%.0f ticks/s)", self.tick, wall,
                  self.tick / wall if wall > 0 else 0.0)
-        self._plant.stop_all()                     # the run is over: every robot to zero
+        self._halt()                               # the run is over: every robot to zero
+        self._send_link()
+        if self._forwards:
+            log.info("world: %d commands forwarded to the robots as they arrived",
+                     self.forwarded)
         if self.mode == "realtime":
             self._feed(RunOver(time.monotonic()), on_loop=True)
             log.info("world: the watchdog stopped a robot %d times, %d of them for one tick",
@@ -590,28 +634,73 @@ class WorldNode:
         with self._lock:
             return self.world.handle(Sent(time.monotonic()))
 
+    def _forward(self, out: Forward) -> None:
+        """A command to send to its robot as it arrives (any thread): to the sender."""
+        with self._outbox_ready:
+            self._outbox[out.i] = out
+            self._outbox_ready.notify()
+
+    def _send_forwards(self) -> None:
+        """The sender thread: each robot's latest command handed over, unless a newer
+        decision went out, or the guard watches the robot (its commands then wait for the
+        tick); until every robot is commanded zero for good."""
+        while True:
+            with self._outbox_ready:
+                while not self._outbox and not self._halted:
+                    self._outbox_ready.wait()
+                todo, self._outbox = list(self._outbox.values()), {}
+            with self._plant_lock:
+                if self._halted:
+                    return
+                for out in todo:
+                    if out.seq <= self._sent_seq[out.i] or (
+                            self._guard is not None and not self._guard.may_forward[out.i]):
+                        continue
+                    self._plant.forward(out.i, out.u)
+                    self._sent_u[out.i], self._sent_seq[out.i] = out.u, out.seq
+                    self._sent_at[out.i] = time.monotonic()
+                    self.forwarded += 1
+
     def _step(self, out: Step) -> list[Output]:
         """Publish truth_k and, unless final, apply the commands and let the plant advance
         one period, then observe (token's); then Stepped back to the machine."""
         self._burst = 0
-        u, guarded = out.u, None
-        if self._guard is not None and not out.final:   # the last line: before anything
-            u, guarded = self._guard.step(self.q, out.u)
-            self._log_guard(out.tick, guarded)
-        truth = codec.encode(codec.truth(out.tick, out.tick * self._dt, self.q, self.theta,
-                                         u, out.saturated, out.alive, final=out.final,
-                                         stale=out.stale, held=out.held, late=out.late,
-                                         filtered=out.filtered, guarded=guarded))
+        with self._plant_lock:                     # (forwarding: the newest decision wins)
+            u, guarded = out.u, None
+            if self._forwards:
+                newer = self._sent_seq > out.seq
+                if newer.any():
+                    u = u.copy()
+                    u[newer] = self._sent_u[newer]
+            if self._guard is not None and not out.final:   # the last line: before anything
+                u, guarded = self._guard.step(self.q, u, forwarding=self._forwards)
+                self._log_guard(out.tick, guarded)
+            truth = codec.encode(codec.truth(out.tick, out.tick * self._dt, self.q,
+                                             self.theta, u, out.saturated, out.alive,
+                                             final=out.final, stale=out.stale, held=out.held,
+                                             late=out.late, filtered=out.filtered,
+                                             guarded=guarded))
+            # the robots first: the truth's put may block (BLOCK) while the router is congested
+            if out.final:
+                self._halted = True                # (the sender ends at _halt)
+                self._plant.stop_all()
+                self._send_link()                  # before the final truth: in the report
+            elif self._forwards:                   # the robots whose command changed, and
+                now = time.monotonic()             # any not sent one for KEEPALIVE_S
+                resend = ((u != self._sent_u).any(axis=1)
+                          | (now - self._sent_at >= KEEPALIVE_S))
+                self._plant.apply(u, resend)
+                self._sent_at[resend] = now
+            else:
+                self._plant.apply(u)
+                if self._plant.steps:
+                    self._plant.advance(self._dt)
+            if self._forwards:
+                self._sent_u = np.array(u)
+                self._sent_seq = np.maximum(self._sent_seq, out.seq)
         with self._lock:
             self._history.append((out.tick, truth))
         self._burst += len(truth)
-        # the robots first: the truth's put may block (BLOCK) while the router is congested
-        if out.final:
-            self._plant.stop_all()
-        else:
-            self._plant.apply(u)
-            if self._plant.steps:
-                self._plant.advance(self._dt)
         self._truth_pub.put(truth)                 # outside the lock: put may block
         with self._lock:
             self._published = (out.tick, self.q, self.theta)   # observing makes new arrays
@@ -635,6 +724,27 @@ class WorldNode:
                      tick)
         self._guarded_ids = now
 
+    def _send_link(self) -> None:
+        """The plant's link measures to the observer, once (a bridge's; a simulator has
+        none)."""
+        if self._link_sent:
+            return
+        self._link_sent = True
+        link = self._plant.link_report()
+        if link is not None:
+            with self._lock:
+                self._stats.poll(force=True, link=link)
+
+    def _halt(self) -> None:
+        """Every robot to zero, and no command forwarded after it (the sender ends)."""
+        with self._plant_lock:
+            self._halted = True
+            self._plant.stop_all()
+        with self._outbox_ready:
+            self._outbox_ready.notify()
+        if self._sender is not None and self._sender is not threading.current_thread():
+            self._sender.join(timeout=2.0)
+
     def _state(self) -> WorldState:
         """The state to persist (on the state writer's thread): that of the last truth
         published, not the one integrated since, so a resumed world publishes that tick
@@ -646,7 +756,7 @@ class WorldNode:
     def close(self) -> None:
         try:
             try:
-                self._plant.stop_all()             # on every way out, before anything else
+                self._halt()                       # on every way out, before anything else
             finally:
                 self._plant.close()
         finally:

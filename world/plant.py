@@ -47,6 +47,8 @@ class Plant(Protocol):
 
     #: :meth:`advance` integrates one period on demand: lockstep is possible.
     steps: bool
+    #: realtime: :meth:`forward` sends a command the moment it arrives (a bridge).
+    forwards: bool
 
     def observe(self) -> Observation: ...
 
@@ -54,9 +56,15 @@ class Plant(Protocol):
         """Robots that have not reported a pose yet (the start barrier waits for them)."""
         ...
 
-    def apply(self, u: FloatArray) -> None:
+    def apply(self, u: FloatArray, only: BoolArray | None = None) -> None:
         """Command robot i with ``u[i]`` (N, 2) until the next call (the shell has already
-        zeroed the robots it holds)."""
+        zeroed the robots it holds); ``only``: a plant that ``forwards`` need send no other
+        robot (the others were sent theirs already)."""
+        ...
+
+    def forward(self, i: int, u: FloatArray) -> None:
+        """Command robot i with ``u`` (2,) now, until the next command (``forwards`` only;
+        the shell has checked the rules of the tick)."""
         ...
 
     def advance(self, dt: float) -> None:
@@ -65,6 +73,12 @@ class Plant(Protocol):
 
     def stop_all(self) -> None:
         """Command every robot to zero, now."""
+        ...
+
+    def link_report(self) -> dict[str, float] | None:
+        """What the plant measured of its link to the robots, for the report's ``link``
+        (``world.link.LinkStats.wire``); None: a simulator, nothing between it and its
+        robots."""
         ...
 
     def close(self) -> None: ...
@@ -82,6 +96,7 @@ class SimPlant:
     """
 
     steps = True
+    forwards = False
 
     def __init__(self, q: FloatArray, theta: FloatArray, *, unicycle: bool, max_speed: float,
                  max_turn_rate: float, model: RobotModel | None = None) -> None:
@@ -114,10 +129,13 @@ class SimPlant:
     def missing(self) -> list[int]:
         return []
 
-    def apply(self, u: FloatArray) -> None:
+    def apply(self, u: FloatArray, only: BoolArray | None = None) -> None:
         self._u = np.array(u, dtype=np.float64)
         if self._base is not None:
             self._base.command(self._now(), self._u)
+
+    def forward(self, i: int, u: FloatArray) -> None:
+        raise NotImplementedError("the simulator applies commands at its ticks")
 
     def advance(self, dt: float) -> None:
         if self._base is None:
@@ -142,6 +160,9 @@ class SimPlant:
         self._u = np.zeros_like(self._u)
         if self._base is not None:                 # the bases brake within their limits
             self._base.command(self._now(), self._u)
+
+    def link_report(self) -> dict[str, float] | None:
+        return None
 
     def close(self) -> None:
         pass

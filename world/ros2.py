@@ -51,7 +51,7 @@ from swarm.control import clamp, saturate, wrap
 from swarm.scenario import Scenario
 from world import cdr
 from world.link import LinkStats
-from world.plant import FloatArray, Observation
+from world.plant import BoolArray, FloatArray, Observation
 
 if TYPE_CHECKING:
     from world.bridge import BridgeOptions
@@ -206,6 +206,13 @@ def incompatible_qos_logger(what: str, name: str) -> Callable[[Any], None]:
     return on_event
 
 
+def world_of(twist: tuple[float, float, float], theta: float) -> tuple[float, float]:
+    """A body-frame twist's linear velocity in the world frame [m/s]."""
+    lx, ly, _ = twist
+    c, s = math.cos(theta), math.sin(theta)
+    return lx * c - ly * s, lx * s + ly * c
+
+
 class Ros2Plant:
     """The robots of ``scenario`` on ROS 2 (see the module docstring); realtime only.
 
@@ -217,6 +224,7 @@ class Ros2Plant:
 
     def __init__(self, scenario: Scenario, options: BridgeOptions) -> None:
         self.options = options
+        self.forwards = options.forward == "arrival"
         n = self.n = scenario.n
         self._unicycle = scenario.kinematics == "unicycle"
         self._max_speed, self._max_turn_rate = scenario.run.max_speed, scenario.run.max_turn_rate
@@ -229,11 +237,12 @@ class Ros2Plant:
         self._poses = np.zeros(n, dtype=np.int64)
         self.commands_sent = 0
         self.commands_withheld = 0                 # dry run
+        self._withheld = [(0.0, 0.0, 0.0)] * n     # dry run: each robot's last twist
         self.bad_poses = 0
         self._last_dry_log = 0.0
         self._reported: set[str] = set()
         self._unnamed: dict[str, int] = {}
-        self._link = LinkStats(n)                  # pose periods and ages (world.link)
+        self._link = LinkStats(n)                  # the link's delays (world.link)
         self._link_logged = -math.inf
         self._ros = RosContext()
         try:
@@ -281,10 +290,16 @@ class Ros2Plant:
         now = time.monotonic()
         with self._lock:
             due = self._link.ready() and now - self._link_logged >= LINK_LOG_S
-            line = self._link.line() if due else ""
-        if due:
+            link = self._link.frozen() if due else None
+        if link is not None:                       # (a fit per robot: off the executor)
             self._link_logged = now
-            log.info("bridge: %s", line)
+            threading.Thread(target=lambda: log.info("bridge: %s", link.line()),
+                             name="link", daemon=True).start()
+
+    def link_report(self) -> dict[str, float]:
+        with self._lock:
+            link = self._link.frozen()
+        return link.wire()
 
     # ---- poses (the executor's thread) ----------------------------------------------------
     def _on_pose_of(self, i: int) -> Callable[[bytes], None]:
@@ -310,7 +325,7 @@ class Ros2Plant:
                 self._theta[i] = tw
                 self._at[i] = arrived
                 self._poses[i] += 1
-                self._link.pose(i, arrived, wall, cdr.stamp_of(raw))
+                self._link.pose(i, arrived, wall, cdr.stamp_of(raw), (xw, yw))
             if first:
                 self._check_frame(i, (x, y, yaw), (xw, yw, tw))
         return on_pose
@@ -381,28 +396,52 @@ class Ros2Plant:
         with self._lock:
             return [int(i) for i in np.flatnonzero(self._poses == 0)]
 
-    def apply(self, u: FloatArray) -> None:
-        """Each robot's command; zero for a robot whose pose is stale now (the shell holds it
-        too, from its last observation, up to a tick earlier)."""
+    def forward(self, i: int, u: FloatArray) -> None:
+        """Robot i's command as it arrived, under apply's rules (zero for a stale pose; the
+        clamps; the dry run). A failure is logged, not raised: the tick sends again."""
+        with self._lock:
+            theta = float(self._theta[i])
+            fresh = bool(time.monotonic() - self._at[i] <= self.options.pose_timeout_s)
+        twist = (twist_of((float(u[0]), float(u[1])), theta, unicycle=self._unicycle,
+                          max_speed=self._max_speed, max_turn_rate=self._max_turn_rate)
+                 if fresh else (0.0, 0.0, 0.0))
+        try:
+            self._send(i, *twist)
+        except Exception as exc:
+            log.error("bridge: publishing robot %d's command failed: %s", i, exc)
+            return
+        self._dry_log()
+        with self._lock:
+            self._link.command(i, time.monotonic(), *world_of(twist, theta))
+
+    def apply(self, u: FloatArray, only: BoolArray | None = None) -> None:
+        """Each robot's command (of the ``only`` robots: the others have theirs); zero for a
+        robot whose pose is stale now (the shell holds it too, from its last observation,
+        up to a tick earlier)."""
         with self._lock:
             theta = self._theta.copy()
             fresh = self._fresh().tolist()
         rows = u.tolist()
-        twists = []
-        for i in range(self.n):
+        ids = range(self.n) if only is None else np.flatnonzero(only).tolist()
+        twists: dict[int, tuple[float, float, float]] = {}
+        for i in ids:
             if not fresh[i]:
-                twists.append((0.0, 0.0, 0.0))
+                twists[i] = (0.0, 0.0, 0.0)
             else:
-                twists.append(twist_of((rows[i][0], rows[i][1]), float(theta[i]),
-                                       unicycle=self._unicycle, max_speed=self._max_speed,
-                                       max_turn_rate=self._max_turn_rate))
+                twists[i] = twist_of((rows[i][0], rows[i][1]), float(theta[i]),
+                                     unicycle=self._unicycle, max_speed=self._max_speed,
+                                     max_turn_rate=self._max_turn_rate)
         self._send_all(twists)
-        self._dry_log(twists)
+        now = time.monotonic()
+        with self._lock:
+            for i, twist in twists.items():
+                self._link.command(i, now, *world_of(twist, float(theta[i])))
+        self._dry_log()
 
-    def _send_all(self, twists: list[tuple[float, float, float]]) -> None:
-        """Every robot its twist; one robot's failure does not keep the others from theirs."""
+    def _send_all(self, twists: dict[int, tuple[float, float, float]]) -> None:
+        """Each robot its twist; one robot's failure does not keep the others from theirs."""
         failed: list[tuple[int, Exception]] = []
-        for i, (lx, ly, az) in enumerate(twists):
+        for i, (lx, ly, az) in twists.items():
             try:
                 self._send(i, lx, ly, az)
             except Exception as exc:
@@ -415,6 +454,7 @@ class Ros2Plant:
     def _send(self, i: int, lx: float, ly: float, az: float) -> None:
         if self.options.dry_run:
             self.commands_withheld += 1
+            self._withheld[i] = (lx, ly, az)
             return
         if self.options.cmd_type == "twist":
             self._pubs[i].publish(cdr.twist(lx, ly, az))
@@ -423,21 +463,22 @@ class Ros2Plant:
                                                     ly, az))
         self.commands_sent += 1
 
-    def _dry_log(self, twists: list[tuple[float, float, float]]) -> None:
+    def _dry_log(self) -> None:
+        """The dry run's line, once a second: every robot's last twist, as it would go."""
         now = time.monotonic()
         if not self.options.dry_run or now - self._last_dry_log < 1.0:
             return
         self._last_dry_log = now
         log.info("bridge: dry run, not published (linear.x, linear.y, angular.z): %s",
                  "; ".join(f"robot {i} ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f})"
-                           for i, t in enumerate(twists)))
+                           for i, t in enumerate(self._withheld)))
 
     def stop_all(self) -> None:
         """Zero to every robot (published synchronously: it has left when this returns)."""
         if self.options.dry_run:
             log.info("bridge: dry run: would command every robot to zero")
             return
-        self._send_all([(0.0, 0.0, 0.0)] * self.n)
+        self._send_all(dict.fromkeys(range(self.n), (0.0, 0.0, 0.0)))
         log.info("bridge: every robot commanded zero")
 
     def close(self) -> None:
@@ -451,7 +492,8 @@ class Ros2Plant:
             log.info("bridge: %d commands published, %d withheld by the dry run, %d poses "
                      "dropped", self.commands_sent, self.commands_withheld, self.bad_poses)
             with self._lock:
-                log.info("bridge: at the end, %s", self._link.line())
+                link = self._link.frozen()
+            log.info("bridge: at the end, %s", link.line())
             if unacked:                            # sent all the same (synchronously)
                 log.info("bridge: the last zero command not yet acknowledged after %g s by "
                          "robots %s (gone, or acknowledging on DDS's heartbeat)", ZERO_ACK_S,
