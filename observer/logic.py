@@ -27,7 +27,7 @@ held tick to rerun in one batch. Stop ends the run: the last batch, then Finish.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, assert_never
 
 import msgspec
 
@@ -193,32 +193,36 @@ class Observer:
         self._top = -1                             # the highest tick held
 
     def handle(self, event: Event) -> list[Output]:
-        """Take one event; returns what to do, in order."""
-        if isinstance(event, TruthArrived):
-            return self._on_truth(event)
-        if isinstance(event, StatsArrived):
-            self.remote[event.who] = dict(event.dropped)
-            if event.who == "world/0" and event.link is not None:
-                self.link = event.link
-            return [] if event.replay else [Record(Kind.STATS, event.payload)]
-        if isinstance(event, GoalArrived):
-            return self._on_goal(event)
-        if isinstance(event, Timer):
-            return self._ask(event.now, force=False)
-        if isinstance(event, Quiet):
-            return self._flush(event.now)
-        if isinstance(event, LastCall):
-            return [] if self.final is None else self._ask(event.now, force=True)
-        if isinstance(event, ResumeMark):
-            self.resumes += 1
-            return []
-        if isinstance(event, ReplayDone):
-            self.resumes += 1
-            self._unlogged = [self.rows[k] for k in sorted(self.rows)
-                              if k % self.log_every == 0 or self.rows[k].final]
-            return [*self._flush(event.at), Note("resumed", max(self.rows, default=-1),
-                                                 len(self.rows))]
-        return self._stop(event.now)
+        """Take one event; returns what to do, in order. An event of no known type raises."""
+        match event:
+            case TruthArrived():
+                return self._on_truth(event)
+            case StatsArrived():
+                self.remote[event.who] = dict(event.dropped)
+                if event.who == "world/0" and event.link is not None:
+                    self.link = event.link
+                return [] if event.replay else [Record(Kind.STATS, event.payload)]
+            case GoalArrived():
+                return self._on_goal(event)
+            case Timer():
+                return self._ask(event.now, force=False)
+            case Quiet():
+                return self._flush(event.now)
+            case LastCall():
+                return [] if self.final is None else self._ask(event.now, force=True)
+            case ResumeMark():
+                self.resumes += 1
+                return []
+            case ReplayDone():
+                self.resumes += 1
+                self._unlogged = [self.rows[k] for k in sorted(self.rows)
+                                  if k % self.log_every == 0 or self.rows[k].final]
+                return [*self._flush(event.at), Note("resumed", max(self.rows, default=-1),
+                                                     len(self.rows))]
+            case Stop():
+                return self._stop(event.now)
+            case _:
+                assert_never(event)
 
     def missing(self) -> list[Gap]:
         """Ranges [a, b] of ticks not held, below the last one held."""

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, assert_never
 
 import msgspec
 import numpy as np
@@ -160,19 +160,24 @@ class Member:
         self.ticks_done = 0
 
     def handle(self, event: Event) -> list[Output]:
-        """Take one event; returns what to send, in order."""
-        if isinstance(event, PoseArrived):
-            return self._on_pose(event)
-        if isinstance(event, OdomArrived):
-            if self.mode == "realtime":
-                self.odom, self._odom_at = event.odom, event.at
-                return []
-            return self._on_odom(event)
-        if isinstance(event, NeighbourToken):
-            return self._on_token(event)
-        if isinstance(event, TickDue):
-            return self._realtime_tick(event.now) if self.mode == "realtime" else []
-        return self._on_scan(event)
+        """Take one event; returns what to send, in order. An event of no known type
+        raises."""
+        match event:
+            case PoseArrived():
+                return self._on_pose(event)
+            case OdomArrived():
+                if self.mode == "realtime":
+                    self.odom, self._odom_at = event.odom, event.at
+                    return []
+                return self._on_odom(event)
+            case NeighbourToken():
+                return self._on_token(event)
+            case TickDue():
+                return self._realtime_tick(event.now) if self.mode == "realtime" else []
+            case ScanReady():
+                return self._on_scan(event)
+            case _:
+                assert_never(event)
 
     def scan_odom(self, tick: int) -> msgs.Odom | None:
         """The odometry whose scan :class:`NeedScan` asked for, if the tick still wants it

@@ -315,3 +315,10 @@ def test_realtime_query_path_asks_and_completes_on_the_scan() -> None:
     [cmd] = cmds(m.handle(ScanReady(4, None)))     # blind: stand still
     assert (cmd.tick, cmd.vx, cmd.vy) == (4, 0.0, 0.0)
     assert m.ticks_done == 2
+
+
+def test_an_event_of_no_known_type_raises() -> None:
+    """handle is exhaustive: an event it does not know is a bug, never taken as a scan."""
+    member, _ = _member()
+    with pytest.raises(AssertionError):
+        member.handle(object())                    # type: ignore[arg-type]

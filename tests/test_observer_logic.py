@@ -320,3 +320,9 @@ def test_a_replay_of_a_finished_run_is_complete() -> None:
     assert obs.final is not None
     assert obs.handle(LastCall(1.0)) == []
     assert _finish(obs).complete
+
+
+def test_an_event_of_no_known_type_raises() -> None:
+    """handle is exhaustive: an event it does not know is a bug, never taken as a Stop."""
+    with pytest.raises(AssertionError):
+        Observer(_scenario(), now=0.0).handle(object())   # type: ignore[arg-type]

@@ -491,3 +491,9 @@ def test_realtime_robot_lost_and_back_waits_for_a_new_command() -> None:
     w.handle(_cmd(0, w.tick, at=w.due))
     step, _ = _tick(w)
     assert not step.still.any()
+
+
+def test_an_event_of_no_known_type_raises() -> None:
+    """handle is exhaustive: an event it does not know is a bug, never taken as another."""
+    with pytest.raises(AssertionError):
+        World(2, 2, DT, "realtime").handle(object())   # type: ignore[arg-type]

@@ -44,6 +44,8 @@ counted for the run, and per window of a second; a window whose held share excee
 
 from __future__ import annotations
 
+from typing import assert_never
+
 import msgspec
 import numpy as np
 import numpy.typing as npt
@@ -52,9 +54,10 @@ from swarm import msgs
 from swarm.trajectory import OVERLOAD_SHARE
 
 __all__ = ["MAX_LAG_TICKS", "SLIP_S", "Behind", "CmdArrived", "CommandsFresh", "Event",
-           "Forward", "Observed", "Output", "Overloaded", "Poll", "PoseFresh", "PoseStale",
-           "Present", "RobotBack", "RobotLost", "RobotToken", "RunOver", "SendOdom", "Sent",
-           "Start", "Step", "Stepped", "TickDue", "WatchdogStopping", "World"]
+           "Forward", "Notice", "Observed", "Output", "Overloaded", "Poll", "PoseFresh",
+           "PoseStale", "Present", "RobotBack", "RobotLost", "RobotToken", "RunOver",
+           "SendOdom", "Sent", "Start", "Step", "Stepped", "TickDue", "WatchdogStopping",
+           "World"]
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -237,8 +240,10 @@ class Overloaded(msgspec.Struct, frozen=True, gc=False):
     tick: int
 
 
-Output = (Step | Forward | SendOdom | RobotLost | RobotBack | PoseStale | PoseFresh | Behind
-          | WatchdogStopping | CommandsFresh | Overloaded)
+# the outputs that are a log line for the shell
+Notice = (RobotLost | RobotBack | PoseStale | PoseFresh | Behind | WatchdogStopping
+          | CommandsFresh | Overloaded)
+Output = Step | Forward | SendOdom | Notice
 
 
 class World:
@@ -305,32 +310,36 @@ class World:
         return self._t0 + self.tick * self.dt
 
     def handle(self, event: Event) -> list[Output]:
-        """Take one event; returns what to do, in order."""
-        if isinstance(event, CmdArrived):
-            return self._on_cmd(event)
-        if isinstance(event, RobotToken):
-            return self._on_token(event)
-        if isinstance(event, Present):
-            self.alive[list(event.robots)] = True
-            self._waiting = None
-            return []
-        if isinstance(event, Observed):
-            return self._observed(event.fresh, event.wall)
-        if isinstance(event, Start):
-            self.started = True
-            self._t0 = event.now - self.tick * self.dt
-            return self._send(retransmit=False)
-        if isinstance(event, Sent):
-            self._sent_at = event.now
-            self.busy = False
-            return self._try_step()
-        if isinstance(event, Stepped):
-            return self._stepped(event)
-        if isinstance(event, Poll):
-            return self._poll(event.now)
-        if isinstance(event, TickDue):
-            return self._realtime_tick(event.now, event.wall)
-        return self._judge_window(event.now) if self.mode == "realtime" else []
+        """Take one event; returns what to do, in order. An event of no known type raises."""
+        match event:
+            case CmdArrived():
+                return self._on_cmd(event)
+            case RobotToken():
+                return self._on_token(event)
+            case Present():
+                self.alive[list(event.robots)] = True
+                self._waiting = None
+                return []
+            case Observed():
+                return self._observed(event.fresh, event.wall)
+            case Start():
+                self.started = True
+                self._t0 = event.now - self.tick * self.dt
+                return self._send(retransmit=False)
+            case Sent():
+                self._sent_at = event.now
+                self.busy = False
+                return self._try_step()
+            case Stepped():
+                return self._stepped(event)
+            case Poll():
+                return self._poll(event.now)
+            case TickDue():
+                return self._realtime_tick(event.now, event.wall)
+            case RunOver():
+                return self._judge_window(event.now) if self.mode == "realtime" else []
+            case _:
+                assert_never(event)
 
     # ---- both modes ---------------------------------------------------------------------------
     def _on_cmd(self, ev: CmdArrived) -> list[Output]:
