@@ -33,7 +33,7 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, assert_never, cast
 
 import numpy as np
 import zenoh
@@ -161,12 +161,9 @@ class ObserverNode:
         keeps nothing of them, so they need not cross to the main thread."""
         def handler(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            try:
-                codec.decode(sample.payload.to_bytes(), kind,
-                             agent_id=keys.member_of(self._ns, key, self.scenario.n))
-            except Rejected as exc:
-                with self._lock:
-                    self.drops.drop(exc, key)
+            self.drops.or_count(self._lock, key, lambda: codec.decode(
+                sample.payload.to_bytes(), kind,
+                agent_id=keys.member_of(self._ns, key, self.scenario.n)))
         return direct(handler)
 
     def request_stop(self) -> None:
@@ -177,12 +174,7 @@ class ObserverNode:
                 replayed: float | None = None) -> None:
         """A sample of ``kind`` (or, ``replayed``, a journal frame of that wall time) into
         the machine; a malformed one is dropped and counted."""
-        try:
-            event = self._event(kind, key, payload, replayed)
-        except Rejected as exc:
-            with self._lock:
-                self.drops.drop(exc, key)
-            return
+        event = self.drops.or_count(self._lock, key, self._event, kind, key, payload, replayed)
         if event is not None:
             self._feed(event)
 
@@ -227,25 +219,29 @@ class ObserverNode:
         return finish
 
     def _do(self, out: Output) -> None:
-        if isinstance(out, Record):
-            self._journal.append(out.kind, out.payload)
-        elif isinstance(out, LogTicks):
-            self._log_ticks(out.rows)
-        elif isinstance(out, LogGoal):
-            self._recorder.log_goal(out.x, out.y, out.epsilon)
-        elif isinstance(out, AskHistory):
-            self._ask_history(out.gaps)
-        elif isinstance(out, Note):
-            if out.what == "went_back":
+        match out:
+            case Record():
+                self._journal.append(out.kind, out.payload)
+            case LogTicks():
+                self._log_ticks(out.rows)
+            case LogGoal():
+                self._recorder.log_goal(out.x, out.y, out.epsilon)
+            case AskHistory():
+                self._ask_history(out.gaps)
+            case Note(what="went_back"):
                 log.warning("observer: the world went back to tick %d (restarted from its "
                             "state?); %d later ticks superseded", out.tick, out.count)
-            else:
+            case Note():
                 self._recorder.event(f"observer resumed with {out.count} ticks from its "
                                      "journal", "WARN")
                 log.warning("observer: resumed from %s: %d ticks (last %s), %d goals, "
                             "restart %d", self._journal.path, out.count,
                             out.tick if out.count else None, len(self.logic.goals),
                             self.logic.resumes)
+            case Finish():
+                raise AssertionError("a Finish is the caller's (_feed)")
+            case _:
+                assert_never(out)
 
     def _log_ticks(self, rows: tuple[msgs.Truth, ...]) -> None:
         """Send ticks to rerun as one batch of columns (cheaper than a call per tick:

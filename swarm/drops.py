@@ -5,10 +5,15 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
+from typing import Any, ParamSpec, TypeVar
 
 from swarm.errors import Rejected
 
 __all__ = ["DropCounter"]
+
+T = TypeVar("T")
+P = ParamSpec("P")
 
 
 class DropCounter:
@@ -37,6 +42,18 @@ class DropCounter:
             self._last_log[exc.reason] = now
             self._log.warning("%s: dropped message on %s (%s; %d %s so far)", self.who, key,
                               exc, self.counts[exc.reason], exc.reason)
+
+    def or_count(self, lock: AbstractContextManager[Any], key: str,
+                 decode: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T | None:
+        """``decode(*args, **kwargs)``; if it raises Rejected, the message is dropped and
+        counted (under ``lock``, the shell's) as from ``key``, and None is returned. The one
+        way a shell takes what arrives: a malformed message is never a crash."""
+        try:
+            return decode(*args, **kwargs)
+        except Rejected as exc:
+            with lock:
+                self.drop(exc, key)
+            return None
 
     @property
     def total(self) -> int:

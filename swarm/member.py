@@ -31,14 +31,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Literal
+from typing import Literal, assert_never
 
 import zenoh
 
 from swarm import codec, control, keys, msgs
 from swarm.bus import Inbox, StatsReporter, direct, stream_congestion, undeclare_all
 from swarm.drops import DropCounter
-from swarm.errors import Rejected
 from swarm.lifecycle import ParentWatch
 from swarm.member_logic import (
     Event,
@@ -183,14 +182,17 @@ class MemberNode:
         whose scan it asked for."""
         scans = []
         for out in outputs:
-            if isinstance(out, SendPose):
-                self._pose_pub.put(codec.encode(out.pose))
-            elif isinstance(out, SendCmd):
-                self._cmd_pub.put(codec.encode(out.cmd))
-            elif isinstance(out, NeedScan):
-                scans.append(out.tick)
-            else:
-                self._log(out)
+            match out:
+                case SendPose():
+                    self._pose_pub.put(codec.encode(out.pose))
+                case SendCmd():
+                    self._cmd_pub.put(codec.encode(out.cmd))
+                case NeedScan():
+                    scans.append(out.tick)
+                case Note():
+                    self._log(out)
+                case _:
+                    assert_never(out)
         return scans
 
     def _log(self, note: Note) -> None:
@@ -234,22 +236,19 @@ class MemberNode:
         self._take_pose(key, sample.payload.to_bytes(), on_loop=False)
 
     def _take_pose(self, key: str, payload: bytes, *, on_loop: bool) -> None:
-        try:
+        def decode() -> PoseArrived:
             j = keys.agent_id_of(self._ns, key)
-            pose = codec.decode(payload, msgs.Pose, agent_id=j)
-        except Rejected as exc:
-            with self._lock:
-                self.drops.drop(exc, key)
-            return
-        self._feed(PoseArrived(j, pose, time.monotonic()), on_loop=on_loop)
+            return PoseArrived(j, codec.decode(payload, msgs.Pose, agent_id=j), time.monotonic())
+
+        event = self.drops.or_count(self._lock, key, decode)
+        if event is not None:
+            self._feed(event, on_loop=on_loop)
 
     def _on_odom_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        try:
-            odom = codec.decode(sample.payload.to_bytes(), msgs.Odom, agent_id=self.agent_id)
-        except Rejected as exc:
-            with self._lock:
-                self.drops.drop(exc, key)
+        odom = self.drops.or_count(self._lock, key, codec.decode, sample.payload.to_bytes(),
+                                   msgs.Odom, agent_id=self.agent_id)
+        if odom is None:
             return
         if self._fast_path(odom):
             self._feed(OdomArrived(odom, time.monotonic()), on_loop=False)
@@ -296,7 +295,7 @@ class MemberNode:
         if kind == "pose":
             self._take_pose(key, payload, on_loop=True)
             return
-        try:
+        def take() -> None:
             if kind == "odom":
                 odom = codec.decode(payload, msgs.Odom, agent_id=self.agent_id)
                 self._feed(OdomArrived(odom, time.monotonic()), on_loop=True)
@@ -306,9 +305,8 @@ class MemberNode:
             elif kind != "stop":
                 with self._lock:
                     self.handle_extra(kind, key, payload)
-        except Rejected as exc:
-            with self._lock:
-                self.drops.drop(exc, key)
+
+        self.drops.or_count(self._lock, key, take)
 
     def _scan(self, odom: msgs.Odom) -> control.Rows | None:
         """This tick's offsets (S, 2) as rows: from the odometry if carried, else a sense
@@ -318,14 +316,12 @@ class MemberNode:
         if odom.scan is not None:
             return codec.offset_rows(odom.scan)
         for reply in self._querier.get(parameters=f"tick={odom.tick}"):
-            if reply.ok is None:
+            ok = reply.ok
+            if ok is None:
                 continue
-            try:
-                scan = codec.decode(reply.ok.payload.to_bytes(), msgs.Scan,
-                                    agent_id=self.agent_id)
-            except Rejected as exc:
-                with self._lock:
-                    self.drops.drop(exc, str(reply.ok.key_expr))
+            scan = self.drops.or_count(self._lock, str(ok.key_expr), codec.decode,
+                                       ok.payload.to_bytes(), msgs.Scan, agent_id=self.agent_id)
+            if scan is None:
                 continue
             if self.mode == "lockstep" and scan.tick != odom.tick:
                 continue

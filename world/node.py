@@ -76,7 +76,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Literal
+from typing import Literal, assert_never
 
 import numpy as np
 import numpy.typing as npt
@@ -85,7 +85,7 @@ import zenoh
 from swarm import codec, keys, msgs
 from swarm.bus import Inbox, StatsReporter, direct, matching, stream_congestion, undeclare_all
 from swarm.drops import DropCounter
-from swarm.errors import Rejected, UsageError
+from swarm.errors import UsageError
 from swarm.lifecycle import ParentWatch
 from swarm.scenario import Scenario
 from world.guard import Guard
@@ -97,6 +97,7 @@ from world.logic import (
     CommandsFresh,
     Event,
     Forward,
+    Notice,
     Observed,
     Output,
     Overloaded,
@@ -325,65 +326,73 @@ class WorldNode:
         todo = deque(outputs)
         while todo:
             out = todo.popleft()
-            if isinstance(out, Step):
-                if self.mode == "lockstep" and self.stop_event.is_set():
-                    return                         # stopping: the token stays out
-                if not on_loop and self._burst > self._inline_burst_max:
-                    self._handed = out             # too much to queue on zenoh's thread
-                    self._events.put("advance")
-                    return
-                todo.extend(self._step(out))
-            elif isinstance(out, SendOdom):
-                todo.extend(self._send_odom(out))
-            elif isinstance(out, Forward):
-                self._forward(out)
-            else:
-                self._log(out)
+            match out:
+                case Step():
+                    if self.mode == "lockstep" and self.stop_event.is_set():
+                        return                     # stopping: the token stays out
+                    if not on_loop and self._burst > self._inline_burst_max:
+                        self._handed = out         # too much to queue on zenoh's thread
+                        self._events.put("advance")
+                        return
+                    todo.extend(self._step(out))
+                case SendOdom():
+                    todo.extend(self._send_odom(out))
+                case Forward():
+                    self._forward(out)
+                case (RobotLost() | RobotBack() | PoseStale() | PoseFresh() | Behind()
+                      | WatchdogStopping() | CommandsFresh() | Overloaded()):
+                    self._log(out)
+                case _:
+                    assert_never(out)
 
-    def _log(self, out: Output) -> None:
-        if isinstance(out, RobotLost):
-            log.warning("world: robot %d lost its token at tick %d; holding it (wall %.6f)",
-                        out.i, out.tick, out.wall)
-        elif isinstance(out, RobotBack):
-            log.warning("world: robot %d is back at tick %d after %.2f s; its odometry "
-                        "resumes (wall %.6f)", out.i, out.tick, out.after_s, out.wall)
-        elif isinstance(out, PoseStale):
-            log.warning("world: robot %d's pose is stale at tick %d; holding it (commanded "
-                        "zero) at its last pose (%.3f, %.3f) (wall %.6f)", out.i, out.tick,
-                        self.q[out.i, 0], self.q[out.i, 1], out.wall)
-        elif isinstance(out, PoseFresh):
-            log.warning("world: robot %d's pose is fresh again at tick %d after %.2f s "
-                        "(wall %.6f)", out.i, out.tick, out.after_s, out.wall)
-        elif isinstance(out, Behind):
-            log.warning("world: %.2f s behind the clock at tick %d; %s", out.late, out.tick,
-                        "going on from now" if self._plant.steps else
-                        "the robots ran on their last commands meanwhile (up to their own "
-                        "command timeout)")
-        elif isinstance(out, WatchdogStopping):
-            log.warning("world: watchdog stopping %s (> %.3f s; %d brief stop(s) before)",
-                        ", ".join(f"robot {i} (command {age:.3f} s old at wall {wall:.6f})"
-                                  for i, age, wall in out.robots),
-                        self.world.cmd_timeout, out.brief)
-        elif isinstance(out, CommandsFresh):
-            log.info("world: commands fresh again: %s (wall %.6f)", ", ".join(
-                f"robot {i} after {after:.3f} s" for i, after in out.robots), out.wall)
-        elif isinstance(out, Overloaded):
-            log.warning("world: overloaded: robots held for a late command on %.1f %% of "
-                        "robot-ticks over the last %.1f s (tick %d)", 100.0 * out.share,
-                        out.span_s, out.tick)
+    def _log(self, out: Notice) -> None:
+        match out:
+            case RobotLost():
+                log.warning("world: robot %d lost its token at tick %d; holding it (wall "
+                            "%.6f)", out.i, out.tick, out.wall)
+            case RobotBack():
+                log.warning("world: robot %d is back at tick %d after %.2f s; its odometry "
+                            "resumes (wall %.6f)", out.i, out.tick, out.after_s, out.wall)
+            case PoseStale():
+                log.warning("world: robot %d's pose is stale at tick %d; holding it "
+                            "(commanded zero) at its last pose (%.3f, %.3f) (wall %.6f)",
+                            out.i, out.tick, self.q[out.i, 0], self.q[out.i, 1], out.wall)
+            case PoseFresh():
+                log.warning("world: robot %d's pose is fresh again at tick %d after %.2f s "
+                            "(wall %.6f)", out.i, out.tick, out.after_s, out.wall)
+            case Behind():
+                log.warning("world: %.2f s behind the clock at tick %d; %s", out.late,
+                            out.tick, "going on from now" if self._plant.steps else
+                            "the robots ran on their last commands meanwhile (up to their own "
+                            "command timeout)")
+            case WatchdogStopping():
+                log.warning("world: watchdog stopping %s (> %.3f s; %d brief stop(s) before)",
+                            ", ".join(f"robot {i} (command {age:.3f} s old at wall {wall:.6f})"
+                                      for i, age, wall in out.robots),
+                            self.world.cmd_timeout, out.brief)
+            case CommandsFresh():
+                log.info("world: commands fresh again: %s (wall %.6f)", ", ".join(
+                    f"robot {i} after {after:.3f} s" for i, after in out.robots), out.wall)
+            case Overloaded():
+                log.warning("world: overloaded: robots held for a late command on %.1f %% of "
+                            "robot-ticks over the last %.1f s (tick %d)", 100.0 * out.share,
+                            out.span_s, out.tick)
+            case _:
+                assert_never(out)
 
     # ---- zenoh callbacks: decode, then feed or hand to the loop ---------------------------
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         """Decode a command and feed it; the one that completes a lockstep tick steps it."""
         key = str(sample.key_expr)
-        try:
+
+        def decode() -> CmdArrived:
             i = keys.member_of(self._ns, key, self.n)
             c = codec.decode(sample.payload.to_bytes(), msgs.Cmd, agent_id=i)
-        except Rejected as exc:
-            with self._lock:
-                self.drops.drop(exc, key)
-            return
-        self._feed(CmdArrived(i, c, time.monotonic()), on_loop=False)
+            return CmdArrived(i, c, time.monotonic())
+
+        event = self.drops.or_count(self._lock, key, decode)
+        if event is not None:
+            self._feed(event, on_loop=False)
 
     def _on_robot_token(self, sample: zenoh.Sample) -> None:
         """A robot's token came or went: the robot is held (or free) from this moment, on
@@ -398,8 +407,7 @@ class WorldNode:
             return
         with self._lock:
             outputs = self.world.handle(RobotToken(i, up, time.time()))
-        for out in outputs:
-            self._log(out)
+        self._do(outputs, on_loop=False)           # (its log lines)
         if not up and self.mode == "lockstep":
             self._events.put("robot")
 
@@ -412,11 +420,8 @@ class WorldNode:
         for query in self._sense:                  # ends when the queryable is undeclared
             with query:                            # no reply to a bad query: counted
                 key = str(query.key_expr)
-                try:
-                    i = keys.member_of(self._ns, key, self.n)
-                except Rejected as exc:
-                    with self._lock:
-                        self.drops.drop(exc, key)
+                i = self.drops.or_count(self._lock, key, keys.member_of, self._ns, key, self.n)
+                if i is None:
                     continue
                 with self._lock:
                     grid, tick = self._grid, self._grid_tick
@@ -468,12 +473,10 @@ class WorldNode:
         if kind == "robot":                        # lockstep: a token gone, no longer waited for
             self._feed(Poll(time.monotonic()), on_loop=True)
             return
-        try:
-            if kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
+        if kind == "control":
+            control = self.drops.or_count(self._lock, key, codec.decode, payload, msgs.Control)
+            if control is not None and control.command == "stop":
                 self.stop_event.set()
-        except Rejected as exc:
-            with self._lock:
-                self.drops.drop(exc, key)
 
     # ---- the run --------------------------------------------------------------------------
     def wait_resumed(self, timeout_s: float = RESUME_WAIT_S) -> None:
