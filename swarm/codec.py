@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import operator
+import re
 import typing
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
@@ -46,12 +47,11 @@ INT_MAX = 2**63 - 1
 _ENCODER = msgspec.msgpack.Encoder()
 _DECODERS: dict[type[Any], msgspec.msgpack.Decoder[Any]] = {}
 
-# Fields whose values are lists of floats, per message type.
-_FLOAT_LISTS = {
-    msgs.Truth: ("q", "theta", "u"),
-    msgs.Scan: ("offsets",),
-    msgs.Odom: ("scan",),
-}
+# The field types whose values are checked one by one, as read off each message's type hints
+# (:class:`_Plan`): a new field of one of these types is checked without anything added here.
+_FLOAT_LIST = (list[float], list[float] | None)
+_INT_DICT = (dict[str, int], dict[str, int] | None)
+_FLOAT_DICT = (dict[str, float], dict[str, float] | None)
 
 
 def encode(msg: msgspec.Struct) -> bytes:
@@ -67,16 +67,36 @@ def _decoder(kind: type[M]) -> msgspec.msgpack.Decoder[M]:
 
 
 class _Plan:
-    """What :func:`_check_values` reads of one message type: its int and float fields (msgspec
-    has already checked every field's type) and its float lists."""
+    """What :func:`_check_values` reads of one message type, from its type hints (msgspec has
+    already checked every field's type): its int and float fields, its float lists, and its
+    dicts of ints (counts) and of floats (measures)."""
 
     def __init__(self, kind: type[msgspec.Struct]) -> None:
         hints = typing.get_type_hints(kind)
         names = kind.__struct_fields__[1:]         # after schema (checked as the version)
         self.ints = _getter(tuple(n for n in names if hints[n] is int))
         self.floats = _getter(tuple(n for n in names if hints[n] is float))
-        self.lists = _FLOAT_LISTS.get(kind, ())
-        self.exact = kind is msgs.Stats            # its dicts: the full check only
+        self.lists = tuple(n for n in names if hints[n] in _FLOAT_LIST)
+        self.int_dicts = tuple(n for n in names if hints[n] in _INT_DICT)
+        self.float_dicts = tuple(n for n in names if hints[n] in _FLOAT_DICT)
+        self.exact = bool(self.int_dicts or self.float_dicts)   # the full check only
+        seen = {n for n in names if hints[n] in (int, float)}
+        seen |= {*self.lists, *self.int_dicts, *self.float_dicts}
+        missed = [n for n in names if n not in seen and re.search(r"\b(int|float)\b",
+                                                                     str(hints[n]))]
+        if missed:                                 # a number this codec would not check
+            raise TypeError(f"codec: {kind.__name__}.{', '.join(missed)}: no check for this "
+                            f"field type; add one to swarm/codec.py")
+
+
+_PLANS: dict[type[Any], _Plan] = {}
+
+
+def _plan(kind: type[msgspec.Struct]) -> _Plan:
+    plan = _PLANS.get(kind)
+    if plan is None:
+        plan = _PLANS[kind] = _Plan(kind)
+    return plan
 
 
 def _getter(names: tuple[str, ...]) -> Callable[[Any], tuple[Any, ...]] | None:
@@ -87,16 +107,11 @@ def _getter(names: tuple[str, ...]) -> Callable[[Any], tuple[Any, ...]] | None:
     return operator.attrgetter(*names)
 
 
-_PLANS: dict[type[Any], _Plan] = {}
-
-
 def _values_ok(msg: msgspec.Struct) -> bool:
     """Every check of :func:`_check_values` passes, shown at C speed: a sum of floats is finite
     only if every term is (False can also mean an overflow of finite values: then the full
     check decides)."""
-    plan = _PLANS.get(type(msg))
-    if plan is None:
-        plan = _PLANS[type(msg)] = _Plan(type(msg))
+    plan = _plan(type(msg))
     if plan.exact:
         return False
     if plan.ints is not None:
@@ -121,15 +136,19 @@ def _check_values(msg: msgspec.Struct) -> None:
             raise Rejected("nonfinite", f"{type(msg).__name__}.{name} = {value}")
         if type(value) is int and not 0 <= value <= INT_MAX:    # bool is not int here
             raise Rejected("range", f"{type(msg).__name__}.{name} = {value}")
-    for name in _FLOAT_LISTS.get(type(msg), ()):
+    plan, kind = _plan(type(msg)), type(msg).__name__
+    for name in plan.lists:
         values = getattr(msg, name)
         if values is not None and not all(math.isfinite(v) for v in values):
-            raise Rejected("nonfinite", f"{type(msg).__name__}.{name} has a non-finite value")
-    if isinstance(msg, msgs.Stats):
-        if not all(0 <= c <= INT_MAX for c in msg.dropped.values()):
-            raise Rejected("range", "Stats.dropped has a count out of range")
-        if msg.link is not None and not all(math.isfinite(v) for v in msg.link.values()):
-            raise Rejected("nonfinite", "Stats.link has a non-finite value")
+            raise Rejected("nonfinite", f"{kind}.{name} has a non-finite value")
+    for name in plan.int_dicts:
+        counts = getattr(msg, name)
+        if counts is not None and not all(0 <= c <= INT_MAX for c in counts.values()):
+            raise Rejected("range", f"{kind}.{name} has a count out of range")
+    for name in plan.float_dicts:
+        measures = getattr(msg, name)
+        if measures is not None and not all(math.isfinite(v) for v in measures.values()):
+            raise Rejected("nonfinite", f"{kind}.{name} has a non-finite value")
 
 
 def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:

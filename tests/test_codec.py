@@ -242,3 +242,37 @@ def test_codec_old_odom_and_truth_without_appended_fields_decode() -> None:
 def test_codec_required_fields_still_required() -> None:
     # appending with defaults must not make the original fields optional
     assert _reason(msgspec.msgpack.encode(["cmd", S, 3, 10, 0.1, 0.2]), msgs.Cmd) == "decode"
+
+
+class _Later(msgspec.Struct, frozen=True, array_like=True, tag="later"):
+    """A message a later change might add: its numbers are checked with nothing added to
+    the codec."""
+
+    schema: int
+    path: list[float]
+    spread: dict[str, float]
+    counts: dict[str, int] | None = None
+
+
+class _Unchecked(msgspec.Struct, frozen=True, array_like=True, tag="unchecked"):
+    schema: int
+    rows: list[list[float]]
+
+
+@pytest.mark.parametrize(("later", "reason"), [
+    (_Later(msgs.SCHEMA, [0.0, math.nan], {}), "nonfinite"),
+    (_Later(msgs.SCHEMA, [], {"a": math.inf}), "nonfinite"),
+    (_Later(msgs.SCHEMA, [], {}, {"a": codec.INT_MAX + 1}), "range"),
+])
+def test_codec_checks_a_new_fields_numbers_from_its_type_hints(later: _Later,
+                                                               reason: str) -> None:
+    with pytest.raises(Rejected) as exc:
+        codec.decode(codec.encode(later), _Later)
+    assert exc.value.reason == reason
+    ok = _Later(msgs.SCHEMA, [1.0, 2.0], {"a": 0.5}, {"b": 3})
+    assert codec.decode(codec.encode(ok), _Later) == ok
+
+
+def test_codec_refuses_a_number_field_it_has_no_check_for() -> None:
+    with pytest.raises(TypeError, match=r"_Unchecked\.rows"):
+        codec.decode(codec.encode(_Unchecked(msgs.SCHEMA, [[1.0]])), _Unchecked)
