@@ -175,6 +175,7 @@ def write_figure(run_dir: Path, out: Path | None = None) -> Path:
 
     out = out if out is not None else run_dir / "figure.png"
     tmp = out.with_name(out.stem + ".tmp.png")
-    FigureCanvasAgg(fig).print_png(str(tmp))  # type: ignore[no-untyped-call]
+    canvas: Any = FigureCanvasAgg(fig)             # (print_png is untyped)
+    canvas.print_png(str(tmp))
     tmp.replace(out)
     return out

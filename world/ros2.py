@@ -18,6 +18,7 @@ store the latest pose; the world's loop observes, applies and stops.
 
 from __future__ import annotations
 
+import importlib
 import logging
 import math
 import threading
@@ -140,12 +141,12 @@ def make_executor(context: rclpy.Context, events: bool = True) -> Any:
     handled in C++), else the SingleThreadedExecutor, which walks every entity of the wait
     set in Python on each wake-up (BENCHMARKS.md, "What one ROS 2 message received costs")."""
     if events:
-        try:
-            from rclpy.experimental import EventsExecutor  # type: ignore[attr-defined]
-        except ImportError:
+        try:                                       # (untyped: not in rclpy's stubs)
+            events_executor: Any = importlib.import_module("rclpy.experimental").EventsExecutor
+        except (ImportError, AttributeError):
             pass
         else:
-            return EventsExecutor(context=context)
+            return events_executor(context=context)
     return SingleThreadedExecutor(context=context)
 
 
