@@ -1,12 +1,20 @@
-"""Shared test settings: deterministic hypothesis runs and a seeded RNG that prints its seed."""
+"""Shared test settings: deterministic hypothesis runs, a seeded RNG that prints its seed, and
+the fast tier (``pytest -m fast``): every test not marked integration, e2e, ros2, netns or
+heavy, which may open no zenoh session and start no process (a fast test that tries fails)."""
 
 from __future__ import annotations
 
+import os
+import subprocess
 import zlib
+from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 from hypothesis import HealthCheck, settings
+
+SLOW_MARKERS = {"integration", "e2e", "ros2", "netns", "heavy"}
 
 # Derandomized so every run tries the same examples; no example database on disk.
 settings.register_profile(
@@ -20,6 +28,31 @@ settings.register_profile(
 settings.load_profile("zswarm")
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if not SLOW_MARKERS & {m.name for m in item.iter_markers()}:
+            item.add_marker(pytest.mark.fast)
+
+
+@pytest.fixture(autouse=True)
+def _fast_tests_stay_in_process(request: pytest.FixtureRequest,
+                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fast test that opens a zenoh session or starts a process fails, naming what it did:
+    such a test belongs to the integration or e2e tier."""
+    if request.node.get_closest_marker("fast") is None:
+        return
+
+    def refuse(what: str) -> Any:
+        def refused(*args: Any, **kwargs: Any) -> Any:
+            raise AssertionError(f"a fast test {what}: mark it integration (zenoh in "
+                                 f"process) or e2e (processes)")
+        return refused
+
+    monkeypatch.setattr(zenoh, "open", refuse("opened a zenoh session"))
+    monkeypatch.setattr(subprocess.Popen, "_execute_child", refuse("started a process"))
+    monkeypatch.setattr(os, "fork", refuse("forked"))
+
+
 @pytest.fixture
 def rng(request: pytest.FixtureRequest) -> np.random.Generator:
     """A generator seeded from the test's name, so a failure reproduces; prints its seed."""
@@ -29,7 +62,6 @@ def rng(request: pytest.FixtureRequest) -> np.random.Generator:
 
 
 # ---- fixtures of the integration and end-to-end tests --------------------------------------
-import os  # noqa: E402
 
 # Whatever starts ROS 2 in a test keeps its DDS traffic on this machine (the bridge tests also
 # give each test a domain of its own).

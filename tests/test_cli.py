@@ -110,6 +110,7 @@ def _role(pid: int) -> str:
 
 @pytest.mark.parametrize("user_runtime", [None, "(rx: (worker_threads: 1))"],
                          ids=["default", "user's"])
+@pytest.mark.e2e
 def test_children_send_from_their_rx_workers_and_the_router_does_not(
         zswarm: Zswarm, tmp_path: Path, namespace: str, user_runtime: str | None) -> None:
     """swarm.bus.CLIENT_RUNTIME: each child's zenoh runs on its RX workers alone (no TX,
@@ -138,6 +139,7 @@ def test_children_send_from_their_rx_workers_and_the_router_does_not(
 
 
 @pytest.mark.parametrize("spawn", ["fork", "exec"])
+@pytest.mark.e2e
 def test_spawn_fork_forks_agents_from_one_server_and_exec_starts_interpreters(
         zswarm: Zswarm, tmp_path: Path, namespace: str, spawn: str) -> None:
     """--spawn fork (the default): the agents are children of one fork server (a child of

@@ -220,6 +220,7 @@ def test_env_file_defines_and_comments_every_variable() -> None:
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="no bash")
+@pytest.mark.e2e
 def test_env_file_sources_in_a_shell_to_the_same_values() -> None:
     """README: `set -a; . /etc/zswarm/zswarm.env; set +a` before the commands by hand."""
     script = f'set -a; . {shlex.quote(str(ENV_FILE))}; set +a; env -0'
@@ -304,6 +305,7 @@ def test_agent_unit_takes_its_id_from_the_instance() -> None:
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze")
+@pytest.mark.e2e
 def test_systemd_analyze_verify_finds_nothing(tmp_path: Path) -> None:
     for name in UNITS:
         shutil.copy(DEPLOY / name, tmp_path / name)

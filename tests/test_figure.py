@@ -86,6 +86,7 @@ def test_the_figure_draws_the_reports_numbers(fig2_run: tuple[Path, str]) -> Non
         assert len(seg) <= figure.MAX_POINTS + 1
 
 
+@pytest.mark.e2e
 def test_plot_writes_where_asked_and_unicycles_get_their_headings(
         zswarm: Zswarm, tmp_path: Path) -> None:
     out = tmp_path / "fig3"
@@ -102,6 +103,7 @@ def test_plot_writes_where_asked_and_unicycles_get_their_headings(
     assert arrows == [1, 2]                      # headings at the start; at start and end
 
 
+@pytest.mark.e2e
 def test_plot_refuses_a_folder_that_is_not_a_run(zswarm: Zswarm, tmp_path: Path) -> None:
     r = zswarm.run("plot", str(tmp_path))
     assert r.returncode == 2
@@ -110,6 +112,7 @@ def test_plot_refuses_a_folder_that_is_not_a_run(zswarm: Zswarm, tmp_path: Path)
     assert "trajectory.npz not found" in lines[0]
 
 
+@pytest.mark.e2e
 def test_without_matplotlib_a_run_says_how_to_get_the_figure(
         zswarm: Zswarm, tmp_path: Path) -> None:
     blocker = tmp_path / "blocked" / "matplotlib"           # an import of it fails
@@ -144,6 +147,7 @@ def test_the_recording_opens_on_the_figures_layout(fig2_run: tuple[Path, str]) -
                      "max speed [m/s]": "/metrics/max_speed"}
 
 
+@pytest.mark.e2e
 def test_a_run_dir_without_ticks_or_series_gets_a_one_line_reason(
         fig2_run: tuple[Path, str], tmp_path: Path, zswarm: Zswarm) -> None:
     src, _ = fig2_run

@@ -31,6 +31,8 @@ from world.ode import ARRIVAL, INSTALL_HINT, Flow, can_rest, integrate
 from world.sim import simulate
 from zswarm.cli import main
 
+pytestmark = pytest.mark.heavy   # in process, but seconds per test (Radau)
+
 GAP_PER_DT = 1.0          # [m/s]: the Euler gap's bound per unit dt (twice fig1's)
 ORDER_SLACK = 0.1         # doubling dt multiplies the single-integrator gap by 2 ± this
 RICHARDSON_SHARE = 0.01   # the extrapolated gap, as a share of the gap at dt (3x fig1's)

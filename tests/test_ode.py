@@ -36,6 +36,8 @@ from swarm.trajectory import Trajectory
 from world.ode import Flow
 from world.sim import simulate
 
+pytestmark = pytest.mark.heavy   # in process, but seconds per test (Radau)
+
 ODE12 = Path(__file__).resolve().parent / "data" / "ode12.toml"
 
 RTOL, ATOL = 1e-10, 1e-12        # Radau tolerances

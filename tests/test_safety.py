@@ -78,6 +78,7 @@ def _crowd(rng: np.random.Generator, n: int, radius: float, margin: float,
        true_share=st.sampled_from([0.0, 0.5, 1.0]), rush=st.booleans(),
        unicycle=st.booleans(), turn=st.sampled_from([0.0, 1.0, 4.0, 10.0]),
        turn_accel=st.sampled_from([0.0, 5.0]))
+@pytest.mark.heavy
 def test_no_two_bodies_ever_come_within_the_margin(
         seed: int, n: int, radius: float, margin: float, rate: float, latency: float,
         accel: float, dt: float, lag: int, speed: float, true_share: float,
@@ -135,6 +136,7 @@ def test_no_two_bodies_ever_come_within_the_margin(
     assert wall >= margin - ROUNDING, wall
 
 
+@pytest.mark.heavy
 def test_fig1_with_fat_bodies_rests_at_the_margin_with_the_filter() -> None:
     """Radius 0.25 on fig1: the law would rest at 0.39 m, closer than 2 radius; with the
     filter the swarm rests with every clearance at least the margin."""
@@ -223,6 +225,7 @@ def _guarded_run(q0: np.ndarray, model: RobotModel, margin: float, dt: float, st
        rate=st.sampled_from([0.0, 30.0]), latency=st.sampled_from([0.0, 0.04]),
        dt=st.sampled_from([0.01, 0.05]), radius=st.sampled_from([0.0, 0.15]),
        gap=st.floats(0.2, 2.0))
+@pytest.mark.heavy
 def test_the_guard_stops_two_robots_driven_into_each_other(
         speed: float, accel: float, rate: float, latency: float, dt: float, radius: float,
         gap: float) -> None:
@@ -254,6 +257,7 @@ def test_the_guard_stops_a_robot_at_a_wall_and_releases_it_when_it_turns_back() 
     assert not flags[-1, 0]                         # released once it went back
 
 
+@pytest.mark.heavy
 def test_the_guard_leaves_a_safe_swarm_alone() -> None:
     """fig1-bases: the barrier keeps every clearance at the margin or more, so the guard
     never acts, and the run is the filter's alone."""

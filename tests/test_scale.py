@@ -14,6 +14,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import pytest
 from support import ROOT
 
 from swarm import metrics
@@ -76,6 +77,7 @@ def run_measured(argv: list[str], log: Path, timeout_s: float) -> tuple[int, flo
     return proc.returncode, usage.ru_maxrss / 1024
 
 
+@pytest.mark.e2e
 def test_ten_thousand_agents_simulate_with_exact_metrics_in_linear_memory(
         tmp_path: Path) -> None:
     scenario, out = tmp_path / "scale.toml", tmp_path / "out"

@@ -387,6 +387,7 @@ def _place_apart_all_pairs(count: int, box: tuple[float, float], sep: float,
 
 
 @given(st.integers(2, 60), st.floats(0.5, 6.0), st.floats(0.05, 1.5), st.integers(0, 2**32))
+@pytest.mark.heavy
 def test_random_placement_on_a_grid_decides_as_all_pairs_did(count: int, half: float,
                                                             sep: float, seed: int) -> None:
     """The grid only skips points that are farther than sep: the same seed gives the same

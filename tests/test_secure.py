@@ -510,6 +510,7 @@ def _pem_public_key(pem: bytes, kind: str) -> bytes:
 
 
 @needs_openssl
+@pytest.mark.e2e
 def test_mtls_certificates_verify_and_the_ca_key_is_nowhere(tmp_path: Path) -> None:
     out = _generate(tmp_path, "tcp/192.168.1.10:7447", "ns", mtls=True, days=30)
     router = _doc(out / "router.json5")

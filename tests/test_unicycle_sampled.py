@@ -129,6 +129,7 @@ converged_speed = 0.1
 
 @settings(max_examples=12)
 @given(seed=st.integers(0, 2**32 - 1))
+@pytest.mark.heavy
 def test_random_unicycle_swarms_keep_v_within_the_bound_and_pass(seed: int) -> None:
     with tempfile.TemporaryDirectory(prefix="zswarm-unicycles-") as folder:
         sc = _random_unicycles(seed, Path(folder))
