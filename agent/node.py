@@ -1,9 +1,9 @@
-"""AgentNode: one robot's controller, law (5), on zenoh.
+"""AgentNode: one robot's controller, the scenario's law (``[law]``: law (5) by default), on
+zenoh.
 
-Owns: the law only. The member shell (declarations, threads) is
-:class:`swarm.member.MemberNode` and the protocol (odometry, neighbour poses, scan, lockstep
-and realtime ticks) :class:`swarm.member_logic.Member`; this adds
-u_i = −2 Σ_{j∈M_i} ρ_ij (q_i − q_j) − Σ_{j∈N_i} (q_i − q_j), which runs under the shell's lock.
+Owns: the choice of the law only (``swarm.laws.load``). The member shell (declarations,
+threads) is :class:`swarm.member.MemberNode` and the protocol (odometry, neighbour poses,
+scan, lockstep and realtime ticks) :class:`swarm.member_logic.Member`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Literal
 
 import zenoh
 
-from swarm import codec, control
+from swarm import laws
 from swarm.member import MemberNode
 from swarm.scenario import AgentConfig
 
@@ -33,8 +33,6 @@ class AgentNode(MemberNode):
     def __init__(self, config: AgentConfig, session: zenoh.Session,
                  mode: Literal["lockstep", "realtime"], *, stale_s: float = 0.5,
                  inline: bool = True) -> None:
-        super().__init__(config, session, mode, stale_s=stale_s, inline=inline)
-
-    def law(self, q_i: codec.FloatArray, neighbours: control.Rows,
-            offsets: control.Rows) -> codec.FloatArray:
-        return control.single_integrator(q_i, neighbours, offsets, self.potential)
+        law = laws.load(config.law, config.potential, None, config.source)
+        super().__init__(config, session, mode, law=law, uses_scan=law.uses_scan,
+                         stale_s=stale_s, inline=inline)

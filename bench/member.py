@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from swarm import codec, control, msgs
+from swarm import codec, control, laws, msgs
 from swarm.member_logic import Member, OdomArrived, PoseArrived
 from swarm.scenario import parse_scenario
 
@@ -29,6 +29,9 @@ CONFIG = parse_scenario({            # member 1 of a path 0-1-2: N_1 = (0, 2)
     "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4]]},
     "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
     "run": {"dt": 0.01, "duration": 1.0, "max_speed": 1.0}}).member(1)
+
+
+LAW = laws.load(CONFIG.law, CONFIG.potential, None)       # law (5), as an agent runs it
 
 
 def law(q_i: codec.FloatArray, nbrs: control.Rows, offsets: control.Rows) -> codec.FloatArray:
@@ -49,7 +52,7 @@ def main() -> int:
     nbr_q = [(0.0, 0.0), (1.5, -0.4)]
     machine, alone = [], []
     for _ in range(args.rounds):                    # interleaved: the host's speed drifts
-        m = Member(CONFIG, "lockstep", (0, 2), law)
+        m = Member(CONFIG, "lockstep", (0, 2), LAW)
         t = time.perf_counter()
         for k in range(k_end):
             m.handle(OdomArrived(odoms[k], 0.0))

@@ -17,9 +17,10 @@ from typing import Literal
 
 import zenoh
 
-from swarm import codec, control, keys, msgs
+from swarm import codec, keys, msgs
 from swarm.errors import ScenarioError
 from swarm.goals import GoalPlan, check_goal, leader_command
+from swarm.laws import Law, Me
 from swarm.member import MemberNode
 from swarm.scenario import Scenario
 
@@ -38,8 +39,9 @@ class LeaderNode(MemberNode):
             raise ScenarioError(f"{scenario.source}: no [leader] table")
         self.spec = scenario.leader
         self.plan = GoalPlan.from_leader(self.spec)
-        super().__init__(scenario.member(self.spec.agent_id), session, mode, neighbours=(),
-                         role="leader", uses_scan=self.spec.avoid, stale_s=stale_s)
+        super().__init__(scenario.member(self.spec.agent_id), session, mode,
+                         law=_GoalLaw(self), neighbours=(), role="leader",
+                         uses_scan=self.spec.avoid, stale_s=stale_s)
         log.info("leader %d: %s", self.agent_id,
                  "stationary" if self.plan.goal is None else
                  f"goals {self.plan.waypoints}, epsilon {self.plan.epsilon}")
@@ -59,11 +61,22 @@ class LeaderNode(MemberNode):
         log.info("leader %d: new goal (%g, %g), epsilon %g", self.agent_id, goal.x, goal.y,
                  goal.epsilon)
 
-    def law(self, q_i: codec.FloatArray, neighbours: control.Rows,
-            offsets: control.Rows) -> codec.FloatArray:
-        before = self.plan.index
-        u = leader_command(self.plan, q_i, offsets, self.potential, avoid=self.spec.avoid)
-        if self.plan.index != before:
-            log.info("leader %d: waypoint %d reached; heading for %s", self.agent_id, before,
-                     self.plan.waypoints[self.plan.index])
+
+
+class _GoalLaw(Law):
+    """Law (11) toward the leader's plan (with avoid, plus the repulsion of law (5))."""
+
+    name = "leader"
+
+    def __init__(self, leader: LeaderNode) -> None:
+        self.leader = leader
+
+    def command(self, me: Me) -> codec.FloatArray:
+        node = self.leader
+        before = node.plan.index
+        u = leader_command(node.plan, me.q, me._scan_rows, node.potential,
+                           avoid=node.spec.avoid)
+        if node.plan.index != before:
+            log.info("leader %d: waypoint %d reached; heading for %s", node.agent_id, before,
+                     node.plan.waypoints[node.plan.index])
         return u

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from swarm import graph, metrics
+from swarm import graph, laws, metrics
 from swarm.goals import GoalPlan
 from swarm.scenario import Scenario
 from swarm.trajectory import OVERLOAD_SHARE, Trajectory
@@ -221,6 +221,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         leader_info = _leader_checks(scenario, traj, checks, comp_rows, goals or [])
     safety = (_safety_checks(scenario, traj, checks, dmin, members)
               if scenario.safety.filter != "off" or scenario.safety.guarded else {})
+    law = _law_checks(scenario, traj, checks)
     passed = complete and all(c["passed"] for c in checks.values())
     return {
         "scenario": scenario.name,
@@ -246,6 +247,7 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
         "link": link_of(link),
         **leader_info,
         **safety,
+        **law,
         "dropped": dropped or {},
         "dropped_total": int(sum(sum(d.values()) for d in (dropped or {}).values())),
     }
@@ -255,6 +257,36 @@ LEADER_FIXED_LIMIT = 1e-12  # [m]: a stationary leader's u is exactly 0
 # The paper's checks that judge the law's own equilibrium or its descent of V: a barrier that
 # changed commands makes a different loop, whose rest need not be the law's equilibrium.
 LAW_CHECKS = ("lyapunov_nonincreasing", "size_bound", "center_fixed", "aggregated")
+
+
+def _law_checks(scenario: Scenario, traj: Trajectory,
+                checks: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """A law other than the paper's (``[law]``): the paper's theorem checks are not its, so
+    they are dropped (and named), ``converged`` means at rest (the fastest live robot's
+    command at the end: the paper's residual f is not this law's), and the law's own checks
+    join the generic ones (their names prefixed ``law.``). The paper's law: nothing (``law``
+    stays absent)."""
+    law = laws.load(scenario.law, scenario.potential, scenario.n, scenario.source)
+    if law.paper:
+        return {}
+    live = traj.alive[-1] & ~traj.stale[-1]
+    speed_end = metrics.speeds(traj.u[-1], traj.kinematics)
+    rest = float(speed_end[live].max()) if live.any() else math.inf
+    if "converged" in checks and scenario.safety.filter == "off":   # (the filter's: at rest)
+        limit = scenario.checks.converged_speed
+        checks["converged"] = _check(rest <= limit, rest, limit,
+                                     measure="max commanded speed at the end (at rest)")
+    dropped = [name for name in LAW_CHECKS if checks.pop(name, None) is not None]
+    try:
+        for c in law.checks(traj):
+            checks[f"law.{c['name']}"] = _check(
+                bool(c["passed"]), float(c["value"]), float(c["limit"]),
+                **{k: v for k, v in c.items() if k not in ("name", "passed", "value", "limit")})
+    except Exception as exc:                       # a broken check fails, it is not lost
+        checks["law.checks"] = _check(False, 0.0, 0.0,
+                                      error=f"{type(exc).__name__}: {exc}")
+    return {"law": {"name": law.name, "paper": False, "not_judged": dropped,
+                    "why_not_judged": "Theorem 1's checks are the paper's law's"}}
 
 
 def _safety_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[str, Any]],

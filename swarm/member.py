@@ -38,9 +38,11 @@ import zenoh
 from swarm import codec, control, keys, msgs
 from swarm.bus import Inbox, StatsReporter, direct, stream_congestion, undeclare_all
 from swarm.drops import DropCounter
+from swarm.laws import Law
 from swarm.lifecycle import ParentWatch
 from swarm.member_logic import (
     Event,
+    LawFailed,
     Member,
     NeedScan,
     Neighbour,
@@ -68,6 +70,7 @@ class MemberNode:
 
     Args:
         config: this member's part of the scenario (id, N_i, potential, rates, kinematics).
+        law: its law (``swarm.laws``); it runs under the lock.
         session: an open zenoh session (owned by the caller).
         mode: ``lockstep`` or ``realtime``.
         neighbours: the ids whose poses this member's law uses (N_i for an agent; default
@@ -80,8 +83,9 @@ class MemberNode:
 
     def __init__(self, config: AgentConfig, session: zenoh.Session,
                  mode: Literal["lockstep", "realtime"], *,
-                 neighbours: tuple[int, ...] | None = None, role: keys.Role = "agent",
-                 uses_scan: bool = True, stale_s: float = 0.5, inline: bool = True) -> None:
+                 law: Law, neighbours: tuple[int, ...] | None = None,
+                 role: keys.Role = "agent", uses_scan: bool = True, stale_s: float = 0.5,
+                 inline: bool = True) -> None:
         agent_id = config.agent_id
         self.agent_id, self.mode, self._session = agent_id, mode, session
         self.role = role
@@ -91,8 +95,10 @@ class MemberNode:
         self._dt, self._stale_s, self._uses_scan = config.run.dt, stale_s, uses_scan
         self.inline = inline
         ns = self._ns = config.namespace
-        self.member = Member(config, mode, neighbours, self.law, uses_scan=uses_scan,
+        self.law = law
+        self.member = Member(config, mode, neighbours, law, uses_scan=uses_scan,
                              stale_s=stale_s)
+        self.status = 0                            # the process's: 3 once the law failed
         self.drops = DropCounter(f"{role} {agent_id}", log)
         self._events = Inbox()
         self._lock = threading.Lock()              # the thread rule: see the module docstring
@@ -126,13 +132,7 @@ class MemberNode:
             self._tokens.append(session.liveliness().declare_token(
                 keys.alive(ns, role, agent_id)))
 
-    # ---- what a member's law adds ---------------------------------------------------------
-    def law(self, q_i: codec.FloatArray, neighbours: control.Rows,
-            offsets: control.Rows) -> codec.FloatArray:
-        """u_i (2,) [m/s] before saturation, from own position, neighbour positions (M, 2)
-        and sensed offsets (S, 2) (rows: lists of (x, y), not arrays). Runs under the lock."""
-        raise NotImplementedError
-
+    # ---- what a member adds ---------------------------------------------------------------
     def subscribe(self, session: zenoh.Session) -> list[zenoh.Subscriber[None]]:
         """Extra subscriptions of a subclass (their events reach :meth:`handle_extra`)."""
         return []
@@ -191,6 +191,12 @@ class MemberNode:
                     scans.append(out.tick)
                 case Note():
                     self._log(out)
+                case LawFailed():
+                    log.error("%s %d: %s; commanding zero and stopping", self.role,
+                              self.agent_id, out.message)
+                    self.status = 3
+                    self.stop_event.set()
+                    self._events.put("stop")
                 case _:
                     assert_never(out)
         return scans
@@ -262,7 +268,7 @@ class MemberNode:
 
     # ---- the loop -------------------------------------------------------------------------
     def run(self, *, parent: ParentWatch | None = None) -> int:
-        """Serve until stopped; returns the exit status (0)."""
+        """Serve until stopped; returns the exit status (0; 3 if the law failed)."""
         next_tick = time.monotonic()
         while not self.stop_event.is_set():
             if parent is not None and parent.orphaned():
@@ -281,7 +287,7 @@ class MemberNode:
                 self._stats.poll()
         with self._lock:
             self._stats.poll(force=True)
-        return 0
+        return self.status
 
     def _handle(self, kind: str, key: str, payload: bytes) -> None:
         """One inbox event, on the loop's thread."""

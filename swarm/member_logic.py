@@ -4,8 +4,10 @@ Owns: the member's odometry in hand, its neighbours' last poses and flags, the l
 in hand and its last pose and command (for retransmits), and the realtime staleness flags.
 Touches: nothing else. No zenoh, no threads, no clock: :meth:`Member.handle` takes one typed
 event (time comes in it) and returns what to send, so every run of it is a pure function of
-the events (tests/test_member_logic.py). The law is a callable the shell passes in
-(``MemberNode.law``, overridden by agent and leader). Thread rule: whoever calls it holds
+the events (tests/test_member_logic.py). The law is a ``swarm.laws.Law`` the shell passes in
+(the scenario's for an agent, law (11) for the leader); a law that fails (raises, or gives
+anything but a finite command) makes the tick's command zero and a :class:`LawFailed`, and
+the member commands nothing after it. Thread rule: whoever calls it holds
 the shell's one lock (swarm/member.py; docs/architecture.md, "Member").
 
 Lockstep: odom_k → SendPose(pose_k) → wait for pose_k of every live neighbour → scan_k →
@@ -27,22 +29,19 @@ talking where its last pose says (README "Faults and stale data").
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal, assert_never
 
 import msgspec
 import numpy as np
 
-from swarm import codec, control, msgs
+from swarm import codec, control, laws, msgs
+from swarm.laws import Law, LawError
 from swarm.safety import Barrier
 from swarm.scenario import AgentConfig
 
-__all__ = ["Event", "Law", "Member", "NeedScan", "Neighbour", "NeighbourToken", "Note",
+__all__ = ["Event", "LawFailed", "Member", "NeedScan", "Neighbour", "NeighbourToken", "Note",
            "OdomArrived", "Output", "PoseArrived", "ScanReady", "SendCmd", "SendPose", "TickDue"]
-
-# u_i (2,) [m/s] before saturation from q_i, neighbour positions (M, 2), offsets (S, 2)
-Law = Callable[[codec.FloatArray, control.Rows, control.Rows], codec.FloatArray]
 
 
 # ---- events (what the shell feeds in) ---------------------------------------------------------
@@ -112,7 +111,15 @@ class Note(msgspec.Struct, frozen=True, gc=False):
     age: float = 0.0
 
 
-Output = SendPose | SendCmd | NeedScan | Note
+class LawFailed(msgspec.Struct, frozen=True, gc=False):
+    """The law failed (``laws.LawError``: one line naming the law, the agent and the tick):
+    the tick's command was zero, no other follows, and the member's process ends (status
+    3)."""
+
+    message: str
+
+
+Output = SendPose | SendCmd | NeedScan | Note | LawFailed
 
 
 @dataclass
@@ -130,7 +137,7 @@ class Member:
         config: this member's part of the scenario (id, rates, kinematics).
         mode: ``lockstep`` or ``realtime``.
         neighbours: the ids whose poses the law uses, in the law's order.
-        law: u_i before saturation (the shell's ``law``).
+        law: the member's law (``swarm.laws``).
         uses_scan: whether the law needs the range scan (else no NeedScan; the barrier
             filter, when ``config.safety`` has one, always does).
         stale_s: realtime: odometry or a neighbour pose older than this [s] is stale.
@@ -158,6 +165,7 @@ class Member:
         self._last_cmd: msgs.Cmd | None = None
         self._rt_odom: msgs.Odom | None = None   # realtime: the tick waiting for its scan
         self.ticks_done = 0
+        self.failed: str | None = None           # the law's failure: nothing is sent after
 
     def handle(self, event: Event) -> list[Output]:
         """Take one event; returns what to send, in order. An event of no known type
@@ -218,16 +226,25 @@ class Member:
             out.append(Note("back", ev.j))
         return out + self._try_lockstep()
 
-    def _command(self, odom: msgs.Odom, offsets: control.Rows) -> msgs.Cmd:
-        nbr_q = [(nb.pose.x, nb.pose.y) for nb in self.nbrs.values() if nb.pose is not None]
-        u, wz, saturated = control.robot_command(
-            self._law(np.array([odom.x, odom.y]), nbr_q, offsets if self._law_scan else []),
-            odom.theta, self._kinematics, self._max_speed, self._max_turn_rate, self._dt)
+    def _command(self, odom: msgs.Odom, offsets: control.Rows) -> list[Output]:
+        """The tick's command from the law, filtered; zero and LawFailed if the law fails."""
+        if self.failed is not None:
+            return []
+        me = laws.Me(self.agent_id, odom.tick, odom.time, self._dt, odom.x, odom.y,
+                     odom.theta, {j: (nb.pose.x, nb.pose.y) for j, nb in self.nbrs.items()
+                                  if nb.pose is not None},
+                     offsets if self._law_scan else [])
+        try:
+            u, wz, saturated = laws.robot_command(self._law, me, self._kinematics,
+                                                  self._max_speed, self._max_turn_rate)
+        except LawError as exc:
+            self.failed = str(exc)
+            return [self._stand_still(odom), LawFailed(self.failed)]
         filtered = False
         if self._barrier is not None:              # after the law, whichever it is
             u, filtered = self._barrier.command(odom.x, odom.y, offsets, u, odom.theta)
-        return codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz, saturated=saturated,
-                         filtered=filtered)
+        return [SendCmd(codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz,
+                                  saturated=saturated, filtered=filtered))]
 
     def _carried(self, odom: msgs.Odom) -> control.Rows | None:
         """The tick's offsets without a query ([] when the law needs none), else None."""
@@ -286,11 +303,13 @@ class Member:
         return self._lockstep_finish(odom, offsets)
 
     def _lockstep_finish(self, odom: msgs.Odom, offsets: control.Rows) -> list[Output]:
-        self._last_cmd = self._command(odom, offsets)
+        out = self._command(odom, offsets)
+        sent = [o.cmd for o in out if isinstance(o, SendCmd)]
+        self._last_cmd = sent[0] if sent else None
         self._pending = None
         self._done_tick = odom.tick
         self.ticks_done += 1
-        return [SendCmd(self._last_cmd)]
+        return out
 
     # ---- realtime -----------------------------------------------------------------------------
     def _realtime_tick(self, now: float) -> list[Output]:
@@ -317,7 +336,7 @@ class Member:
         if offsets is None or not all(nb.pose is not None or not nb.alive
                                       for nb in self.nbrs.values()):
             return [self._stand_still(odom)]
-        return [SendCmd(self._command(odom, offsets))]
+        return self._command(odom, offsets)
 
     def _watch_staleness(self, now: float) -> list[Output]:
         """Flag stale data, one Note per change (own odometry first)."""

@@ -26,8 +26,9 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
-from swarm import graph, pairs
+from swarm import graph, laws, pairs
 from swarm.errors import ScenarioError
+from swarm.laws import LawSpec
 from swarm.potentials import Potential
 
 __all__ = ["AgentConfig", "Arena", "Checks", "Leader", "RobotModel", "RunConfig", "Safety",
@@ -170,6 +171,7 @@ class Scenario(_Overrides):
     arena: Arena | None = None
     safety: Safety = field(default_factory=Safety)
     source: str = "<scenario>"
+    law: LawSpec = field(default_factory=LawSpec)
 
     @property
     def contact_distance(self) -> float:
@@ -193,7 +195,7 @@ class Scenario(_Overrides):
                            potential=self.potential, namespace=self.namespace,
                            kinematics=self.kinematics, run=self.run, robots=self.robots,
                            arena=self.arena, safety=self.safety,
-                           source=f"{self.source} (agent {agent_id})")
+                           source=f"{self.source} (agent {agent_id})", law=self.law)
 
 
 @dataclass(frozen=True)
@@ -212,6 +214,7 @@ class AgentConfig(_Overrides):
     arena: Arena | None = None
     safety: Safety = field(default_factory=Safety)
     source: str = "<agent config>"
+    law: LawSpec = field(default_factory=LawSpec)
 
     def to_toml(self) -> str:
         """The TOML that :func:`parse_agent_config` reads back to an equal config."""
@@ -229,6 +232,11 @@ class AgentConfig(_Overrides):
                       f"margin = {self.safety.margin!r}"]
             if self.safety.guard is not None:
                 extra.append(f"guard = {'true' if self.safety.guard else 'false'}")
+        if self.law != LawSpec():
+            extra += ["", "[law]", (f"module = {_toml_str(self.law.module)}"
+                                    if self.law.module is not None
+                                    else f"kind = {_toml_str(self.law.kind)}"),
+                      f"params = {_toml_value(self.law.params)}"]
         return "\n".join([
             f"# zswarm agent config: {self.source}",
             f"agent_id = {self.agent_id}",
@@ -244,6 +252,22 @@ class AgentConfig(_Overrides):
 
 def _toml_str(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _toml_value(v: Any) -> str:
+    """``v`` (what TOML parsed: tables, arrays, strings, numbers, booleans) as inline TOML."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v) if math.isfinite(v) else {math.inf: "inf", -math.inf: "-inf"}.get(v, "nan")
+    if isinstance(v, str):
+        return _toml_str(v)
+    if isinstance(v, Mapping):
+        return "{ " + ", ".join(f"{_toml_str(str(k))} = {_toml_value(x)}"
+                                for k, x in v.items()) + " }" if v else "{}"
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML for {type(v).__name__}")
 
 
 # Values of the schemas. msgspec takes an int for a float, never a bool for a number; it refuses
@@ -344,6 +368,12 @@ class _Graph(_Schema):
     centre: int | None = None                           # star: 0 if not given
 
 
+class _Law(_Schema):
+    kind: str | None = None                             # a built-in (laws.KINDS)
+    module: str | None = None                           # or a user's: a file or "pkg.mod"
+    params: dict[str, Any] = msgspec.field(default_factory=dict)
+
+
 class _ScenarioFile(_Schema):
     name: str
     agents: _Agents
@@ -358,6 +388,7 @@ class _ScenarioFile(_Schema):
     robots: _Robots = msgspec.field(default_factory=_Robots)
     arena: _Arena | None = None
     safety: _Safety = msgspec.field(default_factory=_Safety)
+    law: _Law = msgspec.field(default_factory=_Law)
 
 
 class _AgentFile(_Schema):
@@ -372,6 +403,7 @@ class _AgentFile(_Schema):
     robots: _Robots = msgspec.field(default_factory=_Robots)
     arena: _Arena | None = None
     safety: _Safety = msgspec.field(default_factory=_Safety)
+    law: _Law = msgspec.field(default_factory=_Law)
 
 
 def _convert(data: Any, schema: type[T], source: str, where: str = "") -> T:
@@ -624,7 +656,42 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
                     seed=f.seed, leader=leader, run=run, checks=checks, robots=robots,
                     arena=arena,
                     safety=_safety(f.safety, robots, potential, source),
-                    source=source)
+                    source=source, law=_law(f.law, potential, n, source))
+
+
+_MODULE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*\Z")
+
+
+def _law(t: _Law, potential: Potential, n: int | None, source: str) -> LawSpec:
+    """``[law]``: a built-in kind (its params checked for ``n`` agents, if known) or a user's
+    module, a file made absolute (relative to the scenario file's folder) or an importable
+    name, imported here: a module that does not import, or has no ``command``, is refused
+    with the scenario, before anything starts."""
+    if t.module is not None:
+        if t.kind is not None:
+            raise ScenarioError(f"{source}: law: give kind or module, not both")
+        module = t.module
+        if module.endswith(".py"):
+            path = Path(module)
+            if not path.is_absolute():
+                base = Path(source).parent if Path(source).is_file() else Path.cwd()
+                path = base / path
+            if not path.is_file():
+                raise ScenarioError(f"{source}: law.module: no file {str(path)!r}")
+            module = str(path.resolve())
+        elif not _MODULE_NAME.match(module):
+            raise ScenarioError(f"{source}: law.module: expected a .py file or an importable "
+                                f"name like 'pkg.mod', got {module!r}")
+        spec = LawSpec(module=module, params=t.params)
+        laws.load(spec, potential, n, source)           # it imports and has a command
+        return spec
+    spec = LawSpec(kind=t.kind or "aggregation", params=t.params)
+    if spec.kind not in laws.KINDS:
+        raise ScenarioError(f"{source}: law.kind: expected one of {', '.join(laws.KINDS)}, "
+                            f"got {spec.kind!r}")
+    if n is not None:
+        laws.load(spec, potential, n, source)           # its params, in one line
+    return spec
 
 
 def _robots(r: _Robots, kinematics: str, source: str) -> RobotModel:
@@ -703,7 +770,8 @@ def parse_agent_config(data: Mapping[str, Any], source: str = "<agent config>") 
     safety = _safety(f.safety, robots, potential, source)
     arena = _box(f.arena, source) if f.arena is not None else None
     return AgentConfig(f.agent_id, tuple(sorted(ids)), potential, f.namespace, f.kinematics,
-                       _run_config(f.run, source), robots, arena, safety, source)
+                       _run_config(f.run, source), robots, arena, safety, source,
+                       _law(f.law, potential, None, source))
 
 
 def load_agent_config(path: str | Path) -> AgentConfig:

@@ -9,7 +9,7 @@ from typing import Literal
 import numpy as np
 import pytest
 
-from swarm import codec, control, msgs
+from swarm import codec, laws, msgs
 from swarm.member_logic import (
     Member,
     NeedScan,
@@ -39,17 +39,17 @@ def _config() -> AgentConfig:
     }).member(1)
 
 
-class Law:
+class Law(laws.Law):
     """u = Σ (q_j − q_i) + Σ offsets, and every call's arguments."""
 
     def __init__(self) -> None:
         self.calls: list[tuple[tuple[float, float], list[tuple[float, float]],
                                list[tuple[float, float]]]] = []
 
-    def __call__(self, q_i: codec.FloatArray, neighbours: control.Rows,
-                 offsets: control.Rows) -> codec.FloatArray:
-        nbrs = [(float(x), float(y)) for x, y in neighbours]
-        offs = [(float(x), float(y)) for x, y in offsets]
+    def command(self, me: laws.Me) -> codec.FloatArray:
+        q_i = me.q
+        nbrs = [(float(x), float(y)) for x, y in me.neighbours.values()]
+        offs = [(float(x), float(y)) for x, y in me.scan]
         self.calls.append(((float(q_i[0]), float(q_i[1])), nbrs, offs))
         u = np.zeros(2)
         for x, y in nbrs:

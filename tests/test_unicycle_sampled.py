@@ -184,9 +184,8 @@ def test_the_report_fails_a_swarm_that_takes_vs_sign_from_theta(
     sc = _crossing_swarm(tmp_path)
     good = build_report(sc, simulate(sc), "batch", wall_s=0.0)["checks"]
     assert good["lyapunov_nonincreasing"]["passed"], good
-    import world.sim
-    paper = control.robot_command
-    monkeypatch.setattr(world.sim, "robot_command",
+    paper = control.robot_command                  # (each member's, through swarm.laws)
+    monkeypatch.setattr(control, "robot_command",
                         lambda u, th, kin, vmax, wmax, dt: paper(u, th, kin, vmax, wmax, 0.0))
     traj = simulate(sc)
     assert metrics.first_order_rise(traj.q, sc.edges, sc.potential).max() > 1e-6

@@ -1,5 +1,10 @@
 """The batch simulator: every agent and the world in one process, the same maths as the
-distributed run (law (5) vectorized, the same sensing and integration), no zenoh.
+distributed run (the scenario's law, vectorized where it can be, the same sensing and
+integration), no zenoh.
+
+A law other than the paper's (``swarm.laws``) runs through its ``command_batch`` if it has
+one, else agent by agent on exactly what each agent process is given (its N_i's poses, its
+scan as the world serves it), so lockstep still equals this run.
 
 The step contract matches the lockstep world: at tick k every agent computes u_k from q_k;
 then q_{k+1} = q_k + u_k dt. States 0..K are recorded, with the commands u_k issued at each
@@ -13,8 +18,8 @@ import time
 import numpy as np
 import numpy.typing as npt
 
-from swarm import metrics
-from swarm.control import robot_command, saturate_all, single_integrator, single_integrator_swarm
+from swarm import laws, metrics
+from swarm.control import robot_command, saturate_all, single_integrator_swarm
 from swarm.goals import GoalPlan, leader_command
 from swarm.pairs import ordered_pairs
 from swarm.safety import Barrier
@@ -29,15 +34,22 @@ IntArray = npt.NDArray[np.intp]
 
 
 def swarm_command(scenario: Scenario, q: FloatArray, plan: GoalPlan | None = None,
-                  close: IntArray | None = None) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+                  close: IntArray | None = None, law: laws.Law | None = None,
+                  theta: FloatArray | None = None, tick: int = 0
+                  ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
     """Every member's saturated command at positions q (N, 2): (u (N, 2), saturated (N,)).
 
-    Followers run law (5), vectorized; the leader (with its goal ``plan``) runs law (11).
-    ``close``: the ordered pairs within d at q, if already found.
+    Followers run the scenario's ``law`` (None: law (5)), vectorized where it can be; the
+    leader (with its goal ``plan``) runs law (11). ``close``: the ordered pairs within d at
+    q, if already found; ``theta`` and ``tick``: what a law other than (5) is given.
     """
     if close is None:
         close = ordered_pairs(q, scenario.potential.d)  # no Python loop over the agents
-    u = single_integrator_swarm(q, scenario.edges, close, scenario.potential)
+    if law is None or isinstance(law, laws.Aggregation):
+        u = single_integrator_swarm(q, scenario.edges, close, scenario.potential)
+    else:
+        u = law_commands(scenario, law, q, np.zeros(len(q)) if theta is None else theta,
+                         close, tick)
     lead = scenario.leader
     if lead is not None and plan is not None:
         i = lead.agent_id
@@ -47,26 +59,62 @@ def swarm_command(scenario: Scenario, q: FloatArray, plan: GoalPlan | None = Non
     return saturate_all(u, scenario.run.max_speed)
 
 
-def unicycle_command(scenario: Scenario, q: FloatArray, theta: FloatArray,
-                     plan: GoalPlan | None) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
-    """Every unicycle's (v, ω) (N, 2) and saturation flags, agent by agent with exactly the
-    agent's own arithmetic (law (5) or (11) per member, then (14)-(15)): the heading law turns
-    on the sign of f·h and the direction of f, which rounding must not be allowed to flip
-    between the distributed run and this one."""
+def law_commands(scenario: Scenario, law: laws.Law, q: FloatArray, theta: FloatArray,
+                 close: IntArray, tick: int) -> FloatArray:
+    """The law's commands u (N, 2) before saturation: its ``command_batch``, else agent by
+    agent (``laws.LawError`` if it fails)."""
+    run = scenario.run
+    swarm = laws.Swarm(q, theta, scenario.edges, close, q[close[:, 1]] - q[close[:, 0]],
+                       tick * run.dt, run.dt)
+    try:
+        u = law.command_batch(swarm)
+    except Exception as exc:
+        raise laws.LawError(f"law {law.name}: command_batch at tick {tick} raised "
+                            f"{type(exc).__name__}: {exc}") from None
+    if u is not None:
+        if u.shape != q.shape or not np.isfinite(u).all():
+            raise laws.LawError(f"law {law.name}: command_batch at tick {tick} returned "
+                                f"shape {u.shape} or a non-finite value, expected {q.shape}")
+        return u
+    return np.array([laws.checked(law, me) for me in _mes(scenario, law, q, theta, tick)])
+
+
+def _mes(scenario: Scenario, law: laws.Law, q: FloatArray, theta: FloatArray,
+         tick: int) -> list[laws.Me]:
+    """Each agent's :class:`laws.Me`, as its process gets it (the scan as the world serves
+    it, none if the law reads none)."""
     grid = SpatialGrid(q, scenario.potential.d)
     nbrs = scenario.neighbours()
+    run = scenario.run
+    return [laws.me_of(i, tick, tick * run.dt, run.dt, q, theta, nbrs[i],
+                       grid.offsets(i) if law.uses_scan else [])
+            for i in range(len(q))]
+
+
+def unicycle_command(scenario: Scenario, q: FloatArray, theta: FloatArray,
+                     plan: GoalPlan | None, law: laws.Law | None = None, tick: int = 0
+                     ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """Every unicycle's (v, ω) (N, 2) and saturation flags, agent by agent with exactly the
+    agent's own arithmetic (the law, or (11) for the leader, then (14)-(15) unless the law
+    gives its own (v, ω)): the heading law turns on the sign of f·h and the direction of f,
+    which rounding must not be allowed to flip between the distributed run and this one."""
+    law = law if law is not None else laws.Aggregation(scenario.potential)
+    run = scenario.run
     lead = scenario.leader
-    u = np.empty((len(q), 2))
-    for i in range(len(q)):
-        offsets = grid.offsets(i)
+    out = np.zeros((len(q), 2))
+    sat = np.zeros(len(q), dtype=bool)
+    for i, me in enumerate(_mes(scenario, law, q, theta, tick)):
         if lead is not None and plan is not None and i == lead.agent_id:
-            u[i] = leader_command(plan, q[i], offsets if lead.avoid else np.zeros((0, 2)),
-                                  scenario.potential, avoid=lead.avoid)
+            offsets = SpatialGrid(q, scenario.potential.d).offsets(i)
+            u = leader_command(plan, q[i], offsets if lead.avoid else np.zeros((0, 2)),
+                               scenario.potential, avoid=lead.avoid)
+            cmd, wz, sat[i] = robot_command(u, float(theta[i]), "unicycle", run.max_speed,
+                                            run.max_turn_rate, run.dt)
         else:
-            nbr_q = np.array([[q[j, 0], q[j, 1]] for j in nbrs[i]]).reshape(-1, 2)
-            u[i] = single_integrator(np.array([q[i, 0], q[i, 1]]), nbr_q, offsets,
-                                     scenario.potential)
-    return unicycle_rows(scenario, u, theta, scenario.run.dt)
+            cmd, wz, sat[i] = laws.robot_command(law, me, "unicycle", run.max_speed,
+                                                 run.max_turn_rate)
+        out[i] = (cmd[0], wz)
+    return out, sat
 
 
 def unicycle_rows(scenario: Scenario, u: FloatArray, theta: FloatArray,
@@ -99,6 +147,7 @@ def simulate(scenario: Scenario) -> Trajectory:
     barrier = Barrier.of(scenario.robots, scenario.safety, scenario.arena,
                          scenario.potential.d, run.dt, run.max_speed, unicycle=unicycle,
                          max_turn_rate=run.max_turn_rate)
+    law = laws.load(scenario.law, scenario.potential, n, scenario.source)
     start = time.perf_counter()
     plant = SimPlant.of(scenario)
     plan = GoalPlan.from_leader(scenario.leader) if scenario.leader is not None else None
@@ -116,9 +165,9 @@ def simulate(scenario: Scenario) -> Trajectory:
             dmin[k], v[k] = metrics.distance_and_lyapunov(
                 q[k], scenario.edges, scenario.potential, np.einsum("ij,ij->i", off, off))
         if unicycle:
-            u[k], sat[k] = unicycle_command(scenario, q[k], theta[k], plan)
+            u[k], sat[k] = unicycle_command(scenario, q[k], theta[k], plan, law, k)
         else:
-            u[k], sat[k] = swarm_command(scenario, q[k], plan, close)
+            u[k], sat[k] = swarm_command(scenario, q[k], plan, close, law, theta[k], k)
         if barrier is not None:                    # after the law, as each agent runs it
             filtered[k] = barrier_all(barrier, q[k], theta[k], u[k], scenario.potential.d)
         if k == k_end:

@@ -77,6 +77,10 @@ def warn_loop_delay(scenario: Scenario, traj: Trajectory | None = None) -> bool:
     (``world.loop_delay``); returns whether it warned. ``traj``: the batch run, if made."""
     if scenario.robots.ideal:
         return False
+    if scenario.law.kind != "aggregation" or scenario.law.module is not None:
+        print(f"zswarm: note: the loop delay's stability is predicted for the paper's law "
+              f"only (its Jacobian), not for law {scenario.law.name!r}", file=sys.stderr)
+        return False
     if scenario.n > LOOP_PREDICTION_MAX_N:
         print(f"zswarm: note: the loop delay's stability is not predicted past "
               f"{LOOP_PREDICTION_MAX_N} robots", file=sys.stderr)
@@ -144,10 +148,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     os.environ.setdefault("CI", "1")               # rerun: no telemetry (see observer)
     from observer.recorder import Recorder, write_report, write_trajectory
     from observer.report import Series, build_report
+    from swarm.laws import LawError, LawSpec
     from world import ode, sim
 
     scenario = _load(args)
     radau = args.integrator == "radau"
+    if radau and scenario.law != LawSpec():
+        raise ScenarioError(f"{scenario.source}: --integrator radau: the paper's law (5) only "
+                            f"(law {scenario.law.name!r} has no Jacobian); use the default")
     layer = args.sign_layer
     ode.check_sign_layer(scenario, layer, radau=radau)
     if radau:
@@ -156,7 +164,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         warn_stiffness(scenario)                   # about the discrete-time loop's dt
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    traj = ode.integrate(scenario, sign_layer=layer) if radau else sim.simulate(scenario)
+    try:
+        traj = ode.integrate(scenario, sign_layer=layer) if radau else sim.simulate(scenario)
+    except LawError as exc:
+        print(f"zswarm: {exc}", file=sys.stderr)
+        return 3
     if not radau:
         warn_loop_delay(scenario, traj)            # the model's batch run: made already
     series = Series.of(scenario, traj)
