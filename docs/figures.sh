@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# The README's figures: docs/{fig1,fig2,fig3,paper-fig1,fig1-bases,fig1-bases-off}.png.
-# fig1-fig3 from zswarm run (every agent its own process, lockstep), paper-fig1 from the batch
+# The README's figures: docs/{fig1,fig2,fig3,formation,consensus,paper-fig1,fig1-bases,
+# fig1-bases-off}.png. fig1-fig3 and the built-in laws' formation and consensus from zswarm
+# run (every agent its own process, lockstep), paper-fig1 from the batch
 # simulator's stiff integrator, fig1-bases through the ROS 2 bridge (realtime).
 # Needs the plot extra (pip install -e ".[plot]"); runs go to a temporary folder.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-for s in fig1 fig2 fig3; do
+for s in fig1 fig2 fig3 formation consensus; do
     zswarm run "scenarios/$s.toml" --out "$tmp/$s" > "$tmp/$s.log"
     cp "$tmp/$s/figure.png" "docs/$s.png"
 done
