@@ -231,6 +231,34 @@ def test_without_the_barrier_fig1_behind_slow_bases_warns_before_the_start(
     assert "run.max_speed to at most" in warnings[0]
 
 
+# ---- virtual robots beside real ones ---------------------------------------------------------
+def test_three_robots_on_ros2_and_six_simulated_pass_fig1_as_one_swarm(
+        zswarm: Zswarm, tmp_path: Path, namespace: str, ros_env: dict[str, str]) -> None:
+    """--ros2-ids 0,1,2: those three are rehearsal robots on ROS 2, the world simulates the
+    other six beside them, and the nine aggregate as fig1 does: its checks pass, the real
+    robots were driven and left commanded zero, and nobody drives 3-8 over ROS 2."""
+    robots_json = tmp_path / "robots.json"
+    robots = start_robots(zswarm, FIG1, robots_json, ros_env, "--ids", "0,1,2")
+    out = tmp_path / "mixed"
+    r = zswarm.run("run", FIG1, "--mode", "realtime", "--world", "ros2", "--ros2-ids",
+                   "0,1,2", "--out", str(out), "--namespace", namespace, env=ros_env)
+    assert stop(robots) == 0
+    report = assert_passed(r, out)
+    for name in ("collision_free", "converged", "lyapunov_nonincreasing"):
+        assert report["checks"][name]["passed"], (name, report["checks"][name])
+    rehearsed = robots_report(robots_json)
+    assert sorted(rehearsed) == ["0", "1", "2"]
+    for i, rob in rehearsed.items():
+        assert rob["commands"] > 100, (i, rob)
+        assert rob["last_command"] == [0.0, 0.0, 0.0], (i, rob)
+    log = (out / "logs" / "world.log").read_text()
+    assert "robot 2: commands" in log
+    assert "robot 3: commands" not in log             # simulated: no ROS 2 topics
+    assert report["link"]["robots"] == 3
+    q = np.load(out / "trajectory.npz")["q"]
+    assert np.abs(q[-1] - q[0]).max(axis=1).min() > 0.05   # every robot moved, real or not
+
+
 # ---- a robot lost ---------------------------------------------------------------------------
 def test_a_ros2_robot_killed_mid_run_is_held_and_the_others_still_converge(
         zswarm: Zswarm, tmp_path: Path, namespace: str, endpoint: str,

@@ -23,7 +23,7 @@ from support import ROOT, Zswarm, wait_until
 
 from swarm import keys
 from swarm.bus import config_from_args, zenoh_config
-from world import bridge
+from world import bridge, ros2_cli
 from zswarm.cli import build_parser
 
 DEPLOY = ROOT / "deploy"
@@ -278,7 +278,7 @@ def test_unit_command_lines_parse_with_zswarm(name: str, command: str) -> None:
         assert args.robots == "ros2"
         assert args.mode == "realtime"
         assert args.dry_run                         # the shipped settings: a dry run first
-        assert bridge.bridge_options(args).cmd_topic == "/robot{i}/cmd_vel"
+        assert ros2_cli.bridge_options(args).cmd_topic == "/robot{i}/cmd_vel"
     else:
         assert args.mode == env["ZSWARM_MODE"]
     assert args.namespace == env["ZSWARM_NAMESPACE"]

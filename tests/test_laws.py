@@ -171,3 +171,31 @@ def test_the_built_in_laws_scenarios_pass_as_processes_and_equal_simulate(
     assert read_report(run)["checks"][check]["passed"]
     batch = simulate(load_scenario(scenario))
     assert np.abs(np.load(run / "trajectory.npz")["q"] - batch.q).max() <= 1e-9
+
+
+def test_a_users_unicycle_command_is_taken_and_clamped(tmp_path: Path) -> None:
+    (tmp_path / "spin.py").write_text(
+        "def command(me, params):\n    return (0.0, 0.0)\n\n"
+        "def unicycle_command(me, params):\n    return (5.0, -9.0)\n", encoding="utf-8")
+    sc = parse_scenario({
+        "name": "spin", "kinematics": "unicycle", "graph": {"kind": "path"},
+        "agents": {"positions": [[0.0, 0.0], [1.0, 0.0]]},
+        "potential": {"kind": "log_barrier", "d": 0.5, "k": 0.01},
+        "law": {"module": str(tmp_path / "spin.py")},
+        "run": {"dt": 0.1, "duration": 0.3, "max_speed": 0.5, "max_turn_rate": 1.0}})
+    traj = simulate(sc)
+    assert np.array_equal(traj.u[:-1], np.broadcast_to([0.5, -1.0], traj.u[:-1].shape))
+    assert traj.saturated.all()
+
+
+def test_me_is_read_only() -> None:
+    me = laws.Me(3, 7, 0.07, 0.01, 1.0, 2.0, 0.5, {4: (1.5, 2.0)}, [(0.5, 0.0)])
+    assert (me.id, me.tick, me.t, me.dt, me.theta) == (3, 7, 0.07, 0.01, 0.5)
+    assert me.q.tolist() == [1.0, 2.0]
+    assert me.scan.tolist() == [[0.5, 0.0]]
+    assert me.neighbours[4].tolist() == [1.5, 2.0]
+    for array in (me.q, me.scan, me.neighbours[4]):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = 9.0
+    with pytest.raises(TypeError):
+        me.neighbours[5] = np.zeros(2)             # type: ignore[index]

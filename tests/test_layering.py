@@ -141,11 +141,11 @@ ROS2_MODULES = {"world/ros2.py", "world/ros2_robots.py"}
 
 def test_layering_only_the_ros2_modules_import_rclpy() -> None:
     """The agents, world, observer and router never load the ROS 2 extra; the bridge and the
-    rehearsal robots do, and their CLI (world/bridge.py) only checks that it is there."""
+    rehearsal robots do, and their CLI (world/ros2_cli.py) only checks that it is there."""
     assert set(MODULES) >= ROS2_MODULES
     bad = [f"{rel} imports {name}" for rel, (_, names) in MODULES.items()
            for name in sorted(names & ROS2_NAMES)
-           if rel not in ROS2_MODULES and not (rel == "world/bridge.py" and name == "rclpy")]
+           if rel not in ROS2_MODULES and not (rel == "world/ros2_cli.py" and name == "rclpy")]
     assert bad == []
     assert "rclpy" in MODULES["world/ros2.py"][1]
 

@@ -23,7 +23,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -55,7 +55,7 @@ from world.link import LinkStats
 from world.plant import BoolArray, FloatArray, Observation
 
 if TYPE_CHECKING:
-    from world.bridge import BridgeOptions
+    from world.ros2_cli import BridgeOptions
 
 log = logging.getLogger(__name__)
 
@@ -218,22 +218,26 @@ class Ros2Plant:
     """The robots of ``scenario`` on ROS 2 (see the module docstring); realtime only.
 
     Before a robot's first pose, :meth:`observe` gives its start pose from the scenario,
-    stale. ``dry_run``: reads the robots but creates no command publisher at all.
+    stale. ``dry_run``: reads the robots but creates no command publisher at all. ``ids``:
+    the scenario's robots this plant drives (default all), in order: its robot k is the
+    scenario's ``ids[k]``, on that id's topics (``world.mixed`` simulates the others).
     """
 
     steps = False
 
-    def __init__(self, scenario: Scenario, options: BridgeOptions) -> None:
+    def __init__(self, scenario: Scenario, options: BridgeOptions,
+                 ids: Sequence[int] | None = None) -> None:
         self.options = options
         self.forwards = options.forward == "arrival"
-        n = self.n = scenario.n
+        self.ids = list(range(scenario.n)) if ids is None else [int(i) for i in ids]
+        n = self.n = len(self.ids)
         self._unicycle = scenario.kinematics == "unicycle"
         self._max_speed, self._max_turn_rate = scenario.run.max_speed, scenario.run.max_turn_rate
-        self._start = [(float(p[0]), float(p[1]), float(t))
-                       for p, t in zip(scenario.positions, scenario.headings, strict=True)]
+        self._start = [(float(scenario.positions[i, 0]), float(scenario.positions[i, 1]),
+                        float(scenario.headings[i])) for i in self.ids]
         self._lock = threading.Lock()
-        self._q = scenario.positions.copy()
-        self._theta = scenario.headings.copy()
+        self._q = scenario.positions[self.ids].copy()
+        self._theta = scenario.headings[self.ids].copy()
         self._at = np.full(n, -np.inf)              # monotonic time of each robot's last pose
         self._poses = np.zeros(n, dtype=np.int64)
         self.commands_sent = 0
@@ -257,8 +261,8 @@ class Ros2Plant:
         node = self._node = self._ros.node("zswarm_bridge")
         cmd_msg = CMD_MESSAGES[options.cmd_type]
         pose_msg = POSE_MESSAGES[options.pose_source]
-        self._cmd_topics = [topic(options.cmd_topic, i) for i in range(n)]
-        self._pose_topics = [topic(options.pose_template, i) for i in range(n)]
+        self._cmd_topics = [topic(options.cmd_topic, i) for i in self.ids]
+        self._pose_topics = [topic(options.pose_template, i) for i in self.ids]
         self._cmd_msg, self._pose_msg = cmd_msg, pose_msg
         # Every event handler is one more entity each spin of the executor walks through in
         # Python. A best-effort volatile subscription with default deadline and liveliness
@@ -278,7 +282,7 @@ class Ros2Plant:
                     use_default_callbacks=False))
             for i in range(n)]
         for i in range(n):
-            log.info("bridge: robot %d: commands %s on %s%s; poses %s on %s (%s)", i,
+            log.info("bridge: robot %d: commands %s on %s%s; poses %s on %s (%s)", self.ids[i],
                      ROS_TYPE_NAMES[cmd_msg], self._cmd_topics[i],
                      " (dry run: not published)" if options.dry_run else "",
                      ROS_TYPE_NAMES[pose_msg], self._pose_topics[i],
@@ -335,7 +339,8 @@ class Ros2Plant:
         """A pose that cannot be used: dropped, counted, logged (the first, then every 100th)."""
         self.bad_poses += 1
         if self.bad_poses == 1 or self.bad_poses % 100 == 0:
-            log.warning("bridge: robot %d: dropped a pose on %s: %s (%d dropped so far)", i,
+            log.warning("bridge: robot %d: dropped a pose on %s: %s (%d dropped so far)",
+                        self.ids[i],
                         self._pose_topics[i], why, self.bad_poses)
 
     def _check_frame(self, i: int, raw: tuple[float, float, float],
@@ -345,17 +350,18 @@ class Ros2Plant:
         x0, y0, t0 = self._start[i]
         off = math.hypot(world[0] - x0, world[1] - y0)
         log.info("bridge: robot %d: first pose (%.3f, %.3f, %.3f rad) in the world; the "
-                 "scenario starts it at (%.3f, %.3f, %.3f rad): %.3f m off", i, *world,
+                 "scenario starts it at (%.3f, %.3f, %.3f rad): %.3f m off", self.ids[i],
+                 *world,
                  x0, y0, t0, off)
         if off <= self.options.frame_tolerance_m:
             return
         if self.options.pose_source == "odom":
             log.warning("bridge: robot %d: its odometry starts at (%.3f, %.3f), not at its "
                         "origin: reset its odometry and place it where the scenario says",
-                        i, raw[0], raw[1])
+                        self.ids[i], raw[0], raw[1])
         else:
             log.warning("bridge: robot %d is %.3f m from where the scenario starts it: check "
-                        "the motion-capture frame, or place the robot", i, off)
+                        "the motion-capture frame, or place the robot", self.ids[i], off)
 
     def _check_graph(self) -> None:
         """One line for each node on our topics that uses another message type."""
@@ -409,7 +415,7 @@ class Ros2Plant:
         try:
             self._send(i, *twist)
         except Exception as exc:
-            log.error("bridge: publishing robot %d's command failed: %s", i, exc)
+            log.error("bridge: publishing robot %d's command failed: %s", self.ids[i], exc)
             return
         self._dry_log()
         with self._lock:
@@ -449,7 +455,7 @@ class Ros2Plant:
                 failed.append((i, exc))
         if failed:
             log.error("bridge: publishing failed for robots %s: %s",
-                      [i for i, _ in failed], failed[0][1])
+                      [self.ids[i] for i, _ in failed], failed[0][1])
             raise failed[0][1]
 
     def _send(self, i: int, lx: float, ly: float, az: float) -> None:
@@ -471,8 +477,11 @@ class Ros2Plant:
             return
         self._last_dry_log = now
         log.info("bridge: dry run, not published (linear.x, linear.y, angular.z): %s",
-                 "; ".join(f"robot {i} ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f})"
+                 "; ".join(f"robot {self.ids[i]} ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f})"
                            for i, t in enumerate(self._withheld)))
+
+    def advance(self, dt: float) -> None:
+        raise AssertionError("real robots move in their own time (steps is False)")
 
     def stop_all(self) -> None:
         """Zero to every robot (published synchronously: it has left when this returns)."""
@@ -488,8 +497,9 @@ class Ros2Plant:
         ROS."""
         try:
             deadline = time.monotonic() + ZERO_ACK_S   # one wait for all: a gone robot never
-            unacked = [i for i, pub in enumerate(self._pubs) if not pub.wait_for_all_acked(
-                Duration(nanoseconds=int(max(0.0, deadline - time.monotonic()) * 1e9)))]
+            unacked = [self.ids[i] for i, pub in enumerate(self._pubs)
+                       if not pub.wait_for_all_acked(Duration(nanoseconds=int(
+                           max(0.0, deadline - time.monotonic()) * 1e9)))]
             log.info("bridge: %d commands published, %d withheld by the dry run, %d poses "
                      "dropped", self.commands_sent, self.commands_withheld, self.bad_poses)
             with self._lock:

@@ -390,11 +390,10 @@ def _world_of(args: argparse.Namespace, scenario: Scenario) -> tuple[str, list[s
     """
     if args.world == "sim":
         return "world", []
-    from world import bridge
-    bridge.bridge_options(args)
-    bridge.refuse_lockstep(scenario)
-    bridge.require_rclpy("run --world ros2")
-    return "world.bridge", ["ros2", *bridge.bridge_argv(args)]
+    from world.plants import PLANTS
+    kind = PLANTS[args.world]
+    kind.check(scenario, f"run --world {kind.name}", kind.options(args))
+    return "world.bridge", [kind.name, *kind.argv(args)]
 
 
 def _world_state(out: Path) -> list[str]:
@@ -621,9 +620,12 @@ def describe_robots(scenario: Scenario) -> str:
 def _delegate(package: str, argv: list[str]) -> int:
     if package == "observer" and os.environ.get("ZSWARM_RERUN_ANALYTICS") != "1":
         os.environ.setdefault("CI", "1")
-    if package in ("bridge", "robots"):            # the ROS 2 side of the world
+    if package == "bridge":                        # a plant of the registry in the world's place
         from world import bridge
-        return int(bridge.main(argv) if package == "bridge" else bridge.robots_main(argv))
+        return int(bridge.main(argv))
+    if package == "robots":                        # rehearsal robots on ROS 2
+        from world import ros2_cli
+        return int(ros2_cli.robots_main(argv))
     import importlib
     module = importlib.import_module(f"{package}.__main__")
     return int(module.main(argv))
@@ -650,12 +652,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--secure", type=Path, default=None, metavar="DIR",
                    help="run under the access control of DIR (zswarm secure): the router "
                         "from DIR/router.json5, each process with its own credentials")
-    r.add_argument("--world", choices=["sim", "ros2"], default="sim",
-                   help="sim: the simulated world; ros2: zswarm bridge ros2 in its place, "
-                        "with the user's robots on ROS 2 (realtime only; the options below)")
-    from world.bridge import add_bridge_args
     from world.node import MAX_LAG_TICKS
-    add_bridge_args(r)
+    from world.plants import PLANTS
+    r.add_argument("--world", choices=["sim", *sorted(PLANTS)], default="sim",
+                   help="sim: the simulated world; or a plant, zswarm bridge NAME in its "
+                        "place (realtime only; its options below): " + "; ".join(
+                            f"{k.name}: {k.help}" for k in PLANTS.values()))
+    for kind in PLANTS.values():
+        kind.add_args(r)
     r.add_argument("--sense", choices=["odom", "query"], default="odom",
                    help="how agents get their scan (see zswarm world --help)")
     r.add_argument("--max-lag", type=int, default=None, metavar="TICKS",
