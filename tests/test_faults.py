@@ -47,8 +47,9 @@ FAULT_AT_TICK = 120             # 1.2 s into the run: the swarm still moves (fig
 WALL = re.compile(r"wall (\d+\.\d+)")
 AGE = re.compile(r" (\d+\.\d+) s old")
 STOP_3 = re.compile(r"robot 3 \(command (\d+\.\d+) s old at wall (\d+\.\d+)\)")
-SLACK_S = 0.1                   # a process's tick may run this late on a loaded 2-core host
-                                # (other tests' swarms alongside: FAULTS.md)
+# a process's tick may run this late on a loaded 2-core host (other tests' swarms alongside:
+# FAULTS.md)
+SLACK_S = 0.1
 
 
 def run_realtime(zswarm: Zswarm, out: Path, ns: str, endpoint: str,

@@ -52,8 +52,9 @@ def _grants(p: secure.Principal, capability: str) -> set[str]:
     return {k for g in p.grants if g.capability == capability for k in g.key_exprs}
 
 
-REFUSED_MS = 1500      # a client refused by the router gives up after this (a good one
-                       # connects in milliseconds on loopback)
+# a client refused by the router gives up after this (a good one connects in milliseconds on
+# loopback)
+REFUSED_MS = 1500
 
 
 def _client_cfg(folder: Path, name: str, timeout_ms: int = 10_000,

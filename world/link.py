@@ -30,8 +30,8 @@ CLOCK_AHEAD_S, CLOCK_BEHIND_S = 0.05, 1.0
 MOTION_WINDOW_S = 10.0     # [s] of commands and poses the command-to-motion lag is fitted on
 MAX_MOTION_LAG_S = 0.5     # [s] the longest lag looked for
 MOTION_STEP_S = 0.002      # [s] the lag's resolution (and the resampling grid's)
-MIN_MOTION_SPEED = 0.01    # [m/s] spread of the commands (rms about their mean) below which
-                           # there is nothing to fit
+# [m/s] spread of the commands (rms about their mean) below which there is nothing to fit
+MIN_MOTION_SPEED = 0.01
 MIN_CORRELATION = 0.5
 
 

@@ -62,11 +62,12 @@ __all__ = ["MAX_LAG_TICKS", "SLIP_S", "Behind", "CmdArrived", "CommandsFresh", "
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
-MAX_LAG_TICKS = 5     # realtime: a command answering odometry older than this is not applied
-                      # (the watchdog's 5 dt, for the data a command answers; FAULTS.md,
-                      # "Why the overload rule's defaults")
-SLIP_S = 0.1          # [s] realtime: a world this far behind its clock (stopped, starved)
-                      # restarts its clock from now instead of bursting the missed ticks
+# realtime: a command answering odometry older than this is not applied (the watchdog's 5 dt,
+# for the data a command answers; FAULTS.md, "Why the overload rule's defaults")
+MAX_LAG_TICKS = 5
+# [s] realtime: a world this far behind its clock (stopped, starved) restarts its clock from now
+# instead of bursting the missed ticks
+SLIP_S = 0.1
 
 
 # ---- events (what the shell feeds in) ---------------------------------------------------------

@@ -234,8 +234,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
 # cannot lose a client that way, and more threads slow it, so it keeps 2 (FAULTS.md, "Choices").
 ROUTER_RUNTIME = "(rx: (worker_threads: 8))"
 LOOPBACK_ROUTER_RUNTIME = "(rx: (worker_threads: 2))"
-OBSERVER_NICE = 10   # the observer yields the CPU to the control loop (BENCHMARKS.md, "lockstep
-                     # after the callback-driven tick")
+# the observer yields the CPU to the control loop (BENCHMARKS.md, "lockstep after the
+# callback-driven tick")
+OBSERVER_NICE = 10
 
 
 def router_runtime(listen: Sequence[str]) -> str:
