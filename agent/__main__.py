@@ -20,12 +20,26 @@ from swarm.scenario import AgentConfig, load_agent_config, load_scenario
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zswarm agent", description="Run one agent (law (5)).")
     add_process_args(p, scenario_optional=True)
-    p.add_argument("--id", dest="agent_id", type=int, default=None,
-                   help="this agent's id (required with a scenario)")
-    p.add_argument("--config", default=None, metavar="FILE",
-                   help="an agent config (zswarm scenario agent-config) instead of a scenario")
-    p.add_argument("--stale", type=float, default=0.5, metavar="S",
-                   help="realtime: odometry older than S seconds makes the command zero")
+    p.add_argument(
+        "--id",
+        dest="agent_id",
+        type=int,
+        default=None,
+        help="this agent's id (required with a scenario)",
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="an agent config (zswarm scenario agent-config) instead of a scenario",
+    )
+    p.add_argument(
+        "--stale",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="realtime: odometry older than S seconds makes the command zero",
+    )
     return p
 
 
@@ -40,8 +54,9 @@ def load(args: argparse.Namespace) -> AgentConfig:
     if args.config is not None:
         config = load_agent_config(args.config)
         if args.agent_id is not None and args.agent_id != config.agent_id:
-            raise ScenarioError(f"{args.config}: agent_id: is {config.agent_id}, "
-                                f"but --id {args.agent_id}")
+            raise ScenarioError(
+                f"{args.config}: agent_id: is {config.agent_id}, but --id {args.agent_id}"
+            )
     else:
         if args.agent_id is None:
             raise ScenarioError(f"{args.scenario}: --id: required with a scenario")

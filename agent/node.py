@@ -30,9 +30,16 @@ class AgentNode(MemberNode):
         inline: lockstep: the callback fast path (``MemberNode``; off only in tests).
     """
 
-    def __init__(self, config: AgentConfig, session: zenoh.Session,
-                 mode: Literal["lockstep", "realtime"], *, stale_s: float = 0.5,
-                 inline: bool = True) -> None:
+    def __init__(
+        self,
+        config: AgentConfig,
+        session: zenoh.Session,
+        mode: Literal["lockstep", "realtime"],
+        *,
+        stale_s: float = 0.5,
+        inline: bool = True,
+    ) -> None:
         law = laws.load(config.law, config.potential, None, config.source)
-        super().__init__(config, session, mode, law=law, uses_scan=law.uses_scan,
-                         stale_s=stale_s, inline=inline)
+        super().__init__(
+            config, session, mode, law=law, uses_scan=law.uses_scan, stale_s=stale_s, inline=inline
+        )

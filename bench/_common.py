@@ -19,7 +19,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent          # /work/main
+ROOT = Path(__file__).resolve().parent.parent  # /work/main
 SCENARIO = ROOT / "scenarios" / "fig1.toml"
 
 
@@ -37,10 +37,22 @@ def nproc() -> int:
 
 def machine() -> dict[str, Any]:
     """nproc, CPU model, RAM, kernel, Python and library versions."""
-    cpu = next((line.split(":", 1)[1].strip() for line in _read("/proc/cpuinfo").splitlines()
-                if line.startswith("model name")), platform.processor() or "?")
-    mem_kb = next((int(line.split()[1]) for line in _read("/proc/meminfo").splitlines()
-                   if line.startswith("MemTotal:")), 0)
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in _read("/proc/cpuinfo").splitlines()
+            if line.startswith("model name")
+        ),
+        platform.processor() or "?",
+    )
+    mem_kb = next(
+        (
+            int(line.split()[1])
+            for line in _read("/proc/meminfo").splitlines()
+            if line.startswith("MemTotal:")
+        ),
+        0,
+    )
 
     def ver(dist: str) -> str:
         try:
@@ -62,8 +74,9 @@ def machine() -> dict[str, Any]:
 
 
 # ---- the load-average gate ----------------------------------------------------------------------
-def wait_for_quiet(threshold: float = 1.0, max_wait_s: float = 300.0, poll_s: float = 10.0,
-                   *, quiet: bool = False) -> dict[str, float]:
+def wait_for_quiet(
+    threshold: float = 1.0, max_wait_s: float = 300.0, poll_s: float = 10.0, *, quiet: bool = False
+) -> dict[str, float]:
     """Wait (bounded) until the 1-min load average is at most ``threshold``.
 
     Returns ``{"load_at_start": ..., "waited_s": ...}``; measurement starts either way (after
@@ -73,15 +86,21 @@ def wait_for_quiet(threshold: float = 1.0, max_wait_s: float = 300.0, poll_s: fl
     load = os.getloadavg()[0]
     while load > threshold and time.monotonic() - t0 < max_wait_s:
         if not quiet:
-            print(f"bench: load average {load:.2f} > {threshold}; waiting "
-                  f"({time.monotonic() - t0:.0f}/{max_wait_s:.0f} s)", file=sys.stderr,
-                  flush=True)
+            print(
+                f"bench: load average {load:.2f} > {threshold}; waiting "
+                f"({time.monotonic() - t0:.0f}/{max_wait_s:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
         time.sleep(poll_s)
         load = os.getloadavg()[0]
     waited = time.monotonic() - t0
     if load > threshold and not quiet:
-        print(f"bench: load average still {load:.2f} after {waited:.0f} s; measuring anyway",
-              file=sys.stderr, flush=True)
+        print(
+            f"bench: load average still {load:.2f} after {waited:.0f} s; measuring anyway",
+            file=sys.stderr,
+            flush=True,
+        )
     return {"load_at_start": round(load, 2), "waited_s": round(waited, 1)}
 
 
@@ -116,7 +135,7 @@ def stat_fields(pid: int) -> list[str] | None:
     except OSError:
         return None
     # the comm field is in parentheses and may contain spaces: split after the last ')'
-    return stat[stat.rfind(")") + 2:].split()
+    return stat[stat.rfind(")") + 2 :].split()
 
 
 def descendants(root: int) -> list[int]:
@@ -181,12 +200,17 @@ converged_speed = 0.001
 """
 
 
-def write_scale_scenario(path: Path, n: int, *, mode: str, dt: float, duration: float,
-                         spread: float = 1.0) -> Path:
+def write_scale_scenario(
+    path: Path, n: int, *, mode: str, dt: float, duration: float, spread: float = 1.0
+) -> Path:
     """:data:`SCALE_SCENARIO` for ``n`` agents, written to ``path``."""
     b = spread * 0.5 * math.sqrt(n)
-    path.write_text(SCALE_SCENARIO.format(name=path.stem, n=n, lo=-b, hi=b, mode=mode, dt=dt,
-                                          duration=duration), encoding="utf-8")
+    path.write_text(
+        SCALE_SCENARIO.format(
+            name=path.stem, n=n, lo=-b, hi=b, mode=mode, dt=dt, duration=duration
+        ),
+        encoding="utf-8",
+    )
     return path
 
 
@@ -195,9 +219,10 @@ def write_scale_scenario(path: Path, n: int, *, mode: str, dt: float, duration: 
 # The random layout above cannot pass every check at that rate in any implementation: its
 # batch run collides and a random ring needs minutes to converge (BENCHMARKS.md, "Processes
 # at 20 Hz").
-RING_SCENARIO = SCALE_SCENARIO.replace('seed = 1\n', '').replace(
+RING_SCENARIO = SCALE_SCENARIO.replace("seed = 1\n", "").replace(
     "count = {n}\nrandom = {{ box = [{lo!r}, {hi!r}], min_separation = 0.3 }}",
-    "positions = [{positions}]")
+    "positions = [{positions}]",
+)
 
 
 def ring_rest_spacing(n: int, d: float = 0.6, k: float = 0.02) -> float:
@@ -212,11 +237,11 @@ def ring_rest_spacing(n: int, d: float = 0.6, k: float = 0.02) -> float:
     pot = Potential("log_barrier", d, k)
     edges = np.array([[i, (i + 1) % n] for i in range(n)])
 
-    def outward(spacing: float) -> float:          # mean radial speed of law (5): −f·q
+    def outward(spacing: float) -> float:  # mean radial speed of law (5): −f·q
         q = circle(n, spacing)
         return -float(np.mean(np.einsum("ij,ij->i", equilibrium_field(q, edges, pot), q)))
 
-    lo, hi = 0.05 * d, d               # pushed out when too close, pulled in when too far
+    lo, hi = 0.05 * d, d  # pushed out when too close, pulled in when too far
     if not outward(lo) > 0 > outward(hi):
         raise ValueError(f"no rest spacing for a ring of {n} in [{lo}, {hi}] m")
     while hi - lo > 1e-15:
@@ -234,16 +259,29 @@ def circle(n: int, spacing: float) -> Any:
     return np.c_[r * np.cos(th), r * np.sin(th)]
 
 
-def write_ring_scenario(path: Path, n: int, *, mode: str, dt: float, duration: float,
-                        perturb: float = 0.02, seed: int = 1) -> Path:
+def write_ring_scenario(
+    path: Path,
+    n: int,
+    *,
+    mode: str,
+    dt: float,
+    duration: float,
+    perturb: float = 0.02,
+    seed: int = 1,
+) -> Path:
     """:data:`RING_SCENARIO` for ``n`` agents, written to ``path``."""
     import numpy as np
 
     q = circle(n, ring_rest_spacing(n)) + np.random.default_rng(seed).uniform(
-        -perturb, perturb, (n, 2))
+        -perturb, perturb, (n, 2)
+    )
     positions = ", ".join(f"[{x!r}, {y!r}]" for x, y in q.tolist())
-    path.write_text(RING_SCENARIO.format(name=path.stem, positions=positions, mode=mode,
-                                         dt=dt, duration=duration), encoding="utf-8")
+    path.write_text(
+        RING_SCENARIO.format(
+            name=path.stem, positions=positions, mode=mode, dt=dt, duration=duration
+        ),
+        encoding="utf-8",
+    )
     return path
 
 
@@ -258,8 +296,11 @@ def pids_with_arg(token: str) -> list[int]:
     """Live processes whose command line has ``token`` as an argument (a unique namespace: the
     processes of one benchmark run, and no one else's)."""
     me = os.getpid()
-    return [int(e.name) for e in Path("/proc").iterdir()
-            if e.name.isdigit() and int(e.name) != me and token in cmdline(int(e.name))]
+    return [
+        int(e.name)
+        for e in Path("/proc").iterdir()
+        if e.name.isdigit() and int(e.name) != me and token in cmdline(int(e.name))
+    ]
 
 
 def _kill(pid: int, sig: int) -> None:
@@ -272,8 +313,13 @@ def _kill(pid: int, sig: int) -> None:
             os.kill(pid, sig)
 
 
-def stop_process(proc: subprocess.Popen[Any], *, token: str | None = None,
-                 sig: int = signal.SIGINT, grace_s: float = 15.0) -> int | None:
+def stop_process(
+    proc: subprocess.Popen[Any],
+    *,
+    token: str | None = None,
+    sig: int = signal.SIGINT,
+    grace_s: float = 15.0,
+) -> int | None:
     """Stop ``proc`` (started with ``start_new_session=True``) and everything it started.
 
     Sends ``sig`` to its group, waits up to ``grace_s``, then SIGKILLs the group. The
@@ -329,20 +375,27 @@ def line_fit(xs: list[float], ys: list[float]) -> tuple[float, float]:
 
 def table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     """A Markdown table (also readable as plain text)."""
+
     def fmt(x: Any) -> str:
         if isinstance(x, float):
             return f"{x:.3g}" if abs(x) < 10 else f"{x:.0f}" if abs(x) >= 1000 else f"{x:.1f}"
         return str(x)
 
     cells = [[fmt(c) for c in r] for r in rows]
-    widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h)
-              for i, h in enumerate(headers)]
+    widths = [
+        max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)
+    ]
 
     def line(r: Sequence[str]) -> str:
         return "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) + " |"
 
-    return "\n".join([line(headers), "|" + "|".join("-" * (w + 2) for w in widths) + "|",
-                      *(line(r) for r in cells)])
+    return "\n".join(
+        [
+            line(headers),
+            "|" + "|".join("-" * (w + 2) for w in widths) + "|",
+            *(line(r) for r in cells),
+        ]
+    )
 
 
 class LineReader:
@@ -405,7 +458,7 @@ class LineReader:
 def cpu_times_s() -> dict[str, float]:
     """The machine's CPU seconds since boot by kind, from /proc/stat's first line."""
     names = ["user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal"]
-    fields = _read("/proc/stat").splitlines()[0].split()[1:1 + len(names)]
+    fields = _read("/proc/stat").splitlines()[0].split()[1 : 1 + len(names)]
     hz = os.sysconf("SC_CLK_TCK")
     return {n: int(x) / hz for n, x in zip(names, fields, strict=True)}
 
@@ -450,7 +503,11 @@ class Interference:
         ours = children_cpu_s() + self_cpu_s() - self._ours
         other = busy - ours
         steal = cpu_times_s()["steal"] - self._steal
-        return {"wall_s": round(wall, 1), "machine_cpu_s": round(busy, 1),
-                "our_cpu_s": round(ours, 1), "other_cpu_s": round(other, 1),
-                "steal_s": round(steal, 2),
-                "other_share_of_capacity": round(other / (wall * nproc()), 3)}
+        return {
+            "wall_s": round(wall, 1),
+            "machine_cpu_s": round(busy, 1),
+            "our_cpu_s": round(ours, 1),
+            "other_cpu_s": round(other, 1),
+            "steal_s": round(steal, 2),
+            "other_share_of_capacity": round(other / (wall * nproc()), 3),
+        }

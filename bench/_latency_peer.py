@@ -36,7 +36,7 @@ import zenoh
 from swarm import codec, keys, msgs
 from swarm.bus import zenoh_config
 
-RAW = struct.Struct("<qq48x")          # seq, send time [ns], padding: 64 bytes
+RAW = struct.Struct("<qq48x")  # seq, send time [ns], padding: 64 bytes
 
 
 def run_sub(args: argparse.Namespace, session: zenoh.Session, key: str) -> dict[str, object]:
@@ -50,13 +50,14 @@ def run_sub(args: argparse.Namespace, session: zenoh.Session, key: str) -> dict[
     def on_codec(sample: zenoh.Sample) -> None:
         try:
             k = str(sample.key_expr)
-            pose = codec.decode(sample.payload.to_bytes(), msgs.Pose,
-                                agent_id=keys.agent_id_of(ns, k))
+            pose = codec.decode(
+                sample.payload.to_bytes(), msgs.Pose, agent_id=keys.agent_id_of(ns, k)
+            )
             t = time.time_ns()
             seen[0] += 1
             if pose.tick >= args.warmup:
                 lat.append(t - round(pose.time * 1e9))
-        except Exception as exc:            # callbacks swallow exceptions: keep it visible
+        except Exception as exc:  # callbacks swallow exceptions: keep it visible
             errors.append(repr(exc))
         if seen[0] >= total:
             done.set()
@@ -75,7 +76,7 @@ def run_sub(args: argparse.Namespace, session: zenoh.Session, key: str) -> dict[
 
     sub = session.declare_subscriber(key, on_codec if args.payload == "codec" else on_raw)
 
-    def watch_stdin() -> None:                # the parent closes our stdin: stop waiting
+    def watch_stdin() -> None:  # the parent closes our stdin: stop waiting
         sys.stdin.read()
         done.set()
 
@@ -83,8 +84,14 @@ def run_sub(args: argparse.Namespace, session: zenoh.Session, key: str) -> dict[
     print("ready", flush=True)
     done.wait(timeout=args.timeout)
     sub.undeclare()
-    return {"role": "sub", "payload": args.payload, "received": seen[0], "expected": total,
-            "latency_ns": lat, "errors": errors[:5]}
+    return {
+        "role": "sub",
+        "payload": args.payload,
+        "received": seen[0],
+        "expected": total,
+        "latency_ns": lat,
+        "errors": errors[:5],
+    }
 
 
 def run_pub(args: argparse.Namespace, session: zenoh.Session, key: str) -> dict[str, object]:
@@ -112,16 +119,26 @@ def run_pub(args: argparse.Namespace, session: zenoh.Session, key: str) -> dict[
         wait = nxt - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
-        elif wait < -period:                  # fell behind by a whole period: do not burst
+        elif wait < -period:  # fell behind by a whole period: do not burst
             late += 1
             nxt = time.perf_counter()
     wall = time.perf_counter() - start
-    size = len(codec.encode(codec.pose(0, total, time.time_ns() / 1e9, xy, 0.5))
-               if args.payload == "codec" else RAW.pack(0, 0))
+    size = len(
+        codec.encode(codec.pose(0, total, time.time_ns() / 1e9, xy, 0.5))
+        if args.payload == "codec"
+        else RAW.pack(0, 0)
+    )
     pub.undeclare()
-    return {"role": "pub", "payload": args.payload, "sent": total, "wall_s": wall,
-            "rate_hz": total / wall, "late": late, "matched_after_s": matched_after,
-            "payload_bytes": size}
+    return {
+        "role": "pub",
+        "payload": args.payload,
+        "sent": total,
+        "wall_s": wall,
+        "rate_hz": total / wall,
+        "late": late,
+        "matched_after_s": matched_after,
+        "payload_bytes": size,
+    }
 
 
 def run_sleep(args: argparse.Namespace) -> dict[str, object]:
@@ -134,7 +151,7 @@ def run_sleep(args: argparse.Namespace) -> dict[str, object]:
     for seq in range(total):
         woke = time.perf_counter()
         if seq >= args.warmup:
-            lat.append(round((woke - nxt) * 1e9))      # nxt: when this wake-up was due
+            lat.append(round((woke - nxt) * 1e9))  # nxt: when this wake-up was due
         nxt += period
         wait = nxt - time.perf_counter()
         if wait > 0:
@@ -142,8 +159,15 @@ def run_sleep(args: argparse.Namespace) -> dict[str, object]:
         elif wait < -period:
             nxt = time.perf_counter()
     wall = time.perf_counter() - start
-    return {"role": "sleep", "received": len(lat), "expected": args.count, "latency_ns": lat,
-            "errors": [], "rate_hz": total / wall, "wall_s": wall}
+    return {
+        "role": "sleep",
+        "received": len(lat),
+        "expected": args.count,
+        "latency_ns": lat,
+        "errors": [],
+        "rate_hz": total / wall,
+        "wall_s": wall,
+    }
 
 
 def main() -> int:

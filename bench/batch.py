@@ -69,7 +69,7 @@ VENV_PY = c.ROOT / ".venv" / "bin" / "python"
 PYTHON = str(VENV_PY) if VENV_PY.exists() else sys.executable
 SIM_LINE = re.compile(r"simulated (\d+) ticks in ([0-9.]+) s")
 FILES = ("trajectory.npz", "report.json", "run.rrd")
-TARGETS = {10_000: 50.0, 100_000: 5.0}       # the target: steps/s end to end
+TARGETS = {10_000: 50.0, 100_000: 5.0}  # the target: steps/s end to end
 NEW = "this tree"
 
 
@@ -111,14 +111,21 @@ res["ticks"] = sc.run.ticks
 res["sim_wall_s"] = traj.wall_s
 print("STAGES " + json.dumps(res))
 """
-PER_TICK = ("simulate", "Series.of", "build_report", "write_trajectory", "write_report",
-            "Recorder+log_batch+close")
+PER_TICK = (
+    "simulate",
+    "Series.of",
+    "build_report",
+    "write_trajectory",
+    "write_report",
+    "Recorder+log_batch+close",
+)
 
 
 # ---- scenarios and runs -------------------------------------------------------------------------
 def write_scenario(folder: Path, n: int, k: int, dt: float = 0.01) -> Path:
-    return c.write_scale_scenario(folder / f"bench_batch_{n}_{k}.toml", n, mode="lockstep",
-                                  dt=dt, duration=round(k * dt, 12))
+    return c.write_scale_scenario(
+        folder / f"bench_batch_{n}_{k}.toml", n, mode="lockstep", dt=dt, duration=round(k * dt, 12)
+    )
 
 
 def _package(tree: Path) -> str:
@@ -133,8 +140,15 @@ def run_child(cmd: list[str], cwd: Path, log: Path, timeout_s: float) -> dict[st
     meter = c.Interference().start()
     with log.open("wb") as out:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+        proc = subprocess.Popen(
+            cmd,
+            cwd=cwd,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
 
         def kill() -> None:
             timed_out.set()
@@ -153,7 +167,9 @@ def run_child(cmd: list[str], cwd: Path, log: Path, timeout_s: float) -> dict[st
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, signal.SIGKILL)
     res: dict[str, Any] = {
-        "exit": proc.returncode, "wall_s": wall, "peak_rss_mib": ru.ru_maxrss / 1024,
+        "exit": proc.returncode,
+        "wall_s": wall,
+        "peak_rss_mib": ru.ru_maxrss / 1024,
         "cpu_s": ru.ru_utime + ru.ru_stime,
         "others_share": meter.stop()["other_share_of_capacity"],
     }
@@ -167,11 +183,12 @@ def run_simulate(tree: Path, scenario: Path, timeout_s: float, keep: bool) -> di
     out = Path(tempfile.mkdtemp(prefix="zswarm-bench-batch-"))
     cmd = [PYTHON, "-m", _package(tree), "simulate", str(scenario), "--out", str(out / "run")]
     if (tree / "observer" / "figure.py").exists():
-        cmd.append("--no-figure")        # the target's three files; figure.png is not one
+        cmd.append("--no-figure")  # the target's three files; figure.png is not one
     res = run_child(cmd, tree, out / "stdout.txt", timeout_s)
     text = (out / "stdout.txt").read_text(errors="replace")
-    res["sizes_mb"] = {f: (out / "run" / f).stat().st_size / 1e6
-                       for f in FILES if (out / "run" / f).exists()}
+    res["sizes_mb"] = {
+        f: (out / "run" / f).stat().st_size / 1e6 for f in FILES if (out / "run" / f).exists()
+    }
     m = SIM_LINE.search(text)
     if m:
         res["sim_wall_s"] = float(m.group(2))
@@ -179,8 +196,12 @@ def run_simulate(tree: Path, scenario: Path, timeout_s: float, keep: bool) -> di
     if report.exists():
         r = json.loads(report.read_text())
         res["passed"], res["report_ticks"] = r.get("passed"), r.get("ticks")
-    if "error" not in res and (res["exit"] not in (0, 1) or not report.exists() or not m
-                               or res["exit"] != (0 if res.get("passed") else 1)):
+    if "error" not in res and (
+        res["exit"] not in (0, 1)
+        or not report.exists()
+        or not m
+        or res["exit"] != (0 if res.get("passed") else 1)
+    ):
         res["error"] = f"exit {res['exit']}" + ("" if report.exists() else ", no report.json")
     if "error" in res:
         res["output_tail"] = text[-2000:]
@@ -199,7 +220,7 @@ def run_stages(scenario: Path, timeout_s: float) -> dict[str, Any]:
     text = (out / "stdout.txt").read_text(errors="replace")
     line = next((ln for ln in text.splitlines() if ln.startswith("STAGES ")), None)
     if line is not None and res["exit"] == 0:
-        res.update(json.loads(line[len("STAGES "):]))
+        res.update(json.loads(line[len("STAGES ") :]))
     else:
         res.setdefault("error", f"exit {res['exit']}")
         res["output_tail"] = text[-2000:]
@@ -209,12 +230,19 @@ def run_stages(scenario: Path, timeout_s: float) -> dict[str, Any]:
 
 def check_tree(tree: Path) -> str:
     """Where ``world.sim`` comes from when started in ``tree`` (must be inside it)."""
-    out = subprocess.run([PYTHON, "-c", "import world.sim; print(world.sim.__file__)"],
-                         cwd=tree, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [PYTHON, "-c", "import world.sim; print(world.sim.__file__)"],
+        cwd=tree,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     where = out.stdout.strip()
     if out.returncode != 0 or not Path(where).resolve().is_relative_to(tree.resolve()):
-        raise SystemExit(f"bench/batch.py: --tree {tree}: world.sim is imported from "
-                         f"{where or out.stderr.strip()[-300:]!r}, not from the tree")
+        raise SystemExit(
+            f"bench/batch.py: --tree {tree}: world.sim is imported from "
+            f"{where or out.stderr.strip()[-300:]!r}, not from the tree"
+        )
     return where
 
 
@@ -229,42 +257,60 @@ def summarise(runs: list[dict[str, Any]], stages: list[dict[str, Any]]) -> dict[
         walls = [r["wall_s"] for r in ok]
         wall = c.median(walls)
         sizes = ok[0]["sizes_mb"] if ok else {}
-        points.append({
-            "variant": v, "n": n, "k": k, "runs": len(ok), "errors": len(rs) - len(ok),
-            "error_list": [r["error"] for r in rs if "error" in r],
-            "wall_s": wall, "wall_min": min(walls, default=float("nan")),
-            "wall_max": max(walls, default=float("nan")),
-            "steps_per_s": c.ratio(k, wall),
-            "sim_wall_s": c.median(r.get("sim_wall_s", float("nan")) for r in ok),
-            "peak_rss_mib": c.median(r["peak_rss_mib"] for r in ok),
-            "cpu_s": c.median(r["cpu_s"] for r in ok),
-            "others_max": max((r["others_share"] for r in rs), default=float("nan")),
-            "sizes_mb": sizes, "exits": sorted({r["exit"] for r in rs}),
-        })
+        points.append(
+            {
+                "variant": v,
+                "n": n,
+                "k": k,
+                "runs": len(ok),
+                "errors": len(rs) - len(ok),
+                "error_list": [r["error"] for r in rs if "error" in r],
+                "wall_s": wall,
+                "wall_min": min(walls, default=float("nan")),
+                "wall_max": max(walls, default=float("nan")),
+                "steps_per_s": c.ratio(k, wall),
+                "sim_wall_s": c.median(r.get("sim_wall_s", float("nan")) for r in ok),
+                "peak_rss_mib": c.median(r["peak_rss_mib"] for r in ok),
+                "cpu_s": c.median(r["cpu_s"] for r in ok),
+                "others_max": max((r["others_share"] for r in rs), default=float("nan")),
+                "sizes_mb": sizes,
+                "exits": sorted({r["exit"] for r in rs}),
+            }
+        )
     for p in points:
         p["rss_kib_per_agent"] = 1024 * p["peak_rss_mib"] / p["n"]
         if p["variant"] != NEW:
-            new = next((q for q in points
-                        if q["variant"] == NEW and (q["n"], q["k"]) == (p["n"], p["k"])), None)
+            new = next(
+                (q for q in points if q["variant"] == NEW and (q["n"], q["k"]) == (p["n"], p["k"])),
+                None,
+            )
             p["old_over_new"] = c.ratio(p["wall_s"], new["wall_s"]) if new else float("nan")
     fits = []
     for v, n in dict.fromkeys((p["variant"], p["n"]) for p in points):
-        ps = sorted((p for p in points if (p["variant"], p["n"]) == (v, n)),
-                    key=lambda p: p["k"])
+        ps = sorted((p for p in points if (p["variant"], p["n"]) == (v, n)), key=lambda p: p["k"])
         ks = [float(p["k"]) for p in ps]
         slope, fixed = c.line_fit(ks, [p["wall_s"] for p in ps])
         rss_slope, rss0 = c.line_fit(ks, [p["peak_rss_mib"] for p in ps])
-        fits.append({"variant": v, "n": n, "ks": [p["k"] for p in ps],
-                     "marginal_steps_per_s": 1 / slope if slope > 0 else float("nan"),
-                     "marginal_ms_per_step": 1e3 * slope, "fixed_s": fixed,
-                     "rss_bytes_per_agent_tick": rss_slope * 2**20 / n,
-                     "rss_at_k0_mib": rss0, "target_steps_per_s": TARGETS.get(n)})
+        fits.append(
+            {
+                "variant": v,
+                "n": n,
+                "ks": [p["k"] for p in ps],
+                "marginal_steps_per_s": 1 / slope if slope > 0 else float("nan"),
+                "marginal_ms_per_step": 1e3 * slope,
+                "fixed_s": fixed,
+                "rss_bytes_per_agent_tick": rss_slope * 2**20 / n,
+                "rss_at_k0_mib": rss0,
+                "target_steps_per_s": TARGETS.get(n),
+            }
+        )
     stage_sum: dict[int, dict[str, Any]] = {}
     for n in sorted({s["n"] for s in stages}):
         ss = [s for s in stages if s["n"] == n and "error" not in s]
         names = list(ss[0]["ms"]) if ss else []
         stage_sum[n] = {
-            "k": next(s["k"] for s in stages if s["n"] == n), "runs": len(ss),
+            "k": next(s["k"] for s in stages if s["n"] == n),
+            "runs": len(ss),
             "errors": [s["error"] for s in stages if s["n"] == n and "error" in s],
             "ms": {m: c.median(s["ms"][m] for s in ss) for m in names},
             "rss_mib": {m: c.median(s["rss_mib"][m] for s in ss) for m in names},
@@ -283,29 +329,77 @@ def render(summary: dict[str, Any]) -> str:
     rows = []
     for p in summary["points"]:
         sz = p["sizes_mb"]
-        rows.append([
-            p["variant"], p["n"], p["k"],
-            f"{p['runs']}" + (f" (+{p['errors']} failed)" if p["errors"] else ""),
-            _f(p["wall_s"], ".2f"), f"{_f(p['wall_min'], '.2f')}–{_f(p['wall_max'], '.2f')}",
-            _f(p["steps_per_s"], ".1f"), _f(p["sim_wall_s"], ".2f"), _f(p["cpu_s"], ".2f"),
-            _f(p["peak_rss_mib"], ".0f"), _f(p["rss_kib_per_agent"], ".1f"),
-            " / ".join(_f(sz.get(f), ".2f") or "-" for f in FILES),
-            _f(p.get("old_over_new"), ".1f"),
-            f"{100 * p['others_max']:.0f} %",
-        ])
-    out = [c.table(["tree", "N", "K", "runs", "wall s (median)", "range", "steps/s (K/wall)",
-                    "simulate loop s", "CPU s", "peak RSS MiB", "RSS KiB/agent",
-                    "npz / json / rrd MB", "old ÷ new wall", "others' CPU (worst)"], rows)]
+        rows.append(
+            [
+                p["variant"],
+                p["n"],
+                p["k"],
+                f"{p['runs']}" + (f" (+{p['errors']} failed)" if p["errors"] else ""),
+                _f(p["wall_s"], ".2f"),
+                f"{_f(p['wall_min'], '.2f')}–{_f(p['wall_max'], '.2f')}",
+                _f(p["steps_per_s"], ".1f"),
+                _f(p["sim_wall_s"], ".2f"),
+                _f(p["cpu_s"], ".2f"),
+                _f(p["peak_rss_mib"], ".0f"),
+                _f(p["rss_kib_per_agent"], ".1f"),
+                " / ".join(_f(sz.get(f), ".2f") or "-" for f in FILES),
+                _f(p.get("old_over_new"), ".1f"),
+                f"{100 * p['others_max']:.0f} %",
+            ]
+        )
+    out = [
+        c.table(
+            [
+                "tree",
+                "N",
+                "K",
+                "runs",
+                "wall s (median)",
+                "range",
+                "steps/s (K/wall)",
+                "simulate loop s",
+                "CPU s",
+                "peak RSS MiB",
+                "RSS KiB/agent",
+                "npz / json / rrd MB",
+                "old ÷ new wall",
+                "others' CPU (worst)",
+            ],
+            rows,
+        )
+    ]
     rows = []
     for f in summary["fits"]:
-        rows.append([f["variant"], f["n"], ",".join(map(str, f["ks"])),
-                     _f(f["fixed_s"], ".2f"), _f(f["marginal_ms_per_step"], ".2f"),
-                     _f(f["marginal_steps_per_s"], ".1f"),
-                     _f(f["rss_at_k0_mib"], ".0f"), _f(f["rss_bytes_per_agent_tick"], ".0f"),
-                     _f(f["target_steps_per_s"], ".0f") or "-"])
-    out += ["", c.table(["tree", "N", "K fitted", "fixed cost s (wall at K = 0)",
-                         "marginal ms/step", "marginal steps/s", "RSS at K = 0 MiB",
-                         "RSS B per agent·step", "issue 12 target steps/s"], rows)]
+        rows.append(
+            [
+                f["variant"],
+                f["n"],
+                ",".join(map(str, f["ks"])),
+                _f(f["fixed_s"], ".2f"),
+                _f(f["marginal_ms_per_step"], ".2f"),
+                _f(f["marginal_steps_per_s"], ".1f"),
+                _f(f["rss_at_k0_mib"], ".0f"),
+                _f(f["rss_bytes_per_agent_tick"], ".0f"),
+                _f(f["target_steps_per_s"], ".0f") or "-",
+            ]
+        )
+    out += [
+        "",
+        c.table(
+            [
+                "tree",
+                "N",
+                "K fitted",
+                "fixed cost s (wall at K = 0)",
+                "marginal ms/step",
+                "marginal steps/s",
+                "RSS at K = 0 MiB",
+                "RSS B per agent·step",
+                "issue 12 target steps/s",
+            ],
+            rows,
+        ),
+    ]
     st = summary["stages"]
     if st:
         ns = list(st)
@@ -318,23 +412,32 @@ def render(summary: dict[str, Any]) -> str:
             row: list[Any] = [m]
             for n in ns:
                 ms = st[n]["ms"].get(m, float("nan"))
-                row += [_f(ms, ".1f"), _f(ms / st[n]["k"], ".2f") if m in PER_TICK else "",
-                        _f(st[n]["rss_mib"].get(m, float("nan")), ".0f")]
+                row += [
+                    _f(ms, ".1f"),
+                    _f(ms / st[n]["k"], ".2f") if m in PER_TICK else "",
+                    _f(st[n]["rss_mib"].get(m, float("nan")), ".0f"),
+                ]
             rows.append(row)
         total: list[Any] = ["sum (per step: the stages above)"]
         wall: list[Any] = ["process wall (start-up included)"]
         for n in ns:
             ms = st[n]["ms"]
-            total += [_f(sum(ms.values()), ".1f"),
-                      _f(sum(ms.get(m, 0.0) for m in PER_TICK) / st[n]["k"], ".2f"), ""]
+            total += [
+                _f(sum(ms.values()), ".1f"),
+                _f(sum(ms.get(m, 0.0) for m in PER_TICK) / st[n]["k"], ".2f"),
+                "",
+            ]
             wall += [_f(1e3 * st[n]["wall_s"], ".1f"), "", _f(st[n]["peak_rss_mib"], ".0f")]
         rows += [total, wall]
         out += ["", c.table(head, rows)]
         errs = {n: s["errors"] for n, s in st.items() if s["errors"]}
         if errs:
             out.append(f"stage runs failed: {errs}")
-    errs = [(p["variant"], p["n"], p["k"], p["error_list"]) for p in summary["points"]
-            if p["error_list"]]
+    errs = [
+        (p["variant"], p["n"], p["k"], p["error_list"])
+        for p in summary["points"]
+        if p["error_list"]
+    ]
     if errs:
         out.append(f"failed runs: {errs}")
     return "\n".join(out)
@@ -345,23 +448,36 @@ def _ints(s: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sizes", type=_ints, default=[1000, 10_000, 100_000],
-                   help="numbers of agents N, comma-separated")
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--sizes",
+        type=_ints,
+        default=[1000, 10_000, 100_000],
+        help="numbers of agents N, comma-separated",
+    )
     p.add_argument("--ticks", type=_ints, default=[20, 200], help="steps K, comma-separated")
-    p.add_argument("--ticks-large", type=_ints, default=[20, 100],
-                   help="steps K from N >= --large-n on")
+    p.add_argument(
+        "--ticks-large", type=_ints, default=[20, 100], help="steps K from N >= --large-n on"
+    )
     p.add_argument("--large-n", type=int, default=100_000)
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--tree", type=Path, action="append", default=[],
-                   help="also run zswarm simulate from this source tree (repeatable)")
-    p.add_argument("--tree-max-n", type=int, default=1000,
-                   help="run the --tree variants only up to this N")
+    p.add_argument(
+        "--tree",
+        type=Path,
+        action="append",
+        default=[],
+        help="also run zswarm simulate from this source tree (repeatable)",
+    )
+    p.add_argument(
+        "--tree-max-n", type=int, default=1000, help="run the --tree variants only up to this N"
+    )
     p.add_argument("--no-stages", action="store_true", help="skip the stage breakdown")
     p.add_argument("--timeout", type=float, default=900.0, help="per run [s]")
-    p.add_argument("--no-load-wait", action="store_true",
-                   help="do not wait for a load average <= 1.0 first")
+    p.add_argument(
+        "--no-load-wait", action="store_true", help="do not wait for a load average <= 1.0 first"
+    )
     p.add_argument("--keep", action="store_true", help="keep each run's output folder")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     args = p.parse_args(argv)
@@ -371,8 +487,11 @@ def main(argv: list[str] | None = None) -> int:
     for tree in args.tree:
         check_tree(tree)
         trees[f"tree {tree}"] = tree.resolve()
-    gate = ({"load_at_start": c.load_now(), "waited_s": 0.0} if args.no_load_wait
-            else c.wait_for_quiet())
+    gate = (
+        {"load_at_start": c.load_now(), "waited_s": 0.0}
+        if args.no_load_wait
+        else c.wait_for_quiet()
+    )
     ticks = {n: args.ticks_large if n >= args.large_n else args.ticks for n in args.sizes}
     runs: list[dict[str, Any]] = []
     stages: list[dict[str, Any]] = []
@@ -390,9 +509,12 @@ def main(argv: list[str] | None = None) -> int:
         for v, tree in trees.items():
             n0 = min(args.sizes)
             w = run_simulate(tree, files[n0, min(ticks[n0])], args.timeout, False)
-            print(f"batch: warm-up {v}: {w['wall_s']:.2f} s, exit {w['exit']}"
-                  + (f"  ERROR {w['error']}" if "error" in w else ""),
-                  file=sys.stderr, flush=True)
+            print(
+                f"batch: warm-up {v}: {w['wall_s']:.2f} s, exit {w['exit']}"
+                + (f"  ERROR {w['error']}" if "error" in w else ""),
+                file=sys.stderr,
+                flush=True,
+            )
         for rnd in range(args.rounds):
             for v, n, k in jobs:
                 if v == "stages":
@@ -401,23 +523,42 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     r = run_simulate(trees[v], files[n, k], args.timeout, args.keep)
                     runs.append({"variant": v, "n": n, "k": k, "round": rnd, **r})
-                print(f"batch: round {rnd + 1}/{args.rounds} {v} N={n} K={k}: "
-                      f"{r['wall_s']:.2f} s, peak RSS {r['peak_rss_mib']:.0f} MiB, "
-                      f"exit {r['exit']}, others' CPU {100 * r['others_share']:.0f} %"
-                      + (f"  ERROR {r['error']}" if "error" in r else ""),
-                      file=sys.stderr, flush=True)
+                print(
+                    f"batch: round {rnd + 1}/{args.rounds} {v} N={n} K={k}: "
+                    f"{r['wall_s']:.2f} s, peak RSS {r['peak_rss_mib']:.0f} MiB, "
+                    f"exit {r['exit']}, others' CPU {100 * r['others_share']:.0f} %"
+                    + (f"  ERROR {r['error']}" if "error" in r else ""),
+                    file=sys.stderr,
+                    flush=True,
+                )
     summary = summarise(runs, stages)
     print(f"\ncommand: {command}")
     print("machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()))
-    print(f"load average at start {gate['load_at_start']}, now {c.load_now()}; "
-          f"{args.rounds} round(s), {time.monotonic() - t_start:.0f} s")
+    print(
+        f"load average at start {gate['load_at_start']}, now {c.load_now()}; "
+        f"{args.rounds} round(s), {time.monotonic() - t_start:.0f} s"
+    )
     print(render(summary), flush=True)
     if args.json:
-        args.json.write_text(json.dumps(
-            {"command": command, "machine": mach, "load": gate, "rounds": args.rounds,
-             "trees": {k: str(v) for k, v in trees.items()}, "runs": runs, "stages": stages,
-             "summary": {**summary, "stages": {str(n): s for n, s in summary["stages"].items()}}},
-            indent=1, default=str))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "command": command,
+                    "machine": mach,
+                    "load": gate,
+                    "rounds": args.rounds,
+                    "trees": {k: str(v) for k, v in trees.items()},
+                    "runs": runs,
+                    "stages": stages,
+                    "summary": {
+                        **summary,
+                        "stages": {str(n): s for n, s in summary["stages"].items()},
+                    },
+                },
+                indent=1,
+                default=str,
+            )
+        )
     return 0
 
 

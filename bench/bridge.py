@@ -79,11 +79,11 @@ import _common as c
 
 sys.path.insert(0, str(c.ROOT))
 
-CMD_PERIOD_S = 0.010        # a command is published this often
-FLIP_PERIOD_S = 0.150       # robot 0's command changes sign this often
-SPEED = 0.2                 # [m/s]
-ROBOT_RATE_HZ = 50.0        # zswarm robots ros2's default odometry rate
-MOVED_EPS = 1e-9            # [m] x "moved" when it changed by more than this
+CMD_PERIOD_S = 0.010  # a command is published this often
+FLIP_PERIOD_S = 0.150  # robot 0's command changes sign this often
+SPEED = 0.2  # [m/s]
+ROBOT_RATE_HZ = 50.0  # zswarm robots ros2's default odometry rate
+MOVED_EPS = 1e-9  # [m] x "moved" when it changed by more than this
 SCENARIO_TOML = """\
 # bench/bridge.py: two single integrators far apart (sensing sees nobody)
 name = "benchbridge"
@@ -115,7 +115,7 @@ WORLD_LINE = re.compile(r"world: (\d+) ticks in ([0-9.]+) s \(([0-9.]+) ticks/s\
 WATCHDOG_LINE = re.compile(r"the watchdog stopped a robot (\d+) times, (\d+) of them")
 VARIANT_A, VARIANT_B = "A bare rclpy pair", "B through the bridge"
 
-_live: list[tuple[subprocess.Popen[bytes], str | None]] = []   # every process we started
+_live: list[tuple[subprocess.Popen[bytes], str | None]] = []  # every process we started
 
 
 # ---- processes ------------------------------------------------------------------------------
@@ -123,24 +123,37 @@ def child_env(domain: int) -> dict[str, str]:
     """This environment with DDS on loopback in our domain, and without ZENOH_RUNTIME (each
     zswarm process picks its own: a router must not get the client's runtime)."""
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain),
-               PYTHONUNBUFFERED="1")
+    env.update(
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1"
+    )
     return env
 
 
-def start(args: list[str], log: Path, env: dict[str, str], token: str | None = None,
-          stdout_pipe: bool = False) -> subprocess.Popen[bytes]:
+def start(
+    args: list[str],
+    log: Path,
+    env: dict[str, str],
+    token: str | None = None,
+    stdout_pipe: bool = False,
+) -> subprocess.Popen[bytes]:
     """``args`` in a session of its own; stderr (and stdout unless piped) to ``log``."""
     with log.open("ab") as f:
-        proc = subprocess.Popen(args, stdout=subprocess.PIPE if stdout_pipe else f,
-                                stderr=f, stdin=subprocess.DEVNULL, start_new_session=True,
-                                env=env, cwd=c.ROOT)
+        proc = subprocess.Popen(
+            args,
+            stdout=subprocess.PIPE if stdout_pipe else f,
+            stderr=f,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env=env,
+            cwd=c.ROOT,
+        )
     _live.append((proc, token))
     return proc
 
 
-def stop(proc: subprocess.Popen[bytes] | None, token: str | None = None,
-         grace_s: float = 15.0) -> int | None:
+def stop(
+    proc: subprocess.Popen[bytes] | None, token: str | None = None, grace_s: float = 15.0
+) -> int | None:
     """SIGINT to its group, then SIGKILL (``_common.stop_process``); forgotten afterwards."""
     if proc is None:
         return None
@@ -157,8 +170,9 @@ def stop_everything() -> None:
         stop(proc, token, grace_s=5.0)
 
 
-def wait_for_text(path: Path, text: str, timeout_s: float,
-                  proc: subprocess.Popen[bytes] | None = None) -> bool:
+def wait_for_text(
+    path: Path, text: str, timeout_s: float, proc: subprocess.Popen[bytes] | None = None
+) -> bool:
     """Until ``path`` contains ``text`` (polled every 20 ms), ``proc`` exits, or timeout."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -181,7 +195,7 @@ def tail(path: Path, n: int = 1500) -> str:
 def proc_cpu_s(pid: int) -> float:
     """utime + stime [s] of process ``pid`` (all its threads), from /proc/PID/stat."""
     stat = Path(f"/proc/{pid}/stat").read_text()
-    fields = stat[stat.rfind(")") + 2:].split()
+    fields = stat[stat.rfind(")") + 2 :].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
@@ -210,9 +224,9 @@ class Flipper:
         self._prev_x: float | None = None
         self.first_pose = threading.Event()
         self.poses = 0
-        self.rtt_ms: list[float] = []          # one per answered sign change, in order
-        self.answered: list[bool] = []         # per sign change
-        self.watchdog: tuple[int, int] | None = None   # the bridge's watchdog stops (B)
+        self.rtt_ms: list[float] = []  # one per answered sign change, in order
+        self.answered: list[bool] = []  # per sign change
+        self.watchdog: tuple[int, int] | None = None  # the bridge's watchdog stops (B)
 
     def on_x(self, x: float, t_ns: int) -> None:
         with self._lock:
@@ -238,12 +252,12 @@ class Flipper:
                     self._pending = True
                     self.sign = -self.sign if self.answered else 1.0
                     self.answered.append(False)
-                    self._flip_ns = time.monotonic_ns()   # just before the first publish
+                    self._flip_ns = time.monotonic_ns()  # just before the first publish
             publish(SPEED * self.sign)
             k += 1
             due = t0 + k * CMD_PERIOD_S
             now = time.monotonic()
-            if now - due > CMD_PERIOD_S:           # a stall: go on from now, no burst
+            if now - due > CMD_PERIOD_S:  # a stall: go on from now, no burst
                 t0 += now - due
                 due = now
             time.sleep(max(0.0, due - time.monotonic()))
@@ -258,12 +272,20 @@ class Flipper:
 
 
 def robots_cmd(scenario: Path, ids: str | None = None) -> list[str]:
-    return [*c.zswarm_cmd(), "robots", "ros2", str(scenario),
-            *(["--ids", ids] if ids else []), "--rate", str(ROBOT_RATE_HZ)]
+    return [
+        *c.zswarm_cmd(),
+        "robots",
+        "ros2",
+        str(scenario),
+        *(["--ids", ids] if ids else []),
+        "--rate",
+        str(ROBOT_RATE_HZ),
+    ]
 
 
-def run_bare(scenario: Path, n: int, env: dict[str, str], logs: Path, flips: int,
-             timeout_s: float) -> dict[str, Any]:
+def run_bare(
+    scenario: Path, n: int, env: dict[str, str], logs: Path, flips: int, timeout_s: float
+) -> dict[str, Any]:
     """Variant A: the robots, and a plain rclpy node in this process."""
     from geometry_msgs.msg import Twist  # type: ignore[import-untyped]
     from nav_msgs.msg import Odometry  # type: ignore[import-untyped]
@@ -278,30 +300,38 @@ def run_bare(scenario: Path, n: int, env: dict[str, str], logs: Path, flips: int
     try:
         ros = RosContext()
         node = ros.node("zswarm_bench_client")
-        pub = node.create_publisher(Twist, "/robot0/cmd_vel", COMMAND_QOS,
-                                    event_callbacks=NO_EVENTS_PUB)
+        pub = node.create_publisher(
+            Twist, "/robot0/cmd_vel", COMMAND_QOS, event_callbacks=NO_EVENTS_PUB
+        )
         zero = cdr.twist(0.0, 0.0, 0.0)
 
         def on_odom(raw: bytes) -> None:
             t = time.monotonic_ns()
             flip.on_x(cdr.pose_of_odometry(raw)[0], t)
 
-        node.create_subscription(Odometry, "/robot0/odom", on_odom, POSE_QOS,
-                                 event_callbacks=NO_EVENTS_SUB, raw=True)
+        node.create_subscription(
+            Odometry, "/robot0/odom", on_odom, POSE_QOS, event_callbacks=NO_EVENTS_SUB, raw=True
+        )
         ros.spin_in_background()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not (
-                flip.first_pose.is_set() and pub.get_subscription_count() >= 1):
+            flip.first_pose.is_set() and pub.get_subscription_count() >= 1
+        ):
             if robots.poll() is not None:
                 break
             flip.first_pose.wait(0.05)
         if not (flip.first_pose.is_set() and pub.get_subscription_count() >= 1):
-            return {"error": f"no odometry on /robot0/odom or no subscriber of "
-                             f"/robot0/cmd_vel within {timeout_s:.0f} s", "log": tail(log)}
+            return {
+                "error": f"no odometry on /robot0/odom or no subscriber of "
+                f"/robot0/cmd_vel within {timeout_s:.0f} s",
+                "log": tail(log),
+            }
         strangers = node.count_publishers("/robot0/cmd_vel") - 1
         if strangers:
-            return {"error": f"{strangers} other publisher(s) of /robot0/cmd_vel in ROS "
-                             f"domain {env['ROS_DOMAIN_ID']}: pick another --domain"}
+            return {
+                "error": f"{strangers} other publisher(s) of /robot0/cmd_vel in ROS "
+                f"domain {env['ROS_DOMAIN_ID']}: pick another --domain"
+            }
         flip.drive(lambda vx: pub.publish(cdr.twist(vx, 0.0, 0.0)), flips)
         pub.publish(zero)
         return {"flip": flip}
@@ -311,8 +341,9 @@ def run_bare(scenario: Path, n: int, env: dict[str, str], logs: Path, flips: int
         stop(robots)
 
 
-def run_bridged(scenario: Path, n: int, env: dict[str, str], logs: Path, flips: int,
-                timeout_s: float) -> dict[str, Any]:
+def run_bridged(
+    scenario: Path, n: int, env: dict[str, str], logs: Path, flips: int, timeout_s: float
+) -> dict[str, Any]:
     """Variant B: router, bridge, the robots, and a zenoh client in this process."""
     import zenoh
 
@@ -336,16 +367,34 @@ def run_bridged(scenario: Path, n: int, env: dict[str, str], logs: Path, flips: 
         if not wait_for_text(rlog, "listening on", 20.0, router):
             return {"error": "router not listening in 20 s", "log": tail(rlog)}
         robots = start(robots_cmd(scenario, ",".join(map(str, range(n)))), olog, env)
-        bridge = start([*c.zswarm_cmd(), "bridge", "ros2", str(scenario), "--mode", "realtime",
-                        "--connect", endpoint, "--namespace", ns, "--no-observer",
-                        "--start-timeout", "60"], blog, env, token=ns)
+        bridge = start(
+            [
+                *c.zswarm_cmd(),
+                "bridge",
+                "ros2",
+                str(scenario),
+                "--mode",
+                "realtime",
+                "--connect",
+                endpoint,
+                "--namespace",
+                ns,
+                "--no-observer",
+                "--start-timeout",
+                "60",
+            ],
+            blog,
+            env,
+            token=ns,
+        )
         use_client_runtime()
         session = zenoh.open(zenoh_config("client", connect=[endpoint]))
-        tokens = [session.liveliness().declare_token(keys.alive(ns, "agent", i))
-                  for i in range(n)]
+        tokens = [session.liveliness().declare_token(keys.alive(ns, "agent", i)) for i in range(n)]
         cc = stream_congestion("realtime")
-        pubs = [session.declare_publisher(keys.cmd(ns, i), congestion_control=cc, express=True)
-                for i in range(n)]
+        pubs = [
+            session.declare_publisher(keys.cmd(ns, i), congestion_control=cc, express=True)
+            for i in range(n)
+        ]
 
         def on_odom0(sample: zenoh.Sample) -> None:
             t = time.monotonic_ns()
@@ -353,24 +402,29 @@ def run_bridged(scenario: Path, n: int, env: dict[str, str], logs: Path, flips: 
             flip.on_x(m.x, t)
 
         subs = [session.declare_subscriber(keys.odom(ns, 0), direct(on_odom0))]
-        subs += [session.declare_subscriber(keys.odom(ns, i), direct(lambda _s: None))
-                 for i in range(1, n)]
+        subs += [
+            session.declare_subscriber(keys.odom(ns, i), direct(lambda _s: None))
+            for i in range(1, n)
+        ]
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not flip.first_pose.is_set():
             if bridge.poll() is not None or robots.poll() is not None:
                 break
             flip.first_pose.wait(0.05)
         if not flip.first_pose.is_set():
-            return {"error": f"no odometry from the bridge within {timeout_s:.0f} s",
-                    "log": tail(blog)}
+            return {
+                "error": f"no odometry from the bridge within {timeout_s:.0f} s",
+                "log": tail(blog),
+            }
         tick = [0]
 
         def publish(vx: float) -> None:
             tick[0] += 1
             now = time.monotonic()
             for i, p in enumerate(pubs):
-                p.put(codec.encode(msgs.Cmd(msgs.SCHEMA, i, tick[0], now,
-                                            vx if i == 0 else 0.0, 0.0)))
+                p.put(
+                    codec.encode(msgs.Cmd(msgs.SCHEMA, i, tick[0], now, vx if i == 0 else 0.0, 0.0))
+                )
 
         flip.drive(publish, flips)
         undeclare_all(*subs, *pubs, *tokens)
@@ -388,13 +442,25 @@ def run_bridged(scenario: Path, n: int, env: dict[str, str], logs: Path, flips: 
 
 def stats_ms(xs: list[float]) -> dict[str, float]:
     s = sorted(xs)
-    return {"n": len(s), "p50": c.percentile(s, 50), "p90": c.percentile(s, 90),
-            "p99": c.percentile(s, 99), "max": s[-1] if s else float("nan"),
-            "min": s[0] if s else float("nan")}
+    return {
+        "n": len(s),
+        "p50": c.percentile(s, 50),
+        "p90": c.percentile(s, 90),
+        "p99": c.percentile(s, 99),
+        "max": s[-1] if s else float("nan"),
+        "min": s[0] if s else float("nan"),
+    }
 
 
-def measure_rtt(rounds: int, samples: int, warmup: int, env: dict[str, str], logs: Path,
-                timeout_s: float, log: bool = True) -> dict[str, Any]:
+def measure_rtt(
+    rounds: int,
+    samples: int,
+    warmup: int,
+    env: dict[str, str],
+    logs: Path,
+    timeout_s: float,
+    log: bool = True,
+) -> dict[str, Any]:
     from swarm.scenario import load_scenario
 
     scenario = logs / "benchbridge.toml"
@@ -411,29 +477,49 @@ def measure_rtt(rounds: int, samples: int, warmup: int, env: dict[str, str], log
             others = meter.stop()["other_share_of_capacity"]
             if "error" in r:
                 per_round[v].append({"error": r["error"]})
-                print(f"bridge: {v} round {rnd + 1}: ERROR {r['error']}\n{r.get('log', '')}",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"bridge: {v} round {rnd + 1}: ERROR {r['error']}\n{r.get('log', '')}",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 continue
             flip = r["flip"]
             rtt, missed = flip.counted(warmup)
             pooled[v] += rtt
-            info = {**stats_ms(rtt), "missed": missed, "poses": flip.poses,
-                    "others_cpu_share": others, "wall_s": round(time.monotonic() - t0, 1),
-                    "watchdog": flip.watchdog}
+            info = {
+                **stats_ms(rtt),
+                "missed": missed,
+                "poses": flip.poses,
+                "others_cpu_share": others,
+                "wall_s": round(time.monotonic() - t0, 1),
+                "watchdog": flip.watchdog,
+            }
             per_round[v].append(info)
             if log:
-                print(f"bridge: {v} round {rnd + 1}/{rounds}: p50 {info['p50']:.1f} ms, p99 "
-                      f"{info['p99']:.1f} ms, {info['n']} answered, {missed} missed, "
-                      f"{info['wall_s']} s, others' CPU {100 * others:.0f} %"
-                      + (f", bridge watchdog stops {info['watchdog'][0]}"
-                         if info["watchdog"] else ""), file=sys.stderr, flush=True)
+                print(
+                    f"bridge: {v} round {rnd + 1}/{rounds}: p50 {info['p50']:.1f} ms, p99 "
+                    f"{info['p99']:.1f} ms, {info['n']} answered, {missed} missed, "
+                    f"{info['wall_s']} s, others' CPU {100 * others:.0f} %"
+                    + (
+                        f", bridge watchdog stops {info['watchdog'][0]}" if info["watchdog"] else ""
+                    ),
+                    file=sys.stderr,
+                    flush=True,
+                )
     summary = {v: stats_ms(xs) for v, xs in pooled.items()}
     base = summary[VARIANT_A]
     for s in summary.values():
         s["p50_ratio"] = c.ratio(s["p50"], base["p50"])
         s["p99_ratio"] = c.ratio(s["p99"], base["p99"])
-    return {"rounds": rounds, "samples": samples, "warmup": warmup, "robots": n,
-            "scenario": SCENARIO_TOML, "per_round": per_round, "summary": summary}
+    return {
+        "rounds": rounds,
+        "samples": samples,
+        "warmup": warmup,
+        "robots": n,
+        "scenario": SCENARIO_TOML,
+        "per_round": per_round,
+        "summary": summary,
+    }
 
 
 def render_rtt(res: dict[str, Any]) -> str:
@@ -445,15 +531,44 @@ def render_rtt(res: dict[str, Any]) -> str:
         p99s = " ".join(f"{r['p99']:.1f}" for r in rs)
         worst = max((r["others_cpu_share"] for r in rs), default=float("nan"))
         wd = [r["watchdog"][0] for r in rs if r.get("watchdog")]
-        missed = f"{sum(r['missed'] for r in rs)}" + (f" (+{errors} rounds failed)"
-                                                       if errors else "")
-        rows.append([v, s["n"], missed,
-                     s["p50"], s["p90"], s["p99"], s["max"], f"{s['p50_ratio']:.2f}",
-                     f"{s['p99_ratio']:.2f}", medians, p99s,
-                     " ".join(map(str, wd)) if wd else "-", f"{100 * worst:.0f} %"])
-    return c.table(["variant", "samples", "missed", "p50 ms", "p90 ms", "p99 ms", "max ms",
-                    "p50 ÷ A", "p99 ÷ A", "p50 per round ms", "p99 per round ms",
-                    "bridge watchdog stops per round", "others' CPU (worst round)"], rows)
+        missed = f"{sum(r['missed'] for r in rs)}" + (
+            f" (+{errors} rounds failed)" if errors else ""
+        )
+        rows.append(
+            [
+                v,
+                s["n"],
+                missed,
+                s["p50"],
+                s["p90"],
+                s["p99"],
+                s["max"],
+                f"{s['p50_ratio']:.2f}",
+                f"{s['p99_ratio']:.2f}",
+                medians,
+                p99s,
+                " ".join(map(str, wd)) if wd else "-",
+                f"{100 * worst:.0f} %",
+            ]
+        )
+    return c.table(
+        [
+            "variant",
+            "samples",
+            "missed",
+            "p50 ms",
+            "p90 ms",
+            "p99 ms",
+            "max ms",
+            "p50 ÷ A",
+            "p99 ÷ A",
+            "p50 per round ms",
+            "p99 per round ms",
+            "bridge watchdog stops per round",
+            "others' CPU (worst round)",
+        ],
+        rows,
+    )
 
 
 # ---- part 2: CPU per tick -------------------------------------------------------------------
@@ -469,9 +584,20 @@ def run_cpu(variant: str, env: dict[str, str], logs: Path, timeout_s: float) -> 
     try:
         if variant == "bridge":
             robots = start(robots_cmd(c.SCENARIO), out / "robots.log", env)
-        cmd = [*c.zswarm_cmd(), "run", str(c.SCENARIO), "--mode", "realtime",
-               *(["--world", "ros2"] if variant == "bridge" else []), "--out", str(out),
-               "--namespace", ns, "--timeout", str(timeout_s)]
+        cmd = [
+            *c.zswarm_cmd(),
+            "run",
+            str(c.SCENARIO),
+            "--mode",
+            "realtime",
+            *(["--world", "ros2"] if variant == "bridge" else []),
+            "--out",
+            str(out),
+            "--namespace",
+            ns,
+            "--timeout",
+            str(timeout_s),
+        ]
         run = start(cmd, launcher_log, env, token=ns, stdout_pipe=True)
         lines = c.LineReader(run.stdout)
         if lines.until(lambda s: "processes alive" in s, timeout_s) is None:
@@ -493,15 +619,20 @@ def run_cpu(variant: str, env: dict[str, str], logs: Path, timeout_s: float) -> 
             res["error"] = "world.log: no 'N ticks in S s' line"
             return res
         ticks = int(m.group(1))
-        res.update(ticks=ticks, world_s=float(m.group(2)), ticks_per_s=float(m.group(3)),
-                   window_s=round(t1 - t0, 2),
-                   world_cpu_ms_per_tick=(w1 - w0) * 1e3 / ticks,
-                   world_core_share=(w1 - w0) / (t1 - t0),
-                   robots_cpu_ms_per_tick=((r1 - r0) * 1e3 / ticks if robots is not None
-                                           else float("nan")),
-                   slips=world_log.read_text(errors="replace").count("behind the clock"))
+        res.update(
+            ticks=ticks,
+            world_s=float(m.group(2)),
+            ticks_per_s=float(m.group(3)),
+            window_s=round(t1 - t0, 2),
+            world_cpu_ms_per_tick=(w1 - w0) * 1e3 / ticks,
+            world_core_share=(w1 - w0) / (t1 - t0),
+            robots_cpu_ms_per_tick=(
+                (r1 - r0) * 1e3 / ticks if robots is not None else float("nan")
+            ),
+            slips=world_log.read_text(errors="replace").count("behind the clock"),
+        )
         try:
-            run.wait(timeout=60.0)                 # the observer's verdict, then exit
+            run.wait(timeout=60.0)  # the observer's verdict, then exit
         except subprocess.TimeoutExpired:
             res["error"] = "the run did not end within 60 s of its last tick"
         report = out / "report.json"
@@ -516,8 +647,9 @@ def run_cpu(variant: str, env: dict[str, str], logs: Path, timeout_s: float) -> 
             res["log"] = tail(launcher_log) + tail(world_log) + tail(out / "robots.log")
 
 
-def measure_cpu(runs: int, env: dict[str, str], logs: Path, timeout_s: float,
-                log: bool = True) -> dict[str, Any]:
+def measure_cpu(
+    runs: int, env: dict[str, str], logs: Path, timeout_s: float, log: bool = True
+) -> dict[str, Any]:
     order = [v for _ in range(runs) for v in ("sim", "bridge")]
     results = []
     for k, v in enumerate(order):
@@ -526,16 +658,24 @@ def measure_cpu(runs: int, env: dict[str, str], logs: Path, timeout_s: float,
         results.append(r)
         if log:
             if "error" in r:
-                print(f"bridge: cpu {v} run {k + 1}: ERROR {r['error']}\n{r.get('log', '')}",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"bridge: cpu {v} run {k + 1}: ERROR {r['error']}\n{r.get('log', '')}",
+                    file=sys.stderr,
+                    flush=True,
+                )
             else:
-                robots = (f", robots {r['robots_cpu_ms_per_tick']:.2f} ms/tick"
-                          if v == "bridge" else "")
-                print(f"bridge: cpu {v} run {k + 1}/{len(order)}: world "
-                      f"{r['world_cpu_ms_per_tick']:.2f} ms/tick{robots}, "
-                      f"{r['ticks_per_s']:.0f} "
-                      f"ticks/s, passed {r.get('passed')}, others' CPU "
-                      f"{100 * r['others_cpu_share']:.0f} %", file=sys.stderr, flush=True)
+                robots = (
+                    f", robots {r['robots_cpu_ms_per_tick']:.2f} ms/tick" if v == "bridge" else ""
+                )
+                print(
+                    f"bridge: cpu {v} run {k + 1}/{len(order)}: world "
+                    f"{r['world_cpu_ms_per_tick']:.2f} ms/tick{robots}, "
+                    f"{r['ticks_per_s']:.0f} "
+                    f"ticks/s, passed {r.get('passed')}, others' CPU "
+                    f"{100 * r['others_cpu_share']:.0f} %",
+                    file=sys.stderr,
+                    flush=True,
+                )
     summary: dict[str, dict[str, Any]] = {}
     for v in ("sim", "bridge"):
         ok = [r for r in results if r["variant"] == v and "error" not in r]
@@ -545,9 +685,11 @@ def measure_cpu(runs: int, env: dict[str, str], logs: Path, timeout_s: float,
             "robots_cpu_ms_per_tick": c.median(r["robots_cpu_ms_per_tick"] for r in ok),
             "world_core_share": c.median(r["world_core_share"] for r in ok),
             "ticks_per_s": c.median(r["ticks_per_s"] for r in ok),
-            "passed": [r.get("passed") for r in ok]}
-    summary["bridge"]["world_ratio"] = c.ratio(summary["bridge"]["world_cpu_ms_per_tick"],
-                                               summary["sim"]["world_cpu_ms_per_tick"])
+            "passed": [r.get("passed") for r in ok],
+        }
+    summary["bridge"]["world_ratio"] = c.ratio(
+        summary["bridge"]["world_cpu_ms_per_tick"], summary["sim"]["world_cpu_ms_per_tick"]
+    )
     summary["sim"]["world_ratio"] = 1.0
     return {"runs": results, "summary": summary}
 
@@ -561,39 +703,86 @@ def render_cpu(res: dict[str, Any]) -> str:
         if "error" in r:
             rows.append([r["order"], r["variant"], f"ERROR {r['error']}", *[""] * 8])
             continue
-        rows.append([r["order"], r["variant"], r["world_cpu_ms_per_tick"],
-                     f"{100 * r['world_core_share']:.0f} %", r["robots_cpu_ms_per_tick"]
-                     if r["variant"] == "bridge" else "-", r["ticks"], r["ticks_per_s"],
-                     r["slips"], r["window_s"], yn(r.get("passed")),
-                     f"{100 * r['others_cpu_share']:.0f} %"])
-    runs = c.table(["run", "world", "world CPU ms/tick", "world CPU (of a core)",
-                    "robots CPU ms/tick", "ticks", "ticks/s (world.log)", "slips",
-                    "window s", "passed", "others' CPU"], rows)
+        rows.append(
+            [
+                r["order"],
+                r["variant"],
+                r["world_cpu_ms_per_tick"],
+                f"{100 * r['world_core_share']:.0f} %",
+                r["robots_cpu_ms_per_tick"] if r["variant"] == "bridge" else "-",
+                r["ticks"],
+                r["ticks_per_s"],
+                r["slips"],
+                r["window_s"],
+                yn(r.get("passed")),
+                f"{100 * r['others_cpu_share']:.0f} %",
+            ]
+        )
+    runs = c.table(
+        [
+            "run",
+            "world",
+            "world CPU ms/tick",
+            "world CPU (of a core)",
+            "robots CPU ms/tick",
+            "ticks",
+            "ticks/s (world.log)",
+            "slips",
+            "window s",
+            "passed",
+            "others' CPU",
+        ],
+        rows,
+    )
     srows = []
     for v, s in res["summary"].items():
-        srows.append([f"{v} world" + (" (baseline)" if v == "sim" else " (bridge)"), s["runs"],
-                      s["world_cpu_ms_per_tick"], f"{s['world_ratio']:.2f}",
-                      s["robots_cpu_ms_per_tick"] if v == "bridge" else "-",
-                      s["ticks_per_s"], "/".join(yn(p) for p in s["passed"])])
-    summ = c.table(["variant (medians)", "runs", "world CPU ms/tick", "÷ sim world",
-                    "robots CPU ms/tick", "ticks/s", "passed"], srows)
+        srows.append(
+            [
+                f"{v} world" + (" (baseline)" if v == "sim" else " (bridge)"),
+                s["runs"],
+                s["world_cpu_ms_per_tick"],
+                f"{s['world_ratio']:.2f}",
+                s["robots_cpu_ms_per_tick"] if v == "bridge" else "-",
+                s["ticks_per_s"],
+                "/".join(yn(p) for p in s["passed"]),
+            ]
+        )
+    summ = c.table(
+        [
+            "variant (medians)",
+            "runs",
+            "world CPU ms/tick",
+            "÷ sim world",
+            "robots CPU ms/tick",
+            "ticks/s",
+            "passed",
+        ],
+        srows,
+    )
     return runs + "\n\n" + summ
 
 
 # ---- main -----------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--rounds", type=int, default=3, help="round-trip rounds (A then B each)")
-    p.add_argument("--samples", type=int, default=100,
-                   help="counted sign changes per variant and round")
-    p.add_argument("--warmup", type=int, default=3,
-                   help="uncounted sign changes at the start of each round")
+    p.add_argument(
+        "--samples", type=int, default=100, help="counted sign changes per variant and round"
+    )
+    p.add_argument(
+        "--warmup", type=int, default=3, help="uncounted sign changes at the start of each round"
+    )
     p.add_argument("--cpu-runs", type=int, default=2, help="CPU runs of each world (0: none)")
     p.add_argument("--domain", type=int, default=97, help="ROS_DOMAIN_ID of every ROS 2 process")
     p.add_argument("--timeout", type=float, default=90.0, help="per wait [s]")
-    p.add_argument("--load-wait", type=float, default=60.0,
-                   help="wait at most this long [s] for a load average <= 1.0 first")
+    p.add_argument(
+        "--load-wait",
+        type=float,
+        default=60.0,
+        help="wait at most this long [s] for a load average <= 1.0 first",
+    )
     p.add_argument("--no-load-wait", action="store_true")
     p.add_argument("--keep", action="store_true", help="keep the logs and run folders")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
@@ -604,34 +793,46 @@ def main(argv: list[str] | None = None) -> int:
     atexit.register(stop_everything)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     logs = Path(tempfile.mkdtemp(prefix="zswarm-bench-bridge-"))
-    command = shlex.join([os.path.relpath(sys.executable, c.ROOT),
-                          os.path.relpath(Path(__file__).resolve(), c.ROOT),
-                          *(sys.argv[1:] if argv is None else argv)])
+    command = shlex.join(
+        [
+            os.path.relpath(sys.executable, c.ROOT),
+            os.path.relpath(Path(__file__).resolve(), c.ROOT),
+            *(sys.argv[1:] if argv is None else argv),
+        ]
+    )
     mach = c.machine()
     try:
         from importlib import metadata
 
         from rclpy.utilities import get_rmw_implementation_identifier
+
         mach["ros-rclpy"] = metadata.version("ros-rclpy")
         mach["rmw"] = get_rmw_implementation_identifier()
-    except Exception as exc:                       # reported, not fatal here
+    except Exception as exc:  # reported, not fatal here
         mach["ros-rclpy"] = f"not importable ({exc})"
-    gate = ({"load_at_start": c.load_now(), "waited_s": 0.0} if args.no_load_wait
-            else c.wait_for_quiet(max_wait_s=args.load_wait))
+    gate = (
+        {"load_at_start": c.load_now(), "waited_s": 0.0}
+        if args.no_load_wait
+        else c.wait_for_quiet(max_wait_s=args.load_wait)
+    )
     t_start = time.monotonic()
-    res: dict[str, Any] = {"command": command, "machine": mach, "load": gate,
-                           "ros_domain_id": args.domain}
+    res: dict[str, Any] = {
+        "command": command,
+        "machine": mach,
+        "load": gate,
+        "ros_domain_id": args.domain,
+    }
     failed = False
     try:
-        res["rtt"] = measure_rtt(args.rounds, args.samples, args.warmup, env, logs,
-                                 args.timeout)
+        res["rtt"] = measure_rtt(args.rounds, args.samples, args.warmup, env, logs, args.timeout)
         if args.cpu_runs > 0:
             res["cpu"] = measure_cpu(args.cpu_runs, env, logs, args.timeout)
     finally:
         stop_everything()
         res["total_s"] = round(time.monotonic() - t_start, 1)
-        failed = any("error" in r for rs in res.get("rtt", {}).get("per_round", {}).values()
-                     for r in rs) or any("error" in r for r in res.get("cpu", {}).get("runs", []))
+        failed = any(
+            "error" in r for rs in res.get("rtt", {}).get("per_round", {}).values() for r in rs
+        ) or any("error" in r for r in res.get("cpu", {}).get("runs", []))
         if args.keep or failed:
             print(f"bridge: logs kept in {logs}", file=sys.stderr)
         else:
@@ -639,24 +840,32 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\ncommand: cd {c.ROOT} && {command}")
     print("machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()))
-    print(f"load average gate: 1-min load {gate['load_at_start']} when measurement started, "
-          f"after {gate['waited_s']:.0f} s of waiting (threshold 1.0, at most "
-          f"{0 if args.no_load_wait else args.load_wait:.0f} s); ROS_DOMAIN_ID "
-          f"{args.domain}, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; total "
-          f"{res['total_s']:.0f} s")
+    print(
+        f"load average gate: 1-min load {gate['load_at_start']} when measurement started, "
+        f"after {gate['waited_s']:.0f} s of waiting (threshold 1.0, at most "
+        f"{0 if args.no_load_wait else args.load_wait:.0f} s); ROS_DOMAIN_ID "
+        f"{args.domain}, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; total "
+        f"{res['total_s']:.0f} s"
+    )
     rtt = res["rtt"]
-    print(f"\n1. command -> pose round trip, robot 0; {rtt['rounds']} rounds x "
-          f"{rtt['samples']} sign changes per variant (A, B alternating; {rtt['warmup']} "
-          f"warm-up changes per round not counted); commands every "
-          f"{CMD_PERIOD_S * 1e3:.0f} ms, sign change every {FLIP_PERIOD_S * 1e3:.0f} ms")
-    print(f"   sampling periods inside: A the robot's odometry ({1e3 / ROBOT_RATE_HZ:.0f} ms, "
-          f"{ROBOT_RATE_HZ:g} Hz); B the same plus the bridge's tick (dt 10 ms, 100 Hz) twice "
-          f"(command applied at its next tick, pose forwarded at its next tick)")
+    print(
+        f"\n1. command -> pose round trip, robot 0; {rtt['rounds']} rounds x "
+        f"{rtt['samples']} sign changes per variant (A, B alternating; {rtt['warmup']} "
+        f"warm-up changes per round not counted); commands every "
+        f"{CMD_PERIOD_S * 1e3:.0f} ms, sign change every {FLIP_PERIOD_S * 1e3:.0f} ms"
+    )
+    print(
+        f"   sampling periods inside: A the robot's odometry ({1e3 / ROBOT_RATE_HZ:.0f} ms, "
+        f"{ROBOT_RATE_HZ:g} Hz); B the same plus the bridge's tick (dt 10 ms, 100 Hz) twice "
+        f"(command applied at its next tick, pose forwarded at its next tick)"
+    )
     print(render_rtt(rtt))
     if "cpu" in res:
-        print(f"\n2. CPU per tick, scenarios/fig1.toml (N = 9) realtime dt 0.01 s, "
-              f"{args.cpu_runs} runs of each world, alternating sim, bridge; window: "
-              f"'processes alive' -> world.log 'ticks in'")
+        print(
+            f"\n2. CPU per tick, scenarios/fig1.toml (N = 9) realtime dt 0.01 s, "
+            f"{args.cpu_runs} runs of each world, alternating sim, bridge; window: "
+            f"'processes alive' -> world.log 'ticks in'"
+        )
         print(render_cpu(res["cpu"]), flush=True)
     if args.json:
         args.json.write_text(json.dumps(res, indent=1, default=str))

@@ -40,51 +40,82 @@ VARIANTS = ("sim", "tick", "arrival")
 
 
 def write_scenario(path: Path, n: int, duration: float) -> Path:
-    c.write_scale_scenario(path, n, mode="realtime", dt=0.05, duration=duration,
-                           spread=math.sqrt(100 / n))
-    text = (path.read_text(encoding="utf-8").replace("k = 0.02", "k = 0.04")
-            .replace("max_speed = 1.0", "max_speed = 0.5")
-            .replace("min_distance = 0.05", "min_distance = 0.01"))
+    c.write_scale_scenario(
+        path, n, mode="realtime", dt=0.05, duration=duration, spread=math.sqrt(100 / n)
+    )
+    text = (
+        path.read_text(encoding="utf-8")
+        .replace("k = 0.02", "k = 0.04")
+        .replace("max_speed = 1.0", "max_speed = 0.5")
+        .replace("min_distance = 0.05", "min_distance = 0.01")
+    )
     path.write_text(text, encoding="utf-8")
     return path
 
 
-def run_one(variant: str, scenario: Path, env: dict[str, str], logs: Path,
-            timeout_s: float) -> dict[str, Any]:
+def run_one(
+    variant: str, scenario: Path, env: dict[str, str], logs: Path, timeout_s: float
+) -> dict[str, Any]:
     ns = c.unique_ns(f"ring-{variant}")
     out = Path(tempfile.mkdtemp(prefix=f"run-{variant}-", dir=logs))
     res: dict[str, Any] = {"variant": variant}
     robots = None
     try:
         if variant != "sim":
-            robots = start([*c.zswarm_cmd(), "robots", "ros2", str(scenario), "--rate", "30"],
-                           out / "robots.log", env)
-        cmd = [*c.zswarm_cmd(), "run", str(scenario), "--mode", "realtime", "--out", str(out),
-               "--namespace", ns, "--timeout", str(timeout_s)]
+            robots = start(
+                [*c.zswarm_cmd(), "robots", "ros2", str(scenario), "--rate", "30"],
+                out / "robots.log",
+                env,
+            )
+        cmd = [
+            *c.zswarm_cmd(),
+            "run",
+            str(scenario),
+            "--mode",
+            "realtime",
+            "--out",
+            str(out),
+            "--namespace",
+            ns,
+            "--timeout",
+            str(timeout_s),
+        ]
         if variant != "sim":
             cmd += ["--world", "ros2", "--forward", variant]
-        r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=c.ROOT,
-                           timeout=timeout_s + 120, check=False)
+        r = subprocess.run(
+            cmd,
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=c.ROOT,
+            timeout=timeout_s + 120,
+            check=False,
+        )
         report_path = out / "report.json"
         if not report_path.exists():
             res["error"] = r.stderr[-1500:]
             return res
         report = json.loads(report_path.read_text())
         m = WORLD_LINE.search((out / "logs" / "world.log").read_text(errors="replace"))
-        res.update(min_distance=report["min_distance"],
-                   collision_free=report["checks"]["collision_free"]["passed"],
-                   passed=report["passed"], late_share=report["overload"]["late_share"],
-                   held_share=report["overload"]["held_share"],
-                   ticks=int(m.group(1)) if m else None,
-                   ticks_per_s=float(m.group(3)) if m else None, link=report.get("link"))
+        res.update(
+            min_distance=report["min_distance"],
+            collision_free=report["checks"]["collision_free"]["passed"],
+            passed=report["passed"],
+            late_share=report["overload"]["late_share"],
+            held_share=report["overload"]["held_share"],
+            ticks=int(m.group(1)) if m else None,
+            ticks_per_s=float(m.group(3)) if m else None,
+            link=report.get("link"),
+        )
         return res
     finally:
         stop(robots)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--n", type=int, default=50)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--duration", type=float, default=20.0)
@@ -97,12 +128,26 @@ def main(argv: list[str] | None = None) -> int:
     scenario = write_scenario(logs / "ring50.toml", args.n, args.duration)
     results: dict[str, Any] = {"machine": c.machine(), "n": args.n, "runs": []}
     try:
-        sim = subprocess.run([*c.zswarm_cmd(), "simulate", str(scenario), "--out",
-                              str(logs / "simulate"), "--no-figure"], capture_output=True,
-                             text=True, cwd=c.ROOT, timeout=600, check=False)
-        results["simulate_min_distance"] = json.loads(
-            (logs / "simulate" / "report.json").read_text())["min_distance"] \
-            if sim.returncode in (0, 1) else None
+        sim = subprocess.run(
+            [
+                *c.zswarm_cmd(),
+                "simulate",
+                str(scenario),
+                "--out",
+                str(logs / "simulate"),
+                "--no-figure",
+            ],
+            capture_output=True,
+            text=True,
+            cwd=c.ROOT,
+            timeout=600,
+            check=False,
+        )
+        results["simulate_min_distance"] = (
+            json.loads((logs / "simulate" / "report.json").read_text())["min_distance"]
+            if sim.returncode in (0, 1)
+            else None
+        )
         print(f"zswarm simulate: closest pair {results['simulate_min_distance']}", flush=True)
         for k in range(args.rounds):
             for variant in VARIANTS:
@@ -113,16 +158,22 @@ def main(argv: list[str] | None = None) -> int:
                 link = res.get("link") or {}
                 c2m = (link.get("cmd_to_motion_s") or {}).get("p50")
                 error = f" {res['error']}" if "error" in res else ""
-                print(f"round {k} {variant:8s} closest pair {res.get('min_distance')} "
-                      f"collision_free {res.get('collision_free')} ticks "
-                      f"{res.get('ticks')} ({res.get('ticks_per_s')}/s) late "
-                      f"{res.get('late_share')} held {res.get('held_share')} cmd->motion "
-                      f"p50 {c2m} [{time.monotonic() - t0:.0f} s]{error}", flush=True)
+                print(
+                    f"round {k} {variant:8s} closest pair {res.get('min_distance')} "
+                    f"collision_free {res.get('collision_free')} ticks "
+                    f"{res.get('ticks')} ({res.get('ticks_per_s')}/s) late "
+                    f"{res.get('late_share')} held {res.get('held_share')} cmd->motion "
+                    f"p50 {c2m} [{time.monotonic() - t0:.0f} s]{error}",
+                    flush=True,
+                )
     finally:
         stop_everything()
     for variant in VARIANTS:
-        dists = [r["min_distance"] for r in results["runs"]
-                 if r["variant"] == variant and "min_distance" in r]
+        dists = [
+            r["min_distance"]
+            for r in results["runs"]
+            if r["variant"] == variant and "min_distance" in r
+        ]
         print(f"{variant:8s} closest pair: {', '.join(f'{d:.4f}' for d in dists)}")
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=1))

@@ -40,19 +40,52 @@ PEER = Path(__file__).resolve().parent / "_latency_peer.py"
 KINDS = {"pose+codec": "codec", "raw 64 B": "raw", "sleep loop (no zenoh)": "sleep"}
 
 
-def _spawn(role: str, endpoint: str, ns: str, payload: str, count: int, warmup: int,
-           rate: float, timeout_s: float) -> tuple[subprocess.Popen[bytes], c.LineReader]:
+def _spawn(
+    role: str,
+    endpoint: str,
+    ns: str,
+    payload: str,
+    count: int,
+    warmup: int,
+    rate: float,
+    timeout_s: float,
+) -> tuple[subprocess.Popen[bytes], c.LineReader]:
     from swarm.bus import CLIENT_RUNTIME
 
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "ZENOH_RUNTIME": CLIENT_RUNTIME}
-    cmd = [sys.executable, str(PEER), "--role", role, "--connect", endpoint, "--namespace", ns,
-           "--payload", payload, "--count", str(count), "--warmup", str(warmup),
-           "--rate", str(rate), "--timeout", str(timeout_s)]
+    cmd = [
+        sys.executable,
+        str(PEER),
+        "--role",
+        role,
+        "--connect",
+        endpoint,
+        "--namespace",
+        ns,
+        "--payload",
+        payload,
+        "--count",
+        str(count),
+        "--warmup",
+        str(warmup),
+        "--rate",
+        str(rate),
+        "--timeout",
+        str(timeout_s),
+    ]
     # stderr to a file, not a pipe: a chatty child cannot block on it
-    with tempfile.NamedTemporaryFile(prefix=f"zswarm-bench-{role}-", suffix=".err",
-                                     delete=False) as err:
-        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                stderr=err, start_new_session=True, env=env, cwd=c.ROOT)
+    with tempfile.NamedTemporaryFile(
+        prefix=f"zswarm-bench-{role}-", suffix=".err", delete=False
+    ) as err:
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=err,
+            start_new_session=True,
+            env=env,
+            cwd=c.ROOT,
+        )
     proc.err_path = err.name  # type: ignore[attr-defined]
     return proc, c.LineReader(proc.stdout)
 
@@ -79,15 +112,19 @@ def run_pair(endpoint: str, payload: str, count: int, warmup: int, rate: float) 
             return {"error": "subscriber not ready in 20 s", "stderr": _stderr_tail(sub)}
         pub, pub_out = _spawn("pub", endpoint, ns, payload, count, warmup, rate, 10.0)
         pub_res = _json_line(pub_out, send_s + 30)
-        time.sleep(0.5)                      # let the last samples land, then release the sub
+        time.sleep(0.5)  # let the last samples land, then release the sub
         if sub.stdin is not None:
             sub.stdin.close()
         sub_res = _json_line(sub_out, 10.0)
         for proc in (pub, sub):
             proc.wait(timeout=10.0)
         if pub_res is None or sub_res is None:
-            return {"error": "no JSON result", "pub": pub_res, "sub": sub_res,
-                    "stderr": _stderr_tail(pub) + _stderr_tail(sub)}
+            return {
+                "error": "no JSON result",
+                "pub": pub_res,
+                "sub": sub_res,
+                "stderr": _stderr_tail(pub) + _stderr_tail(sub),
+            }
         return {"pub": pub_res, "sub": sub_res}
     finally:
         for proc in (sub, pub):
@@ -104,8 +141,15 @@ def run_floor(count: int, warmup: int, rate: float) -> dict[str, Any]:
         if res is None:
             return {"error": "no JSON result", "stderr": _stderr_tail(proc)}
         proc.wait(timeout=10.0)
-        return {"sub": res, "pub": {"rate_hz": res["rate_hz"], "late": 0,
-                                    "matched_after_s": 0.0, "payload_bytes": 0}}
+        return {
+            "sub": res,
+            "pub": {
+                "rate_hz": res["rate_hz"],
+                "late": 0,
+                "matched_after_s": 0.0,
+                "payload_bytes": 0,
+            },
+        }
     finally:
         c.stop_process(proc, sig=15, grace_s=5.0)
         Path(proc.err_path).unlink(missing_ok=True)  # type: ignore[attr-defined]
@@ -124,10 +168,12 @@ def codec_cost(n: int = 500, idle_s: float = 0.002) -> dict[str, dict[str, float
     ns, xy, raw = "benchcodec", np.array([1.0, 2.0]), struct.Struct("<qq48x")
     key = keys.pose(ns, 0)
     ops = {
-        "encode (codec.pose + codec.encode)":
-            lambda: codec.encode(codec.pose(0, 5, time.time_ns() / 1e9, xy, 0.5)),
-        "decode (agent_id_of + codec.decode)":
-            lambda: codec.decode(payload, msgs.Pose, agent_id=keys.agent_id_of(ns, key)),
+        "encode (codec.pose + codec.encode)": lambda: codec.encode(
+            codec.pose(0, 5, time.time_ns() / 1e9, xy, 0.5)
+        ),
+        "decode (agent_id_of + codec.decode)": lambda: codec.decode(
+            payload, msgs.Pose, agent_id=keys.agent_id_of(ns, key)
+        ),
         "raw struct pack + unpack": lambda: raw.unpack(raw.pack(1, time.time_ns())),
     }
     payload = codec.encode(codec.pose(0, 5, 1.0, xy, 0.5))
@@ -145,16 +191,24 @@ def codec_cost(n: int = 500, idle_s: float = 0.002) -> dict[str, dict[str, float
             cold.append((time.perf_counter_ns() - t0) / 1e3)
         hot.sort()
         cold.sort()
-        out[name] = {"hot_p50": c.percentile(hot, 50), "cold_p50": c.percentile(cold, 50),
-                     "cold_p99": c.percentile(cold, 99)}
+        out[name] = {
+            "hot_p50": c.percentile(hot, 50),
+            "cold_p50": c.percentile(cold, 50),
+            "cold_p99": c.percentile(cold, 99),
+        }
     return out
 
 
 def stats_us(lat_ns: list[int]) -> dict[str, float]:
     xs = sorted(x / 1000 for x in lat_ns)
-    return {"n": len(xs), "p50": c.percentile(xs, 50), "p90": c.percentile(xs, 90),
-            "p99": c.percentile(xs, 99), "max": xs[-1] if xs else float("nan"),
-            "min": xs[0] if xs else float("nan")}
+    return {
+        "n": len(xs),
+        "p50": c.percentile(xs, 50),
+        "p90": c.percentile(xs, 90),
+        "p99": c.percentile(xs, 99),
+        "max": xs[-1] if xs else float("nan"),
+        "min": xs[0] if xs else float("nan"),
+    }
 
 
 def measure(count: int, rounds: int, warmup: int, rate: float, log: bool = True) -> dict[str, Any]:
@@ -171,8 +225,11 @@ def measure(count: int, rounds: int, warmup: int, rate: float, log: bool = True)
             order = list(KINDS) if rnd % 2 == 0 else list(reversed(KINDS))
             for kind in order:
                 meter = c.Interference().start()
-                r = (run_floor(count, warmup, rate) if KINDS[kind] == "sleep"
-                     else run_pair(endpoint, KINDS[kind], count, warmup, rate))
+                r = (
+                    run_floor(count, warmup, rate)
+                    if KINDS[kind] == "sleep"
+                    else run_pair(endpoint, KINDS[kind], count, warmup, rate)
+                )
                 others = meter.stop()["other_share_of_capacity"]
                 if "error" in r:
                     per_round[kind].append({"error": r["error"]})
@@ -182,27 +239,43 @@ def measure(count: int, rounds: int, warmup: int, rate: float, log: bool = True)
                 lat = r["sub"]["latency_ns"]
                 pooled[kind] += lat
                 s = stats_us(lat)
-                info = {**s, "received": r["sub"]["received"], "expected": r["sub"]["expected"],
-                        "rate_hz": r["pub"]["rate_hz"], "late": r["pub"]["late"],
-                        "matched_after_s": r["pub"]["matched_after_s"],
-                        "payload_bytes": r["pub"]["payload_bytes"],
-                        "errors": r["sub"]["errors"], "others_cpu_share": others}
+                info = {
+                    **s,
+                    "received": r["sub"]["received"],
+                    "expected": r["sub"]["expected"],
+                    "rate_hz": r["pub"]["rate_hz"],
+                    "late": r["pub"]["late"],
+                    "matched_after_s": r["pub"]["matched_after_s"],
+                    "payload_bytes": r["pub"]["payload_bytes"],
+                    "errors": r["sub"]["errors"],
+                    "others_cpu_share": others,
+                }
                 per_round[kind].append(info)
                 if log:
-                    print(f"latency: {kind} round {rnd + 1}/{rounds}: p50 {s['p50']:.0f} µs, "
-                          f"p99 {s['p99']:.0f} µs, max {s['max']:.0f} µs, "
-                          f"{info['received']}/{info['expected']} received, "
-                          f"{info['rate_hz']:.0f} Hz, {info['payload_bytes']} B, "
-                          f"others' CPU {100 * others:.0f} %",
-                          file=sys.stderr, flush=True)
+                    print(
+                        f"latency: {kind} round {rnd + 1}/{rounds}: p50 {s['p50']:.0f} µs, "
+                        f"p99 {s['p99']:.0f} µs, max {s['max']:.0f} µs, "
+                        f"{info['received']}/{info['expected']} received, "
+                        f"{info['rate_hz']:.0f} Hz, {info['payload_bytes']} B, "
+                        f"others' CPU {100 * others:.0f} %",
+                        file=sys.stderr,
+                        flush=True,
+                    )
     summary = {k: stats_us(v) for k, v in pooled.items()}
     base = summary["raw 64 B"]
     for s in summary.values():
         for q in ("p50", "p99", "max"):
             s[f"{q}_ratio"] = c.ratio(s[q], base[q])
-    return {"endpoint": endpoint, "count": count, "warmup": warmup, "rate_hz": rate,
-            "rounds": rounds, "per_round": per_round, "summary": summary,
-            "codec_cost_us": cost}
+    return {
+        "endpoint": endpoint,
+        "count": count,
+        "warmup": warmup,
+        "rate_hz": rate,
+        "rounds": rounds,
+        "per_round": per_round,
+        "summary": summary,
+        "codec_cost_us": cost,
+    }
 
 
 def render(res: dict[str, Any]) -> str:
@@ -213,21 +286,52 @@ def render(res: dict[str, Any]) -> str:
         lost = sum(r.get("expected", 0) - r.get("received", 0) for r in rounds)
         p99s = " ".join(f"{r['p99']:.0f}" for r in rounds if "p99" in r)
         worst = max((r.get("others_cpu_share", 0.0) for r in rounds), default=0.0)
-        rows.append([kind, size, s["n"], lost, s["p50"], s["p90"], s["p99"], s["max"],
-                     f"{s['p50_ratio']:.2f}", f"{s['p99_ratio']:.2f}", f"{s['max_ratio']:.2f}",
-                     p99s, f"{100 * worst:.0f} %"])
-    lat = c.table(["pair", "bytes", "samples", "lost", "p50 µs", "p90 µs", "p99 µs", "max µs",
-                   "p50 ÷ raw", "p99 ÷ raw", "max ÷ raw", "p99 per round µs",
-                   "others' CPU (worst round)"], rows)
-    cost = c.table(["operation (in-process)", "hot p50 µs", "after 2 ms idle: p50 µs", "p99 µs"],
-                   [[k, v["hot_p50"], v["cold_p50"], v["cold_p99"]]
-                    for k, v in res["codec_cost_us"].items()])
+        rows.append(
+            [
+                kind,
+                size,
+                s["n"],
+                lost,
+                s["p50"],
+                s["p90"],
+                s["p99"],
+                s["max"],
+                f"{s['p50_ratio']:.2f}",
+                f"{s['p99_ratio']:.2f}",
+                f"{s['max_ratio']:.2f}",
+                p99s,
+                f"{100 * worst:.0f} %",
+            ]
+        )
+    lat = c.table(
+        [
+            "pair",
+            "bytes",
+            "samples",
+            "lost",
+            "p50 µs",
+            "p90 µs",
+            "p99 µs",
+            "max µs",
+            "p50 ÷ raw",
+            "p99 ÷ raw",
+            "max ÷ raw",
+            "p99 per round µs",
+            "others' CPU (worst round)",
+        ],
+        rows,
+    )
+    cost = c.table(
+        ["operation (in-process)", "hot p50 µs", "after 2 ms idle: p50 µs", "p99 µs"],
+        [[k, v["hot_p50"], v["cold_p50"], v["cold_p99"]] for k, v in res["codec_cost_us"].items()],
+    )
     return lat + "\n\n" + cost
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--count", type=int, default=1000, help="counted samples per pair and round")
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--rate", type=float, default=500.0, help="[Hz]")
@@ -235,13 +339,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-load-wait", action="store_true")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    gate = ({"load_at_start": c.load_now(), "waited_s": 0.0} if args.no_load_wait
-            else c.wait_for_quiet())
+    gate = (
+        {"load_at_start": c.load_now(), "waited_s": 0.0}
+        if args.no_load_wait
+        else c.wait_for_quiet()
+    )
     res = measure(args.count, args.rounds, args.warmup, args.rate)
     res["load"] = gate
-    print(f"\none-way latency, client -> router (this process) -> client, {args.rate:g} Hz, "
-          f"{args.rounds} x {args.count} samples per pair; load average at start "
-          f"{gate['load_at_start']}")
+    print(
+        f"\none-way latency, client -> router (this process) -> client, {args.rate:g} Hz, "
+        f"{args.rounds} x {args.count} samples per pair; load average at start "
+        f"{gate['load_at_start']}"
+    )
     print(render(res), flush=True)
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))

@@ -24,14 +24,18 @@ from swarm import codec, control, laws, msgs
 from swarm.member_logic import Member, OdomArrived, PoseArrived
 from swarm.scenario import parse_scenario
 
-CONFIG = parse_scenario({            # member 1 of a path 0-1-2: N_1 = (0, 2)
-    "name": "bench", "graph": {"kind": "path"},
-    "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4]]},
-    "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
-    "run": {"dt": 0.01, "duration": 1.0, "max_speed": 1.0}}).member(1)
+CONFIG = parse_scenario(
+    {  # member 1 of a path 0-1-2: N_1 = (0, 2)
+        "name": "bench",
+        "graph": {"kind": "path"},
+        "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4]]},
+        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+        "run": {"dt": 0.01, "duration": 1.0, "max_speed": 1.0},
+    }
+).member(1)
 
 
-LAW = laws.load(CONFIG.law, CONFIG.potential, None)       # law (5), as an agent runs it
+LAW = laws.load(CONFIG.law, CONFIG.potential, None)  # law (5), as an agent runs it
 
 
 def law(q_i: codec.FloatArray, nbrs: control.Rows, offsets: control.Rows) -> codec.FloatArray:
@@ -44,14 +48,15 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()
     k_end = args.ticks
-    odoms = [msgs.Odom(msgs.SCHEMA, 1, k, k * 0.01, 0.8, 0.1, 0.0, [0.3, 0.1])
-             for k in range(k_end)]
+    odoms = [
+        msgs.Odom(msgs.SCHEMA, 1, k, k * 0.01, 0.8, 0.1, 0.0, [0.3, 0.1]) for k in range(k_end)
+    ]
     p0 = [codec.pose(0, k, k * 0.01, np.array([0.0, 0.0])) for k in range(k_end)]
     p2 = [codec.pose(2, k, k * 0.01, np.array([1.5, -0.4])) for k in range(k_end)]
     scan = codec.offset_rows([0.3, 0.1])
     nbr_q = [(0.0, 0.0), (1.5, -0.4)]
     machine, alone = [], []
-    for _ in range(args.rounds):                    # interleaved: the host's speed drifts
+    for _ in range(args.rounds):  # interleaved: the host's speed drifts
         m = Member(CONFIG, "lockstep", (0, 2), LAW)
         t = time.perf_counter()
         for k in range(k_end):
@@ -62,8 +67,9 @@ def main() -> int:
         assert m.ticks_done == k_end
         t = time.perf_counter()
         for _ in range(k_end):
-            control.robot_command(law(np.array([0.8, 0.1]), nbr_q, scan), 0.0,
-                                  "single_integrator", 1.0, 0.0, 0.01)
+            control.robot_command(
+                law(np.array([0.8, 0.1]), nbr_q, scan), 0.0, "single_integrator", 1.0, 0.0, 0.01
+            )
         alone.append((time.perf_counter() - t) / k_end)
     mm, ma = statistics.median(machine), statistics.median(alone)
     print("| per lockstep tick | µs (median of rounds) |\n|---|---|")

@@ -52,13 +52,33 @@ VARIANTS: dict[str, dict[str, str]] = {
 def run_one(name: str, out: Path) -> dict[str, Any]:
     env = {**os.environ, **VARIANTS[name], "CI": "1"}
     t0 = time.perf_counter()
-    r = subprocess.run([*zswarm_cmd(), "simulate", str(SCENARIO), "--out", str(out),
-                        "--integrator", "radau", "--sign-layer", "0.2", "--no-figure"],
-                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800,
-                       check=False)
+    r = subprocess.run(
+        [
+            *zswarm_cmd(),
+            "simulate",
+            str(SCENARIO),
+            "--out",
+            str(out),
+            "--integrator",
+            "radau",
+            "--sign-layer",
+            "0.2",
+            "--no-figure",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        check=False,
+    )
     wall = time.perf_counter() - t0
-    row: dict[str, Any] = {"variant": name, "env": VARIANTS[name], "exit": r.returncode,
-                           "wall_s": round(wall, 1)}
+    row: dict[str, Any] = {
+        "variant": name,
+        "env": VARIANTS[name],
+        "exit": r.returncode,
+        "wall_s": round(wall, 1),
+    }
     if not (out / "report.json").exists():
         row["error"] = (r.stderr or r.stdout).strip().splitlines()[-1:]
         return row
@@ -66,9 +86,12 @@ def run_one(name: str, out: Path) -> dict[str, Any]:
     with np.load(out / "trajectory.npz") as z:
         q = z["q"][-1]
     i, j = np.triu_indices(len(q), 1)
-    row.update(passed=report["passed"], at_rest_from=report["at_rest_from"],
-               min_distance=report["min_distance"],
-               pairs=np.linalg.norm(q[i] - q[j], axis=1).tolist())
+    row.update(
+        passed=report["passed"],
+        at_rest_from=report["at_rest_from"],
+        min_distance=report["min_distance"],
+        pairs=np.linalg.norm(q[i] - q[j], axis=1).tolist(),
+    )
     return row
 
 
@@ -91,8 +114,10 @@ def main() -> int:
                 rows.append(row)
                 print(json.dumps({x: y for x, y in row.items() if x != "pairs"}), flush=True)
     ref = next((r["pairs"] for r in rows if "pairs" in r), None)
-    print(f"\n{'variant':12} {'round':>5} {'wall s':>7} {'rest at s':>10} {'verdict':>8} "
-          f"{'closest m':>11} {'shape Δ m':>10}")
+    print(
+        f"\n{'variant':12} {'round':>5} {'wall s':>7} {'rest at s':>10} {'verdict':>8} "
+        f"{'closest m':>11} {'shape Δ m':>10}"
+    )
     for r in rows:
         if "pairs" not in r:
             print(f"{r['variant']:12} {r['round']:5d} {r['wall_s']:7.1f} error {r['error']}")
@@ -100,13 +125,16 @@ def main() -> int:
         delta = float(np.abs(np.array(r["pairs"]) - np.array(ref)).max())
         r["shape_delta_m"] = delta
         rest = r["at_rest_from"]
-        print(f"{r['variant']:12} {r['round']:5d} {r['wall_s']:7.1f} "
-              f"{rest if rest is not None else float('nan'):10.3f} "
-              f"{'PASSED' if r['passed'] else 'FAILED':>8} {r['min_distance']:11.7f} "
-              f"{delta:10.2e}")
+        print(
+            f"{r['variant']:12} {r['round']:5d} {r['wall_s']:7.1f} "
+            f"{rest if rest is not None else float('nan'):10.3f} "
+            f"{'PASSED' if r['passed'] else 'FAILED':>8} {r['min_distance']:11.7f} "
+            f"{delta:10.2e}"
+        )
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine(), "rows": rows}, indent=1),
-                             encoding="utf-8")
+        args.json.write_text(
+            json.dumps({"machine": machine(), "rows": rows}, indent=1), encoding="utf-8"
+        )
     return 0
 
 

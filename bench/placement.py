@@ -23,8 +23,9 @@ from _common import machine, median, table
 from swarm.scenario import place_apart
 
 
-def all_pairs(count: int, box: tuple[float, float], sep: float,
-              rng: np.random.Generator) -> np.ndarray | None:
+def all_pairs(
+    count: int, box: tuple[float, float], sep: float, rng: np.random.Generator
+) -> np.ndarray | None:
     placed: list[np.ndarray] = []
     for _ in range(200 * count):
         p = rng.uniform(box[0], box[1], size=2)
@@ -36,7 +37,7 @@ def all_pairs(count: int, box: tuple[float, float], sep: float,
 
 
 def timed(fn, n: int) -> tuple[float, np.ndarray | None]:  # type: ignore[no-untyped-def]
-    b = 0.5 * n ** 0.5
+    b = 0.5 * n**0.5
     t0 = time.perf_counter()
     out = fn(n, (-b, b), 0.3, np.random.default_rng(1))
     return time.perf_counter() - t0, out
@@ -51,7 +52,7 @@ def main() -> int:
     for n in (100, 1000, 10_000, 100_000):
         grid, old = [], []
         same = True
-        for _ in range(args.rounds):                        # interleaved
+        for _ in range(args.rounds):  # interleaved
             tg, a = timed(place_apart, n)
             grid.append(tg)
             if n <= 1000:
@@ -60,10 +61,20 @@ def main() -> int:
                 same = same and a is not None and o is not None and np.array_equal(a, o)
         g = median(grid)
         o = median(old) if old else float("nan")
-        rows.append([n, f"{g * 1e3:.1f}", f"{o * 1e3:.0f}" if old else "-",
-                     f"{o / g:.0f}" if old else "-", "y" if same and old else "-"])
-    print(table(["N", "grid [ms], median", "all pairs [ms]", "all pairs ÷ grid",
-                 "same positions"], rows))
+        rows.append(
+            [
+                n,
+                f"{g * 1e3:.1f}",
+                f"{o * 1e3:.0f}" if old else "-",
+                f"{o / g:.0f}" if old else "-",
+                "y" if same and old else "-",
+            ]
+        )
+    print(
+        table(
+            ["N", "grid [ms], median", "all pairs [ms]", "all pairs ÷ grid", "same positions"], rows
+        )
+    )
     return 0
 
 

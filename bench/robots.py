@@ -75,15 +75,28 @@ def variant(split: bool, seconds: float) -> tuple[float, float, float]:
     """(CPU [% of a core], Pss [MiB], threads) of the robot processes together."""
     zswarm = [sys.executable, "-m", "zswarm", "robots", "ros2", str(SCENARIO)]
     groups = [["--ids", str(i)] for i in range(N)] if split else [[]]
-    procs = [subprocess.Popen([*zswarm, *g], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
-             for g in groups]
-    commander = subprocess.Popen([sys.executable, "-c", COMMANDER, str(seconds + 6)], env=ENV,
-                                 stdout=subprocess.PIPE, text=True, start_new_session=True)
+    procs = [
+        subprocess.Popen(
+            [*zswarm, *g],
+            cwd=ROOT,
+            env=ENV,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        for g in groups
+    ]
+    commander = subprocess.Popen(
+        [sys.executable, "-c", COMMANDER, str(seconds + 6)],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         assert commander.stdout is not None
         assert commander.stdout.readline().strip() == "ready"
-        time.sleep(3.0)              # discovery, and the robots' start-up out of the window
+        time.sleep(3.0)  # discovery, and the robots' start-up out of the window
         c0, t0 = sum(cpu_s(p.pid) for p in procs), time.monotonic()
         time.sleep(seconds)
         c1, t1 = sum(cpu_s(p.pid) for p in procs), time.monotonic()
@@ -92,7 +105,7 @@ def variant(split: bool, seconds: float) -> tuple[float, float, float]:
         return 100 * (c1 - c0) / (t1 - t0), pss, threads
     finally:
         for p in (*procs, commander):
-            if p.poll() is None:                  # the commander ends on TERM
+            if p.poll() is None:  # the commander ends on TERM
                 os.killpg(p.pid, signal.SIGINT if p is not commander else signal.SIGTERM)
         for p in (*procs, commander):
             p.wait(timeout=20)
@@ -106,16 +119,25 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=8.0)
     args = p.parse_args()
     print("machine:", machine())
-    results: dict[str, list[tuple[float, float, float]]] = {"one process": [],
-                                                             "a process each": []}
-    for _ in range(args.rounds):                          # interleaved
+    results: dict[str, list[tuple[float, float, float]]] = {"one process": [], "a process each": []}
+    for _ in range(args.rounds):  # interleaved
         results["one process"].append(variant(False, args.seconds))
         results["a process each"].append(variant(True, args.seconds))
-    rows = [[name, f"{median(r[0] for r in rs):.1f}",
-             " ".join(f"{r[0]:.1f}" for r in rs), f"{median(r[1] for r in rs):.0f}",
-             f"{median(r[2] for r in rs):.0f}"] for name, rs in results.items()]
-    print(table([f"{N} robots", "CPU [% of a core], median", "per round", "Pss [MiB]",
-                 "threads"], rows))
+    rows = [
+        [
+            name,
+            f"{median(r[0] for r in rs):.1f}",
+            " ".join(f"{r[0]:.1f}" for r in rs),
+            f"{median(r[1] for r in rs):.0f}",
+            f"{median(r[2] for r in rs):.0f}",
+        ]
+        for name, rs in results.items()
+    ]
+    print(
+        table(
+            [f"{N} robots", "CPU [% of a core], median", "per round", "Pss [MiB]", "threads"], rows
+        )
+    )
     one, each = (median(r[0] for r in results[k]) for k in results)
     print(f"CPU, a process each / one process: {each / one:.2f}x")
     return 0

@@ -52,10 +52,24 @@ def one(venv: Path, endpoint: str, session: zenoh.Session) -> tuple[float, float
 
     sub = session.liveliness().declare_subscriber(keys.alive(ns, "agent", 0), on)
     t0 = time.perf_counter()
-    proc = subprocess.Popen([str(venv / "bin" / "python"), "-m", "agent", str(SCENARIO), "--id",
-                             "0", "--connect", endpoint, "--namespace", ns], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            str(venv / "bin" / "python"),
+            "-m",
+            "agent",
+            str(SCENARIO),
+            "--id",
+            "0",
+            "--connect",
+            endpoint,
+            "--namespace",
+            ns,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 30
         while not seen and time.monotonic() < deadline:
@@ -86,33 +100,57 @@ def main() -> int:
     args = p.parse_args()
     print("machine:", machine())
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "zswarm", "router", "--listen", endpoint],
-                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              start_new_session=True)
+    router = subprocess.Popen(
+        [sys.executable, "-m", "zswarm", "router", "--listen", endpoint],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     results: dict[str, list[tuple[float, float, float]]] = {"with": [], "without": []}
     bare: dict[str, list[tuple[float, float]]] = {"with": [], "without": []}
     try:
         with zenoh.open(zenoh_config("client", connect=[endpoint])) as session:
-            for _ in range(args.rounds):                  # interleaved: drift hits both
+            for _ in range(args.rounds):  # interleaved: drift hits both
                 for name, venv in (("without", args.without), ("with", args.with_)):
                     results[name].append(one(venv, endpoint, session))
-                    bare[name].append((wall(venv, "pass"),
-                                       wall(venv, "import zenoh, numpy, msgspec")))
+                    bare[name].append(
+                        (wall(venv, "pass"), wall(venv, "import zenoh, numpy, msgspec"))
+                    )
     finally:
         os.killpg(router.pid, signal.SIGINT)
         router.wait(timeout=15)
     rows = []
     for name in ("without", "with"):
         r = results[name]
-        rows.append([name, f"{median(x[0] for x in r) * 1e3:.0f}",
-                     f"{min(x[0] for x in r) * 1e3:.0f}", f"{median(x[1] for x in r):.1f}",
-                     f"{median(x[2] for x in r):.1f}"])
+        rows.append(
+            [
+                name,
+                f"{median(x[0] for x in r) * 1e3:.0f}",
+                f"{min(x[0] for x in r) * 1e3:.0f}",
+                f"{median(x[1] for x in r):.1f}",
+                f"{median(x[2] for x in r):.1f}",
+            ]
+        )
     for row, name in zip(rows, ("without", "with"), strict=True):
-        row += [f"{median(b[0] for b in bare[name]) * 1e3:.0f}",
-                f"{median(b[1] for b in bare[name]) * 1e3:.0f}"]
-    print(table(["venv", "agent start to token, median [ms]", "min [ms]", "RSS [MiB]",
-                 "Pss [MiB]", "python -c pass [ms]", "+ import zenoh, numpy, msgspec [ms]"],
-                rows))
+        row += [
+            f"{median(b[0] for b in bare[name]) * 1e3:.0f}",
+            f"{median(b[1] for b in bare[name]) * 1e3:.0f}",
+        ]
+    print(
+        table(
+            [
+                "venv",
+                "agent start to token, median [ms]",
+                "min [ms]",
+                "RSS [MiB]",
+                "Pss [MiB]",
+                "python -c pass [ms]",
+                "+ import zenoh, numpy, msgspec [ms]",
+            ],
+            rows,
+        )
+    )
     w, wo = (median(x[0] for x in results[k]) for k in ("with", "without"))
     print(f"start with the extra / without: {w / wo:.2f}x")
     return 0

@@ -23,7 +23,7 @@ from _common import ROOT, machine, median, table
 
 ENV = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "87"}
 
-PEER = '''
+PEER = """
 import signal, sys, time
 sys.path.insert(0, ROOT_DIR)
 from nav_msgs.msg import Odometry
@@ -56,10 +56,14 @@ while time.monotonic() - t0 < seconds:
 cpu, n = time.process_time() - c0, count[0] - k0
 print(f"{n} {cpu} {time.monotonic() - t0}", flush=True)
 ros.close()
-'''.replace("ROOT_DIR", repr(str(ROOT)))
+""".replace("ROOT_DIR", repr(str(ROOT)))
 
-VARIANTS = [("single-threaded", "msg"), ("single-threaded", "raw"), ("events", "msg"),
-            ("events", "raw")]
+VARIANTS = [
+    ("single-threaded", "msg"),
+    ("single-threaded", "raw"),
+    ("events", "msg"),
+    ("events", "raw"),
+]
 
 
 def main() -> int:
@@ -68,17 +72,27 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=5.0)
     args = p.parse_args()
     print("machine:", machine())
-    pub = subprocess.Popen([sys.executable, "-c", PEER, "pub", "events", "msg", "0"], env=ENV,
-                           stdout=subprocess.PIPE, text=True, start_new_session=True)
+    pub = subprocess.Popen(
+        [sys.executable, "-c", PEER, "pub", "events", "msg", "0"],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     results: dict[tuple[str, str], list[tuple[float, float]]] = {v: [] for v in VARIANTS}
     try:
         assert pub.stdout is not None
         assert pub.stdout.readline().strip() == "ready"
-        for _ in range(args.rounds):                  # interleaved
+        for _ in range(args.rounds):  # interleaved
             for executor, kind in VARIANTS:
-                r = subprocess.run([sys.executable, "-c", PEER, "sub", executor, kind,
-                                    str(args.seconds)], env=ENV, capture_output=True,
-                                   text=True, timeout=60, check=True)
+                r = subprocess.run(
+                    [sys.executable, "-c", PEER, "sub", executor, kind, str(args.seconds)],
+                    env=ENV,
+                    capture_output=True,
+                    text=True,
+                    timeout=60,
+                    check=True,
+                )
                 n, cpu, wall = (float(x) for x in r.stdout.split())
                 results[(executor, kind)].append((cpu / n * 1e6, 100 * cpu / wall))
     finally:
@@ -87,12 +101,30 @@ def main() -> int:
         if pub.stdout is not None:
             pub.stdout.close()
     base = median(r[0] for r in results[VARIANTS[0]])
-    rows = [[executor, kind, f"{median(r[0] for r in rs):.0f}",
-             " ".join(f"{r[0]:.0f}" for r in rs), f"{median(r[1] for r in rs):.1f}",
-             f"{median(r[0] for r in rs) / base:.2f}"]
-            for (executor, kind), rs in results.items()]
-    print(table(["executor", "message", "CPU per message [us], median", "per round",
-                 "CPU [% of a core]", "÷ single-threaded msg"], rows))
+    rows = [
+        [
+            executor,
+            kind,
+            f"{median(r[0] for r in rs):.0f}",
+            " ".join(f"{r[0]:.0f}" for r in rs),
+            f"{median(r[1] for r in rs):.1f}",
+            f"{median(r[0] for r in rs) / base:.2f}",
+        ]
+        for (executor, kind), rs in results.items()
+    ]
+    print(
+        table(
+            [
+                "executor",
+                "message",
+                "CPU per message [us], median",
+                "per round",
+                "CPU [% of a core]",
+                "÷ single-threaded msg",
+            ],
+            rows,
+        )
+    )
     return 0
 
 

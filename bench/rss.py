@@ -44,9 +44,9 @@ ALIVE = re.compile(r"all (\d+) processes alive")
 TICK = re.compile(r"^t = .* tick\s+(\d+)/(\d+)")
 ROUTER = re.compile(r"router (tcp/127\.0\.0\.1:\d+)")
 
-_WAIT = ("import select, sys\n"
-         "print('ready', flush=True)\n"
-         "select.select([sys.stdin], [], [], {hold})\n")
+_WAIT = (
+    "import select, sys\nprint('ready', flush=True)\nselect.select([sys.stdin], [], [], {hold})\n"
+)
 BASELINES = {
     "python (idle)": _WAIT,
     "python + imports": "import zenoh, numpy, msgspec\n" + _WAIT,
@@ -65,7 +65,8 @@ BASELINES = {
         "    import select, sys\n"
         "    print('ready', flush=True)\n"
         "    select.select([sys.stdin], [], [], {hold})\n"
-        "    sub.undeclare()\n"),
+        "    sub.undeclare()\n"
+    ),
 }
 
 
@@ -110,10 +111,18 @@ def cpu_per_tick(out: c.LineReader, procs: dict[str, int], lines: int = 3) -> di
         return {"error": "the run ended inside the CPU window (raise --duration)"}
     if ticks <= 0:
         return {"error": f"no ticks between progress lines ({first!r}, {last!r})"}
-    per = {name: 1000 * (cpu2[name] - cpu1[name]) / ticks
-           for name in procs if cpu1[name] is not None and cpu2[name] is not None}
-    return {"ticks": ticks, "wall_s": t2 - t1, "ticks_per_s": ticks / (t2 - t1),
-            "ms_per_tick": per, "total_ms_per_tick": sum(per.values())}
+    per = {
+        name: 1000 * (cpu2[name] - cpu1[name]) / ticks
+        for name in procs
+        if cpu1[name] is not None and cpu2[name] is not None
+    }
+    return {
+        "ticks": ticks,
+        "wall_s": t2 - t1,
+        "ticks_per_s": ticks / (t2 - t1),
+        "ms_per_tick": per,
+        "total_ms_per_tick": sum(per.values()),
+    }
 
 
 def role_of(pid: int) -> str:
@@ -130,22 +139,38 @@ def role_of(pid: int) -> str:
     return " ".join(argv[:3])
 
 
-def measure(duration: float, settle_s: float, timeout_s: float,
-            log: bool = True) -> dict[str, Any]:
+def measure(duration: float, settle_s: float, timeout_s: float, log: bool = True) -> dict[str, Any]:
     from swarm.bus import CLIENT_RUNTIME
 
     ns = c.unique_ns("rss")
     tmp = Path(tempfile.mkdtemp(prefix="zswarm-bench-rss-"))
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     env["PYTHONUNBUFFERED"] = "1"
-    cmd = [*c.zswarm_cmd(), "run", str(c.SCENARIO), "--out", str(tmp), "--namespace", ns,
-           "--duration", str(duration), "--timeout", str(timeout_s)]
+    cmd = [
+        *c.zswarm_cmd(),
+        "run",
+        str(c.SCENARIO),
+        "--out",
+        str(tmp),
+        "--namespace",
+        ns,
+        "--duration",
+        str(duration),
+        "--timeout",
+        str(timeout_s),
+    ]
     res: dict[str, Any] = {"namespace": ns, "duration": duration, "settle_s": settle_s}
     baselines: dict[str, subprocess.Popen[bytes]] = {}
     with (tmp / "launcher.err").open("wb") as err:
-        launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err,
-                                    stdin=subprocess.DEVNULL, start_new_session=True,
-                                    env=env, cwd=c.ROOT)
+        launcher = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=err,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env=env,
+            cwd=c.ROOT,
+        )
     out = c.LineReader(launcher.stdout)
     try:
         first = out.until(lambda s: ROUTER.search(s) is not None, 30.0)
@@ -159,10 +184,15 @@ def measure(duration: float, settle_s: float, timeout_s: float,
         for name, code in BASELINES.items():
             src = code.format(endpoint=endpoint, ns=ns, hold=timeout_s)
             benv = {**env, "ZENOH_RUNTIME": CLIENT_RUNTIME}
-            baselines[name] = subprocess.Popen([sys.executable, "-c", src],
-                                               stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                               stderr=subprocess.DEVNULL,
-                                               start_new_session=True, env=benv, cwd=c.ROOT)
+            baselines[name] = subprocess.Popen(
+                [sys.executable, "-c", src],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
+                env=benv,
+                cwd=c.ROOT,
+            )
         for name, proc in baselines.items():
             if c.LineReader(proc.stdout).until(lambda s: s == "ready", 20.0) is None:
                 raise RuntimeError(f"baseline {name!r} not ready in 20 s")
@@ -179,11 +209,13 @@ def measure(duration: float, settle_s: float, timeout_s: float,
         res["mem_kib"] = mem
         res["cpu"] = cpu_per_tick(out, procs)
         if log:
-            print(f"rss: sampled {len(mem)} processes at {res['progress_at_sample']}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"rss: sampled {len(mem)} processes at {res['progress_at_sample']}",
+                file=sys.stderr,
+                flush=True,
+            )
     finally:
-        res["launcher_exit"] = c.stop_process(launcher, token=ns, sig=signal.SIGINT,
-                                              grace_s=20.0)
+        res["launcher_exit"] = c.stop_process(launcher, token=ns, sig=signal.SIGINT, grace_s=20.0)
         for proc in baselines.values():
             if proc.stdin is not None:
                 proc.stdin.close()
@@ -203,16 +235,19 @@ def summarize(res: dict[str, Any]) -> dict[str, Any]:
     swarm = [v for k, v in mem.items() if not k.startswith("python") and v]
     res["summary"] = {
         "agents": len(agents),
-        "agent_rss_mib_median": c.median(rss), "agent_rss_mib_max": max(rss, default=0.0),
-        "agent_pss_mib_median": c.median(pss), "agent_pss_mib_max": max(pss, default=0.0),
+        "agent_rss_mib_median": c.median(rss),
+        "agent_rss_mib_max": max(rss, default=0.0),
+        "agent_pss_mib_median": c.median(pss),
+        "agent_pss_mib_max": max(pss, default=0.0),
         "agent_hwm_mib_max": max((mib(v["VmHWM"]) for v in agents.values()), default=0.0),
-        "baseline_rss_mib": mib(base.get("VmRSS", 0)), "baseline_pss_mib": mib(base.get("Pss", 0)),
+        "baseline_rss_mib": mib(base.get("VmRSS", 0)),
+        "baseline_pss_mib": mib(base.get("Pss", 0)),
         "agent_rss_ratio_to_baseline": c.ratio(c.median(rss), mib(base.get("VmRSS", 0))),
         "agent_pss_ratio_to_baseline": c.ratio(c.median(pss), mib(base.get("Pss", 0))),
         "swarm_pss_mib_total": sum(mib(v["Pss"]) for v in swarm),
         "swarm_rss_mib_total": sum(mib(v["VmRSS"]) for v in swarm),
         "target_agent_rss_mb": 60.0,
-        "target_met": max(rss, default=1e9) * 1.048576 <= 60.0,   # 60 MB = 57.2 MiB
+        "target_met": max(rss, default=1e9) * 1.048576 <= 60.0,  # 60 MB = 57.2 MiB
     }
     return res
 
@@ -224,11 +259,31 @@ def render(res: dict[str, Any]) -> str:
         if not m:
             rows.append([name, "gone", "", "", "", "", "", ""])
             continue
-        rows.append([name, m["VmRSS"] / 1024, m["Pss"] / 1024, m["VmHWM"] / 1024,
-                     m["RssAnon"] / 1024, m["RssFile"] / 1024, m["Threads"],
-                     f"{c.ratio(m['VmRSS'], base):.2f}"])
-    return c.table(["process", "VmRSS MiB", "Pss MiB", "VmHWM MiB", "RssAnon MiB",
-                    "RssFile MiB", "threads", "RSS ÷ baseline"], rows)
+        rows.append(
+            [
+                name,
+                m["VmRSS"] / 1024,
+                m["Pss"] / 1024,
+                m["VmHWM"] / 1024,
+                m["RssAnon"] / 1024,
+                m["RssFile"] / 1024,
+                m["Threads"],
+                f"{c.ratio(m['VmRSS'], base):.2f}",
+            ]
+        )
+    return c.table(
+        [
+            "process",
+            "VmRSS MiB",
+            "Pss MiB",
+            "VmHWM MiB",
+            "RssAnon MiB",
+            "RssFile MiB",
+            "threads",
+            "RSS ÷ baseline",
+        ],
+        rows,
+    )
 
 
 def render_cpu(res: dict[str, Any]) -> str:
@@ -238,42 +293,57 @@ def render_cpu(res: dict[str, Any]) -> str:
     total = cpu["total_ms_per_tick"]
     per = cpu["ms_per_tick"]
     agents = sum(v for k, v in per.items() if k.startswith("agent-"))
-    rows = [[k, v, f"{100 * v / total:.0f} %"] for k, v in per.items()
-            if not k.startswith("agent-")]
-    rows.append([f"agents ({sum(k.startswith('agent-') for k in per)}), together", agents,
-                 f"{100 * agents / total:.0f} %"])
+    rows = [
+        [k, v, f"{100 * v / total:.0f} %"] for k, v in per.items() if not k.startswith("agent-")
+    ]
+    rows.append(
+        [
+            f"agents ({sum(k.startswith('agent-') for k in per)}), together",
+            agents,
+            f"{100 * agents / total:.0f} %",
+        ]
+    )
     rows.append(["all", total, "100 %"])
-    head = (f"CPU per lockstep tick, steady state: {cpu['ticks']} ticks in {cpu['wall_s']:.2f} s "
-            f"({cpu['ticks_per_s']:.0f} ticks/s); capacity at {c.nproc()} cores = "
-            f"{1000 * c.nproc() / cpu['ticks_per_s']:.1f} ms per tick")
+    head = (
+        f"CPU per lockstep tick, steady state: {cpu['ticks']} ticks in {cpu['wall_s']:.2f} s "
+        f"({cpu['ticks_per_s']:.0f} ticks/s); capacity at {c.nproc()} cores = "
+        f"{1000 * c.nproc() / cpu['ticks_per_s']:.1f} ms per tick"
+    )
     return head + "\n" + c.table(["process", "CPU ms / tick", "share"], rows)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--duration", type=float, default=20.0, help="simulated [s]")
-    p.add_argument("--settle", type=float, default=3.0,
-                   help="seconds of running before the sample")
+    p.add_argument("--settle", type=float, default=3.0, help="seconds of running before the sample")
     p.add_argument("--timeout", type=float, default=90.0, help="the run's wall limit [s]")
     p.add_argument("--no-load-wait", action="store_true")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    gate = ({"load_at_start": c.load_now(), "waited_s": 0.0} if args.no_load_wait
-            else c.wait_for_quiet())
+    gate = (
+        {"load_at_start": c.load_now(), "waited_s": 0.0}
+        if args.no_load_wait
+        else c.wait_for_quiet()
+    )
     res = measure(args.duration, args.settle, args.timeout)
     res["load"] = gate
     s = res["summary"]
-    print(f"\nmemory, fig1 (9 agents) running, sampled {args.settle:g} s after all alive "
-          f"({res.get('progress_at_sample')}); load average at start {gate['load_at_start']}; "
-          f"baseline = python + imports + session")
+    print(
+        f"\nmemory, fig1 (9 agents) running, sampled {args.settle:g} s after all alive "
+        f"({res.get('progress_at_sample')}); load average at start {gate['load_at_start']}; "
+        f"baseline = python + imports + session"
+    )
     print(render(res), flush=True)
     print("\n" + render_cpu(res), flush=True)
-    print(f"agents: RSS median {s['agent_rss_mib_median']:.1f} MiB, max "
-          f"{s['agent_rss_mib_max']:.1f} MiB ({s['agent_rss_ratio_to_baseline']:.2f} x baseline); "
-          f"Pss median {s['agent_pss_mib_median']:.1f} MiB; whole swarm Pss "
-          f"{s['swarm_pss_mib_total']:.0f} MiB; launcher exit {res['launcher_exit']}, "
-          f"leftovers {res['leftovers']}")
+    print(
+        f"agents: RSS median {s['agent_rss_mib_median']:.1f} MiB, max "
+        f"{s['agent_rss_mib_max']:.1f} MiB ({s['agent_rss_ratio_to_baseline']:.2f} x baseline); "
+        f"Pss median {s['agent_pss_mib_median']:.1f} MiB; whole swarm Pss "
+        f"{s['swarm_pss_mib_total']:.0f} MiB; launcher exit {res['launcher_exit']}, "
+        f"leftovers {res['leftovers']}"
+    )
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
     return 0

@@ -34,7 +34,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("agent", "agent-realtime", "world", "observer")
-WARMUP = 200                            # ticks before the clock starts
+WARMUP = 200  # ticks before the clock starts
 
 
 class _Payload:
@@ -61,14 +61,14 @@ def _child(tree: str, kind: str, ticks: int) -> dict[str, float]:
     from swarm import bus, codec, keys
     from swarm.scenario import load_scenario
 
-    s = load_scenario(Path(tree) / "scenarios" / "fig1.toml").with_run(
-        duration=(ticks + 10) * 0.01)
+    s = load_scenario(Path(tree) / "scenarios" / "fig1.toml").with_run(duration=(ticks + 10) * 0.01)
     ns, q = s.namespace, s.positions
     session = zenoh.open(bus.zenoh_config("peer", listen=["tcp/127.0.0.1:0"]))
     feed: Any
     try:
         if kind in ("agent", "agent-realtime"):
             from agent.node import AgentNode
+
             i = 4
             cfg = s.member(i)
             mode = "lockstep" if kind == "agent" else "realtime"
@@ -82,11 +82,20 @@ def _child(tree: str, kind: str, ticks: int) -> dict[str, float]:
 
                 def tick() -> None:
                     node._feed(TickDue(time.monotonic()), on_loop=True)
+
             rows = [(0.3, 0.1), (-0.2, 0.4)]
-            samples = [[_Sample(keys.odom(ns, i), codec.encode(
-                           codec.odom(i, k, k * 0.01, q[i], 0.0, rows)))]
-                       + [_Sample(keys.pose(ns, j), codec.encode(codec.pose(j, k, k * 0.01, q[j])))
-                          for j in cfg.neighbours] for k in range(ticks)]
+            samples = [
+                [
+                    _Sample(
+                        keys.odom(ns, i), codec.encode(codec.odom(i, k, k * 0.01, q[i], 0.0, rows))
+                    )
+                ]
+                + [
+                    _Sample(keys.pose(ns, j), codec.encode(codec.pose(j, k, k * 0.01, q[j])))
+                    for j in cfg.neighbours
+                ]
+                for k in range(ticks)
+            ]
 
             def feed(k: int) -> None:
                 odom, *poses = samples[k]
@@ -100,23 +109,29 @@ def _child(tree: str, kind: str, ticks: int) -> dict[str, float]:
                 return int(node.ticks_done)
         elif kind == "world":
             from world.node import WorldNode
+
             node = WorldNode(s, session, "lockstep", scan_in_odom=True, expect_observer=False)
             for i in range(s.n):
-                node._on_robot_token(_Sample(keys.alive(ns, "agent", i), b"",
-                                             zenoh.SampleKind.PUT))
+                node._on_robot_token(_Sample(keys.alive(ns, "agent", i), b"", zenoh.SampleKind.PUT))
             deadline = time.monotonic() + 5.0
             while not node.alive.all() and time.monotonic() < deadline:
                 node._drain(0.001)
-            if hasattr(node, "_started"):          # a tree before world.logic
+            if hasattr(node, "_started"):  # a tree before world.logic
                 with node._tick_lock:
                     node._started = True
                     node._send_odom(node._snapshot())
             else:
                 from world.logic import Start
+
                 node._feed(Start(time.monotonic()), on_loop=True)
             u = np.array([0.01, -0.01])
-            samples = [[_Sample(keys.cmd(ns, i), codec.encode(codec.cmd(i, k, k * 0.01, u)))
-                        for i in range(s.n)] for k in range(ticks)]
+            samples = [
+                [
+                    _Sample(keys.cmd(ns, i), codec.encode(codec.cmd(i, k, k * 0.01, u)))
+                    for i in range(s.n)
+                ]
+                for k in range(ticks)
+            ]
 
             def feed(k: int) -> None:
                 for c in samples[k]:
@@ -126,13 +141,17 @@ def _child(tree: str, kind: str, ticks: int) -> dict[str, float]:
                 return int(node.tick)
         else:
             from observer.node import ObserverNode
+
             out = Path(tempfile.mkdtemp(prefix="zswarm-bench-shells-"))
             node = ObserverNode(s, session, out, "lockstep")
             n = s.n
             z = np.zeros(n, dtype=bool)
-            truths = [codec.encode(codec.truth(k, k * 0.01, q + 1e-4 * k, np.zeros(n),
-                                               np.zeros((n, 2)), z, ~z))
-                      for k in range(ticks)]
+            truths = [
+                codec.encode(
+                    codec.truth(k, k * 0.01, q + 1e-4 * k, np.zeros(n), np.zeros((n, 2)), z, ~z)
+                )
+                for k in range(ticks)
+            ]
             key = keys.truth(ns)
             fed = [0]
 
@@ -142,6 +161,7 @@ def _child(tree: str, kind: str, ticks: int) -> dict[str, float]:
 
             def done() -> int:
                 return fed[0]
+
         for k in range(WARMUP):
             feed(k)
         t0 = time.process_time()
@@ -175,25 +195,30 @@ def main() -> int:
         ap.error("--tree DIR is required")
     trees = {"this tree": str(ROOT), f"tree {args.tree}": str(Path(args.tree).resolve())}
     runs: dict[str, dict[str, list[float]]] = {t: {k: [] for k in args.kinds} for t in trees}
-    for r in range(args.rounds):                  # interleaved: the host's speed drifts
+    for r in range(args.rounds):  # interleaved: the host's speed drifts
         for kind in args.kinds:
             for name, tree in trees.items():
-                res = subprocess.run([sys.executable, __file__, "--child", tree, kind,
-                                      str(args.ticks)], capture_output=True, text=True,
-                                     timeout=300, cwd=tree)
+                res = subprocess.run(
+                    [sys.executable, __file__, "--child", tree, kind, str(args.ticks)],
+                    capture_output=True,
+                    text=True,
+                    timeout=300,
+                    cwd=tree,
+                )
                 if res.returncode != 0:
                     raise SystemExit(f"{kind} of {name} failed: {res.stderr.strip()[-2000:]}")
                 us = json.loads(res.stdout.strip().splitlines()[-1])["us_per_tick"]
                 runs[name][kind].append(us)
                 print(f"round {r + 1} {kind:8s} {name}: {us:.1f} us/tick", file=sys.stderr)
     (this, other) = trees
-    print(f"| per lockstep tick (median of {args.rounds} rounds) | {this} [µs] | {other} [µs] "
-          f"| ratio (paired median) |\n|---|---|---|---|")
+    print(
+        f"| per lockstep tick (median of {args.rounds} rounds) | {this} [µs] | {other} [µs] "
+        f"| ratio (paired median) |\n|---|---|---|---|"
+    )
     for kind in args.kinds:
         a, b = runs[this][kind], runs[other][kind]
         ratio = statistics.median(x / y for x, y in zip(a, b, strict=True))
-        print(f"| {kind} | {statistics.median(a):.1f} | {statistics.median(b):.1f} "
-              f"| {ratio:.3f} |")
+        print(f"| {kind} | {statistics.median(a):.1f} | {statistics.median(b):.1f} | {ratio:.3f} |")
     if args.json:
         args.json.write_text(json.dumps({"runs": runs, "ticks": args.ticks}, indent=1))
     return 0

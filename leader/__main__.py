@@ -14,13 +14,24 @@ from swarm.scenario import Scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="zswarm leader",
-                                description="Run the leader: the member that knows the goal.")
+    p = argparse.ArgumentParser(
+        prog="zswarm leader", description="Run the leader: the member that knows the goal."
+    )
     add_process_args(p)
-    p.add_argument("--id", dest="agent_id", type=int, default=None,
-                   help="the leader's id (must match the scenario's [leader] id)")
-    p.add_argument("--stale", type=float, default=0.5, metavar="S",
-                   help="realtime: odometry older than S seconds makes the command zero")
+    p.add_argument(
+        "--id",
+        dest="agent_id",
+        type=int,
+        default=None,
+        help="the leader's id (must match the scenario's [leader] id)",
+    )
+    p.add_argument(
+        "--stale",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="realtime: odometry older than S seconds makes the command zero",
+    )
     return p
 
 
@@ -33,15 +44,16 @@ def main(argv: list[str] | None = None) -> int:
         if scenario.leader is None:
             raise ScenarioError(f"leader: {scenario.source}: no [leader] table")
         if args.agent_id is not None and args.agent_id != scenario.leader.agent_id:
-            raise UsageError(f"leader: --id {args.agent_id}: the scenario's leader is "
-                             f"agent {scenario.leader.agent_id}")
+            raise UsageError(
+                f"leader: --id {args.agent_id}: the scenario's leader is "
+                f"agent {scenario.leader.agent_id}"
+            )
         return scenario
 
     def make(scenario: Scenario, session: zenoh.Session) -> LeaderNode:
         return LeaderNode(scenario, session, scenario.run.mode, stale_s=args.stale)
 
-    return run_process(args, "leader", make, lambda node, parent: node.run(parent=parent),
-                       load)
+    return run_process(args, "leader", make, lambda node, parent: node.run(parent=parent), load)
 
 
 if __name__ == "__main__":

@@ -33,18 +33,35 @@ class LeaderNode(MemberNode):
     Its law needs no neighbour poses; it needs the range scan only with ``avoid``.
     """
 
-    def __init__(self, scenario: Scenario, session: zenoh.Session,
-                 mode: Literal["lockstep", "realtime"], *, stale_s: float = 0.5) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        session: zenoh.Session,
+        mode: Literal["lockstep", "realtime"],
+        *,
+        stale_s: float = 0.5,
+    ) -> None:
         if scenario.leader is None:
             raise ScenarioError(f"{scenario.source}: no [leader] table")
         self.spec = scenario.leader
         self.plan = GoalPlan.from_leader(self.spec)
-        super().__init__(scenario.member(self.spec.agent_id), session, mode,
-                         law=_GoalLaw(self), neighbours=(), role="leader",
-                         uses_scan=self.spec.avoid, stale_s=stale_s)
-        log.info("leader %d: %s", self.agent_id,
-                 "stationary" if self.plan.goal is None else
-                 f"goals {self.plan.waypoints}, epsilon {self.plan.epsilon}")
+        super().__init__(
+            scenario.member(self.spec.agent_id),
+            session,
+            mode,
+            law=_GoalLaw(self),
+            neighbours=(),
+            role="leader",
+            uses_scan=self.spec.avoid,
+            stale_s=stale_s,
+        )
+        log.info(
+            "leader %d: %s",
+            self.agent_id,
+            "stationary"
+            if self.plan.goal is None
+            else f"goals {self.plan.waypoints}, epsilon {self.plan.epsilon}",
+        )
 
     def subscribe(self, session: zenoh.Session) -> list[zenoh.Subscriber[None]]:
         return [session.declare_subscriber(keys.goal(self._ns), self._events.handler("goal"))]
@@ -52,15 +69,16 @@ class LeaderNode(MemberNode):
     def handle_extra(self, kind: str, key: str, payload: bytes) -> None:
         if kind != "goal":
             return
-        goal = check_goal(codec.decode(payload, msgs.Goal))    # Rejected: counted upstream
+        goal = check_goal(codec.decode(payload, msgs.Goal))  # Rejected: counted upstream
         if self.spec.mode == "stationary":
-            log.warning("leader %d: stationary; ignoring goal (%g, %g)", self.agent_id,
-                        goal.x, goal.y)
+            log.warning(
+                "leader %d: stationary; ignoring goal (%g, %g)", self.agent_id, goal.x, goal.y
+            )
             return
         self.plan.replace((goal.x, goal.y), goal.epsilon)
-        log.info("leader %d: new goal (%g, %g), epsilon %g", self.agent_id, goal.x, goal.y,
-                 goal.epsilon)
-
+        log.info(
+            "leader %d: new goal (%g, %g), epsilon %g", self.agent_id, goal.x, goal.y, goal.epsilon
+        )
 
 
 class _GoalLaw(Law):
@@ -74,9 +92,12 @@ class _GoalLaw(Law):
     def command(self, me: Me) -> codec.FloatArray:
         node = self.leader
         before = node.plan.index
-        u = leader_command(node.plan, me.q, me._scan_rows, node.potential,
-                           avoid=node.spec.avoid)
+        u = leader_command(node.plan, me.q, me._scan_rows, node.potential, avoid=node.spec.avoid)
         if node.plan.index != before:
-            log.info("leader %d: waypoint %d reached; heading for %s", node.agent_id, before,
-                     node.plan.waypoints[node.plan.index])
+            log.info(
+                "leader %d: waypoint %d reached; heading for %s",
+                node.agent_id,
+                before,
+                node.plan.waypoints[node.plan.index],
+            )
         return u

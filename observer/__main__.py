@@ -20,25 +20,49 @@ from swarm.scenario import Scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="zswarm observer",
-                                description="Record a run, check it, exit with the verdict.")
+    p = argparse.ArgumentParser(
+        prog="zswarm observer", description="Record a run, check it, exit with the verdict."
+    )
     add_process_args(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
-                   help="give up (and write what it has) after S seconds")
-    p.add_argument("--log-every", type=int, default=0, metavar="N",
-                   help="log every N-th tick to rerun (the .npz keeps all); default: "
-                        "at most 50 Hz of simulated time")
-    p.add_argument("--rerun-serve", type=int, default=None, metavar="PORT",
-                   help="also serve the recording live to rerun viewers on 127.0.0.1:PORT "
-                        "(rerun rerun+http://127.0.0.1:PORT/proxy)")
-    p.add_argument("--nice", type=int, default=0, metavar="N",
-                   help="lower this process's CPU priority by N (zswarm run passes 10: the "
-                        "observer is off the control loop's path, and on a loaded machine it "
-                        "should yield to the agents, the world and the router)")
-    p.add_argument("--resume", action="store_true",
-                   help="go on from OUT/observer.journal (a restarted observer of the same "
-                        "run; without it the journal is started afresh)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="give up (and write what it has) after S seconds",
+    )
+    p.add_argument(
+        "--log-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="log every N-th tick to rerun (the .npz keeps all); default: "
+        "at most 50 Hz of simulated time",
+    )
+    p.add_argument(
+        "--rerun-serve",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="also serve the recording live to rerun viewers on 127.0.0.1:PORT "
+        "(rerun rerun+http://127.0.0.1:PORT/proxy)",
+    )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        metavar="N",
+        help="lower this process's CPU priority by N (zswarm run passes 10: the "
+        "observer is off the control loop's path, and on a loaded machine it "
+        "should yield to the agents, the world and the router)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="go on from OUT/observer.journal (a restarted observer of the same "
+        "run; without it the journal is started afresh)",
+    )
     return p
 
 
@@ -63,12 +87,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.nice:
         os.nice(args.nice)
     return run_process(
-        args, "observer",
-        lambda scenario, session: ObserverNode(scenario, session, args.out, scenario.run.mode,
-                                               log_every=args.log_every,
-                                               serve_port=args.rerun_serve,
-                                               resume=args.resume),
-        lambda node, parent: node.run(timeout_s=args.timeout, parent=parent), load)
+        args,
+        "observer",
+        lambda scenario, session: ObserverNode(
+            scenario,
+            session,
+            args.out,
+            scenario.run.mode,
+            log_every=args.log_every,
+            serve_port=args.rerun_serve,
+            resume=args.resume,
+        ),
+        lambda node, parent: node.run(timeout_s=args.timeout, parent=parent),
+        load,
+    )
 
 
 if __name__ == "__main__":

@@ -26,18 +26,18 @@ from swarm.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-SYNC_S = 1.0      # [s] between two fsyncs at most
+SYNC_S = 1.0  # [s] between two fsyncs at most
 _FRAME = struct.Struct("<BdI")
 
 
 class Kind(IntEnum):
-    HEADER = 0          # JSON: scenario, namespace, n, dt, ticks
-    TRUTH = 1           # a truth from the live stream
-    TRUTH_HISTORY = 2   # a truth recovered from the world's history
-    GOAL = 3            # a run-time goal
-    STATS = 4           # another process's drop counters
-    OWN_DROPS = 5       # the observer's own drop counters (a Stats message)
-    RESUMED = 6         # JSON: a restarted observer took over here
+    HEADER = 0  # JSON: scenario, namespace, n, dt, ticks
+    TRUTH = 1  # a truth from the live stream
+    TRUTH_HISTORY = 2  # a truth recovered from the world's history
+    GOAL = 3  # a run-time goal
+    STATS = 4  # another process's drop counters
+    OWN_DROPS = 5  # the observer's own drop counters (a Stats message)
+    RESUMED = 6  # JSON: a restarted observer took over here
 
 
 class JournalError(ValueError):
@@ -68,17 +68,21 @@ def read_journal(path: Path) -> tuple[list[Frame], int]:
         try:
             k = Kind(kind)
         except ValueError:
-            raise JournalError(f"{path}: byte {pos}: not a journal frame "
-                               f"(kind {kind})") from None
-        frames.append(Frame(k, wall, data[pos + _FRAME.size:end]))
+            raise JournalError(f"{path}: byte {pos}: not a journal frame (kind {kind})") from None
+        frames.append(Frame(k, wall, data[pos + _FRAME.size : end]))
         pos = end
     return frames, pos
 
 
 def header_of(scenario: Scenario) -> dict[str, Any]:
     """What identifies a run's journal: a resumed observer must be of the same run."""
-    return {"scenario": scenario.name, "namespace": scenario.namespace, "n": scenario.n,
-            "dt": scenario.run.dt, "ticks": scenario.run.ticks}
+    return {
+        "scenario": scenario.name,
+        "namespace": scenario.namespace,
+        "n": scenario.n,
+        "dt": scenario.run.dt,
+        "ticks": scenario.run.ticks,
+    }
 
 
 def check_journal(path: Path, header: dict[str, Any]) -> list[Frame]:
@@ -99,8 +103,7 @@ def check_journal(path: Path, header: dict[str, Any]) -> list[Frame]:
         raise JournalError(f"{path}: the header frame is not JSON") from None
     for field, want in header.items():
         if theirs.get(field) != want:
-            raise JournalError(f"{path}: {field}: is {theirs.get(field)!r}, this run has "
-                               f"{want!r}")
+            raise JournalError(f"{path}: {field}: is {theirs.get(field)!r}, this run has {want!r}")
     return frames[1:]
 
 
@@ -126,8 +129,11 @@ class Journal:
             _, good = read_journal(path)
             self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
             if good != path.stat().st_size:
-                log.warning("observer: %s: a torn last frame (%d bytes) cut off", path,
-                            path.stat().st_size - good)
+                log.warning(
+                    "observer: %s: a torn last frame (%d bytes) cut off",
+                    path,
+                    path.stat().st_size - good,
+                )
                 os.ftruncate(self._fd, good)
             self.append(Kind.RESUMED, json.dumps({"frames": len(self.replayed)}).encode())
         else:
@@ -138,8 +144,10 @@ class Journal:
 
     def append(self, kind: Kind, payload: bytes, wall: float | None = None) -> None:
         """One frame, in one write(2)."""
-        os.write(self._fd, _FRAME.pack(kind, time.time() if wall is None else wall,
-                                       len(payload)) + payload)
+        os.write(
+            self._fd,
+            _FRAME.pack(kind, time.time() if wall is None else wall, len(payload)) + payload,
+        )
 
     def sync(self, *, force: bool = False) -> None:
         """fsync if ``SYNC_S`` passed since the last one (or ``force``)."""

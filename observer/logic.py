@@ -35,14 +35,33 @@ from observer.journal import Kind
 from swarm import msgs
 from swarm.scenario import Scenario
 
-__all__ = ["HISTORY_RETRY_S", "LOG_BATCH_S", "AskHistory", "Event", "Finish", "GoalArrived",
-           "LastCall", "LogGoal", "LogTicks", "Note", "Observer", "Output", "Quiet", "Record",
-           "ReplayDone", "ResumeMark", "StatsArrived", "Stop", "Timer", "TruthArrived"]
+__all__ = [
+    "HISTORY_RETRY_S",
+    "LOG_BATCH_S",
+    "AskHistory",
+    "Event",
+    "Finish",
+    "GoalArrived",
+    "LastCall",
+    "LogGoal",
+    "LogTicks",
+    "Note",
+    "Observer",
+    "Output",
+    "Quiet",
+    "Record",
+    "ReplayDone",
+    "ResumeMark",
+    "StatsArrived",
+    "Stop",
+    "Timer",
+    "TruthArrived",
+]
 
-LOG_BATCH_S = 0.1     # [s] of wall time: how long a tick may wait to be sent to rerun
+LOG_BATCH_S = 0.1  # [s] of wall time: how long a tick may wait to be sent to rerun
 HISTORY_RETRY_S = 1.0  # [s] between two requests for ticks still missing
 
-Gap = tuple[int, int]   # ticks [a, b]; b = -1: every tick from a on
+Gap = tuple[int, int]  # ticks [a, b]; b = -1: every tick from a on
 
 
 # ---- events (what the shell feeds in) ---------------------------------------------------------
@@ -66,7 +85,7 @@ class StatsArrived(msgspec.Struct, frozen=True, gc=False):
     dropped: dict[str, int]
     payload: bytes
     replay: bool = False
-    link: dict[str, float] | None = None           # a bridge's world: its link's measures
+    link: dict[str, float] | None = None  # a bridge's world: its link's measures
 
 
 class GoalArrived(msgspec.Struct, frozen=True, gc=False):
@@ -111,8 +130,17 @@ class Stop(msgspec.Struct, frozen=True, gc=False):
     now: float
 
 
-Event = (TruthArrived | StatsArrived | GoalArrived | ResumeMark | ReplayDone | Timer | Quiet
-         | LastCall | Stop)
+Event = (
+    TruthArrived
+    | StatsArrived
+    | GoalArrived
+    | ResumeMark
+    | ReplayDone
+    | Timer
+    | Quiet
+    | LastCall
+    | Stop
+)
 
 
 # ---- outputs (what the shell does) ------------------------------------------------------------
@@ -175,22 +203,22 @@ class Observer:
     """
 
     def __init__(self, scenario: Scenario, *, log_every: int = 0, now: float) -> None:
-        self.expected = scenario.run.ticks + 1     # ticks 0 … ticks
+        self.expected = scenario.run.ticks + 1  # ticks 0 … ticks
         self.log_every = log_every or max(1, round(0.02 / scenario.run.dt))
         self._goals_move = scenario.leader is not None and scenario.leader.mode != "stationary"
         self.rows: dict[int, msgs.Truth] = {}
         self.final: msgs.Truth | None = None
-        self.remote: dict[str, dict[str, int]] = {}   # role/id → drop counts
+        self.remote: dict[str, dict[str, int]] = {}  # role/id → drop counts
         self.link: dict[str, float] | None = None  # the world's (a bridge's) link measures
-        self.goals: list[tuple[float, float, float]] = []   # run-time goals, as the leader
-        self.first_wall: float | None = None       # wall time of the first truth [s]
+        self.goals: list[tuple[float, float, float]] = []  # run-time goals, as the leader
+        self.first_wall: float | None = None  # wall time of the first truth [s]
         self.resumes = self.recovered = self.superseded = 0
-        self._unlogged: list[msgs.Truth] = []      # ticks for rerun's next batch
+        self._unlogged: list[msgs.Truth] = []  # ticks for rerun's next batch
         self._logged_at = now
-        self._last_live: int | None = None         # tick of the last truth of the stream
-        self._live_at = now                        # when the last live truth came
+        self._last_live: int | None = None  # tick of the last truth of the stream
+        self._live_at = now  # when the last live truth came
         self._asked_at = -float("inf")
-        self._top = -1                             # the highest tick held
+        self._top = -1  # the highest tick held
 
     def handle(self, event: Event) -> list[Output]:
         """Take one event; returns what to do, in order. An event of no known type raises."""
@@ -215,10 +243,15 @@ class Observer:
                 return []
             case ReplayDone():
                 self.resumes += 1
-                self._unlogged = [self.rows[k] for k in sorted(self.rows)
-                                  if k % self.log_every == 0 or self.rows[k].final]
-                return [*self._flush(event.at), Note("resumed", max(self.rows, default=-1),
-                                                     len(self.rows))]
+                self._unlogged = [
+                    self.rows[k]
+                    for k in sorted(self.rows)
+                    if k % self.log_every == 0 or self.rows[k].final
+                ]
+                return [
+                    *self._flush(event.at),
+                    Note("resumed", max(self.rows, default=-1), len(self.rows)),
+                ]
             case Stop():
                 return self._stop(event.now)
             case _:
@@ -264,7 +297,7 @@ class Observer:
         if msg.final:
             self.final = msg
         if ev.replay:
-            return out                             # sent to rerun in one go at ReplayDone
+            return out  # sent to rerun in one go at ReplayDone
         if msg.tick % self.log_every == 0 or msg.final:
             self._unlogged.append(msg)
         if msg.final or ev.at - self._logged_at >= LOG_BATCH_S:
@@ -283,8 +316,9 @@ class Observer:
         while the live stream is quiet before the final tick, every tick after the last held."""
         quiet = self.final is None and now - self._live_at >= HISTORY_RETRY_S
         if (len(self.rows) == self._top + 1 and not quiet) or (
-                not force and now - self._asked_at < HISTORY_RETRY_S):
-            return []                              # nothing missing, or asked just now
+            not force and now - self._asked_at < HISTORY_RETRY_S
+        ):
+            return []  # nothing missing, or asked just now
         self._asked_at = now
         return [AskHistory(tuple(self.missing() + ([(self._top + 1, -1)] if quiet else [])))]
 
@@ -299,6 +333,12 @@ class Observer:
 
     def _stop(self, now: float) -> list[Output]:
         rows = tuple(self.ordered())
-        return [*self._flush(now), Finish(rows, self.final is not None,
-                                          self.final is not None and len(rows) == self.expected,
-                                          tuple(self.missing()))]
+        return [
+            *self._flush(now),
+            Finish(
+                rows,
+                self.final is not None,
+                self.final is not None and len(rows) == self.expected,
+                tuple(self.missing()),
+            ),
+        ]

@@ -94,9 +94,17 @@ class ObserverNode:
         observer.journal.JournalError: ``resume`` with a journal of another run.
     """
 
-    def __init__(self, scenario: Scenario, session: zenoh.Session, out: Path, mode: str, *,
-                 log_every: int = 0, serve_port: int | None = None,
-                 resume: bool = False) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        session: zenoh.Session,
+        out: Path,
+        mode: str,
+        *,
+        log_every: int = 0,
+        serve_port: int | None = None,
+        resume: bool = False,
+    ) -> None:
         self.scenario, self.out, self.mode = scenario, out, mode
         self._session = session
         ns = self._ns = scenario.namespace
@@ -104,14 +112,14 @@ class ObserverNode:
         self.drops = DropCounter("observer", log)
         self.stop_event = threading.Event()
         self._events = Inbox()
-        self._lock = threading.Lock()              # the drop counter (callbacks count too)
+        self._lock = threading.Lock()  # the drop counter (callbacks count too)
         # the thread rule (the module docstring): the loop's thread only
         self.logic = Observer(scenario, log_every=log_every, now=time.monotonic())
         self._drops_journaled = 0
         self._journal = Journal(out / "observer.journal", header_of(scenario), resume=resume)
         if self._journal.replayed:
             self._keep_previous_recording(out / "run.rrd")
-        else:                                      # a new run: no parts of an earlier one
+        else:  # a new run: no parts of an earlier one
             for part in out.glob("run.part-*.rrd"):
                 part.unlink()
         self._recorder = Recorder(scenario, out / "run.rrd", serve_port=serve_port)
@@ -155,31 +163,40 @@ class ObserverNode:
         return self._trajectory_of(self.logic.ordered())
 
     # ---- samples into events --------------------------------------------------------------
-    def _validator(self, kind: type[msgs.Pose] | type[msgs.Cmd]
-                   ) -> zenoh.handlers.Callback[zenoh.Sample]:
+    def _validator(
+        self, kind: type[msgs.Pose] | type[msgs.Cmd]
+    ) -> zenoh.handlers.Callback[zenoh.Sample]:
         """A callback that validates (and counts) a pose or command in place: the observer
         keeps nothing of them, so they need not cross to the main thread."""
+
         def handler(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            self.drops.or_count(self._lock, key, lambda: codec.decode(
-                sample.payload.to_bytes(), kind,
-                agent_id=keys.member_of(self._ns, key, self.scenario.n)))
+            self.drops.or_count(
+                self._lock,
+                key,
+                lambda: codec.decode(
+                    sample.payload.to_bytes(),
+                    kind,
+                    agent_id=keys.member_of(self._ns, key, self.scenario.n),
+                ),
+            )
+
         return direct(handler)
 
     def request_stop(self) -> None:
         self.stop_event.set()
         self._events.put("stop")
 
-    def _handle(self, kind: str, key: str, payload: bytes, *,
-                replayed: float | None = None) -> None:
+    def _handle(
+        self, kind: str, key: str, payload: bytes, *, replayed: float | None = None
+    ) -> None:
         """A sample of ``kind`` (or, ``replayed``, a journal frame of that wall time) into
         the machine; a malformed one is dropped and counted."""
         event = self.drops.or_count(self._lock, key, self._event, kind, key, payload, replayed)
         if event is not None:
             self._feed(event)
 
-    def _event(self, kind: str, key: str, payload: bytes,
-               replayed: float | None) -> Event | None:
+    def _event(self, kind: str, key: str, payload: bytes, replayed: float | None) -> Event | None:
         """The machine's event for a sample (None: none for it; run control is the shell's).
 
         Raises:
@@ -189,17 +206,25 @@ class ObserverNode:
         if kind in ("truth", "history"):
             msg = codec.decode(payload, msgs.Truth)
             if len(msg.theta) != self.scenario.n:
-                raise Rejected("shape", f"truth has {len(msg.theta)} robots, expected "
-                                        f"{self.scenario.n}")
-            return TruthArrived(msg, payload, kind == "truth", time.monotonic(),
-                                time.time() if replayed is None else replayed, replay)
+                raise Rejected(
+                    "shape", f"truth has {len(msg.theta)} robots, expected {self.scenario.n}"
+                )
+            return TruthArrived(
+                msg,
+                payload,
+                kind == "truth",
+                time.monotonic(),
+                time.time() if replayed is None else replayed,
+                replay,
+            )
         if kind == "stats":
             st = codec.decode(payload, msgs.Stats)
             # its own key only (a role off the wire is any string; the key decides)
             if key != keys.stats(self._ns, cast(keys.Role, st.role), st.agent_id):
                 raise Rejected("id_mismatch", f"Stats of {st.role}/{st.agent_id} on {key}")
-            return StatsArrived(f"{st.role}/{st.agent_id}", dict(st.dropped), payload, replay,
-                                link=st.link)
+            return StatsArrived(
+                f"{st.role}/{st.agent_id}", dict(st.dropped), payload, replay, link=st.link
+            )
         if kind == "control" and codec.decode(payload, msgs.Control).command == "stop":
             self.stop_event.set()
         elif kind == "goal" and self.scenario.leader is not None:
@@ -229,15 +254,24 @@ class ObserverNode:
             case AskHistory():
                 self._ask_history(out.gaps)
             case Note(what="went_back"):
-                log.warning("observer: the world went back to tick %d (restarted from its "
-                            "state?); %d later ticks superseded", out.tick, out.count)
+                log.warning(
+                    "observer: the world went back to tick %d (restarted from its "
+                    "state?); %d later ticks superseded",
+                    out.tick,
+                    out.count,
+                )
             case Note():
-                self._recorder.event(f"observer resumed with {out.count} ticks from its "
-                                     "journal", "WARN")
-                log.warning("observer: resumed from %s: %d ticks (last %s), %d goals, "
-                            "restart %d", self._journal.path, out.count,
-                            out.tick if out.count else None, len(self.logic.goals),
-                            self.logic.resumes)
+                self._recorder.event(
+                    f"observer resumed with {out.count} ticks from its journal", "WARN"
+                )
+                log.warning(
+                    "observer: resumed from %s: %d ticks (last %s), %d goals, restart %d",
+                    self._journal.path,
+                    out.count,
+                    out.tick if out.count else None,
+                    len(self.logic.goals),
+                    self.logic.resumes,
+                )
             case Finish():
                 raise AssertionError("a Finish is the caller's (_feed)")
             case _:
@@ -248,30 +282,39 @@ class ObserverNode:
         BENCHMARKS.md, "lockstep after the callback-driven tick")."""
         traj = self._trajectory_of(list(rows))
         series = Series.of(self.scenario, traj)
-        self._recorder.log_ticks(np.array([r.tick for r in rows]), traj.t, traj.q,
-                                 series.dmin, series.v, series.speed,
-                                 theta=traj.theta if traj.kinematics == "unicycle" else None)
+        self._recorder.log_ticks(
+            np.array([r.tick for r in rows]),
+            traj.t,
+            traj.q,
+            series.dmin,
+            series.v,
+            series.speed,
+            theta=traj.theta if traj.kinematics == "unicycle" else None,
+        )
 
     def _ask_history(self, gaps: tuple[tuple[int, int], ...]) -> None:
         """Ask the world's history for ``gaps`` (a blocking query, on the loop's thread); the
         replies go back in as truths that are not live."""
         before = self.logic.recovered
         for a, b in gaps:
-            selector = zenoh.Selector(keys.history(self._ns),
-                                      f"from={a};to={b}" if b >= 0 else f"from={a}")
+            selector = zenoh.Selector(
+                keys.history(self._ns), f"from={a};to={b}" if b >= 0 else f"from={a}"
+            )
             # every reply is on the same key: no consolidation, or only the last one is kept
-            for reply in self._session.get(selector, timeout=2.0,
-                                           consolidation=zenoh.ConsolidationMode.NONE):
+            for reply in self._session.get(
+                selector, timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE
+            ):
                 if reply.ok is not None:
-                    self._handle("history", str(reply.ok.key_expr),
-                                 reply.ok.payload.to_bytes())
+                    self._handle("history", str(reply.ok.key_expr), reply.ok.payload.to_bytes())
         got = self.logic.recovered - before
-        if got or gaps[0][1] >= 0:                 # (a quiet world that has nothing: debug)
-            log.warning("observer: asked the world for ticks %s; recovered %d", ", ".join(
-                f"{a}-{b}" if b >= 0 else f"{a}-" for a, b in gaps), got)
+        if got or gaps[0][1] >= 0:  # (a quiet world that has nothing: debug)
+            log.warning(
+                "observer: asked the world for ticks %s; recovered %d",
+                ", ".join(f"{a}-{b}" if b >= 0 else f"{a}-" for a, b in gaps),
+                got,
+            )
         else:
-            log.debug("observer: nothing new in the world's history after tick %d",
-                      gaps[0][0] - 1)
+            log.debug("observer: nothing new in the world's history after tick %d", gaps[0][0] - 1)
 
     # ---- the journal ----------------------------------------------------------------------
     def _record_drops(self) -> None:
@@ -281,8 +324,9 @@ class ObserverNode:
                 return
             self._drops_journaled = self.drops.version
             counts = dict(self.drops.counts)
-        self._journal.append(Kind.OWN_DROPS, codec.encode(msgs.Stats(msgs.SCHEMA, "observer",
-                                                                     0, counts)))
+        self._journal.append(
+            Kind.OWN_DROPS, codec.encode(msgs.Stats(msgs.SCHEMA, "observer", 0, counts))
+        )
 
     def _keep_previous_recording(self, path: Path) -> None:
         """A resumed observer writes the whole run to ``run.rrd`` again; the previous
@@ -298,8 +342,12 @@ class ObserverNode:
     def _replay(self, frames: list[Frame]) -> None:
         """Rebuild the state of the observer that wrote ``frames`` (the same events, marked
         replayed: not journaled again), then send all of it to the new recording."""
-        kinds = {Kind.TRUTH: "truth", Kind.TRUTH_HISTORY: "history", Kind.GOAL: "goal",
-                 Kind.STATS: "stats"}
+        kinds = {
+            Kind.TRUTH: "truth",
+            Kind.TRUTH_HISTORY: "history",
+            Kind.GOAL: "goal",
+            Kind.STATS: "stats",
+        }
         for f in frames:
             if f.kind in kinds:
                 self._handle(kinds[f.kind], "journal", f.payload, replayed=f.wall)
@@ -315,8 +363,14 @@ class ObserverNode:
         n = self.scenario.n
         if not rows:
             z = np.zeros((0, n, 2))
-            return Trajectory(np.zeros(0), z, np.zeros((0, n)), z.copy(),
-                              np.zeros((0, n), bool), self.scenario.edges)
+            return Trajectory(
+                np.zeros(0),
+                z,
+                np.zeros((0, n)),
+                z.copy(),
+                np.zeros((0, n), bool),
+                self.scenario.edges,
+            )
         return Trajectory(
             t=np.array([r.time for r in rows]),
             q=np.array([r.q for r in rows]).reshape(len(rows), n, 2),
@@ -331,7 +385,8 @@ class ObserverNode:
             held=np.array([r.held or [False] * n for r in rows], dtype=bool),
             late=np.array([r.late for r in rows], dtype=np.float64),
             filtered=np.array([r.filtered or [False] * n for r in rows], dtype=bool),
-            guarded=np.array([r.guarded or [False] * n for r in rows], dtype=bool))
+            guarded=np.array([r.guarded or [False] * n for r in rows], dtype=bool),
+        )
 
     def run(self, *, timeout_s: float = 600.0, parent: ParentWatch | None = None) -> int:
         """Collect until the final tick (or stop, or ``timeout_s``), then write the files.
@@ -353,12 +408,12 @@ class ObserverNode:
             self._feed(Timer(time.monotonic()))
             event = self._events.get(LOG_BATCH_S)
             if event is None:
-                self._feed(Quiet(time.monotonic()))    # a quiet world: show what is held
+                self._feed(Quiet(time.monotonic()))  # a quiet world: show what is held
                 continue
             self._handle(*event)
-        while (event := self._events.get_nowait()) is not None:    # what is already queued
+        while (event := self._events.get_nowait()) is not None:  # what is already queued
             self._handle(*event)
-        self._feed(LastCall(time.monotonic()))     # the last chance for ticks still missing
+        self._feed(LastCall(time.monotonic()))  # the last chance for ticks still missing
         first = self.logic.first_wall
         return self.finish(time.time() - (first if first is not None else start_wall))
 
@@ -373,18 +428,37 @@ class ObserverNode:
             link = self.logic.link
         dropped = {who: c for who, c in dropped.items() if c}
         if end.final and not end.complete:
-            log.error("observer: %d of %d ticks received; missing %s", traj.ticks,
-                      self.logic.expected, list(end.missing))
+            log.error(
+                "observer: %d of %d ticks received; missing %s",
+                traj.ticks,
+                self.logic.expected,
+                list(end.missing),
+            )
         series = Series.of(self.scenario, traj) if traj.ticks else None
         write_trajectory(self.out / "trajectory.npz", traj, series)
         if traj.ticks:
-            self.report = build_report(self.scenario, traj, self.mode, wall_s=wall_s,
-                                       dropped=dropped, complete=end.complete,
-                                       goals=self.logic.goals, series=series, link=link)
+            self.report = build_report(
+                self.scenario,
+                traj,
+                self.mode,
+                wall_s=wall_s,
+                dropped=dropped,
+                complete=end.complete,
+                goals=self.logic.goals,
+                series=series,
+                link=link,
+            )
         else:
-            self.report = {"scenario": self.scenario.name, "mode": self.mode, "passed": False,
-                           "complete": False, "checks": {}, "ticks": 0, "wall_s": wall_s,
-                           "dropped": dropped}
+            self.report = {
+                "scenario": self.scenario.name,
+                "mode": self.mode,
+                "passed": False,
+                "complete": False,
+                "checks": {},
+                "ticks": 0,
+                "wall_s": wall_s,
+                "dropped": dropped,
+            }
         self.report["recovery"] = {
             "observer_resumes": self.logic.resumes,
             "ticks_recovered_from_history": self.logic.recovered,
@@ -395,8 +469,12 @@ class ObserverNode:
         verdict = "PASSED" if self.report["passed"] else "FAILED"
         self._recorder.event(f"verdict: {verdict}", "INFO" if self.report["passed"] else "WARN")
         self._recorder.close()
-        log.info("observer: %s (%d ticks, %d dropped)", verdict, traj.ticks,
-                 sum(sum(c.values()) for c in dropped.values()))
+        log.info(
+            "observer: %s (%d ticks, %d dropped)",
+            verdict,
+            traj.ticks,
+            sum(sum(c.values()) for c in dropped.values()),
+        )
         return 0 if self.report["passed"] else 1
 
     def close(self) -> None:

@@ -46,10 +46,9 @@ class Series:
 
     @classmethod
     def of(cls, scenario: Scenario, traj: Trajectory) -> Series:
-        if len(traj.dmin) == len(traj.v) == traj.ticks > 0:    # computed on the way
+        if len(traj.dmin) == len(traj.v) == traj.ticks > 0:  # computed on the way
             return cls(traj.dmin, traj.v, speed_series(traj))
-        dmin, v = metrics.distance_and_lyapunov_series(traj.q, scenario.edges,
-                                                       scenario.potential)
+        dmin, v = metrics.distance_and_lyapunov_series(traj.q, scenario.edges, scenario.potential)
         return cls(dmin, v, speed_series(traj))
 
 
@@ -60,10 +59,15 @@ def overload_of(traj: Trajectory, dt: float) -> dict[str, Any]:
     late_ticks = int((traj.late > dt).sum())
     held_share = held / robot_ticks if robot_ticks else 0.0
     late_share = late_ticks / traj.ticks if traj.ticks else 0.0
-    return {"overloaded": bool(held_share > OVERLOAD_SHARE or late_share > OVERLOAD_SHARE),
-            "held_share": held_share, "held_robot_ticks": held, "robot_ticks": robot_ticks,
-            "late_share": late_share, "late_ticks": late_ticks,
-            "max_late_s": float(traj.late.max()) if traj.ticks else 0.0}
+    return {
+        "overloaded": bool(held_share > OVERLOAD_SHARE or late_share > OVERLOAD_SHARE),
+        "held_share": held_share,
+        "held_robot_ticks": held,
+        "robot_ticks": robot_ticks,
+        "late_share": late_share,
+        "late_ticks": late_ticks,
+        "max_late_s": float(traj.late.max()) if traj.ticks else 0.0,
+    }
 
 
 def arena_room(scenario: Scenario, q: np.ndarray) -> float:
@@ -85,23 +89,32 @@ def link_of(wire: dict[str, float] | None) -> dict[str, Any] | None:
     def of(name: str, *keys: str) -> dict[str, float | None]:
         return {k: wire.get(f"{name}_{k}") for k in keys}
 
-    return {"pose_period_s": of("pose_period", "p50", "p99", "p99_worst"),
-            "pose_age_s": of("pose_age", "p50", "p99", "p99_worst"),
-            "cmd_to_motion_s": of("cmd_to_motion", "p50", "p99", "worst"),
-            "robots": int(wire.get("robots", 0)),
-            "cmd_to_motion_robots": int(wire.get("cmd_to_motion_robots", 0))}
+    return {
+        "pose_period_s": of("pose_period", "p50", "p99", "p99_worst"),
+        "pose_age_s": of("pose_age", "p50", "p99", "p99_worst"),
+        "cmd_to_motion_s": of("cmd_to_motion", "p50", "p99", "worst"),
+        "robots": int(wire.get("robots", 0)),
+        "cmd_to_motion_robots": int(wire.get("cmd_to_motion_robots", 0)),
+    }
 
 
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:
     return {"passed": bool(passed), "value": float(value), "limit": float(limit), **extra}
 
 
-def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: float,
-                 dropped: dict[str, dict[str, int]] | None = None,
-                 complete: bool = True,
-                 goals: list[tuple[float, float, float]] | None = None,
-                 series: Series | None = None, continuous: bool = False,
-                 link: dict[str, float] | None = None) -> dict[str, Any]:
+def build_report(
+    scenario: Scenario,
+    traj: Trajectory,
+    mode: str,
+    *,
+    wall_s: float,
+    dropped: dict[str, dict[str, int]] | None = None,
+    complete: bool = True,
+    goals: list[tuple[float, float, float]] | None = None,
+    series: Series | None = None,
+    continuous: bool = False,
+    link: dict[str, float] | None = None,
+) -> dict[str, Any]:
     """The report.json content: ``passed``, one entry per applicable check, metrics.
 
     Args:
@@ -130,24 +143,27 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     comp_rows: list[dict[str, Any]] = []
     for comp in comps:
         qc = traj.q[:, comp]
-        betas = metrics.close_betas(q_end[comp], pot.d)     # ρ = 0 beyond d
+        betas = metrics.close_betas(q_end[comp], pot.d)  # ρ = 0 beyond d
         rho_bar = pot.rho_bar(betas)
-        comp_rows.append({
-            "agents": comp,
-            "beta_max": metrics.beta_max(q_end[comp]),
-            "beta_max_bound": metrics.size_bound(rho_bar, len(comp)),
-            "rho_bar": rho_bar,
-            "center_drift": float(np.linalg.norm(qc.mean(axis=1) - qc[0].mean(axis=0),
-                                                 axis=1).max()),
-        })
-    def ratio(c: dict[str, Any]) -> float:          # a lone agent has β_max = bound = 0
+        comp_rows.append(
+            {
+                "agents": comp,
+                "beta_max": metrics.beta_max(q_end[comp]),
+                "beta_max_bound": metrics.size_bound(rho_bar, len(comp)),
+                "rho_bar": rho_bar,
+                "center_drift": float(
+                    np.linalg.norm(qc.mean(axis=1) - qc[0].mean(axis=0), axis=1).max()
+                ),
+            }
+        )
+
+    def ratio(c: dict[str, Any]) -> float:  # a lone agent has β_max = bound = 0
         if c["beta_max_bound"] > 0:
             return float(c["beta_max"] / c["beta_max_bound"])
         return math.inf if c["beta_max"] > 0 else 0.0
 
     worst = max(comp_rows, key=ratio)
-    center_drift = float(np.linalg.norm(traj.q.mean(axis=1) - traj.q[0].mean(axis=0),
-                                        axis=1).max())
+    center_drift = float(np.linalg.norm(traj.q.mean(axis=1) - traj.q[0].mean(axis=0), axis=1).max())
     rtol = LYAPUNOV_RTOL_LOCKSTEP if lockstep else LYAPUNOV_RTOL_REALTIME
     # Theorem 5's V̇ ≤ 0 holds in continuous time; a sampled unicycle step may raise V by its
     # second-order term, at most metrics.sampling_rise_bound (README "Unicycles in sampled
@@ -157,8 +173,9 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     # _leader_checks.)
     rise = np.diff(v) if len(v) > 1 else np.zeros(1)
     moving_leader = scenario.leader is not None and scenario.leader.mode != "stationary"
-    sampled_unicycle = (traj.kinematics == "unicycle" and len(v) > 1 and not moving_leader
-                        and not continuous)
+    sampled_unicycle = (
+        traj.kinematics == "unicycle" and len(v) > 1 and not moving_leader and not continuous
+    )
     allowed = metrics.sampling_rise_bound(traj.q, edges, pot) if sampled_unicycle else 0.0
     v_rise = float(np.max(rise - allowed))
     if sampled_unicycle and lockstep:
@@ -175,52 +192,82 @@ def build_report(scenario: Scenario, traj: Trajectory, mode: str, *, wall_s: flo
     # others, which still descend V in their own coordinates: they are judged, it is not.
     resid = metrics.equilibrium_residual(q_end, edges, pot)
     held = [int(j) for j in np.flatnonzero(traj.stale[-1])]
-    members = [j for j in range(n) if (scenario.leader is None or j != scenario.leader.agent_id)
-               and j not in held]
+    members = [
+        j
+        for j in range(n)
+        if (scenario.leader is None or j != scenario.leader.agent_id) and j not in held
+    ]
     if members:
         final_speed = float(resid[members].max())
-        converged = _check(final_speed <= scenario.checks.converged_speed, final_speed,
-                           scenario.checks.converged_speed, measure="max |f_i| at the end")
-    else:                                   # every member held: nothing shows convergence
+        converged = _check(
+            final_speed <= scenario.checks.converged_speed,
+            final_speed,
+            scenario.checks.converged_speed,
+            measure="max |f_i| at the end",
+        )
+    else:  # every member held: nothing shows convergence
         final_speed = math.inf
-        converged = _check(False, final_speed, scenario.checks.converged_speed,
-                           measure="every member was held for a stale pose at the end")
-    contact = scenario.contact_distance             # 2 radius + min_distance: bodies
-    bodies = ({"measure": "closest centres, against 2 * robots.radius + checks.min_distance"}
-              if scenario.robots.radius > 0 else {})
+        converged = _check(
+            False,
+            final_speed,
+            scenario.checks.converged_speed,
+            measure="every member was held for a stale pose at the end",
+        )
+    contact = scenario.contact_distance  # 2 radius + min_distance: bodies
+    bodies = (
+        {"measure": "closest centres, against 2 * robots.radius + checks.min_distance"}
+        if scenario.robots.radius > 0
+        else {}
+    )
     checks: dict[str, dict[str, Any]] = {
         "collision_free": _check(dmin.min() > contact, dmin.min(), contact, **bodies),
         "converged": converged,
         "lyapunov_nonincreasing": _check(
-            v_rise <= v_limit, v_rise, v_limit,
-            **({"measure": "max over steps of (V rise - its sampled-step bound)"
-                           + (" and of the robots' positive first-order terms" if lockstep
-                              else "")}
-               if sampled_unicycle else {})),
-        "size_bound": _check(all(c["beta_max"] <= c["beta_max_bound"] for c in comp_rows),
-                             worst["beta_max"], worst["beta_max_bound"],
-                             rho_bar=worst["rho_bar"],
-                             rho_bar_source=("k (|rho| <= k/beta everywhere)"
-                                             if pot.kind == "log_barrier" else
-                                             "max |rho(beta)| beta over the final pair "
-                                             "distances")),
+            v_rise <= v_limit,
+            v_rise,
+            v_limit,
+            **(
+                {
+                    "measure": "max over steps of (V rise - its sampled-step bound)"
+                    + (" and of the robots' positive first-order terms" if lockstep else "")
+                }
+                if sampled_unicycle
+                else {}
+            ),
+        ),
+        "size_bound": _check(
+            all(c["beta_max"] <= c["beta_max_bound"] for c in comp_rows),
+            worst["beta_max"],
+            worst["beta_max_bound"],
+            rho_bar=worst["rho_bar"],
+            rho_bar_source=(
+                "k (|rho| <= k/beta everywhere)"
+                if pot.kind == "log_barrier"
+                else "max |rho(beta)| beta over the final pair distances"
+            ),
+        ),
     }
     if scenario.arena is not None:
         room = arena_room(scenario, traj.q)
-        checks["in_arena"] = _check(room >= 0.0, room, 0.0,
-                                    measure="smallest gap between a body and a wall [m]")
+        checks["in_arena"] = _check(
+            room >= 0.0, room, 0.0, measure="smallest gap between a body and a wall [m]"
+        )
     leader_info: dict[str, Any] = {}
     lead = scenario.leader
     if lead is None:
         # Lemma 3 (symmetric, simultaneous single-integrator updates): a unicycle moves along
         # its heading, not along −f, so the centre of unicycles drifts
         if lockstep and not saturation and traj.kinematics != "unicycle":
-            checks["center_fixed"] = _check(center_drift <= CENTER_DRIFT_LIMIT, center_drift,
-                                            CENTER_DRIFT_LIMIT)
+            checks["center_fixed"] = _check(
+                center_drift <= CENTER_DRIFT_LIMIT, center_drift, CENTER_DRIFT_LIMIT
+            )
     else:
         leader_info = _leader_checks(scenario, traj, checks, comp_rows, goals or [])
-    safety = (_safety_checks(scenario, traj, checks, dmin, members)
-              if scenario.safety.filter != "off" or scenario.safety.guarded else {})
+    safety = (
+        _safety_checks(scenario, traj, checks, dmin, members)
+        if scenario.safety.filter != "off" or scenario.safety.guarded
+        else {}
+    )
     law = _law_checks(scenario, traj, checks)
     passed = complete and all(c["passed"] for c in checks.values())
     return {
@@ -259,8 +306,9 @@ LEADER_FIXED_LIMIT = 1e-12  # [m]: a stationary leader's u is exactly 0
 LAW_CHECKS = ("lyapunov_nonincreasing", "size_bound", "center_fixed", "aggregated")
 
 
-def _law_checks(scenario: Scenario, traj: Trajectory,
-                checks: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def _law_checks(
+    scenario: Scenario, traj: Trajectory, checks: dict[str, dict[str, Any]]
+) -> dict[str, Any]:
     """A law other than the paper's (``[law]``): the paper's theorem checks are not its, so
     they are dropped (and named), ``converged`` means at rest (the fastest live robot's
     command at the end: the paper's residual f is not this law's), and the law's own checks
@@ -272,25 +320,39 @@ def _law_checks(scenario: Scenario, traj: Trajectory,
     live = traj.alive[-1] & ~traj.stale[-1]
     speed_end = metrics.speeds(traj.u[-1], traj.kinematics)
     rest = float(speed_end[live].max()) if live.any() else math.inf
-    if "converged" in checks and scenario.safety.filter == "off":   # (the filter's: at rest)
+    if "converged" in checks and scenario.safety.filter == "off":  # (the filter's: at rest)
         limit = scenario.checks.converged_speed
-        checks["converged"] = _check(rest <= limit, rest, limit,
-                                     measure="max commanded speed at the end (at rest)")
+        checks["converged"] = _check(
+            rest <= limit, rest, limit, measure="max commanded speed at the end (at rest)"
+        )
     dropped = [name for name in LAW_CHECKS if checks.pop(name, None) is not None]
     try:
         for c in law.checks(traj):
             checks[f"law.{c['name']}"] = _check(
-                bool(c["passed"]), float(c["value"]), float(c["limit"]),
-                **{k: v for k, v in c.items() if k not in ("name", "passed", "value", "limit")})
-    except Exception as exc:                       # a broken check fails, it is not lost
-        checks["law.checks"] = _check(False, 0.0, 0.0,
-                                      error=f"{type(exc).__name__}: {exc}")
-    return {"law": {"name": law.name, "paper": False, "not_judged": dropped,
-                    "why_not_judged": "Theorem 1's checks are the paper's law's"}}
+                bool(c["passed"]),
+                float(c["value"]),
+                float(c["limit"]),
+                **{k: v for k, v in c.items() if k not in ("name", "passed", "value", "limit")},
+            )
+    except Exception as exc:  # a broken check fails, it is not lost
+        checks["law.checks"] = _check(False, 0.0, 0.0, error=f"{type(exc).__name__}: {exc}")
+    return {
+        "law": {
+            "name": law.name,
+            "paper": False,
+            "not_judged": dropped,
+            "why_not_judged": "Theorem 1's checks are the paper's law's",
+        }
+    }
 
 
-def _safety_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[str, Any]],
-                   dmin: np.ndarray, members: list[int]) -> dict[str, Any]:
+def _safety_checks(
+    scenario: Scenario,
+    traj: Trajectory,
+    checks: dict[str, dict[str, Any]],
+    dmin: np.ndarray,
+    members: list[int],
+) -> dict[str, Any]:
     """With the barrier filter or the world's guard on: ``safety`` says how often each acted
     and the smallest clearance. With the filter, ``converged`` becomes "at rest" (the fastest
     member's command at the end). Once either changed a command the law's own checks are
@@ -303,31 +365,47 @@ def _safety_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[
     limit = scenario.checks.converged_speed
     if scenario.safety.filter != "off":
         checks["converged"] = _check(
-            rest <= limit, rest, limit,
+            rest <= limit,
+            rest,
+            limit,
             measure="max commanded speed at the end (at rest): the barrier filter is on, and "
-                    "the law's equilibrium may be out of its reach")
+            "the law's equilibrium may be out of its reach",
+        )
     dropped = [name for name in LAW_CHECKS if changed and checks.pop(name, None) is not None]
     clearance = float(dmin.min()) - 2.0 * scenario.robots.radius
     robot_ticks = max(int(live.sum()), 1)
-    return {"safety": {
-        "filter": scenario.safety.filter, "margin": scenario.safety.margin,
-        "guard": scenario.safety.guarded,
-        "filtered_share": float(filtered.sum() / robot_ticks),
-        "filtered_ticks": int(filtered.sum()), "robot_ticks": int(live.sum()),
-        "guarded_share": float(guarded.sum() / robot_ticks),
-        "guarded_ticks": int(guarded.sum()),
-        "guard_events": int((guarded[1:] & ~guarded[:-1]).sum() + guarded[:1].sum()),
-        "min_clearance": clearance, "at_rest": rest <= limit,
-        "not_judged": dropped,
-        "why_not_judged": ("the filter or the guard changed commands, so the loop is not the "
-                           "paper's: V need not fall, and the rest need not be the law's "
-                           "equilibrium" if dropped else ""),
-    }}
+    return {
+        "safety": {
+            "filter": scenario.safety.filter,
+            "margin": scenario.safety.margin,
+            "guard": scenario.safety.guarded,
+            "filtered_share": float(filtered.sum() / robot_ticks),
+            "filtered_ticks": int(filtered.sum()),
+            "robot_ticks": int(live.sum()),
+            "guarded_share": float(guarded.sum() / robot_ticks),
+            "guarded_ticks": int(guarded.sum()),
+            "guard_events": int((guarded[1:] & ~guarded[:-1]).sum() + guarded[:1].sum()),
+            "min_clearance": clearance,
+            "at_rest": rest <= limit,
+            "not_judged": dropped,
+            "why_not_judged": (
+                "the filter or the guard changed commands, so the loop is not the "
+                "paper's: V need not fall, and the rest need not be the law's "
+                "equilibrium"
+                if dropped
+                else ""
+            ),
+        }
+    }
 
 
-def _leader_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[str, Any]],
-                   comp_rows: list[dict[str, Any]],
-                   goals: list[tuple[float, float, float]]) -> dict[str, Any]:
+def _leader_checks(
+    scenario: Scenario,
+    traj: Trajectory,
+    checks: dict[str, dict[str, Any]],
+    comp_rows: list[dict[str, Any]],
+    goals: list[tuple[float, float, float]],
+) -> dict[str, Any]:
     """The checks of a run with a leader (section IV-D); returns the leader's metrics.
 
     ``aggregated``: every follower ends within the Theorem 4 bound of the leader,
@@ -342,8 +420,7 @@ def _leader_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[
     to_leader = ((q_end[followers] - q_end[i]) ** 2).sum(axis=1)
     comp = next(c for c in comp_rows if i in c["agents"])
     bound = metrics.size_bound(comp["rho_bar"], scenario.n)
-    checks["aggregated"] = _check(float(to_leader.max()) <= bound, float(to_leader.max()),
-                                  bound)
+    checks["aggregated"] = _check(float(to_leader.max()) <= bound, float(to_leader.max()), bound)
     info: dict[str, Any] = {"leader": i, "leader_mode": lead.mode}
     if lead.mode == "stationary":
         drift = float(np.linalg.norm(traj.q[:, i] - traj.q[0, i], axis=1).max())
@@ -352,7 +429,7 @@ def _leader_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[
     checks.pop("lyapunov_nonincreasing")
     plan = GoalPlan.from_leader(lead)
     reached = 0
-    for q in traj.q[:, i]:                  # replay the scenario's plan over the trajectory
+    for q in traj.q[:, i]:  # replay the scenario's plan over the trajectory
         reached += plan.advance(q)
     if goals:
         x, y, eps = goals[-1]
@@ -360,9 +437,15 @@ def _leader_checks(scenario: Scenario, traj: Trajectory, checks: dict[str, dict[
     else:
         final, epsilon = np.asarray(plan.waypoints[-1], dtype=np.float64), plan.epsilon
     miss = float(np.linalg.norm(q_end[i] - final))
-    checks["leader_at_goal"] = _check(miss <= epsilon, miss, epsilon,
-                                      goal=[float(final[0]), float(final[1])])
-    info.update({"goal": [float(final[0]), float(final[1])], "goal_epsilon": epsilon,
-                 "runtime_goals": len(goals),
-                 "waypoints_reached": reached + (miss < epsilon and not goals)})
+    checks["leader_at_goal"] = _check(
+        miss <= epsilon, miss, epsilon, goal=[float(final[0]), float(final[1])]
+    )
+    info.update(
+        {
+            "goal": [float(final[0]), float(final[1])],
+            "goal_epsilon": epsilon,
+            "runtime_goals": len(goals),
+            "waypoints_reached": reached + (miss < epsilon and not goals),
+        }
+    )
     return info

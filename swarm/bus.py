@@ -21,9 +21,20 @@ import zenoh
 from swarm import codec, msgs
 from swarm.drops import DropCounter
 
-__all__ = ["CLIENT_RUNTIME", "Inbox", "StatsReporter", "add_bus_args", "config_from_args",
-           "direct", "matching", "stream_congestion", "undeclare_all", "use_client_runtime",
-           "wait_until", "zenoh_config"]
+__all__ = [
+    "CLIENT_RUNTIME",
+    "Inbox",
+    "StatsReporter",
+    "add_bus_args",
+    "config_from_args",
+    "direct",
+    "matching",
+    "stream_congestion",
+    "undeclare_all",
+    "use_client_runtime",
+    "wait_until",
+    "zenoh_config",
+]
 
 
 # zenoh's runtimes in a client process (ZENOH_RUNTIME, read when zenoh starts its first task):
@@ -33,8 +44,10 @@ __all__ = ["CLIENT_RUNTIME", "Inbox", "StatsReporter", "add_bus_args", "config_f
 # callers: a callback never waits for zenoh, and what it puts fits in the TX queue
 # (world.node.INLINE_BURST_MAX). Not for routers: their RX tasks block on slow clients' full
 # queues, and with the TX on the same workers nothing would drain them.
-CLIENT_RUNTIME = ("(rx: (worker_threads: 2), tx: (handover: rx), acc: (handover: rx), "
-                  "app: (handover: rx), net: (handover: rx))")
+CLIENT_RUNTIME = (
+    "(rx: (worker_threads: 2), tx: (handover: rx), acc: (handover: rx), "
+    "app: (handover: rx), net: (handover: rx))"
+)
 
 
 def use_client_runtime() -> None:
@@ -47,9 +60,15 @@ def use_client_runtime() -> None:
 CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
-def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
-                 listen: Sequence[str] = (), lease_ms: int | None = 1000,
-                 multicast: bool = False, config_file: str | None = None) -> zenoh.Config:
+def zenoh_config(
+    mode: str = "client",
+    *,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    lease_ms: int | None = 1000,
+    multicast: bool = False,
+    config_file: str | None = None,
+) -> zenoh.Config:
     """A zenoh Config.
 
     Args:
@@ -66,7 +85,7 @@ def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
     """
     c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
-    if not config_file:                            # a config file's own choices stand
+    if not config_file:  # a config file's own choices stand
         c.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
         if lease_ms is not None:
             c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
@@ -88,12 +107,17 @@ def zenoh_config(mode: str = "client", *, connect: Sequence[str] = (),
 
 def add_bus_args(parser: argparse.ArgumentParser) -> None:
     """``--connect`` (repeatable), ``--zenoh-config`` and ``--namespace``."""
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--zenoh-config", metavar="FILE", default=None,
-                        help="a zenoh JSON5 config to start from")
-    parser.add_argument("--namespace", default=None,
-                        help="key namespace (default: the scenario's)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    parser.add_argument(
+        "--zenoh-config", metavar="FILE", default=None, help="a zenoh JSON5 config to start from"
+    )
+    parser.add_argument("--namespace", default=None, help="key namespace (default: the scenario's)")
 
 
 def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Config:
@@ -115,10 +139,16 @@ class StatsReporter:
     """Publishes a process's drop counters on its stats key when they change, at most every
     ``period_s``, so the observer can put every process's drops in the report."""
 
-    def __init__(self, session: zenoh.Session, key: str, role: str, agent_id: int,
-                 drops: DropCounter, period_s: float = 0.2) -> None:
-        self._pub = session.declare_publisher(
-            key, congestion_control=zenoh.CongestionControl.BLOCK)
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        role: str,
+        agent_id: int,
+        drops: DropCounter,
+        period_s: float = 0.2,
+    ) -> None:
+        self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._role, self._id, self._drops, self._period = role, agent_id, drops, period_s
         self._sent_version, self._last = 0, -float("inf")
         self._link: dict[str, float] | None = None
@@ -127,13 +157,18 @@ class StatsReporter:
         """Publish if the counters changed and the period passed (or ``force``); ``link``:
         a bridge's measures of its link to the robots, sent with them (and so always)."""
         now = time.monotonic()
-        if link is None and (self._drops.version == self._sent_version
-                             or (not force and now - self._last < self._period)):
+        if link is None and (
+            self._drops.version == self._sent_version
+            or (not force and now - self._last < self._period)
+        ):
             return
         self._sent_version, self._last = self._drops.version, now
         self._link = link if link is not None else self._link
-        self._pub.put(codec.encode(msgs.Stats(msgs.SCHEMA, self._role, self._id,
-                                              dict(self._drops.counts), self._link)))
+        self._pub.put(
+            codec.encode(
+                msgs.Stats(msgs.SCHEMA, self._role, self._id, dict(self._drops.counts), self._link)
+            )
+        )
 
 
 Event = tuple[str, str, bytes]
@@ -177,9 +212,11 @@ def direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback[zenoh.
     """A callback run on zenoh's receiving thread itself, not handed to a Python thread of
     its own: one thread switch less per message (BENCHMARKS.md, "After direct callbacks").
     Only for callbacks that copy and store, never block, and never call zenoh."""
+
     def call(sample: zenoh.Sample) -> None:
         _keep_thread_state()
         fn(sample)
+
     return zenoh.handlers.Callback(call, indirect=False)
 
 
@@ -195,17 +232,21 @@ class Inbox:
 
     def handler(self, kind: str) -> zenoh.handlers.Callback[zenoh.Sample]:
         """A subscriber callback queueing ``(kind, key, payload bytes)``."""
+
         def on_sample(sample: zenoh.Sample) -> None:
             self._q.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+
         return direct(on_sample)
 
     def liveliness(self, kind: str = "alive") -> zenoh.handlers.Callback[zenoh.Sample]:
         """A liveliness callback queueing ``(kind, key, b"1")`` on PUT, ``b"0"`` on DELETE
         (on zenoh's receiving thread: no Python thread per liveliness subscriber, and a
         token's loss reaches the loop one thread switch sooner)."""
+
         def on_token(sample: zenoh.Sample) -> None:
             up = b"1" if sample.kind == zenoh.SampleKind.PUT else b"0"
             self._q.put((kind, str(sample.key_expr), up))
+
         return direct(on_token)
 
     def put(self, kind: str, key: str = "", payload: bytes = b"") -> None:

@@ -73,20 +73,23 @@ class _Plan:
 
     def __init__(self, kind: type[msgspec.Struct]) -> None:
         hints = typing.get_type_hints(kind)
-        names = kind.__struct_fields__[1:]         # after schema (checked as the version)
+        names = kind.__struct_fields__[1:]  # after schema (checked as the version)
         self.ints = _getter(tuple(n for n in names if hints[n] is int))
         self.floats = _getter(tuple(n for n in names if hints[n] is float))
         self.lists = tuple(n for n in names if hints[n] in _FLOAT_LIST)
         self.int_dicts = tuple(n for n in names if hints[n] in _INT_DICT)
         self.float_dicts = tuple(n for n in names if hints[n] in _FLOAT_DICT)
-        self.exact = bool(self.int_dicts or self.float_dicts)   # the full check only
+        self.exact = bool(self.int_dicts or self.float_dicts)  # the full check only
         seen = {n for n in names if hints[n] in (int, float)}
         seen |= {*self.lists, *self.int_dicts, *self.float_dicts}
-        missed = [n for n in names if n not in seen and re.search(r"\b(int|float)\b",
-                                                                     str(hints[n]))]
-        if missed:                                 # a number this codec would not check
-            raise TypeError(f"codec: {kind.__name__}.{', '.join(missed)}: no check for this "
-                            f"field type; add one to swarm/codec.py")
+        missed = [
+            n for n in names if n not in seen and re.search(r"\b(int|float)\b", str(hints[n]))
+        ]
+        if missed:  # a number this codec would not check
+            raise TypeError(
+                f"codec: {kind.__name__}.{', '.join(missed)}: no check for this "
+                f"field type; add one to swarm/codec.py"
+            )
 
 
 _PLANS: dict[type[Any], _Plan] = {}
@@ -130,11 +133,11 @@ def _values_ok(msg: msgspec.Struct) -> bool:
 def _check_values(msg: msgspec.Struct) -> None:
     if _values_ok(msg):
         return
-    for name in msg.__struct_fields__[1:]:         # after schema (checked as the version)
+    for name in msg.__struct_fields__[1:]:  # after schema (checked as the version)
         value = getattr(msg, name)
         if isinstance(value, float) and not math.isfinite(value):
             raise Rejected("nonfinite", f"{type(msg).__name__}.{name} = {value}")
-        if type(value) is int and not 0 <= value <= INT_MAX:    # bool is not int here
+        if type(value) is int and not 0 <= value <= INT_MAX:  # bool is not int here
             raise Rejected("range", f"{type(msg).__name__}.{name} = {value}")
     plan, kind = _plan(type(msg)), type(msg).__name__
     for name in plan.lists:
@@ -176,9 +179,14 @@ def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
         raise Rejected("id_mismatch", f"{kind.__name__} says agent {msg_id}, key {agent_id}")
     if isinstance(msg, msgs.Truth):
         n = len(msg.theta)
-        if not (len(msg.q) == len(msg.u) == 2 * n and len(msg.saturated) == len(msg.alive) == n
-                and len(msg.stale) in (0, n) and len(msg.held) in (0, n)
-                and len(msg.filtered) in (0, n) and len(msg.guarded) in (0, n)):
+        if not (
+            len(msg.q) == len(msg.u) == 2 * n
+            and len(msg.saturated) == len(msg.alive) == n
+            and len(msg.stale) in (0, n)
+            and len(msg.held) in (0, n)
+            and len(msg.filtered) in (0, n)
+            and len(msg.guarded) in (0, n)
+        ):
             raise Rejected("shape", "Truth arrays disagree in length")
     if (isinstance(msg, msgs.Scan) and len(msg.offsets) % 2) or (
         isinstance(msg, msgs.Odom) and msg.scan is not None and len(msg.scan) % 2
@@ -189,19 +197,43 @@ def decode(payload: bytes, kind: type[M], *, agent_id: int | None = None) -> M:
 
 def pose(agent_id: int, tick: int, time: float, p: FloatArray, theta: float = 0.0) -> msgs.Pose:
     """A Pose from a position ``p`` (2,) [m]."""
-    return msgs.Pose(msgs.SCHEMA, agent_id, tick, float(time), float(p[0]), float(p[1]),
-                     float(theta))
+    return msgs.Pose(
+        msgs.SCHEMA, agent_id, tick, float(time), float(p[0]), float(p[1]), float(theta)
+    )
 
 
-def cmd(agent_id: int, tick: int, time: float, u: FloatArray, *, wz: float = 0.0,
-        saturated: bool = False, filtered: bool = False) -> msgs.Cmd:
+def cmd(
+    agent_id: int,
+    tick: int,
+    time: float,
+    u: FloatArray,
+    *,
+    wz: float = 0.0,
+    saturated: bool = False,
+    filtered: bool = False,
+) -> msgs.Cmd:
     """A Cmd from a velocity ``u`` (2,): (vx, vy) [m/s]."""
-    return msgs.Cmd(msgs.SCHEMA, agent_id, tick, float(time), float(u[0]), float(u[1]),
-                    float(wz), bool(saturated), bool(filtered))
+    return msgs.Cmd(
+        msgs.SCHEMA,
+        agent_id,
+        tick,
+        float(time),
+        float(u[0]),
+        float(u[1]),
+        float(wz),
+        bool(saturated),
+        bool(filtered),
+    )
 
 
-def odom(agent_id: int, tick: int, time: float, p: FloatArray, theta: float,
-         scan_offsets: FloatArray | Sequence[tuple[float, float]] | None = None) -> msgs.Odom:
+def odom(
+    agent_id: int,
+    tick: int,
+    time: float,
+    p: FloatArray,
+    theta: float,
+    scan_offsets: FloatArray | Sequence[tuple[float, float]] | None = None,
+) -> msgs.Odom:
     """An Odom from a position ``p`` (2,), optionally with the tick's scan (S, 2): an array
     or (x, y) rows."""
     if scan_offsets is None:
@@ -210,8 +242,9 @@ def odom(agent_id: int, tick: int, time: float, p: FloatArray, theta: float,
         flat = scan_offsets.ravel().tolist()
     else:
         flat = [float(c) for row in scan_offsets for c in row]
-    return msgs.Odom(msgs.SCHEMA, agent_id, tick, float(time), float(p[0]), float(p[1]),
-                     float(theta), flat)
+    return msgs.Odom(
+        msgs.SCHEMA, agent_id, tick, float(time), float(p[0]), float(p[1]), float(theta), flat
+    )
 
 
 def scan(agent_id: int, tick: int, time: float, offsets: FloatArray) -> msgs.Scan:
@@ -224,18 +257,40 @@ def offset_rows(flat: list[float]) -> list[tuple[float, float]]:
     return list(zip(flat[0::2], flat[1::2], strict=True))
 
 
-def truth(tick: int, time: float, q: FloatArray, theta: FloatArray, u: FloatArray,
-          saturated: npt.NDArray[np.bool_], alive: npt.NDArray[np.bool_], *,
-          final: bool = False, stale: npt.NDArray[np.bool_] | None = None,
-          held: npt.NDArray[np.bool_] | None = None, late: float = 0.0,
-          filtered: npt.NDArray[np.bool_] | None = None,
-          guarded: npt.NDArray[np.bool_] | None = None) -> msgs.Truth:
+def truth(
+    tick: int,
+    time: float,
+    q: FloatArray,
+    theta: FloatArray,
+    u: FloatArray,
+    saturated: npt.NDArray[np.bool_],
+    alive: npt.NDArray[np.bool_],
+    *,
+    final: bool = False,
+    stale: npt.NDArray[np.bool_] | None = None,
+    held: npt.NDArray[np.bool_] | None = None,
+    late: float = 0.0,
+    filtered: npt.NDArray[np.bool_] | None = None,
+    guarded: npt.NDArray[np.bool_] | None = None,
+) -> msgs.Truth:
     """A Truth from arrays q (N, 2), theta (N,), u (N, 2), saturated, alive, stale, held,
     filtered and guarded (N,) (the last four None or all false: sent empty), ``late`` [s]."""
-    return msgs.Truth(msgs.SCHEMA, tick, float(time), q.ravel().tolist(), theta.tolist(),
-                      u.ravel().tolist(), [bool(s) for s in saturated],
-                      [bool(a) for a in alive], final, _flags(stale), _flags(held),
-                      float(late), _flags(filtered), _flags(guarded))
+    return msgs.Truth(
+        msgs.SCHEMA,
+        tick,
+        float(time),
+        q.ravel().tolist(),
+        theta.tolist(),
+        u.ravel().tolist(),
+        [bool(s) for s in saturated],
+        [bool(a) for a in alive],
+        final,
+        _flags(stale),
+        _flags(held),
+        float(late),
+        _flags(filtered),
+        _flags(guarded),
+    )
 
 
 def _flags(flags: npt.NDArray[np.bool_] | None) -> list[bool]:
@@ -245,6 +300,8 @@ def _flags(flags: npt.NDArray[np.bool_] | None) -> list[bool]:
 
 def truth_arrays(msg: msgs.Truth) -> tuple[FloatArray, FloatArray, FloatArray]:
     """(q (N, 2), theta (N,), u (N, 2)) of a Truth."""
-    return (np.asarray(msg.q, dtype=np.float64).reshape(-1, 2),
-            np.asarray(msg.theta, dtype=np.float64),
-            np.asarray(msg.u, dtype=np.float64).reshape(-1, 2))
+    return (
+        np.asarray(msg.q, dtype=np.float64).reshape(-1, 2),
+        np.asarray(msg.theta, dtype=np.float64),
+        np.asarray(msg.u, dtype=np.float64).reshape(-1, 2),
+    )

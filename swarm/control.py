@@ -29,13 +29,14 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
-Point = FloatArray | Sequence[float]                  # (2,)
-Rows = FloatArray | Sequence[Sequence[float]]         # (K, 2)
+Point = FloatArray | Sequence[float]  # (2,)
+Rows = FloatArray | Sequence[Sequence[float]]  # (K, 2)
 IntArray = npt.NDArray[np.intp]
 
 
-def single_integrator(q_i: Point, neighbours: Rows, offsets: Rows,
-                      potential: Potential) -> FloatArray:
+def single_integrator(
+    q_i: Point, neighbours: Rows, offsets: Rows, potential: Potential
+) -> FloatArray:
     """Law (5) for one agent, from its own data only, in plain floats (a handful of
     neighbours and bodies: numpy's cost per call, paid by each agent every tick, outweighed
     the arithmetic: BENCHMARKS.md, "plain floats on the tick's path").
@@ -51,7 +52,7 @@ def single_integrator(q_i: Point, neighbours: Rows, offsets: Rows,
     """
     qx, qy = float(q_i[0]), float(q_i[1])
     ax = ay = 0.0
-    for x, y in as_rows(neighbours):                             # −Σ (q_i − q_j)
+    for x, y in as_rows(neighbours):  # −Σ (q_i − q_j)
         ax += x - qx
         ay += y - qy
     rx, ry = _repulsion(offsets, potential)
@@ -86,8 +87,9 @@ def leader(q_i: FloatArray, q_goal: FloatArray, epsilon: float) -> FloatArray:
     return np.asarray(-e, dtype=np.float64)
 
 
-def single_integrator_swarm(q: FloatArray, edges: IntArray, pairs: IntArray,
-                            potential: Potential) -> FloatArray:
+def single_integrator_swarm(
+    q: FloatArray, edges: IntArray, pairs: IntArray, potential: Potential
+) -> FloatArray:
     """Law (5) for every agent at once: u = −(L ⊗ I₂) q − 2 (R₂ ⊗ I₂) q.
 
     Args:
@@ -148,8 +150,9 @@ def wrap(angle: float) -> float:
     return a - math.pi
 
 
-def unicycle(f: FloatArray, theta: float, dt: float = 0.0,
-             max_turn_rate: float = 0.0) -> tuple[float, float]:
+def unicycle(
+    f: FloatArray, theta: float, dt: float = 0.0, max_turn_rate: float = 0.0
+) -> tuple[float, float]:
     """Laws (14)-(15) for one unicycle: (v [m/s], ω [rad/s]) from f_i (2,) and heading θ_i.
 
     f_i = ((L + 2 R₂) q)_i, the negative of the single-integrator command, evaluated from the
@@ -168,8 +171,9 @@ def unicycle(f: FloatArray, theta: float, dt: float = 0.0,
     return v, omega
 
 
-def _unicycle(f: FloatArray, theta: float, dt: float,
-              max_turn_rate: float) -> tuple[float, float, bool]:
+def _unicycle(
+    f: FloatArray, theta: float, dt: float, max_turn_rate: float
+) -> tuple[float, float, bool]:
     """:func:`unicycle`, and whether ω was clamped."""
     fx, fy = float(f[0]), float(f[1])
     if fx == 0.0 and fy == 0.0:
@@ -178,7 +182,7 @@ def _unicycle(f: FloatArray, theta: float, dt: float,
     half = 0.5 * omega * dt
     mean = theta + half
     along = fx * math.cos(mean) + fy * math.sin(mean)
-    if half != 0.0 and math.sin(half) / half < 0.0:   # |ω| dt > 2π: the chord points back
+    if half != 0.0 and math.sin(half) / half < 0.0:  # |ω| dt > 2π: the chord points back
         along = -along
     v = -(1.0 if along >= 0.0 else -1.0) * (fx * fx + fy * fy)
     return v, omega, clamped
@@ -191,8 +195,9 @@ def clamp(value: float, limit: float) -> tuple[float, bool]:
     return math.copysign(limit, value), True
 
 
-def robot_command(u: FloatArray, theta: float, kinematics: str, max_speed: float,
-                  max_turn_rate: float, dt: float) -> tuple[FloatArray, float, bool]:
+def robot_command(
+    u: FloatArray, theta: float, kinematics: str, max_speed: float, max_turn_rate: float, dt: float
+) -> tuple[FloatArray, float, bool]:
     """What a member sends its robot for the coming period dt [s], from its
     single-integrator law's u (2,) [m/s].
 

@@ -1,9 +1,9 @@
 """The exception tree of zswarm.
 
-    ZswarmError
-    ├── ScenarioError      a scenario file or override is invalid (CLI exit status 2)
-    ├── UsageError         options that cannot be honoured here (CLI exit status 2)
-    └── Rejected           a wire message was refused (counted and dropped, never fatal)
+ZswarmError
+├── ScenarioError      a scenario file or override is invalid (CLI exit status 2)
+├── UsageError         options that cannot be honoured here (CLI exit status 2)
+└── Rejected           a wire message was refused (counted and dropped, never fatal)
 """
 
 from __future__ import annotations

@@ -73,8 +73,9 @@ def check_goal(msg: msgs.Goal) -> msgs.Goal:
     return msg
 
 
-def leader_command(plan: GoalPlan, q: FloatArray, offsets: control.Rows, potential: Potential,
-                   *, avoid: bool) -> FloatArray:
+def leader_command(
+    plan: GoalPlan, q: FloatArray, offsets: control.Rows, potential: Potential, *, avoid: bool
+) -> FloatArray:
     """The leader's u (2,) [m/s] before saturation: law (11) toward the plan's goal (after
     advancing it), plus with ``avoid`` the repulsive term of law (5) so the leader cannot drive
     into a follower. Stationary: 0."""

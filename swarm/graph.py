@@ -10,16 +10,28 @@ from collections.abc import Iterable
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["IntArray", "complete", "components", "is_connected", "laplacian", "neighbours",
-           "normalize", "path", "random_graph", "ring", "star"]
+__all__ = [
+    "IntArray",
+    "complete",
+    "components",
+    "is_connected",
+    "laplacian",
+    "neighbours",
+    "normalize",
+    "path",
+    "random_graph",
+    "ring",
+    "star",
+]
 
 IntArray = npt.NDArray[np.intp]
 
 
 def normalize(edges: Iterable[tuple[int, int]] | IntArray) -> IntArray:
     """Sorted, de-duplicated (E, 2) edges with i < j in every row."""
-    arr = np.asarray(list(map(tuple, edges)) if not isinstance(edges, np.ndarray) else edges,
-                     dtype=np.intp).reshape(-1, 2)
+    arr = np.asarray(
+        list(map(tuple, edges)) if not isinstance(edges, np.ndarray) else edges, dtype=np.intp
+    ).reshape(-1, 2)
     arr = np.sort(arr, axis=1)
     if len(arr) == 0:
         return arr
@@ -46,8 +58,9 @@ def complete(n: int) -> IntArray:
     return normalize([(i, j) for i in range(n) for j in range(i + 1, n)])
 
 
-def random_graph(n: int, p: float, rng: np.random.Generator, *, connected: bool = True,
-                 attempts: int = 1000) -> IntArray:
+def random_graph(
+    n: int, p: float, rng: np.random.Generator, *, connected: bool = True, attempts: int = 1000
+) -> IntArray:
     """An Erdős–Rényi G(n, p) graph; with ``connected``, redrawn until it is connected.
 
     Raises:

@@ -126,11 +126,13 @@ def agent_id_of(ns: str, key: str) -> int:
     """
     if not key.startswith(ns + "/"):
         raise ValueError(f"key {key!r} is not in namespace {ns!r}")
-    parts = key[len(ns) + 1:].split("/")
+    parts = key[len(ns) + 1 :].split("/")
     pos = {"agent": 1, "sense": 1, "alive": 2, "stats": 2}.get(parts[0])
     if pos is None or pos >= len(parts) or not parts[pos].isdigit():
         raise ValueError(f"no agent id in key {key!r}")
     return int(parts[pos])
+
+
 def member_of(ns: str, key: str, n: int) -> int:
     """The id i of a member's key (:func:`agent_id_of`) in a swarm of ``n``.
 
@@ -144,5 +146,3 @@ def member_of(ns: str, key: str, n: int) -> int:
     if not 0 <= i < n:
         raise Rejected("unknown_id", f"no member {i} in a swarm of {n}")
     return i
-
-

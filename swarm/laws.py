@@ -103,9 +103,18 @@ class Me:
         "y",
     )
 
-    def __init__(self, agent_id: int, tick: int, t: float, dt: float, x: float, y: float,
-                 theta: float, neighbours: Mapping[int, tuple[float, float]],
-                 scan: control.Rows) -> None:
+    def __init__(
+        self,
+        agent_id: int,
+        tick: int,
+        t: float,
+        dt: float,
+        x: float,
+        y: float,
+        theta: float,
+        neighbours: Mapping[int, tuple[float, float]],
+        scan: control.Rows,
+    ) -> None:
         self.id, self.tick, self.t, self.dt = agent_id, tick, t, dt
         self.x, self.y, self.theta = x, y, theta
         self._nbrs, self._scan_rows = neighbours, scan
@@ -120,8 +129,9 @@ class Me:
 
     @property
     def neighbours(self) -> Mapping[int, FloatArray]:
-        return MappingProxyType({j: _frozen(np.array(p, dtype=np.float64))
-                                 for j, p in self._nbrs.items()})
+        return MappingProxyType(
+            {j: _frozen(np.array(p, dtype=np.float64)) for j, p in self._nbrs.items()}
+        )
 
     @property
     def scan(self) -> FloatArray:
@@ -195,12 +205,12 @@ class Aggregation(Law):
         self.potential = potential
 
     def command(self, me: Me) -> FloatArray:
-        return control.single_integrator((me.x, me.y), list(me._nbrs.values()), me._scan_rows,
-                                         self.potential)
+        return control.single_integrator(
+            (me.x, me.y), list(me._nbrs.values()), me._scan_rows, self.potential
+        )
 
     def command_batch(self, swarm: Swarm) -> FloatArray:
-        return control.single_integrator_swarm(swarm.q, swarm.edges, swarm.pairs,
-                                               self.potential)
+        return control.single_integrator_swarm(swarm.q, swarm.edges, swarm.pairs, self.potential)
 
 
 class _Linear(Law):
@@ -209,7 +219,7 @@ class _Linear(Law):
     uses_scan = False
 
     def __init__(self, gain: float, targets: FloatArray | None) -> None:
-        self.gain, self.c = gain, targets          # (N, 2); None: every c_i = 0
+        self.gain, self.c = gain, targets  # (N, 2); None: every c_i = 0
 
     def _c(self, i: int) -> tuple[float, float]:
         return (0.0, 0.0) if self.c is None else (float(self.c[i, 0]), float(self.c[i, 1]))
@@ -251,8 +261,15 @@ class Formation(_Linear):
         q = traj.q[-1]
         shift = (q - self.c).mean(axis=0)
         error = float(np.linalg.norm(q - self.c - shift, axis=1).max())
-        return [{"name": "shape", "passed": error <= self.tolerance, "value": error,
-                 "limit": self.tolerance, "measure": "largest distance from the shape [m]"}]
+        return [
+            {
+                "name": "shape",
+                "passed": error <= self.tolerance,
+                "value": error,
+                "limit": self.tolerance,
+                "measure": "largest distance from the shape [m]",
+            }
+        ]
 
 
 class Consensus(_Linear):
@@ -270,13 +287,20 @@ class Consensus(_Linear):
     def checks(self, traj: Any) -> list[dict[str, Any]]:
         q = traj.q[-1]
         spread = float(np.linalg.norm(q - q.mean(axis=0), axis=1).max())
-        return [{"name": "gathered", "passed": spread <= self.radius, "value": spread,
-                 "limit": self.radius, "measure": "largest distance from the centre [m]"}]
+        return [
+            {
+                "name": "gathered",
+                "passed": spread <= self.radius,
+                "value": spread,
+                "limit": self.radius,
+                "measure": "largest distance from the centre [m]",
+            }
+        ]
 
 
 def _positive(params: Mapping[str, Any], key: str, default: float, where: str) -> float:
     x = params.get(key, default)
-    if (isinstance(x, bool) or not isinstance(x, int | float) or not 0 < x < math.inf):
+    if isinstance(x, bool) or not isinstance(x, int | float) or not 0 < x < math.inf:
         raise ScenarioError(f"{where}: law.params.{key}: expected a number > 0, got {x!r}")
     return float(x)
 
@@ -291,10 +315,16 @@ def _offsets(params: Mapping[str, Any], n: int | None, where: str) -> FloatArray
         c = np.array(rows, dtype=np.float64)
     except (TypeError, ValueError):
         c = np.zeros(0)
-    if (c.ndim != 2 or c.shape[1:] != (2,) or (n is not None and len(c) != n)
-            or not np.isfinite(c).all()):
-        raise ScenarioError(f"{where}: law.params.offsets: expected {n or 'N'} finite [x, y] "
-                            f"rows (one per agent), got {rows!r}")
+    if (
+        c.ndim != 2
+        or c.shape[1:] != (2,)
+        or (n is not None and len(c) != n)
+        or not np.isfinite(c).all()
+    ):
+        raise ScenarioError(
+            f"{where}: law.params.offsets: expected {n or 'N'} finite [x, y] "
+            f"rows (one per agent), got {rows!r}"
+        )
     return c
 
 
@@ -342,7 +372,7 @@ def _import(module: str) -> ModuleType:
     the law may import its own helpers beside it."""
     if module.endswith(".py"):
         path = Path(module)
-        name = "zswarm_law_" + re.sub(r"\W", "_", str(path))     # one module per file
+        name = "zswarm_law_" + re.sub(r"\W", "_", str(path))  # one module per file
         if name in sys.modules:
             return sys.modules[name]
         spec = importlib.util.spec_from_file_location(name, path)
@@ -362,8 +392,7 @@ def _import(module: str) -> ModuleType:
     return importlib.import_module(module)
 
 
-def load(spec: LawSpec, potential: Potential, n: int | None,
-         where: str = "<scenario>") -> Law:
+def load(spec: LawSpec, potential: Potential, n: int | None, where: str = "<scenario>") -> Law:
     """The law ``spec`` names, for a swarm of ``n`` (None: not known, an agent's config)
     (ScenarioError in one line if it cannot be: an unknown kind, bad params, a module that
     does not import or has no command)."""
@@ -371,22 +400,27 @@ def load(spec: LawSpec, potential: Potential, n: int | None,
         try:
             mod = _import(spec.module)
         except Exception as exc:
-            raise ScenarioError(f"{where}: law.module {spec.module!r} does not import: "
-                                f"{type(exc).__name__}: {exc}") from None
+            raise ScenarioError(
+                f"{where}: law.module {spec.module!r} does not import: {type(exc).__name__}: {exc}"
+            ) from None
         if not callable(getattr(mod, "command", None)):
-            raise ScenarioError(f"{where}: law.module {spec.module!r} defines no "
-                                f"command(me, params)")
+            raise ScenarioError(
+                f"{where}: law.module {spec.module!r} defines no command(me, params)"
+            )
         return UserLaw(mod, spec.module, spec.params)
     if spec.kind == "aggregation":
         return Aggregation(potential)
     if spec.kind == "formation":
-        return Formation(_gain(spec.params, where), _offsets(spec.params, n, where),
-                         _positive(spec.params, "shape_tolerance", 0.01, where))
+        return Formation(
+            _gain(spec.params, where),
+            _offsets(spec.params, n, where),
+            _positive(spec.params, "shape_tolerance", 0.01, where),
+        )
     if spec.kind == "consensus":
-        return Consensus(_gain(spec.params, where),
-                         _positive(spec.params, "gather_radius", 0.01, where))
-    raise ScenarioError(f"{where}: law.kind: expected one of {', '.join(KINDS)}, got "
-                        f"{spec.kind!r}")
+        return Consensus(
+            _gain(spec.params, where), _positive(spec.params, "gather_radius", 0.01, where)
+        )
+    raise ScenarioError(f"{where}: law.kind: expected one of {', '.join(KINDS)}, got {spec.kind!r}")
 
 
 def checked(law: Law, me: Me) -> FloatArray:
@@ -395,11 +429,14 @@ def checked(law: Law, me: Me) -> FloatArray:
     try:
         u = law.command(me)
     except Exception as exc:
-        raise LawError(f"law {law.name}: agent {me.id}, tick {me.tick}: raised "
-                       f"{type(exc).__name__}: {exc}") from None
+        raise LawError(
+            f"law {law.name}: agent {me.id}, tick {me.tick}: raised {type(exc).__name__}: {exc}"
+        ) from None
     if u.shape != (2,) or not (math.isfinite(u[0]) and math.isfinite(u[1])):
-        raise LawError(f"law {law.name}: agent {me.id}, tick {me.tick}: returned "
-                       f"{u.tolist()!r}, expected two finite numbers (ux, uy)")
+        raise LawError(
+            f"law {law.name}: agent {me.id}, tick {me.tick}: returned "
+            f"{u.tolist()!r}, expected two finite numbers (ux, uy)"
+        )
     return u
 
 
@@ -408,16 +445,21 @@ def checked_unicycle(law: Law, me: Me) -> tuple[float, float] | None:
     try:
         vw = law.unicycle_command(me)
     except Exception as exc:
-        raise LawError(f"law {law.name}: agent {me.id}, tick {me.tick}: unicycle_command "
-                       f"raised {type(exc).__name__}: {exc}") from None
+        raise LawError(
+            f"law {law.name}: agent {me.id}, tick {me.tick}: unicycle_command "
+            f"raised {type(exc).__name__}: {exc}"
+        ) from None
     if vw is not None and not (math.isfinite(vw[0]) and math.isfinite(vw[1])):
-        raise LawError(f"law {law.name}: agent {me.id}, tick {me.tick}: unicycle_command "
-                       f"returned {vw!r}, expected two finite numbers (v, omega)")
+        raise LawError(
+            f"law {law.name}: agent {me.id}, tick {me.tick}: unicycle_command "
+            f"returned {vw!r}, expected two finite numbers (v, omega)"
+        )
     return vw
 
 
-def robot_command(law: Law, me: Me, kinematics: str, max_speed: float, max_turn_rate: float
-                  ) -> tuple[FloatArray, float, bool]:
+def robot_command(
+    law: Law, me: Me, kinematics: str, max_speed: float, max_turn_rate: float
+) -> tuple[FloatArray, float, bool]:
     """What a member sends its robot: ``control.robot_command`` of the law's command, or the
     law's own (v, ω) for a unicycle, clamped (LawError if the law fails)."""
     if kinematics == "unicycle":
@@ -426,12 +468,30 @@ def robot_command(law: Law, me: Me, kinematics: str, max_speed: float, max_turn_
             v, sat_v = control.clamp(vw[0], max_speed)
             w, sat_w = control.clamp(vw[1], max_turn_rate)
             return np.array([v, 0.0]), w, sat_v or sat_w
-    return control.robot_command(checked(law, me), me.theta, kinematics, max_speed,
-                                 max_turn_rate, me.dt)
+    return control.robot_command(
+        checked(law, me), me.theta, kinematics, max_speed, max_turn_rate, me.dt
+    )
 
 
-def me_of(i: int, tick: int, t: float, dt: float, q: FloatArray, theta: FloatArray,
-          neighbours: Sequence[int], scan: control.Rows) -> Me:
+def me_of(
+    i: int,
+    tick: int,
+    t: float,
+    dt: float,
+    q: FloatArray,
+    theta: FloatArray,
+    neighbours: Sequence[int],
+    scan: control.Rows,
+) -> Me:
     """Agent i's :class:`Me` from the whole swarm's state (the batch simulator)."""
-    return Me(i, tick, t, dt, float(q[i, 0]), float(q[i, 1]), float(theta[i]),
-              {j: (float(q[j, 0]), float(q[j, 1])) for j in neighbours}, scan)
+    return Me(
+        i,
+        tick,
+        t,
+        dt,
+        float(q[i, 0]),
+        float(q[i, 1]),
+        float(theta[i]),
+        {j: (float(q[j, 0]), float(q[j, 1])) for j in neighbours},
+        scan,
+    )

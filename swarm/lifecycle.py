@@ -48,5 +48,6 @@ class ParentWatch:
 
 def configure_logging(who: str, level: str = "INFO") -> None:
     """One format for every process: time, level, identity, message."""
-    logging.basicConfig(level=level.upper(),
-                        format=f"%(asctime)s %(levelname)s {who} %(name)s: %(message)s")
+    logging.basicConfig(
+        level=level.upper(), format=f"%(asctime)s %(levelname)s {who} %(name)s: %(message)s"
+    )

@@ -62,7 +62,7 @@ __all__ = ["MemberNode"]
 
 log = logging.getLogger(__name__)
 
-_RETRY_S = 0.5          # lockstep: wait this long for a scan reply before retrying
+_RETRY_S = 0.5  # lockstep: wait this long for a scan reply before retrying
 
 
 class MemberNode:
@@ -81,11 +81,19 @@ class MemberNode:
         inline: lockstep: the fast path (ticks in zenoh's callbacks when nothing blocks).
     """
 
-    def __init__(self, config: AgentConfig, session: zenoh.Session,
-                 mode: Literal["lockstep", "realtime"], *,
-                 law: Law, neighbours: tuple[int, ...] | None = None,
-                 role: keys.Role = "agent", uses_scan: bool = True, stale_s: float = 0.5,
-                 inline: bool = True) -> None:
+    def __init__(
+        self,
+        config: AgentConfig,
+        session: zenoh.Session,
+        mode: Literal["lockstep", "realtime"],
+        *,
+        law: Law,
+        neighbours: tuple[int, ...] | None = None,
+        role: keys.Role = "agent",
+        uses_scan: bool = True,
+        stale_s: float = 0.5,
+        inline: bool = True,
+    ) -> None:
         agent_id = config.agent_id
         self.agent_id, self.mode, self._session = agent_id, mode, session
         self.role = role
@@ -96,14 +104,13 @@ class MemberNode:
         self.inline = inline
         ns = self._ns = config.namespace
         self.law = law
-        self.member = Member(config, mode, neighbours, law, uses_scan=uses_scan,
-                             stale_s=stale_s)
-        self.status = 0                            # the process's: 3 once the law failed
+        self.member = Member(config, mode, neighbours, law, uses_scan=uses_scan, stale_s=stale_s)
+        self.status = 0  # the process's: 3 once the law failed
         self.drops = DropCounter(f"{role} {agent_id}", log)
         self._events = Inbox()
-        self._lock = threading.Lock()              # the thread rule: see the module docstring
+        self._lock = threading.Lock()  # the thread rule: see the module docstring
         self.stop_event = threading.Event()
-        self.loop_ticks = 0                        # lockstep ticks completed on the loop
+        self.loop_ticks = 0  # lockstep ticks completed on the loop
 
         cc = stream_congestion(mode)
         # Not express: a tick's pose and command leave in one batch (one write, one wake-up
@@ -114,23 +121,27 @@ class MemberNode:
         self._subs = [
             session.declare_subscriber(keys.odom(ns, agent_id), direct(self._on_odom_sample)),
             session.declare_subscriber(keys.control(ns), self._events.handler("control")),
-            *(session.declare_subscriber(keys.pose(ns, j), direct(self._on_pose))
-              for j in neighbours),
+            *(
+                session.declare_subscriber(keys.pose(ns, j), direct(self._on_pose))
+                for j in neighbours
+            ),
         ]
         # Presence of the communication set only: this agent watches nobody else.
         self._alive_subs = [
-            session.liveliness().declare_subscriber(keys.alive(ns, "agent", j),
-                                                    self._events.liveliness(), history=True)
-            for j in neighbours]
-        self._stats = StatsReporter(session, keys.stats(ns, role, agent_id), role, agent_id,
-                                    self.drops)
+            session.liveliness().declare_subscriber(
+                keys.alive(ns, "agent", j), self._events.liveliness(), history=True
+            )
+            for j in neighbours
+        ]
+        self._stats = StatsReporter(
+            session, keys.stats(ns, role, agent_id), role, agent_id, self.drops
+        )
         self._extra = self.subscribe(session)
         # Declared last: presence means every subscription above is in place. Every member,
         # the leader included, is a robot under alive/agent/{i}; the leader says so too.
         self._tokens = [session.liveliness().declare_token(keys.alive(ns, "agent", agent_id))]
         if role != "agent":
-            self._tokens.append(session.liveliness().declare_token(
-                keys.alive(ns, role, agent_id)))
+            self._tokens.append(session.liveliness().declare_token(keys.alive(ns, role, agent_id)))
 
     # ---- what a member adds ---------------------------------------------------------------
     def subscribe(self, session: zenoh.Session) -> list[zenoh.Subscriber[None]]:
@@ -166,7 +177,7 @@ class MemberNode:
         with self._lock:
             before = self.member.ticks_done
             outputs = self.member.handle(event)
-            if not outputs:                        # most events only store
+            if not outputs:  # most events only store
                 return
             scans = self._send(outputs)
             if on_loop and self.mode == "lockstep":
@@ -192,8 +203,12 @@ class MemberNode:
                 case Note():
                     self._log(out)
                 case LawFailed():
-                    log.error("%s %d: %s; commanding zero and stopping", self.role,
-                              self.agent_id, out.message)
+                    log.error(
+                        "%s %d: %s; commanding zero and stopping",
+                        self.role,
+                        self.agent_id,
+                        out.message,
+                    )
                     self.status = 3
                     self.stop_event.set()
                     self._events.put("stop")
@@ -208,13 +223,20 @@ class MemberNode:
         elif note.what == "back":
             log.warning("%s %d: neighbour %d is back", who, i, j)
         elif note.what == "pose_old":
-            log.warning("%s %d: neighbour %d's pose is %.2f s old; keeping it (stale)",
-                        who, i, j, note.age)
+            log.warning(
+                "%s %d: neighbour %d's pose is %.2f s old; keeping it (stale)", who, i, j, note.age
+            )
         elif note.what == "fresh":
             log.warning("%s %d: neighbour %d is fresh again", who, i, j)
         elif note.what == "odom_old":
-            log.warning("%s %d: odometry %.3f s old (> %.3f s); commanding zero (wall %.6f)",
-                        who, i, note.age, self._stale_s, time.time())
+            log.warning(
+                "%s %d: odometry %.3f s old (> %.3f s); commanding zero (wall %.6f)",
+                who,
+                i,
+                note.age,
+                self._stale_s,
+                time.time(),
+            )
         else:
             log.warning("%s %d: odometry fresh again (wall %.6f)", who, i, time.time())
 
@@ -252,8 +274,14 @@ class MemberNode:
 
     def _on_odom_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        odom = self.drops.or_count(self._lock, key, codec.decode, sample.payload.to_bytes(),
-                                   msgs.Odom, agent_id=self.agent_id)
+        odom = self.drops.or_count(
+            self._lock,
+            key,
+            codec.decode,
+            sample.payload.to_bytes(),
+            msgs.Odom,
+            agent_id=self.agent_id,
+        )
         if odom is None:
             return
         if self._fast_path(odom):
@@ -281,7 +309,7 @@ class MemberNode:
             if self.mode == "realtime" and time.monotonic() >= next_tick:
                 self._feed(TickDue(time.monotonic()), on_loop=True)
                 next_tick += self._dt
-                if next_tick < time.monotonic() - self._dt:     # fell behind: do not burst
+                if next_tick < time.monotonic() - self._dt:  # fell behind: do not burst
                     next_tick = time.monotonic() + self._dt
             with self._lock:
                 self._stats.poll()
@@ -295,12 +323,14 @@ class MemberNode:
             self._serve_scan(int(payload))
             return
         if kind == "alive":
-            self._feed(NeighbourToken(keys.agent_id_of(self._ns, key), payload == b"1"),
-                       on_loop=True)
+            self._feed(
+                NeighbourToken(keys.agent_id_of(self._ns, key), payload == b"1"), on_loop=True
+            )
             return
         if kind == "pose":
             self._take_pose(key, payload, on_loop=True)
             return
+
         def take() -> None:
             if kind == "odom":
                 odom = codec.decode(payload, msgs.Odom, agent_id=self.agent_id)
@@ -325,8 +355,14 @@ class MemberNode:
             ok = reply.ok
             if ok is None:
                 continue
-            scan = self.drops.or_count(self._lock, str(ok.key_expr), codec.decode,
-                                       ok.payload.to_bytes(), msgs.Scan, agent_id=self.agent_id)
+            scan = self.drops.or_count(
+                self._lock,
+                str(ok.key_expr),
+                codec.decode,
+                ok.payload.to_bytes(),
+                msgs.Scan,
+                agent_id=self.agent_id,
+            )
             if scan is None:
                 continue
             if self.mode == "lockstep" and scan.tick != odom.tick:

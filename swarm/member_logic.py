@@ -40,8 +40,22 @@ from swarm.laws import Law, LawError
 from swarm.safety import Barrier
 from swarm.scenario import AgentConfig
 
-__all__ = ["Event", "LawFailed", "Member", "NeedScan", "Neighbour", "NeighbourToken", "Note",
-           "OdomArrived", "Output", "PoseArrived", "ScanReady", "SendCmd", "SendPose", "TickDue"]
+__all__ = [
+    "Event",
+    "LawFailed",
+    "Member",
+    "NeedScan",
+    "Neighbour",
+    "NeighbourToken",
+    "Note",
+    "OdomArrived",
+    "Output",
+    "PoseArrived",
+    "ScanReady",
+    "SendCmd",
+    "SendPose",
+    "TickDue",
+]
 
 
 # ---- events (what the shell feeds in) ---------------------------------------------------------
@@ -125,9 +139,9 @@ Output = SendPose | SendCmd | NeedScan | Note | LawFailed
 @dataclass
 class Neighbour:
     pose: msgs.Pose | None = None
-    alive: bool = True   # lockstep waits for a neighbour until its token is seen to go
-    at: float = -float("inf")     # when its last pose arrived [s, monotonic]
-    stale: bool = False           # token gone, or (realtime) pose older than stale_s
+    alive: bool = True  # lockstep waits for a neighbour until its token is seen to go
+    at: float = -float("inf")  # when its last pose arrived [s, monotonic]
+    stale: bool = False  # token gone, or (realtime) pose older than stale_s
 
 
 class Member:
@@ -143,29 +157,42 @@ class Member:
         stale_s: realtime: odometry or a neighbour pose older than this [s] is stale.
     """
 
-    def __init__(self, config: AgentConfig, mode: Literal["lockstep", "realtime"],
-                 neighbours: tuple[int, ...], law: Law, *, uses_scan: bool = True,
-                 stale_s: float = 0.5) -> None:
+    def __init__(
+        self,
+        config: AgentConfig,
+        mode: Literal["lockstep", "realtime"],
+        neighbours: tuple[int, ...],
+        law: Law,
+        *,
+        uses_scan: bool = True,
+        stale_s: float = 0.5,
+    ) -> None:
         self.agent_id, self.mode, self._law = config.agent_id, mode, law
         self._dt, self._max_speed = config.run.dt, config.run.max_speed
         self._max_turn_rate, self._kinematics = config.run.max_turn_rate, config.kinematics
-        self._barrier = Barrier.of(config.robots, config.safety, config.arena,
-                                   config.potential.d, config.run.dt, config.run.max_speed,
-                                   unicycle=config.kinematics == "unicycle",
-                                   max_turn_rate=config.run.max_turn_rate)
+        self._barrier = Barrier.of(
+            config.robots,
+            config.safety,
+            config.arena,
+            config.potential.d,
+            config.run.dt,
+            config.run.max_speed,
+            unicycle=config.kinematics == "unicycle",
+            max_turn_rate=config.run.max_turn_rate,
+        )
         self._uses_scan = uses_scan or self._barrier is not None
         self._law_scan, self._stale_s = uses_scan, stale_s
         self.nbrs = {j: Neighbour() for j in neighbours}
         self.odom: msgs.Odom | None = None
         self._odom_at = -float("inf")
         self._odom_stale = False
-        self._pending: int | None = None         # lockstep tick waiting for neighbours
+        self._pending: int | None = None  # lockstep tick waiting for neighbours
         self._done_tick = -1
         self._last_pose: msgs.Pose | None = None
         self._last_cmd: msgs.Cmd | None = None
-        self._rt_odom: msgs.Odom | None = None   # realtime: the tick waiting for its scan
+        self._rt_odom: msgs.Odom | None = None  # realtime: the tick waiting for its scan
         self.ticks_done = 0
-        self.failed: str | None = None           # the law's failure: nothing is sent after
+        self.failed: str | None = None  # the law's failure: nothing is sent after
 
     def handle(self, event: Event) -> list[Output]:
         """Take one event; returns what to send, in order. An event of no known type
@@ -222,7 +249,7 @@ class Member:
             nb.stale = True
             out.append(Note("gone", ev.j))
         elif nb.stale:
-            nb.stale = self.mode == "realtime"    # until a fresh pose
+            nb.stale = self.mode == "realtime"  # until a fresh pose
             out.append(Note("back", ev.j))
         return out + self._try_lockstep()
 
@@ -230,21 +257,40 @@ class Member:
         """The tick's command from the law, filtered; zero and LawFailed if the law fails."""
         if self.failed is not None:
             return []
-        me = laws.Me(self.agent_id, odom.tick, odom.time, self._dt, odom.x, odom.y,
-                     odom.theta, {j: (nb.pose.x, nb.pose.y) for j, nb in self.nbrs.items()
-                                  if nb.pose is not None},
-                     offsets if self._law_scan else [])
+        me = laws.Me(
+            self.agent_id,
+            odom.tick,
+            odom.time,
+            self._dt,
+            odom.x,
+            odom.y,
+            odom.theta,
+            {j: (nb.pose.x, nb.pose.y) for j, nb in self.nbrs.items() if nb.pose is not None},
+            offsets if self._law_scan else [],
+        )
         try:
-            u, wz, saturated = laws.robot_command(self._law, me, self._kinematics,
-                                                  self._max_speed, self._max_turn_rate)
+            u, wz, saturated = laws.robot_command(
+                self._law, me, self._kinematics, self._max_speed, self._max_turn_rate
+            )
         except LawError as exc:
             self.failed = str(exc)
             return [self._stand_still(odom), LawFailed(self.failed)]
         filtered = False
-        if self._barrier is not None:              # after the law, whichever it is
+        if self._barrier is not None:  # after the law, whichever it is
             u, filtered = self._barrier.command(odom.x, odom.y, offsets, u, odom.theta)
-        return [SendCmd(codec.cmd(self.agent_id, odom.tick, odom.time, u, wz=wz,
-                                  saturated=saturated, filtered=filtered))]
+        return [
+            SendCmd(
+                codec.cmd(
+                    self.agent_id,
+                    odom.tick,
+                    odom.time,
+                    u,
+                    wz=wz,
+                    saturated=saturated,
+                    filtered=filtered,
+                )
+            )
+        ]
 
     def _carried(self, odom: msgs.Odom) -> control.Rows | None:
         """The tick's offsets without a query ([] when the law needs none), else None."""
@@ -253,8 +299,9 @@ class Member:
         return None if odom.scan is None else codec.offset_rows(odom.scan)
 
     def _own_pose(self, odom: msgs.Odom) -> msgs.Pose:
-        return codec.pose(self.agent_id, odom.tick, odom.time, np.array([odom.x, odom.y]),
-                          odom.theta)
+        return codec.pose(
+            self.agent_id, odom.tick, odom.time, np.array([odom.x, odom.y]), odom.theta
+        )
 
     def _on_scan(self, ev: ScanReady) -> list[Output]:
         odom = self.scan_odom(ev.tick)
@@ -264,7 +311,7 @@ class Member:
             self._rt_odom = None
             return self._realtime_finish(odom, ev.offsets)
         if ev.offsets is None:
-            return []                              # the world will retransmit odom_k
+            return []  # the world will retransmit odom_k
         return self._lockstep_finish(odom, ev.offsets)
 
     # ---- lockstep -----------------------------------------------------------------------------
@@ -272,11 +319,14 @@ class Member:
         odom = ev.odom
         in_hand = max(self._done_tick, -1 if self._pending is None else self._pending)
         if odom.tick < in_hand:
-            return []       # older than the tick in hand: not the world's (a second source)
+            return []  # older than the tick in hand: not the world's (a second source)
         self.odom, self._odom_at = odom, ev.at
-        if odom.tick <= self._done_tick:           # the world retransmits: repeat ourselves
-            if (odom.tick == self._done_tick and self._last_pose is not None
-                    and self._last_cmd is not None):
+        if odom.tick <= self._done_tick:  # the world retransmits: repeat ourselves
+            if (
+                odom.tick == self._done_tick
+                and self._last_pose is not None
+                and self._last_cmd is not None
+            ):
                 return [SendPose(self._last_pose), SendCmd(self._last_cmd)]
             return []
         self._pending = odom.tick
@@ -288,8 +338,9 @@ class Member:
         k = self._pending
         if k is None:
             return False
-        return all(not nb.alive or (nb.pose is not None and nb.pose.tick >= k)
-                   for nb in self.nbrs.values())
+        return all(
+            not nb.alive or (nb.pose is not None and nb.pose.tick >= k) for nb in self.nbrs.values()
+        )
 
     def _try_lockstep(self) -> list[Output]:
         """cmd_k if the pending tick has everything it needs (NeedScan if only its scan)."""
@@ -315,9 +366,9 @@ class Member:
     def _realtime_tick(self, now: float) -> list[Output]:
         odom = self.odom
         if odom is None:
-            return []                              # not started: the world has not spoken
+            return []  # not started: the world has not spoken
         out = self._watch_staleness(now)
-        if self._odom_stale:                       # stale odometry: stand still
+        if self._odom_stale:  # stale odometry: stand still
             self.ticks_done += 1
             return [*out, self._stand_still(odom)]
         out.append(SendPose(self._own_pose(odom)))
@@ -333,8 +384,9 @@ class Member:
     def _realtime_finish(self, odom: msgs.Odom, offsets: control.Rows | None) -> list[Output]:
         self.ticks_done += 1
         # blind (no range data), or the law would run over part of N_i: stand still
-        if offsets is None or not all(nb.pose is not None or not nb.alive
-                                      for nb in self.nbrs.values()):
+        if offsets is None or not all(
+            nb.pose is not None or not nb.alive for nb in self.nbrs.values()
+        ):
             return [self._stand_still(odom)]
         return self._command(odom, offsets)
 
@@ -352,4 +404,3 @@ class Member:
                 nb.stale = now_stale
                 out.append(Note("pose_old", j, now - nb.at) if now_stale else Note("fresh", j))
         return out
-

@@ -17,11 +17,28 @@ from swarm import pairs
 from swarm.control import single_integrator_swarm
 from swarm.potentials import Potential
 
-__all__ = ["ALL_PAIRS_MAX", "beta_max", "center", "close_betas", "diameter_squared",
-           "distance_and_lyapunov", "distance_and_lyapunov_series", "equilibrium_field",
-           "equilibrium_residual", "first_order_rise", "lyapunov", "lyapunov_series",
-           "max_speed", "min_pair_distance", "min_pair_distance_series", "pair_betas",
-           "sampling_rise_bound", "size_bound", "speeds", "stiffness"]
+__all__ = [
+    "ALL_PAIRS_MAX",
+    "beta_max",
+    "center",
+    "close_betas",
+    "diameter_squared",
+    "distance_and_lyapunov",
+    "distance_and_lyapunov_series",
+    "equilibrium_field",
+    "equilibrium_residual",
+    "first_order_rise",
+    "lyapunov",
+    "lyapunov_series",
+    "max_speed",
+    "min_pair_distance",
+    "min_pair_distance_series",
+    "pair_betas",
+    "sampling_rise_bound",
+    "size_bound",
+    "speeds",
+    "stiffness",
+]
 
 # Up to this many bodies every pair is formed (N (N − 1) / 2 = 8128 of them, all ticks at once
 # in one array); beyond it, a cell list. Both are exact; tests hold them equal.
@@ -64,8 +81,9 @@ def min_pair_distance_series(q: FloatArray) -> FloatArray:
     return np.array([min_pair_distance(qk) for qk in q], dtype=np.float64)
 
 
-def distance_and_lyapunov_series(q: FloatArray, edges: IntArray, potential: Potential
-                                 ) -> tuple[FloatArray, FloatArray]:
+def distance_and_lyapunov_series(
+    q: FloatArray, edges: IntArray, potential: Potential
+) -> tuple[FloatArray, FloatArray]:
     """(min_{i<j} ‖q_i − q_j‖ [m], V) of each configuration of q (K, N, 2), both (K,): past
     ALL_PAIRS_MAX bodies from one search for the pairs within d per tick (the closest pair
     is among them whenever any pair is within d)."""
@@ -77,8 +95,9 @@ def distance_and_lyapunov_series(q: FloatArray, edges: IntArray, potential: Pote
     return dmin, v
 
 
-def distance_and_lyapunov(q: FloatArray, edges: IntArray, potential: Potential,
-                          betas: FloatArray | None = None) -> tuple[float, float]:
+def distance_and_lyapunov(
+    q: FloatArray, edges: IntArray, potential: Potential, betas: FloatArray | None = None
+) -> tuple[float, float]:
     """(min_{i<j} ‖q_i − q_j‖ [m], V) of one configuration (N, 2) through the pairs within d:
     their β (of each unordered pair once, i then j ascending, as swarm.pairs.close_pairs
     gives them) if the caller has them already (the batch simulator's step found them)."""
@@ -130,21 +149,22 @@ def _outside_octagon(q: FloatArray) -> FloatArray:
     few are left for the hull's Python loop."""
     if len(q) < 16:
         return q
-    dirs = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]],
-                    dtype=np.float64)
-    ext = q[np.argmax(q @ dirs.T, axis=0)]          # (8, 2), counter-clockwise
+    dirs = np.array(
+        [[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]], dtype=np.float64
+    )
+    ext = q[np.argmax(q @ dirs.T, axis=0)]  # (8, 2), counter-clockwise
     a, b = ext, np.roll(ext, -1, axis=0)
-    edge = b - a                                    # inside: strictly left of every edge
+    edge = b - a  # inside: strictly left of every edge
     rel = q[:, None, :] - a[None, :, :]
     cross = edge[None, :, 0] * rel[..., 1] - edge[None, :, 1] * rel[..., 0]
-    degenerate = (edge == 0).all(axis=1)            # two extremes the same point: no edge
+    degenerate = (edge == 0).all(axis=1)  # two extremes the same point: no edge
     inside = ((cross > 0) | degenerate[None, :]).all(axis=1)
     return np.asarray(q[~inside], dtype=np.float64)
 
 
 def _hull(q: FloatArray) -> FloatArray:
     """The convex hull's vertices, counter-clockwise (Andrew's monotone chain), (H, 2)."""
-    pts = np.unique(_outside_octagon(q), axis=0)    # sorted by x, then y
+    pts = np.unique(_outside_octagon(q), axis=0)  # sorted by x, then y
     if len(pts) <= 2:
         return pts
     rows = pts.tolist()
@@ -152,8 +172,14 @@ def _hull(q: FloatArray) -> FloatArray:
     def chain(points: list[list[float]]) -> list[list[float]]:
         out: list[list[float]] = []
         for p in points:
-            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
-                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
+            while (
+                len(out) >= 2
+                and (
+                    (out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
+                    - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])
+                )
+                <= 0
+            ):
                 out.pop()
             out.append(p)
         return out
@@ -169,7 +195,7 @@ def diameter_squared(q: FloatArray) -> float:
     best = 0.0
     block = max(1, 4_000_000 // max(len(hull), 1))
     for a in range(0, len(hull), block):
-        diff = hull[a:a + block, None, :] - hull[None, :, :]
+        diff = hull[a : a + block, None, :] - hull[None, :, :]
         best = max(best, float(np.einsum("ijk,ijk->ij", diff, diff).max()))
     return best
 
@@ -253,8 +279,7 @@ def first_order_rise(q: FloatArray, edges: IntArray, potential: Potential) -> Fl
     one computed here (lockstep: every member acts on the tick's exact poses)."""
     out = np.zeros(max(len(q) - 1, 0))
     for k in range(len(q) - 1):
-        c = 2.0 * np.einsum("ij,ij->i", equilibrium_field(q[k], edges, potential),
-                            q[k + 1] - q[k])
+        c = 2.0 * np.einsum("ij,ij->i", equilibrium_field(q[k], edges, potential), q[k + 1] - q[k])
         out[k] = float(c[c > 0].sum())
     return out
 

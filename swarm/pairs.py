@@ -26,7 +26,7 @@ def _candidates(q: FloatArray, r: float) -> tuple[IntArray, IntArray]:
     the pairs within r, each once."""
     n = len(q)
     cell = np.floor(q / (r * _CELL_MARGIN)).astype(np.int64)
-    cell -= cell.min(axis=0) - 1                    # ≥ 1, so offsets of −1 stay ≥ 0
+    cell -= cell.min(axis=0) - 1  # ≥ 1, so offsets of −1 stay ≥ 0
     width = int(cell[:, 1].max()) + 2
     key = cell[:, 0] * width + cell[:, 1]
     order = np.argsort(key)
@@ -44,7 +44,7 @@ def _candidates(q: FloatArray, r: float) -> tuple[IntArray, IntArray]:
         a_start, a_count = start[hit], count[hit]
         b_start, b_count = start[at[hit]], count[at[hit]]
         if dx == 0 and dy == 0:
-            many = a_count > 1                         # a cell against itself: pairs inside
+            many = a_count > 1  # a cell against itself: pairs inside
             a_start, a_count = a_start[many], a_count[many]
             b_start, b_count = b_start[many], b_count[many]
         size = a_count * b_count
@@ -57,7 +57,7 @@ def _candidates(q: FloatArray, r: float) -> tuple[IntArray, IntArray]:
         a = order[a_start[group] + within // bc]
         b = order[b_start[group] + within % bc]
         if dx == 0 and dy == 0:
-            keep = a < b                               # each pair once
+            keep = a < b  # each pair once
             a, b = a[keep], b[keep]
         aa.append(np.minimum(a, b))
         bb.append(np.maximum(a, b))
@@ -85,7 +85,7 @@ def close_pairs(q: FloatArray, r: float) -> tuple[IntArray, IntArray, FloatArray
     """
     n = len(q)
     a, b, _ = _within(q, r)
-    key = np.sort(a * n + b)                          # i then j, in one sort of one key
+    key = np.sort(a * n + b)  # i then j, in one sort of one key
     i, j = (key // n).astype(np.intp), (key % n).astype(np.intp)
     off = q[j] - q[i]
     return i, j, np.einsum("ij,ij->i", off, off)
@@ -110,7 +110,7 @@ def min_distance(q: FloatArray, r: float) -> float:
     # a bounded number of bodies (they are m apart), so each try is O(N)
     radius = r if r > 0 else 1.0
     while True:
-        beta = _within(q, radius)[2]                  # (the minimum needs no order)
+        beta = _within(q, radius)[2]  # (the minimum needs no order)
         if len(beta):
             return float(np.sqrt(beta.min()))
         radius *= 2.0

@@ -18,8 +18,15 @@ from typing import Literal, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["FloatArray", "Potential", "log_barrier_rho", "log_barrier_value", "paper_a",
-           "paper_rho", "paper_value"]
+__all__ = [
+    "FloatArray",
+    "Potential",
+    "log_barrier_rho",
+    "log_barrier_value",
+    "paper_a",
+    "paper_rho",
+    "paper_value",
+]
 
 FloatArray = npt.NDArray[np.float64]
 F = TypeVar("F", float, FloatArray)
@@ -141,7 +148,8 @@ class Potential:
         b = np.where(inside, beta, d2 / 6.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             c = -_paper_rho_inside(b, d2, paper_a(self.d, self.gain)) * (
-                3.0 * b / (d2 - 3.0 * b) + 2.0 - 3.0 * b / (d2 - b))
+                3.0 * b / (d2 - 3.0 * b) + 2.0 - 3.0 * b / (d2 - b)
+            )
         return np.where(inside, c, 0.0)
 
     def rho_prime(self, beta: FloatArray, rel_step: float = 1e-6) -> FloatArray:

@@ -34,18 +34,20 @@ class Node(Protocol):
 N = TypeVar("N", bound=Node)
 
 
-def add_process_args(parser: argparse.ArgumentParser, *, scenario_optional: bool = False
-                     ) -> None:
+def add_process_args(parser: argparse.ArgumentParser, *, scenario_optional: bool = False) -> None:
     """The scenario path, bus flags, ``--mode`` and ``--log-level``."""
     if scenario_optional:
         parser.add_argument("scenario", nargs="?", default=None, help="scenario TOML file")
     else:
         parser.add_argument("scenario", help="scenario TOML file")
     add_bus_args(parser)
-    parser.add_argument("--mode", choices=["lockstep", "realtime"], default=None,
-                        help="time model (default: the scenario's run.mode)")
-    parser.add_argument("--duration", type=float, default=None,
-                        help="override run.duration [s]")
+    parser.add_argument(
+        "--mode",
+        choices=["lockstep", "realtime"],
+        default=None,
+        help="time model (default: the scenario's run.mode)",
+    )
+    parser.add_argument("--duration", type=float, default=None, help="override run.duration [s]")
     parser.add_argument("--log-level", default="INFO")
 
 
@@ -73,10 +75,13 @@ def with_overrides(scenario: C, args: argparse.Namespace) -> C:
     return scenario.with_run(**changes) if changes else scenario
 
 
-def run_process(args: argparse.Namespace, who: str,
-                make: Callable[[C, zenoh.Session], N],
-                serve: Callable[[N, ParentWatch], int],
-                load: Callable[[argparse.Namespace], C] = scenario_from_args) -> int:  # type: ignore[assignment]
+def run_process(
+    args: argparse.Namespace,
+    who: str,
+    make: Callable[[C, zenoh.Session], N],
+    serve: Callable[[N, ParentWatch], int],
+    load: Callable[[argparse.Namespace], C] = scenario_from_args,  # type: ignore[assignment]
+) -> int:
     """Load, open a client session, build the node, serve it until done or signalled, close.
 
     The session is closed on every path (an open session hangs the interpreter at exit).
@@ -115,8 +120,9 @@ def run_process(args: argparse.Namespace, who: str,
             node.close()
 
 
-def open_interruptibly(config: zenoh.Config, stop: threading.Event,
-                       who: str) -> zenoh.Session | None:
+def open_interruptibly(
+    config: zenoh.Config, stop: threading.Event, who: str
+) -> zenoh.Session | None:
     """``zenoh.open`` that a signal can interrupt: a client keeps retrying an absent router
     inside open(), so it runs on a helper thread while this one waits for it or for ``stop``.
 
@@ -124,8 +130,9 @@ def open_interruptibly(config: zenoh.Config, stop: threading.Event,
         The session, or None when stopped first (nothing was opened, so nothing to close).
     """
     result: list[zenoh.Session | BaseException] = []
-    opener = threading.Thread(target=lambda: result.append(_try_open(config)), daemon=True,
-                              name="zenoh-open")
+    opener = threading.Thread(
+        target=lambda: result.append(_try_open(config)), daemon=True, name="zenoh-open"
+    )
     opener.start()
     waited = 0.0
     while not result:
@@ -134,8 +141,11 @@ def open_interruptibly(config: zenoh.Config, stop: threading.Event,
             return None
         waited += 0.1
         if abs(waited - 5.0) < 0.05:
-            log.info("%s: waiting for the router (unreachable, or refusing this process's "
-                     "credentials or certificate)", who)
+            log.info(
+                "%s: waiting for the router (unreachable, or refusing this process's "
+                "credentials or certificate)",
+                who,
+            )
     outcome = result[0]
     if isinstance(outcome, BaseException):
         raise SystemExit(f"zswarm: {who}: cannot open a zenoh session: {outcome}")

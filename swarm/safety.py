@@ -51,8 +51,8 @@ from swarm.scenario import Arena, RobotModel, Safety
 
 FloatArray = npt.NDArray[np.float64]
 
-GAIN = 1.0 / 8.0           # κ τ: a pair closes at most 2κh, a quarter of h per loop delay
-_TOL = 1e-12               # [m/s] a candidate this far outside a constraint is feasible
+GAIN = 1.0 / 8.0  # κ τ: a pair closes at most 2κh, a quarter of h per loop delay
+_TOL = 1e-12  # [m/s] a candidate this far outside a constraint is feasible
 # [m] kept beyond the margin: a swarm that the filter holds comes to rest at the margin from
 # above, and rounding would otherwise leave it a hair inside (0.05 - 4e-14 m on fig1)
 SLACK = 1e-6
@@ -74,12 +74,21 @@ class Barrier:
     low: tuple[float, float] | None = None
     high: tuple[float, float] | None = None
     unicycle: bool = False
-    turn: float = math.pi          # [rad] Δ: how far a unicycle's heading turns within delay
+    turn: float = math.pi  # [rad] Δ: how far a unicycle's heading turns within delay
 
     @classmethod
-    def of(cls, robots: RobotModel, safety: Safety, arena: Arena | None, d: float, dt: float,
-           max_speed: float, *, unicycle: bool = False,
-           max_turn_rate: float = 0.0) -> Barrier | None:
+    def of(
+        cls,
+        robots: RobotModel,
+        safety: Safety,
+        arena: Arena | None,
+        d: float,
+        dt: float,
+        max_speed: float,
+        *,
+        unicycle: bool = False,
+        max_turn_rate: float = 0.0,
+    ) -> Barrier | None:
         """The filter of these tables, or None when ``safety.filter`` is off; ``unicycle``
         with its ``max_turn_rate`` [rad/s] (0: no limit).
 
@@ -92,8 +101,10 @@ class Barrier:
         tau, a = robots.loop_delay(dt), robots.max_accel
         room = d - 2.0 * robots.radius - safety.margin - SLACK
         if room <= 0.0:
-            raise ValueError(f"safety.margin: the barrier needs room within the sensing range "
-                             f"d = {d:g} m, but 2 radius + margin is {d - room:g} m")
+            raise ValueError(
+                f"safety.margin: the barrier needs room within the sensing range "
+                f"d = {d:g} m, but 2 radius + margin is {d - room:g} m"
+            )
         # v̄ = κ room with κ = GAIN / (τ + 2 v̄ / a): a base turns its velocity round (a change
         # of up to 2 v̄) in 2 v̄ / a, a lag that counts as delay
         if a > 0.0:
@@ -105,11 +116,11 @@ class Barrier:
         delay = tau + (2.0 * cap / a if a > 0.0 else 0.0)
         low, high = (arena.low, arena.high) if arena is not None else (None, None)
         turn = min(math.pi, max_turn_rate * delay) if max_turn_rate > 0.0 else math.pi
-        return cls(robots.radius, safety.margin, GAIN / delay, cap, delay, low, high,
-                   unicycle, turn)
+        return cls(
+            robots.radius, safety.margin, GAIN / delay, cap, delay, low, high, unicycle, turn
+        )
 
-    def constraints(self, x: float, y: float,
-                    offsets: Rows) -> list[tuple[float, float, float]]:
+    def constraints(self, x: float, y: float, offsets: Rows) -> list[tuple[float, float, float]]:
         """(nx, ny, bound) of each constraint n·c ≤ bound at (x, y) with these offsets of the
         bodies (S, 2) [m]."""
         out: list[tuple[float, float, float]] = []
@@ -122,14 +133,17 @@ class Barrier:
             wall = 2.0 * self.kappa
             keep = self.radius + self.margin + SLACK
             (x0, y0), (x1, y1) = self.low, self.high
-            out += [(1.0, 0.0, wall * max(x1 - x - keep, 0.0)),
-                    (-1.0, 0.0, wall * max(x - x0 - keep, 0.0)),
-                    (0.0, 1.0, wall * max(y1 - y - keep, 0.0)),
-                    (0.0, -1.0, wall * max(y - y0 - keep, 0.0))]
+            out += [
+                (1.0, 0.0, wall * max(x1 - x - keep, 0.0)),
+                (-1.0, 0.0, wall * max(x - x0 - keep, 0.0)),
+                (0.0, 1.0, wall * max(y1 - y - keep, 0.0)),
+                (0.0, -1.0, wall * max(y - y0 - keep, 0.0)),
+            ]
         return out
 
-    def command(self, x: float, y: float, offsets: Rows, u: FloatArray,
-                theta: float = 0.0) -> tuple[FloatArray, bool]:
+    def command(
+        self, x: float, y: float, offsets: Rows, u: FloatArray, theta: float = 0.0
+    ) -> tuple[FloatArray, bool]:
         """A robot's command u (2,) as ``control.robot_command`` gives it, filtered at (x,
         y) (heading ``theta``) with this scan: (u, whether it changed). A single integrator's
         (vx, vy) [m/s]; a unicycle's v [m/s] first, the second entry (0, or ω) kept. The
@@ -155,21 +169,23 @@ class Barrier:
                 lo = max(lo, -b / behind)
         return min(max(v, lo), hi)
 
-    def filter(self, x: float, y: float, offsets: Rows, ux: float,
-               uy: float) -> tuple[float, float, bool]:
+    def filter(
+        self, x: float, y: float, offsets: Rows, ux: float, uy: float
+    ) -> tuple[float, float, bool]:
         """A single integrator's command (ux, uy) [m/s] at (x, y), filtered: (cx, cy, whether
         the filter changed it)."""
         cx, cy = project(ux, uy, self.constraints(x, y, offsets), self.cap)
         return cx, cy, (cx, cy) != (ux, uy)
 
 
-def project(ux: float, uy: float, cons: list[tuple[float, float, float]],
-            cap: float) -> tuple[float, float]:
+def project(
+    ux: float, uy: float, cons: list[tuple[float, float, float]], cap: float
+) -> tuple[float, float]:
     """The point closest to (ux, uy) with n·c ≤ bound for every (nx, ny, bound) of ``cons``
     (unit normals, bounds ≥ 0) and ‖c‖ ≤ ``cap``; (ux, uy) itself when it is feasible."""
     if _feasible(ux, uy, cons, cap):
         return ux, uy
-    best, best_d = (0.0, 0.0), ux * ux + uy * uy          # the origin: always feasible
+    best, best_d = (0.0, 0.0), ux * ux + uy * uy  # the origin: always feasible
 
     def consider(cx: float, cy: float) -> None:
         nonlocal best, best_d
@@ -178,13 +194,13 @@ def project(ux: float, uy: float, cons: list[tuple[float, float, float]],
             best, best_d = (cx, cy), dist
 
     norm = math.hypot(ux, uy)
-    if norm > cap:                                        # onto the circle
+    if norm > cap:  # onto the circle
         consider(ux * cap / norm, uy * cap / norm)
     for k, (nx, ny, b) in enumerate(cons):
         over = nx * ux + ny * uy - b
-        if over > 0.0:                                    # onto the line n·c = b
+        if over > 0.0:  # onto the line n·c = b
             consider(ux - over * nx, uy - over * ny)
-        for mx, my, e in cons[k + 1:]:                    # two lines meet
+        for mx, my, e in cons[k + 1 :]:  # two lines meet
             det = nx * my - ny * mx
             if abs(det) > 1e-12:
                 consider((b * my - ny * e) / det, (nx * e - b * mx) / det)
@@ -196,9 +212,7 @@ def project(ux: float, uy: float, cons: list[tuple[float, float, float]],
     return best
 
 
-def _feasible(cx: float, cy: float, cons: list[tuple[float, float, float]],
-              cap: float) -> bool:
+def _feasible(cx: float, cy: float, cons: list[tuple[float, float, float]], cap: float) -> bool:
     if cx * cx + cy * cy > cap * cap * (1.0 + 1e-12) + _TOL:
         return False
     return all(nx * cx + ny * cy <= b + _TOL for nx, ny, b in cons)
-

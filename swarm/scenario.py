@@ -31,9 +31,21 @@ from swarm.errors import ScenarioError
 from swarm.laws import LawSpec
 from swarm.potentials import Potential
 
-__all__ = ["AgentConfig", "Arena", "Checks", "Leader", "RobotModel", "RunConfig", "Safety",
-           "Scenario", "load_agent_config", "load_scenario", "parse_agent_config",
-           "parse_scenario", "place_apart"]
+__all__ = [
+    "AgentConfig",
+    "Arena",
+    "Checks",
+    "Leader",
+    "RobotModel",
+    "RunConfig",
+    "Safety",
+    "Scenario",
+    "load_agent_config",
+    "load_scenario",
+    "parse_agent_config",
+    "parse_scenario",
+    "place_apart",
+]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -49,10 +61,10 @@ class RunConfig:
     """``[run]``: timing and saturation."""
 
     mode: Literal["lockstep", "realtime"] = "lockstep"
-    dt: float = 0.01                 # control period [s]
-    duration: float = 30.0           # simulated time [s]
-    max_speed: float = 0.0           # [m/s]; 0 means no saturation
-    max_turn_rate: float = 0.0       # [rad/s], unicycle; 0 means no saturation
+    dt: float = 0.01  # control period [s]
+    duration: float = 30.0  # simulated time [s]
+    max_speed: float = 0.0  # [m/s]; 0 means no saturation
+    max_turn_rate: float = 0.0  # [rad/s], unicycle; 0 means no saturation
 
     @property
     def ticks(self) -> int:
@@ -64,8 +76,8 @@ class RunConfig:
 class Checks:
     """``[checks]``: thresholds of the verdict."""
 
-    min_distance: float = 0.0        # a pair closer than this [m] is a collision
-    converged_speed: float = 1e-3    # max ‖u‖ at the end [m/s] for "converged"
+    min_distance: float = 0.0  # a pair closer than this [m] is a collision
+    converged_speed: float = 1e-3  # max ‖u‖ at the end [m/s] for "converged"
 
 
 @dataclass(frozen=True)
@@ -74,11 +86,11 @@ class RobotModel:
     The default is the paper's ideal points: no body, a command acting the instant it
     arrives."""
 
-    radius: float = 0.0              # [m] body radius: bodies touch at 2·radius
-    max_accel: float = 0.0           # [m/s²] the base's acceleration limit; 0: none
-    max_turn_accel: float = 0.0      # [rad/s²] unicycles' angular one; 0: none
-    control_rate: float = 0.0        # [Hz] the base's controller; 0: a command acts on arrival
-    latency: float = 0.0             # [s] from a command's arrival to the motion it asks for
+    radius: float = 0.0  # [m] body radius: bodies touch at 2·radius
+    max_accel: float = 0.0  # [m/s²] the base's acceleration limit; 0: none
+    max_turn_accel: float = 0.0  # [rad/s²] unicycles' angular one; 0: none
+    control_rate: float = 0.0  # [Hz] the base's controller; 0: a command acts on arrival
+    latency: float = 0.0  # [s] from a command's arrival to the motion it asks for
 
     @property
     def ideal(self) -> bool:
@@ -189,13 +201,22 @@ class Scenario(_Overrides):
     def member(self, agent_id: int) -> AgentConfig:
         """Member ``agent_id``'s own part of the scenario: all a robot's controller needs."""
         if not 0 <= agent_id < self.n:
-            raise ScenarioError(f"{self.source}: agent {agent_id} does not exist "
-                                f"(ids are 0..{self.n - 1})")
-        return AgentConfig(agent_id=agent_id, neighbours=tuple(self.neighbours()[agent_id]),
-                           potential=self.potential, namespace=self.namespace,
-                           kinematics=self.kinematics, run=self.run, robots=self.robots,
-                           arena=self.arena, safety=self.safety,
-                           source=f"{self.source} (agent {agent_id})", law=self.law)
+            raise ScenarioError(
+                f"{self.source}: agent {agent_id} does not exist (ids are 0..{self.n - 1})"
+            )
+        return AgentConfig(
+            agent_id=agent_id,
+            neighbours=tuple(self.neighbours()[agent_id]),
+            potential=self.potential,
+            namespace=self.namespace,
+            kinematics=self.kinematics,
+            run=self.run,
+            robots=self.robots,
+            arena=self.arena,
+            safety=self.safety,
+            source=f"{self.source} (agent {agent_id})",
+            law=self.law,
+        )
 
 
 @dataclass(frozen=True)
@@ -222,32 +243,60 @@ class AgentConfig(_Overrides):
         gain = "k" if pot.kind == "log_barrier" else "h"
         extra: list[str] = []
         if self.robots != RobotModel():
-            extra += ["", "[robots]", *(f"{f.name} = {getattr(self.robots, f.name)!r}"
-                                        for f in dataclasses.fields(RobotModel))]
+            extra += [
+                "",
+                "[robots]",
+                *(
+                    f"{f.name} = {getattr(self.robots, f.name)!r}"
+                    for f in dataclasses.fields(RobotModel)
+                ),
+            ]
         if self.arena is not None:
             (x0, y0), (x1, y1) = self.arena.low, self.arena.high
             extra += ["", "[arena]", f"box = [[{x0!r}, {y0!r}], [{x1!r}, {y1!r}]]"]
         if self.safety != Safety():
-            extra += ["", "[safety]", f"filter = {_toml_str(self.safety.filter)}",
-                      f"margin = {self.safety.margin!r}"]
+            extra += [
+                "",
+                "[safety]",
+                f"filter = {_toml_str(self.safety.filter)}",
+                f"margin = {self.safety.margin!r}",
+            ]
             if self.safety.guard is not None:
                 extra.append(f"guard = {'true' if self.safety.guard else 'false'}")
         if self.law != LawSpec():
-            extra += ["", "[law]", (f"module = {_toml_str(self.law.module)}"
-                                    if self.law.module is not None
-                                    else f"kind = {_toml_str(self.law.kind)}"),
-                      f"params = {_toml_value(self.law.params)}"]
-        return "\n".join([
-            f"# zswarm agent config: {self.source}",
-            f"agent_id = {self.agent_id}",
-            f"namespace = {_toml_str(self.namespace)}",
-            f"kinematics = {_toml_str(self.kinematics)}",
-            f"neighbours = [{', '.join(map(str, self.neighbours))}]",
-            "", "[potential]", f"kind = {_toml_str(pot.kind)}", f"d = {pot.d!r}",
-            f"{gain} = {pot.gain!r}",
-            "", "[run]", f"mode = {_toml_str(self.run.mode)}", f"dt = {self.run.dt!r}",
-            f"duration = {self.run.duration!r}", f"max_speed = {self.run.max_speed!r}",
-            f"max_turn_rate = {self.run.max_turn_rate!r}", *extra, ""])
+            extra += [
+                "",
+                "[law]",
+                (
+                    f"module = {_toml_str(self.law.module)}"
+                    if self.law.module is not None
+                    else f"kind = {_toml_str(self.law.kind)}"
+                ),
+                f"params = {_toml_value(self.law.params)}",
+            ]
+        return "\n".join(
+            [
+                f"# zswarm agent config: {self.source}",
+                f"agent_id = {self.agent_id}",
+                f"namespace = {_toml_str(self.namespace)}",
+                f"kinematics = {_toml_str(self.kinematics)}",
+                f"neighbours = [{', '.join(map(str, self.neighbours))}]",
+                "",
+                "[potential]",
+                f"kind = {_toml_str(pot.kind)}",
+                f"d = {pot.d!r}",
+                f"{gain} = {pot.gain!r}",
+                "",
+                "[run]",
+                f"mode = {_toml_str(self.run.mode)}",
+                f"dt = {self.run.dt!r}",
+                f"duration = {self.run.duration!r}",
+                f"max_speed = {self.run.max_speed!r}",
+                f"max_turn_rate = {self.run.max_turn_rate!r}",
+                *extra,
+                "",
+            ]
+        )
 
 
 def _toml_str(s: str) -> str:
@@ -263,8 +312,11 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, str):
         return _toml_str(v)
     if isinstance(v, Mapping):
-        return "{ " + ", ".join(f"{_toml_str(str(k))} = {_toml_value(x)}"
-                                for k, x in v.items()) + " }" if v else "{}"
+        return (
+            "{ " + ", ".join(f"{_toml_str(str(k))} = {_toml_value(x)}" for k, x in v.items()) + " }"
+            if v
+            else "{}"
+        )
     if isinstance(v, list | tuple):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(f"no TOML for {type(v).__name__}")
@@ -276,11 +328,15 @@ _BIG = sys.float_info.max
 _Finite = Annotated[float, msgspec.Meta(ge=-_BIG, le=_BIG)]
 _Positive = Annotated[float, msgspec.Meta(gt=0, le=_BIG)]
 _NonNegative = Annotated[float, msgspec.Meta(ge=0, le=_BIG)]
-_Point = tuple[_Finite, _Finite]                       # [x, y] [m]
+_Point = tuple[_Finite, _Finite]  # [x, y] [m]
 _Kinematics = Literal["single_integrator", "unicycle"]
-_Namespace = Annotated[str, msgspec.Meta(
-    pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*\Z",  # \Z: $ accepts a trailing newline
-    description="key chunks of letters, digits, '_' or '-', separated by '/'")]
+_Namespace = Annotated[
+    str,
+    msgspec.Meta(
+        pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*\Z",  # \Z: $ accepts a trailing newline
+        description="key chunks of letters, digits, '_' or '-', separated by '/'",
+    ),
+]
 
 
 class _Schema(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -313,7 +369,7 @@ class _Robots(_Schema):
 
 
 class _Arena(_Schema):
-    box: tuple[_Point, _Point]                          # [[x0, y0], [x1, y1]] [m]
+    box: tuple[_Point, _Point]  # [[x0, y0], [x1, y1]] [m]
 
 
 class _Safety(_Schema):
@@ -337,40 +393,40 @@ class _Potential(_Schema):
     """``[potential]``: ``k`` or ``h`` by kind (:func:`_potential`)."""
 
     kind: Literal["log_barrier", "paper"]
-    d: _Positive                                        # sensing radius [m]
-    k: _Positive | None = None                          # log_barrier's gain [m²]
-    h: _Positive | None = None                          # paper's (1 if not given)
+    d: _Positive  # sensing radius [m]
+    k: _Positive | None = None  # log_barrier's gain [m²]
+    h: _Positive | None = None  # paper's (1 if not given)
 
 
 class _Placement(_Schema):
     """``[agents.random]``: ``count`` agents uniform in a square, at least apart."""
 
-    box: _Point                                         # [low, high] of both axes [m]
-    min_separation: _Positive                           # [m]
+    box: _Point  # [low, high] of both axes [m]
+    min_separation: _Positive  # [m]
 
 
 class _Agents(_Schema):
     """``[agents]``: positions, or a count placed at random."""
 
-    positions: list[_Point] | None = None               # or count and random
+    positions: list[_Point] | None = None  # or count and random
     count: int | None = None
     random: _Placement | None = None
-    headings: Any = None                # N angles [rad]: checked once N is known (_headings)
+    headings: Any = None  # N angles [rad]: checked once N is known (_headings)
 
 
 class _Graph(_Schema):
     """``[graph]``: edges, or a kind and that kind's own keys (:func:`_edges`)."""
 
-    edges: list[tuple[int, int]] | None = None          # or kind
+    edges: list[tuple[int, int]] | None = None  # or kind
     kind: Literal["path", "ring", "star", "complete", "random"] | None = None
-    p: _Positive | None = None                          # random: 0.5 if not given
-    connected: bool | None = None                       # random: true if not given
-    centre: int | None = None                           # star: 0 if not given
+    p: _Positive | None = None  # random: 0.5 if not given
+    connected: bool | None = None  # random: true if not given
+    centre: int | None = None  # star: 0 if not given
 
 
 class _Law(_Schema):
-    kind: str | None = None                             # a built-in (laws.KINDS)
-    module: str | None = None                           # or a user's: a file or "pkg.mod"
+    kind: str | None = None  # a built-in (laws.KINDS)
+    module: str | None = None  # or a user's: a file or "pkg.mod"
     params: dict[str, Any] = msgspec.field(default_factory=dict)
 
 
@@ -381,7 +437,7 @@ class _ScenarioFile(_Schema):
     potential: _Potential
     namespace: _Namespace = "zswarm"
     kinematics: _Kinematics = "single_integrator"
-    seed: Annotated[int, msgspec.Meta(ge=0)] = 0        # numpy's default_rng refuses a negative
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 0  # numpy's default_rng refuses a negative
     leader: _Leader | None = None
     run: _Run = msgspec.field(default_factory=_Run)
     checks: _Checks = msgspec.field(default_factory=_Checks)
@@ -415,16 +471,18 @@ def _convert(data: Any, schema: type[T], source: str, where: str = "") -> T:
         raise ScenarioError(f"{source}: {_why(str(exc), data, schema, where)}") from None
 
 
-_PATH = re.compile(r"\.(\w+)|\[(\d+)\]")                 # msgspec's $.agents.positions[1][0]
+_PATH = re.compile(r"\.(\w+)|\[(\d+)\]")  # msgspec's $.agents.positions[1][0]
 _EXPECTED = re.compile(r"Expected `(\w+)(?: \| null)?`(.*)")
 _SCALARS = {"float": "must be a number", "int": "must be an integer", "str": "must be a string"}
 _POINT_LISTS = ("agents.positions", "leader.waypoints", "arena.box")  # a bad point: its index
 # msgspec says "Expected `array`" of a list and of a pair alike
-_LISTS = {"agents.positions": "must be a list of [x, y] pairs, got {type}",
-          "arena.box": "must be [[x0, y0], [x1, y1]], got {type}",
-          "leader.waypoints": "must be a list of [x, y] pairs, got {type}",
-          "graph.edges": "must be a list of [i, j] pairs",
-          "neighbours": "must be a list of agent ids"}
+_LISTS = {
+    "agents.positions": "must be a list of [x, y] pairs, got {type}",
+    "arena.box": "must be [[x0, y0], [x1, y1]], got {type}",
+    "leader.waypoints": "must be a list of [x, y] pairs, got {type}",
+    "graph.edges": "must be a list of [i, j] pairs",
+    "neighbours": "must be a list of agent ids",
+}
 
 
 def _why(message: str, data: Any, schema: Any, where: str) -> str:
@@ -432,8 +490,8 @@ def _why(message: str, data: Any, schema: Any, where: str) -> str:
     for ``Expected `float`, got `str` - at `$.dt``` (where ``run``)."""
     what, _, at = message.partition(" - at `$")
     path: list[Any] = [int(i) if i else key for key, i in _PATH.findall(at)]
-    keys = [p for p in path if isinstance(p, str)]          # the field; any index follows it
-    index = path[len(keys):]
+    keys = [p for p in path if isinstance(p, str)]  # the field; any index follows it
+    index = path[len(keys) :]
     name = ".".join(filter(None, [where, *keys]))
     if m := re.fullmatch(r"Object (contains unknown|missing required) field `(.*)`", what):
         name = ".".join(filter(None, [name, m[2]]))
@@ -442,18 +500,21 @@ def _why(message: str, data: Any, schema: Any, where: str) -> str:
         table = _field(schema, [*keys, m[2]])
         is_table = isinstance(table, type) and issubclass(table, msgspec.Struct)
         return f"{name}: missing table" if is_table else f"{name}: missing"
-    if name == "graph.edges" and index:                     # a bad edge is named whole
-        edge = functools.reduce(operator.getitem, path[:len(keys) + 1], data)
+    if name == "graph.edges" and index:  # a bad edge is named whole
+        edge = functools.reduce(operator.getitem, path[: len(keys) + 1], data)
         return f"{name}[{index[0]}]: must be a pair of agent ids [i, j], got {edge!r}"
     v = functools.reduce(operator.getitem, path, data)
     expected = _EXPECTED.fullmatch(what)
     if what.startswith("Invalid enum value"):
         why = f"must be one of {', '.join(map(repr, get_args(_field(schema, keys))))}, got {v!r}"
-    elif expected is None:                                  # e.g. an int beyond a float's range
+    elif expected is None:  # e.g. an int beyond a float's range
         why = what[:1].lower() + what[1:]
     elif expected[1] == "array":
-        why = (_LISTS[name].format(type=type(v).__name__) if name in _LISTS and not index
-               else f"must be a pair [x, y], got {v!r}")
+        why = (
+            _LISTS[name].format(type=type(v).__name__)
+            if name in _LISTS and not index
+            else f"must be a pair [x, y], got {v!r}"
+        )
     elif expected[1] == "object":
         why = f"must be a table, got {type(v).__name__}"
     elif expected[1] == "bool":
@@ -464,7 +525,7 @@ def _why(message: str, data: Any, schema: Any, where: str) -> str:
         why = f"must be finite, got {v!r}"
     elif expected[2].startswith(" matching regex"):
         why = f"must be {get_args(_field(schema, keys))[1].description}, got {v!r}"
-    else:                                                   # a bound: " > 0.0"
+    else:  # a bound: " > 0.0"
         op, bound = expected[2].split()
         why = f"must be {op} {float(bound):g}, got {v!r}"
     return f"{name}: [{index[0]}] {why}" if name in _POINT_LISTS and index else f"{name}: {why}"
@@ -484,40 +545,48 @@ def _run_config(run: _Run, source: str) -> RunConfig:
     if run.dt > run.duration:
         raise ScenarioError(f"{source}: run.dt: must not exceed run.duration ({run.duration})")
     if run.duration / run.dt > MAX_TICKS:
-        raise ScenarioError(f"{source}: run.duration: {run.duration:g} s at dt {run.dt:g} s is "
-                            f"{run.duration / run.dt:.3g} ticks, more than {MAX_TICKS:.0e}")
+        raise ScenarioError(
+            f"{source}: run.duration: {run.duration:g} s at dt {run.dt:g} s is "
+            f"{run.duration / run.dt:.3g} ticks, more than {MAX_TICKS:.0e}"
+        )
     return RunConfig(**msgspec.structs.asdict(run))
 
 
 def _positions(agents: _Agents, rng: np.random.Generator, source: str) -> FloatArray:
     if (agents.positions is None) == (agents.count is None):
-        raise ScenarioError(f"{source}: agents.positions: give exactly one of agents.positions "
-                            f"or agents.count")
+        raise ScenarioError(
+            f"{source}: agents.positions: give exactly one of agents.positions or agents.count"
+        )
     if agents.positions is not None:
         if len(agents.positions) < 2:
-            raise ScenarioError(f"{source}: agents.positions: needs at least 2 agents, "
-                                f"got {len(agents.positions)}")
+            raise ScenarioError(
+                f"{source}: agents.positions: needs at least 2 agents, got {len(agents.positions)}"
+            )
         if agents.random is not None:
             raise ScenarioError(f"{source}: agents.random: unknown key")
         return np.asarray(agents.positions, dtype=np.float64)
     count, r = agents.count, agents.random
-    assert count is not None                                # exactly one was given
+    assert count is not None  # exactly one was given
     if count < 2:
         raise ScenarioError(f"{source}: agents.count: needs at least 2 agents, got {count}")
     if r is None:
         raise ScenarioError(f"{source}: agents.random: missing table")
     if r.box[0] >= r.box[1]:
-        raise ScenarioError(f"{source}: agents.random.box: must be [low, high] with low < high, "
-                            f"got {list(r.box)}")
+        raise ScenarioError(
+            f"{source}: agents.random.box: must be [low, high] with low < high, got {list(r.box)}"
+        )
     placed = place_apart(count, r.box, r.min_separation, rng)
     if placed is None:
-        raise ScenarioError(f"{source}: agents.random.min_separation: cannot place {count} "
-                            f"agents {r.min_separation} m apart in box {list(r.box)}")
+        raise ScenarioError(
+            f"{source}: agents.random.min_separation: cannot place {count} "
+            f"agents {r.min_separation} m apart in box {list(r.box)}"
+        )
     return placed
 
 
-def place_apart(count: int, box: tuple[float, float], sep: float,
-                rng: np.random.Generator) -> FloatArray | None:
+def place_apart(
+    count: int, box: tuple[float, float], sep: float, rng: np.random.Generator
+) -> FloatArray | None:
     """``count`` points uniform in the square ``box`` [low, high]², each at least ``sep`` [m]
     from those before it (rejection sampling, at most 200 candidates a point), or None.
 
@@ -525,14 +594,15 @@ def place_apart(count: int, box: tuple[float, float], sep: float,
     only (O(1) expected, O(count) in all): the same decisions, with the same arithmetic, as
     checking every point placed, so a seed's positions do not depend on the grid.
     """
-    cell = sep * (1.0 + 1e-9)          # a hair over sep: rounding in p / cell cannot hide one
+    cell = sep * (1.0 + 1e-9)  # a hair over sep: rounding in p / cell cannot hide one
     grid: dict[tuple[int, int], list[npt.NDArray[np.float64]]] = {}
     placed: list[npt.NDArray[np.float64]] = []
     for _ in range(200 * count):
         p = rng.uniform(box[0], box[1], size=2)
         cx, cy = int(np.floor(p[0] / cell)), int(np.floor(p[1] / cell))
-        near = (o for dx in (-1, 0, 1) for dy in (-1, 0, 1)
-                for o in grid.get((cx + dx, cy + dy), ()))
+        near = (
+            o for dx in (-1, 0, 1) for dy in (-1, 0, 1) for o in grid.get((cx + dx, cy + dy), ())
+        )
         if all(np.hypot(*(p - o)) >= sep for o in near):
             placed.append(p)
             grid.setdefault((cx, cy), []).append(p)
@@ -551,8 +621,7 @@ def _headings(headings: Any, n: int, source: str) -> FloatArray:
 
 def _edges(g: _Graph, n: int, rng: np.random.Generator, source: str) -> IntArray:
     if (g.edges is None) == (g.kind is None):
-        raise ScenarioError(f"{source}: graph.edges: give exactly one of graph.edges or "
-                            f"graph.kind")
+        raise ScenarioError(f"{source}: graph.edges: give exactly one of graph.edges or graph.kind")
     # the keys of another kind (or of any kind, with edges) are unknown keys
     own = {"random": ("p", "connected"), "star": ("centre",)}.get(g.kind or "", ())
     for key in ("centre", "connected", "p"):
@@ -563,11 +632,13 @@ def _edges(g: _Graph, n: int, rng: np.random.Generator, source: str) -> IntArray
         for k, (i, j) in enumerate(g.edges):
             where = f"{source}: graph.edges[{k}]"
             if not (0 <= i < n and 0 <= j < n):
-                raise ScenarioError(f"{where}: links agent {i if not 0 <= i < n else j}, "
-                                    f"which does not exist (ids are 0..{n - 1})")
+                raise ScenarioError(
+                    f"{where}: links agent {i if not 0 <= i < n else j}, "
+                    f"which does not exist (ids are 0..{n - 1})"
+                )
             if i == j:
                 raise ScenarioError(f"{where}: links agent {i} to itself")
-            link = (min(i, j), max(i, j))                   # undirected: [1, 0] is [0, 1]
+            link = (min(i, j), max(i, j))  # undirected: [1, 0] is [0, 1]
             if link in seen:
                 raise ScenarioError(f"{where}: repeats the link of graph.edges[{seen[link]}]")
             seen[link] = k
@@ -583,18 +654,20 @@ def _edges(g: _Graph, n: int, rng: np.random.Generator, source: str) -> IntArray
     if g.kind == "star":
         centre = g.centre or 0
         if not 0 <= centre < n:
-            raise ScenarioError(f"{source}: graph.centre: agent {centre} does not exist "
-                                f"(ids are 0..{n - 1})")
+            raise ScenarioError(
+                f"{source}: graph.centre: agent {centre} does not exist (ids are 0..{n - 1})"
+            )
         return graph.star(n, centre)
-    assert g.kind is not None                               # exactly one was given
+    assert g.kind is not None  # exactly one was given
     return {"path": graph.path, "ring": graph.ring, "complete": graph.complete}[g.kind](n)
 
 
 def _potential(p: _Potential, source: str) -> Potential:
     if p.kind == "log_barrier":
         if p.h is not None:
-            raise ScenarioError(f"{source}: potential.h: only for kind = 'paper' "
-                                f"(log_barrier uses k)")
+            raise ScenarioError(
+                f"{source}: potential.h: only for kind = 'paper' (log_barrier uses k)"
+            )
         if p.k is None:
             raise ScenarioError(f"{source}: potential.k: missing")
         return Potential(p.kind, p.d, p.k)
@@ -649,14 +722,27 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         bodies = "2 * robots.radius + " if robots.radius > 0 else ""
         raise ScenarioError(
             f"{source}: agents.positions: agents {i} and {j} collide at the "
-            f"start ({dist:.3g} m apart, {bodies}checks.min_distance = {contact:g})")
+            f"start ({dist:.3g} m apart, {bodies}checks.min_distance = {contact:g})"
+        )
 
-    return Scenario(name=f.name, positions=positions, headings=headings, edges=edges,
-                    potential=potential, namespace=f.namespace, kinematics=f.kinematics,
-                    seed=f.seed, leader=leader, run=run, checks=checks, robots=robots,
-                    arena=arena,
-                    safety=_safety(f.safety, robots, potential, source),
-                    source=source, law=_law(f.law, potential, n, source))
+    return Scenario(
+        name=f.name,
+        positions=positions,
+        headings=headings,
+        edges=edges,
+        potential=potential,
+        namespace=f.namespace,
+        kinematics=f.kinematics,
+        seed=f.seed,
+        leader=leader,
+        run=run,
+        checks=checks,
+        robots=robots,
+        arena=arena,
+        safety=_safety(f.safety, robots, potential, source),
+        source=source,
+        law=_law(f.law, potential, n, source),
+    )
 
 
 _MODULE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*\Z")
@@ -680,29 +766,33 @@ def _law(t: _Law, potential: Potential, n: int | None, source: str) -> LawSpec:
                 raise ScenarioError(f"{source}: law.module: no file {str(path)!r}")
             module = str(path.resolve())
         elif not _MODULE_NAME.match(module):
-            raise ScenarioError(f"{source}: law.module: expected a .py file or an importable "
-                                f"name like 'pkg.mod', got {module!r}")
+            raise ScenarioError(
+                f"{source}: law.module: expected a .py file or an importable "
+                f"name like 'pkg.mod', got {module!r}"
+            )
         spec = LawSpec(module=module, params=t.params)
-        laws.load(spec, potential, n, source)           # it imports and has a command
+        laws.load(spec, potential, n, source)  # it imports and has a command
         return spec
     spec = LawSpec(kind=t.kind or "aggregation", params=t.params)
     if spec.kind not in laws.KINDS:
-        raise ScenarioError(f"{source}: law.kind: expected one of {', '.join(laws.KINDS)}, "
-                            f"got {spec.kind!r}")
+        raise ScenarioError(
+            f"{source}: law.kind: expected one of {', '.join(laws.KINDS)}, got {spec.kind!r}"
+        )
     if n is not None:
-        laws.load(spec, potential, n, source)           # its params, in one line
+        laws.load(spec, potential, n, source)  # its params, in one line
     return spec
 
 
 def _robots(r: _Robots, kinematics: str, source: str) -> RobotModel:
     if r.max_turn_accel > 0 and kinematics != "unicycle":
-        raise ScenarioError(f"{source}: robots.max_turn_accel: only for kinematics = "
-                            f"'unicycle' (a single integrator does not turn)")
+        raise ScenarioError(
+            f"{source}: robots.max_turn_accel: only for kinematics = "
+            f"'unicycle' (a single integrator does not turn)"
+        )
     return RobotModel(**msgspec.structs.asdict(r))
 
 
-def _safety(t: _Safety, robots: RobotModel, potential: Potential,
-            source: str) -> Safety:
+def _safety(t: _Safety, robots: RobotModel, potential: Potential, source: str) -> Safety:
     """``[safety]``; the barrier needs room for the bodies and the margin within d."""
     if t.filter == "barrier":
         taken = 2.0 * robots.radius + t.margin
@@ -710,15 +800,18 @@ def _safety(t: _Safety, robots: RobotModel, potential: Potential,
             raise ScenarioError(
                 f"{source}: safety.margin: the barrier needs room within the sensing range "
                 f"potential.d = {potential.d:g} m, but 2 * robots.radius + margin is "
-                f"{taken:g} m")
+                f"{taken:g} m"
+            )
     return Safety(t.filter, t.margin, t.guard)
 
 
 def _box(a: _Arena, source: str) -> Arena:
     (x0, y0), (x1, y1) = a.box
     if not (x0 < x1 and y0 < y1):
-        raise ScenarioError(f"{source}: arena.box: must be [[x0, y0], [x1, y1]] with x0 < x1 "
-                            f"and y0 < y1, got {[list(p) for p in a.box]}")
+        raise ScenarioError(
+            f"{source}: arena.box: must be [[x0, y0], [x1, y1]] with x0 < x1 "
+            f"and y0 < y1, got {[list(p) for p in a.box]}"
+        )
     return Arena((x0, y0), (x1, y1))
 
 
@@ -727,9 +820,11 @@ def _arena(a: _Arena, q: FloatArray, radius: float, source: str) -> Arena:
     room = arena.room(q, radius)
     if room.min() < 0:
         i = int(np.argmin(room))
-        raise ScenarioError(f"{source}: agents.positions: agent {i} at "
-                            f"({q[i, 0]:g}, {q[i, 1]:g}) starts outside arena.box"
-                            + (f" (its body of radius {radius:g} m)" if radius > 0 else ""))
+        raise ScenarioError(
+            f"{source}: agents.positions: agent {i} at "
+            f"({q[i, 0]:g}, {q[i, 1]:g}) starts outside arena.box"
+            + (f" (its body of radius {radius:g} m)" if radius > 0 else "")
+        )
     return arena
 
 
@@ -742,7 +837,7 @@ def _closest_pair(q: FloatArray, limit: float) -> tuple[int, int, float] | None:
         i, j, beta = pairs.close_pairs(q, limit)
         if not len(beta):
             return None
-        k = int(np.argmin(beta))                    # the first of equals: lowest (i, j)
+        k = int(np.argmin(beta))  # the first of equals: lowest (i, j)
         return int(i[k]), int(j[k]), float(np.sqrt(beta[k]))
     # limit 0: coincident rows, sorted together (stably: ascending ids within a group, so the
     # lowest pair of each group is adjacent there)
@@ -763,15 +858,26 @@ def parse_agent_config(data: Mapping[str, Any], source: str = "<agent config>") 
     f = _convert(data, _AgentFile, source)
     ids = f.neighbours
     if any(x < 0 or x == f.agent_id for x in ids) or len(set(ids)) != len(ids):
-        raise ScenarioError(f"{source}: neighbours: must be distinct ids >= 0 other than "
-                            f"{f.agent_id}, got {ids!r}")
+        raise ScenarioError(
+            f"{source}: neighbours: must be distinct ids >= 0 other than {f.agent_id}, got {ids!r}"
+        )
     potential = _potential(f.potential, source)
     robots = _robots(f.robots, f.kinematics, source)
     safety = _safety(f.safety, robots, potential, source)
     arena = _box(f.arena, source) if f.arena is not None else None
-    return AgentConfig(f.agent_id, tuple(sorted(ids)), potential, f.namespace, f.kinematics,
-                       _run_config(f.run, source), robots, arena, safety, source,
-                       _law(f.law, potential, None, source))
+    return AgentConfig(
+        f.agent_id,
+        tuple(sorted(ids)),
+        potential,
+        f.namespace,
+        f.kinematics,
+        _run_config(f.run, source),
+        robots,
+        arena,
+        safety,
+        source,
+        _law(f.law, potential, None, source),
+    )
 
 
 def load_agent_config(path: str | Path) -> AgentConfig:

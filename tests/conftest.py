@@ -35,8 +35,9 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 
 @pytest.fixture(autouse=True)
-def _fast_tests_stay_in_process(request: pytest.FixtureRequest,
-                                monkeypatch: pytest.MonkeyPatch) -> None:
+def _fast_tests_stay_in_process(
+    request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A fast test that opens a zenoh session or starts a process fails, naming what it did:
     such a test belongs to the integration or e2e tier."""
     if request.node.get_closest_marker("fast") is None:
@@ -44,8 +45,10 @@ def _fast_tests_stay_in_process(request: pytest.FixtureRequest,
 
     def refuse(what: str) -> Any:
         def refused(*args: Any, **kwargs: Any) -> Any:
-            raise AssertionError(f"a fast test {what}: mark it integration (zenoh in "
-                                 f"process) or e2e (processes)")
+            raise AssertionError(
+                f"a fast test {what}: mark it integration (zenoh in process) or e2e (processes)"
+            )
+
         return refused
 
     monkeypatch.setattr(zenoh, "open", refuse("opened a zenoh session"))
@@ -96,9 +99,18 @@ def fig3_realtime(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedRu
     """fig3 in realtime, simulated world: the unicycle test's verdict and the bridge test's
     reference (60 s of wall time, once)."""
     from support import SCENARIOS
-    run = SharedRun(("run", str(SCENARIOS / "fig3.toml"), "--mode", "realtime",
-                     "--namespace", f"t{os.getpid()}fig3rt"),
-                    tmp_path_factory.mktemp("fig3-realtime") / "rt")
+
+    run = SharedRun(
+        (
+            "run",
+            str(SCENARIOS / "fig3.toml"),
+            "--mode",
+            "realtime",
+            "--namespace",
+            f"t{os.getpid()}fig3rt",
+        ),
+        tmp_path_factory.mktemp("fig3-realtime") / "rt",
+    )
     try:
         yield run
     finally:

@@ -33,8 +33,7 @@ PREFIX = "zswarm-net-"
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], check=check, capture_output=True, text=True,
-                          timeout=10)
+    return subprocess.run(["ip", *args], check=check, capture_output=True, text=True, timeout=10)
 
 
 def _namespaces() -> list[str]:
@@ -63,18 +62,18 @@ def reap_stale() -> list[str]:
         if not name.startswith(PREFIX):
             continue
         try:
-            owner = int(name[len(PREFIX):].split("-", 1)[0])
+            owner = int(name[len(PREFIX) :].split("-", 1)[0])
         except ValueError:
             continue
         if owner == os.getpid():
             continue
         try:
             os.kill(owner, 0)
-            continue                                # owner alive: not ours to touch
+            continue  # owner alive: not ours to touch
         except ProcessLookupError:
             pass
         except PermissionError:
-            continue                                # exists, under another user
+            continue  # exists, under another user
         _kill_inside(name)
         _ip("netns", "del", name, check=False)
         reaped.append(name)
@@ -97,8 +96,7 @@ def netns_unavailable_reason() -> str | None:
     if r.returncode:
         return f"ip netns add failed: {r.stderr.strip()}"
     try:
-        r = _ip("-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1",
-                check=False)
+        r = _ip("-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1", check=False)
         if r.returncode:
             return f"veth not supported: {r.stderr.strip()}"
         r = _ip("-n", probe, "link", "add", "b0", "type", "bridge", check=False)
@@ -130,7 +128,7 @@ class NetBed:
 
     def _add_ns(self, ns: str) -> None:
         _ip("netns", "add", ns)
-        self.created.append(ns)                     # recorded before anything else can fail
+        self.created.append(ns)  # recorded before anything else can fail
         _ip("-n", ns, "link", "set", "lo", "up")
 
     def up(self) -> NetBed:
@@ -140,8 +138,20 @@ class NetBed:
         for i in range(1, self.n + 1):
             self._add_ns(self.ns(i))
             # the pair is born in the switch namespace; one end goes straight into the host
-            _ip("-n", self.sw, "link", "add", f"p{i}", "type", "veth",
-                "peer", "name", "eth0", "netns", self.ns(i))
+            _ip(
+                "-n",
+                self.sw,
+                "link",
+                "add",
+                f"p{i}",
+                "type",
+                "veth",
+                "peer",
+                "name",
+                "eth0",
+                "netns",
+                self.ns(i),
+            )
             _ip("-n", self.sw, "link", "set", f"p{i}", "master", "br0", "up")
             _ip("-n", self.ns(i), "addr", "add", f"{self.addr(i)}/24", "dev", "eth0")
             _ip("-n", self.ns(i), "link", "set", "eth0", "up")
@@ -153,9 +163,15 @@ class NetBed:
         _ip("-n", self.sw, "link", "set", f"p{i}", "up" if up else "down")
 
     # ---- processes ------------------------------------------------------------------------
-    def spawn(self, i: int, *cmd: str, log: Path, timeout_s: float = 60.0,
-              env: dict[str, str] | None = None, cwd: Path | None = None
-              ) -> subprocess.Popen[bytes]:
+    def spawn(
+        self,
+        i: int,
+        *cmd: str,
+        log: Path,
+        timeout_s: float = 60.0,
+        env: dict[str, str] | None = None,
+        cwd: Path | None = None,
+    ) -> subprocess.Popen[bytes]:
         """Run ``cmd`` in host i under ``timeout`` (SIGTERM after ``timeout_s``, SIGKILL 5 s
         later), in a new session (its own process group), stdout and stderr to the file
         ``log`` (a file, so a chatty child never blocks on a full pipe).
@@ -167,15 +183,29 @@ class NetBed:
         out = log.open("wb")
         self._logs.append(out)
         p = subprocess.Popen(
-            ["ip", "netns", "exec", self.ns(i),
-             "timeout", "--foreground", "-k", "5", f"{timeout_s:g}", *cmd],
-            start_new_session=True, stdout=out, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, env={**os.environ, **(env or {})}, cwd=cwd)
+            [
+                "ip",
+                "netns",
+                "exec",
+                self.ns(i),
+                "timeout",
+                "--foreground",
+                "-k",
+                "5",
+                f"{timeout_s:g}",
+                *cmd,
+            ],
+            start_new_session=True,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env={**os.environ, **(env or {})},
+            cwd=cwd,
+        )
         self.procs.append(p)
         return p
 
-    def stop(self, procs: list[subprocess.Popen[bytes]], grace_s: float = 5.0
-             ) -> list[int]:
+    def stop(self, procs: list[subprocess.Popen[bytes]], grace_s: float = 5.0) -> list[int]:
         """Ask each still running process to stop (one SIGTERM, which ``timeout`` passes to
         its child), wait up to ``grace_s`` in all, then SIGKILL the process groups of those
         left. Returns the exit statuses (negative: killed by that signal)."""
@@ -202,7 +232,7 @@ class NetBed:
         finally:
             for f in self._logs:
                 f.close()
-            for ns in reversed(self.created):       # own namespaces only
+            for ns in reversed(self.created):  # own namespaces only
                 _kill_inside(ns)
                 _ip("netns", "del", ns, check=False)
             self.created.clear()
@@ -214,6 +244,10 @@ class NetBed:
             self.down()
             raise
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         self.down()

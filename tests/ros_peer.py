@@ -29,8 +29,9 @@ def main() -> int:
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("ros_peer", context=ctx)
-    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    qos = QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
     node.create_subscription(Twist, topic, lambda _msg: None, qos)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)

@@ -67,17 +67,28 @@ class Zswarm:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen[str]] = []
 
-    def start(self, *args: str, env: dict[str, str] | None = None,
-              cwd: Path = ROOT) -> subprocess.Popen[str]:
-        proc = subprocess.Popen([sys.executable, "-m", "zswarm", *args], cwd=cwd,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True, env={**os.environ, "CI": "1",
-                                                             **(env or {})})
+    def start(
+        self, *args: str, env: dict[str, str] | None = None, cwd: Path = ROOT
+    ) -> subprocess.Popen[str]:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "zswarm", *args],
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+            env={**os.environ, "CI": "1", **(env or {})},
+        )
         self.procs.append(proc)
         return proc
 
-    def run(self, *args: str, timeout_s: float = 240.0, cwd: Path = ROOT,
-            env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    def run(
+        self,
+        *args: str,
+        timeout_s: float = 240.0,
+        cwd: Path = ROOT,
+        env: dict[str, str] | None = None,
+    ) -> subprocess.CompletedProcess[str]:
         proc = self.start(*args, cwd=cwd, env=env)
         try:
             out, err = proc.communicate(timeout=timeout_s)
@@ -140,9 +151,11 @@ class Tap:
         self.odoms: list[tuple[float, msgs.Odom]] = []
         self._lock = threading.Lock()
         self._session = zenoh.open(zenoh_config("client", connect=[endpoint]))
-        self._subs = [self._session.declare_subscriber(keys.truth(ns), self._on_truth),
-                      self._session.declare_subscriber(keys.all_cmds(ns), self._on_cmd),
-                      self._session.declare_subscriber(f"{ns}/agent/*/odom", self._on_odom)]
+        self._subs = [
+            self._session.declare_subscriber(keys.truth(ns), self._on_truth),
+            self._session.declare_subscriber(keys.all_cmds(ns), self._on_cmd),
+            self._session.declare_subscriber(f"{ns}/agent/*/odom", self._on_odom),
+        ]
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         m = codec.decode(sample.payload.to_bytes(), msgs.Truth)
@@ -164,8 +177,9 @@ class Tap:
             return self.truths[-1][1].tick if self.truths else -1
 
     def wait_tick(self, tick: int, timeout_s: float = 60.0) -> None:
-        assert wait_until(lambda: self.tick() >= tick, timeout_s, poll_s=0.002), \
+        assert wait_until(lambda: self.tick() >= tick, timeout_s, poll_s=0.002), (
             f"tick {tick} not reached (last {self.tick()})"
+        )
 
     def close(self) -> None:
         for s in self._subs:
@@ -204,8 +218,9 @@ def running(pid: int) -> bool:
 
 def fork_servers_of(launcher: int) -> list[int]:
     """The fork servers (``zswarm run --spawn fork``) that ``launcher`` started."""
-    return [pid for pid in processes_with("multiprocessing.forkserver")
-            if parent_of(pid) == launcher]
+    return [
+        pid for pid in processes_with("multiprocessing.forkserver") if parent_of(pid) == launcher
+    ]
 
 
 def argv_of(pid: int) -> list[str]:
@@ -230,8 +245,7 @@ def pid_of(ns: str, package: str, agent_id: int | None = None) -> int:
             continue
         if argv[1:3] != ["-m", package] and argv[1:4] != ["-m", "zswarm", package]:
             continue
-        if agent_id is None or ("--id" in argv and argv[argv.index("--id") + 1]
-                                == str(agent_id)):
+        if agent_id is None or ("--id" in argv and argv[argv.index("--id") + 1] == str(agent_id)):
             found.append(pid)
     assert len(found) == 1, (package, agent_id, found)
     return found[0]
@@ -257,10 +271,10 @@ class SharedRun:
         if self._done is None:
             assert self._proc is not None
             out, err = self._proc.communicate(timeout=timeout_s)
-            self._done = subprocess.CompletedProcess(self._proc.args, self._proc.returncode,
-                                                     out, err)
+            self._done = subprocess.CompletedProcess(
+                self._proc.args, self._proc.returncode, out, err
+            )
         return self._done
 
     def close(self) -> None:
         self._z.close()
-

@@ -22,13 +22,14 @@ pytestmark = pytest.mark.ros2
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 frames = st.text(alphabet="abcdefghijklmnopqrstuvwxyz_/0123456789", max_size=24)
-stamps = st.tuples(st.integers(-2**31, 2**31 - 1), st.integers(0, 2**32 - 1))
+stamps = st.tuples(st.integers(-(2**31), 2**31 - 1), st.integers(0, 2**32 - 1))
 
 
 def same(ours: bytes, msg: Any) -> bool:
     """Our bytes are ``msg``: rclpy reads them back as it, and they are as long as rclpy's."""
-    return bool(deserialize_message(ours, type(msg)) == msg
-                and len(ours) == len(serialize_message(msg)))
+    return bool(
+        deserialize_message(ours, type(msg)) == msg and len(ours) == len(serialize_message(msg))
+    )
 
 
 @given(finite, finite, finite)
@@ -40,8 +41,9 @@ def test_cdr_twist_is_rclpys(lx: float, ly: float, az: float) -> None:
 
 
 @given(stamps, frames, finite, finite, finite)
-def test_cdr_twist_stamped_is_rclpys(stamp: tuple[int, int], frame: str, lx: float, ly: float,
-                                     az: float) -> None:
+def test_cdr_twist_stamped_is_rclpys(
+    stamp: tuple[int, int], frame: str, lx: float, ly: float, az: float
+) -> None:
     m = TwistStamped()
     m.header.stamp.sec, m.header.stamp.nanosec = stamp
     m.header.frame_id = frame
@@ -50,10 +52,18 @@ def test_cdr_twist_stamped_is_rclpys(stamp: tuple[int, int], frame: str, lx: flo
     assert cdr.velocity_of_twist_stamped(serialize_message(m)) == (lx, ly, az)
 
 
-@given(stamps, frames, frames, finite, finite, st.floats(-math.pi, math.pi), finite, finite,
-       finite)
-def test_cdr_odometry_is_rclpys(stamp: tuple[int, int], frame: str, child: str, x: float,
-                                y: float, yaw: float, vx: float, vy: float, wz: float) -> None:
+@given(stamps, frames, frames, finite, finite, st.floats(-math.pi, math.pi), finite, finite, finite)
+def test_cdr_odometry_is_rclpys(
+    stamp: tuple[int, int],
+    frame: str,
+    child: str,
+    x: float,
+    y: float,
+    yaw: float,
+    vx: float,
+    vy: float,
+    wz: float,
+) -> None:
     qz, qw = math.sin(yaw / 2), math.cos(yaw / 2)
     m = Odometry()
     m.header.stamp.sec, m.header.stamp.nanosec = stamp
@@ -67,8 +77,9 @@ def test_cdr_odometry_is_rclpys(stamp: tuple[int, int], frame: str, child: str, 
 
 
 @given(stamps, frames, finite, finite, st.floats(-math.pi, math.pi))
-def test_cdr_pose_stamped_is_rclpys(stamp: tuple[int, int], frame: str, x: float, y: float,
-                                    yaw: float) -> None:
+def test_cdr_pose_stamped_is_rclpys(
+    stamp: tuple[int, int], frame: str, x: float, y: float, yaw: float
+) -> None:
     qz, qw = math.sin(yaw / 2), math.cos(yaw / 2)
     m = PoseStamped()
     m.header.stamp.sec, m.header.stamp.nanosec = stamp
@@ -90,13 +101,20 @@ def test_cdr_reads_a_full_odometry_and_big_endian() -> None:
     m.pose.covariance = [float(i) for i in range(36)]
     assert cdr.pose_of_odometry(serialize_message(m)) == (1.5, -2.0, 0.25, 0.1, 0.2, 0.3, 0.9)
     # a big-endian PoseStamped (another RMW may send one): stamp, frame "abc", pose
-    big = (b"\x00\x00\x00\x00" + bytes(8) + struct.pack(">I", 4) + b"abc\x00"
-           + struct.pack(">7d", 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0))
+    big = (
+        b"\x00\x00\x00\x00"
+        + bytes(8)
+        + struct.pack(">I", 4)
+        + b"abc\x00"
+        + struct.pack(">7d", 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0)
+    )
     assert cdr.pose_of_pose_stamped(big) == (1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0)
 
 
-@pytest.mark.parametrize("payload", [b"", b"\x00\x01\x00", b"\x07\x01\x00\x00" + bytes(48),
-                                     cdr.twist(1.0, 2.0, 3.0)[:30]])
+@pytest.mark.parametrize(
+    "payload",
+    [b"", b"\x00\x01\x00", b"\x07\x01\x00\x00" + bytes(48), cdr.twist(1.0, 2.0, 3.0)[:30]],
+)
 def test_cdr_refuses_what_is_not_the_message(payload: bytes) -> None:
     with pytest.raises(cdr.CdrError):
         cdr.velocity_of_twist(payload)

@@ -54,24 +54,28 @@ def test_simulate_warns_at_paper_scale(zswarm: Zswarm, tmp_path: Path) -> None:
     path = tmp_path / "paper.toml"
     path.write_text(
         'name = "paper-scale"\n[graph]\nkind = "ring"\n'
-        '[agents]\npositions = [[0.0, 0.0], [4e-3, 0.0], [2e-3, 3e-3], [-1e-3, 3e-3]]\n'
+        "[agents]\npositions = [[0.0, 0.0], [4e-3, 0.0], [2e-3, 3e-3], [-1e-3, 3e-3]]\n"
         f'[potential]\nkind = "paper"\nd = {math.sqrt(1e-5)!r}\nh = 1.0\n'
-        '[run]\ndt = 0.01\nduration = 0.05\n')
+        "[run]\ndt = 0.01\nduration = 0.05\n"
+    )
     r = zswarm.run("simulate", str(path), "--out", str(tmp_path / "out"))
     assert "large against the potential's stiffness" in r.stderr
     assert (tmp_path / "out" / "report.json").exists()
 
 
 @pytest.mark.e2e
-@pytest.mark.parametrize(("edit", "field"), [
-    (("kinematics = \"single_integrator\"", "kinematics = \"hovercraft\""), "kinematics"),
-    (("k = 0.05", "k = -1.0"), "potential.k"),
-    (("[0, 1], [1, 2]", "[0, 1], [1, 20]"), "graph.edges[1]"),
-    (("seed = 1", "seed = 1\ncolour = \"red\""), "colour"),
-])
-def test_simulate_refuses_bad_scenarios_naming_the_field(zswarm: Zswarm, tmp_path: Path,
-                                                         edit: tuple[str, str],
-                                                         field: str) -> None:
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (('kinematics = "single_integrator"', 'kinematics = "hovercraft"'), "kinematics"),
+        (("k = 0.05", "k = -1.0"), "potential.k"),
+        (("[0, 1], [1, 2]", "[0, 1], [1, 20]"), "graph.edges[1]"),
+        (("seed = 1", 'seed = 1\ncolour = "red"'), "colour"),
+    ],
+)
+def test_simulate_refuses_bad_scenarios_naming_the_field(
+    zswarm: Zswarm, tmp_path: Path, edit: tuple[str, str], field: str
+) -> None:
     text = (SCENARIOS / "fig1.toml").read_text()
     assert edit[0] in text
     bad = tmp_path / "bad.toml"
@@ -83,15 +87,19 @@ def test_simulate_refuses_bad_scenarios_naming_the_field(zswarm: Zswarm, tmp_pat
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize(("listen", "expected"), [
-    (["tcp/127.0.0.1:7447"], LOOPBACK_ROUTER_RUNTIME),
-    (["tcp/localhost:7447", "tcp/[::1]:7448"], LOOPBACK_ROUTER_RUNTIME),
-    (["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7448"], ROUTER_RUNTIME),
-    (["tcp/10.77.0.1:7447"], ROUTER_RUNTIME),
-    ([], ROUTER_RUNTIME),                           # a config file's endpoints: unknown
-])
-def test_router_threads_many_only_when_it_may_lose_a_lan_client(listen: list[str],
-                                                                 expected: str) -> None:
+@pytest.mark.parametrize(
+    ("listen", "expected"),
+    [
+        (["tcp/127.0.0.1:7447"], LOOPBACK_ROUTER_RUNTIME),
+        (["tcp/localhost:7447", "tcp/[::1]:7448"], LOOPBACK_ROUTER_RUNTIME),
+        (["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7448"], ROUTER_RUNTIME),
+        (["tcp/10.77.0.1:7447"], ROUTER_RUNTIME),
+        ([], ROUTER_RUNTIME),  # a config file's endpoints: unknown
+    ],
+)
+def test_router_threads_many_only_when_it_may_lose_a_lan_client(
+    listen: list[str], expected: str
+) -> None:
     assert router_runtime(listen) == expected
 
 
@@ -108,19 +116,31 @@ def _role(pid: int) -> str:
     return "launcher" if argv[1:4] == ["-m", "zswarm", "run"] else argv[2]
 
 
-@pytest.mark.parametrize("user_runtime", [None, "(rx: (worker_threads: 1))"],
-                         ids=["default", "user's"])
+@pytest.mark.parametrize(
+    "user_runtime", [None, "(rx: (worker_threads: 1))"], ids=["default", "user's"]
+)
 @pytest.mark.e2e
 def test_children_send_from_their_rx_workers_and_the_router_does_not(
-        zswarm: Zswarm, tmp_path: Path, namespace: str, user_runtime: str | None) -> None:
+    zswarm: Zswarm, tmp_path: Path, namespace: str, user_runtime: str | None
+) -> None:
     """swarm.bus.CLIENT_RUNTIME: each child's zenoh runs on its RX workers alone (no TX,
     accept, app or net thread); the embedded router keeps its own TX thread (handed over, it
     loses every token: BENCHMARKS.md, "zenoh's threads"); a user's ZENOH_RUNTIME reaches every
     process instead."""
     env = {} if user_runtime is None else {"ZENOH_RUNTIME": user_runtime}
-    proc = zswarm.start("run", str(SCENARIOS / "fig1.toml"), "--mode", "lockstep",
-                        "--duration", "100", "--out", str(tmp_path / "run"),
-                        "--namespace", namespace, env=env)
+    proc = zswarm.start(
+        "run",
+        str(SCENARIOS / "fig1.toml"),
+        "--mode",
+        "lockstep",
+        "--duration",
+        "100",
+        "--out",
+        str(tmp_path / "run"),
+        "--namespace",
+        namespace,
+        env=env,
+    )
     lines_once_alive(proc)
     threads = {pid: _thread_names(pid) for pid in processes_with(namespace)}
     roles = {pid: _role(pid) for pid in threads}
@@ -141,23 +161,38 @@ def test_children_send_from_their_rx_workers_and_the_router_does_not(
 @pytest.mark.parametrize("spawn", ["fork", "exec"])
 @pytest.mark.e2e
 def test_spawn_fork_forks_agents_from_one_server_and_exec_starts_interpreters(
-        zswarm: Zswarm, tmp_path: Path, namespace: str, spawn: str) -> None:
+    zswarm: Zswarm, tmp_path: Path, namespace: str, spawn: str
+) -> None:
     """--spawn fork (the default): the agents are children of one fork server (a child of
     the launcher), each its own process and session, titled with its python -m command line;
     the world and observer are exec'd. --spawn exec: every child is the launcher's. Either
     way Ctrl-C leaves nothing behind, the fork server included."""
-    proc = zswarm.start("run", str(SCENARIOS / "fig1.toml"), "--mode", "lockstep",
-                        "--duration", "100", "--out", str(tmp_path / "run"),
-                        "--namespace", namespace, "--spawn", spawn)
+    proc = zswarm.start(
+        "run",
+        str(SCENARIOS / "fig1.toml"),
+        "--mode",
+        "lockstep",
+        "--duration",
+        "100",
+        "--out",
+        str(tmp_path / "run"),
+        "--namespace",
+        namespace,
+        "--spawn",
+        spawn,
+    )
     lines_once_alive(proc)
-    agents = {pid: argv_of(pid) for pid in processes_with(namespace)
-              if argv_of(pid)[1:3] == ["-m", "agent"]}
+    agents = {
+        pid: argv_of(pid)
+        for pid in processes_with(namespace)
+        if argv_of(pid)[1:3] == ["-m", "agent"]
+    }
     assert sorted(int(a[a.index("--id") + 1]) for a in agents.values()) == list(range(9))
     parents = {parent_of(pid) for pid in agents}
     servers = fork_servers_of(proc.pid)
     assert len(servers) == (1 if spawn == "fork" else 0), servers
     assert parents == (set(servers) if spawn == "fork" else {proc.pid}), (parents, servers)
-    assert all(os.getsid(pid) == pid for pid in agents)        # each in its own session
+    assert all(os.getsid(pid) == pid for pid in agents)  # each in its own session
     for role in ("world", "observer"):
         assert parent_of(pid_of(namespace, role)) == proc.pid
     proc.send_signal(signal.SIGINT)

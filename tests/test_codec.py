@@ -24,8 +24,16 @@ EXAMPLES: list[msgspec.Struct] = [
     msgs.Odom(S, 2, 7, 0.07, -1.0, 1.0, -3.0, []),
     msgs.Scan(S, 5, 12, 0.12, [0.5, 0.25, -0.125, 1e-300]),
     msgs.Scan(S, 5, 12, 0.12, []),
-    msgs.Truth(S, 3, 0.03, [0.0, 1.0, 2.0, 3.0], [0.0, 1.5], [0.1, 0.2, -0.1, -0.2],
-               [False, True], [True, True]),
+    msgs.Truth(
+        S,
+        3,
+        0.03,
+        [0.0, 1.0, 2.0, 3.0],
+        [0.0, 1.5],
+        [0.1, 0.2, -0.1, -0.2],
+        [False, True],
+        [True, True],
+    ),
     msgs.Truth(S, 800, 8.0, [0.0, 1.0], [0.0], [0.0, 0.0], [False], [False], final=True),
     msgs.Goal(S, 2.0, 1.0, 0.01),
     msgs.Control(S, "start"),
@@ -34,9 +42,11 @@ EXAMPLES: list[msgspec.Struct] = [
     msgs.Stats(S, "world", 0, {}),
 ]
 
-MESSAGE_TYPES = [getattr(msgs, name) for name in msgs.__all__
-                 if isinstance(getattr(msgs, name), type)
-                 and issubclass(getattr(msgs, name), msgspec.Struct)]
+MESSAGE_TYPES = [
+    getattr(msgs, name)
+    for name in msgs.__all__
+    if isinstance(getattr(msgs, name), type) and issubclass(getattr(msgs, name), msgspec.Struct)
+]
 
 
 def _id(m: msgspec.Struct) -> str:
@@ -90,12 +100,21 @@ def test_codec_messages_start_with_schema(t: type[msgspec.Struct]) -> None:
 
 def test_codec_helpers_from_numpy_round_trip() -> None:
     p = np.array([1.25, -0.5])
-    pose = codec.decode(codec.encode(codec.pose(3, 4, np.float64(0.04), p, np.float64(0.3))),
-                        msgs.Pose, agent_id=3)
+    pose = codec.decode(
+        codec.encode(codec.pose(3, 4, np.float64(0.04), p, np.float64(0.3))), msgs.Pose, agent_id=3
+    )
     assert (pose.agent_id, pose.tick, pose.time, pose.x, pose.y, pose.theta) == (
-        3, 4, 0.04, 1.25, -0.5, 0.3)
-    cmd = codec.decode(codec.encode(codec.cmd(3, 4, 0.04, np.array([0.1, 0.2]), wz=0.5,
-                                              saturated=np.bool_(True))), msgs.Cmd)
+        3,
+        4,
+        0.04,
+        1.25,
+        -0.5,
+        0.3,
+    )
+    cmd = codec.decode(
+        codec.encode(codec.cmd(3, 4, 0.04, np.array([0.1, 0.2]), wz=0.5, saturated=np.bool_(True))),
+        msgs.Cmd,
+    )
     assert (cmd.vx, cmd.vy, cmd.wz, cmd.saturated) == (0.1, 0.2, 0.5, True)
     offs = np.array([[0.1, 0.2], [-0.3, 0.4]])
     scan = codec.decode(codec.encode(codec.scan(1, 2, 0.02, offs)), msgs.Scan)
@@ -105,14 +124,19 @@ def test_codec_helpers_from_numpy_round_trip() -> None:
     assert odom.scan is not None
     assert codec.offset_rows(odom.scan) == rows
     by_rows = codec.decode(codec.encode(codec.odom(1, 2, 0.02, p, 0.1, rows)), msgs.Odom)
-    assert by_rows.scan == odom.scan                  # rows or an array: the same message
+    assert by_rows.scan == odom.scan  # rows or an array: the same message
     assert codec.odom(1, 2, 0.02, p, 0.1).scan is None
     q = np.array([[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]])
     u = -q
     theta = np.array([0.1, 0.2, 0.3])
-    truth = codec.decode(codec.encode(codec.truth(9, 0.09, q, theta, u,
-                                                  np.array([True, False, False]),
-                                                  np.ones(3, bool), final=True)), msgs.Truth)
+    truth = codec.decode(
+        codec.encode(
+            codec.truth(
+                9, 0.09, q, theta, u, np.array([True, False, False]), np.ones(3, bool), final=True
+            )
+        ),
+        msgs.Truth,
+    )
     q2, theta2, u2 = codec.truth_arrays(truth)
     assert np.array_equal(q2, q)
     assert np.array_equal(theta2, theta)
@@ -121,22 +145,27 @@ def test_codec_helpers_from_numpy_round_trip() -> None:
     assert truth.final
 
 
-@pytest.mark.parametrize("payload", [b"", b"\xc1", b"not msgpack", b"\x93\x01\x02",
-                                     b"\xdc\xff\xff"])
+@pytest.mark.parametrize(
+    "payload", [b"", b"\xc1", b"not msgpack", b"\x93\x01\x02", b"\xdc\xff\xff"]
+)
 @pytest.mark.parametrize("kind", MESSAGE_TYPES, ids=lambda t: t.__name__)
 def test_codec_garbage_is_decode(payload: bytes, kind: type[msgspec.Struct]) -> None:
     assert _reason(payload, kind) == "decode"
 
 
-@pytest.mark.parametrize("raw", [
-    ["pose", S, "three", 0, 0.0, 0.0, 0.0, 0.0],      # agent_id a string
-    ["pose", S, True, 0, 0.0, 0.0, 0.0, 0.0],         # agent_id a bool
-    ["pose", S, 3, 0, 0.0, "x", 0.0, 0.0],            # x a string
-    ["pose", S, 3, 0, 0.0, 0.0, 0.0],                 # too short
-    ["cmd", S, 3, 0, 0.0, 0.0, 0.0, 0.0, False],      # another message's tag
-    ["pose", "1", 3, 0, 0.0, 0.0, 0.0, 0.0],          # schema a string
-    {"schema": S, "agent_id": 3},                     # a map, not an array
-], ids=["id-str", "id-bool", "x-str", "short", "wrong-tag", "schema-str", "map"])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        ["pose", S, "three", 0, 0.0, 0.0, 0.0, 0.0],  # agent_id a string
+        ["pose", S, True, 0, 0.0, 0.0, 0.0, 0.0],  # agent_id a bool
+        ["pose", S, 3, 0, 0.0, "x", 0.0, 0.0],  # x a string
+        ["pose", S, 3, 0, 0.0, 0.0, 0.0],  # too short
+        ["cmd", S, 3, 0, 0.0, 0.0, 0.0, 0.0, False],  # another message's tag
+        ["pose", "1", 3, 0, 0.0, 0.0, 0.0, 0.0],  # schema a string
+        {"schema": S, "agent_id": 3},  # a map, not an array
+    ],
+    ids=["id-str", "id-bool", "x-str", "short", "wrong-tag", "schema-str", "map"],
+)
 def test_codec_wrong_types_are_decode(raw: object) -> None:
     assert _reason(msgspec.msgpack.encode(raw), msgs.Pose) == "decode"
 
@@ -180,11 +209,15 @@ def test_codec_nonfinite_rejected(msg: msgspec.Struct) -> None:
     assert _reason(codec.encode(msg), type(msg)) == "nonfinite"
 
 
-@pytest.mark.parametrize("msg", [
-    msgs.Pose(S, 3, 10, 0.1, 1.7e308, 1.7e308, 0.0),
-    msgs.Odom(S, 3, 10, 0.1, 0.0, 0.0, 0.0, [1.7e308, 1.7e308]),
-    msgs.Truth(S, 1, 0.01, [-1.7e308, -1.7e308], [0.0], [0.0, 0.0], [False], [True]),
-], ids=["pose", "odom-scan", "truth-q"])
+@pytest.mark.parametrize(
+    "msg",
+    [
+        msgs.Pose(S, 3, 10, 0.1, 1.7e308, 1.7e308, 0.0),
+        msgs.Odom(S, 3, 10, 0.1, 0.0, 0.0, 0.0, [1.7e308, 1.7e308]),
+        msgs.Truth(S, 1, 0.01, [-1.7e308, -1.7e308], [0.0], [0.0, 0.0], [False], [True]),
+    ],
+    ids=["pose", "odom-scan", "truth-q"],
+)
 def test_codec_finite_values_whose_sum_overflows_are_accepted(msg: msgspec.Struct) -> None:
     # decode's quick check sums the floats; an overflow of finite ones gets the full check
     assert codec.decode(codec.encode(msg), type(msg)) == msg
@@ -210,18 +243,22 @@ def test_codec_wrong_schema_is_version(msg: msgspec.Struct, schema: int) -> None
     assert _reason(codec.encode(other), type(msg)) == "version"
 
 
-@pytest.mark.parametrize("msg", [
-    msgs.Scan(S, 3, 10, 0.1, [0.1, 0.2, 0.3]),
-    msgs.Odom(S, 3, 10, 0.1, 0.0, 0.0, 0.0, [0.1]),
-    msgs.Truth(S, 1, 0.01, [0.0, 0.0, 1.0], [0.0], [0.0, 0.0], [False], [True]),
-    msgs.Truth(S, 1, 0.01, [0.0, 0.0], [0.0], [0.0, 0.0], [False, True], [True]),
-], ids=["scan-odd", "odom-odd", "truth-q", "truth-saturated"])
+@pytest.mark.parametrize(
+    "msg",
+    [
+        msgs.Scan(S, 3, 10, 0.1, [0.1, 0.2, 0.3]),
+        msgs.Odom(S, 3, 10, 0.1, 0.0, 0.0, 0.0, [0.1]),
+        msgs.Truth(S, 1, 0.01, [0.0, 0.0, 1.0], [0.0], [0.0, 0.0], [False], [True]),
+        msgs.Truth(S, 1, 0.01, [0.0, 0.0], [0.0], [0.0, 0.0], [False, True], [True]),
+    ],
+    ids=["scan-odd", "odom-odd", "truth-q", "truth-saturated"],
+)
 def test_codec_inconsistent_lengths_are_shape(msg: msgspec.Struct) -> None:
     assert _reason(codec.encode(msg), type(msg)) == "shape"
 
 
 def test_codec_old_cmd_without_appended_fields_decodes() -> None:
-    old = msgspec.msgpack.encode(["cmd", S, 3, 10, 0.1, 0.2, -0.3])   # no wz, no saturated
+    old = msgspec.msgpack.encode(["cmd", S, 3, 10, 0.1, 0.2, -0.3])  # no wz, no saturated
     cmd = codec.decode(old, msgs.Cmd, agent_id=3)
     assert cmd == msgs.Cmd(S, 3, 10, 0.1, 0.2, -0.3, 0.0, False)
     only_wz = msgspec.msgpack.encode(["cmd", S, 3, 10, 0.1, 0.2, -0.3, 0.5])
@@ -230,11 +267,14 @@ def test_codec_old_cmd_without_appended_fields_decodes() -> None:
 
 
 def test_codec_old_odom_and_truth_without_appended_fields_decode() -> None:
-    odom = codec.decode(msgspec.msgpack.encode(["odom", S, 2, 7, 0.07, -1.0, 1.0, 0.5]),
-                        msgs.Odom)
+    odom = codec.decode(msgspec.msgpack.encode(["odom", S, 2, 7, 0.07, -1.0, 1.0, 0.5]), msgs.Odom)
     assert odom.scan is None
-    truth = codec.decode(msgspec.msgpack.encode(
-        ["truth", S, 3, 0.03, [0.0, 1.0], [0.0], [0.0, 0.0], [False], [True]]), msgs.Truth)
+    truth = codec.decode(
+        msgspec.msgpack.encode(
+            ["truth", S, 3, 0.03, [0.0, 1.0], [0.0], [0.0, 0.0], [False], [True]]
+        ),
+        msgs.Truth,
+    )
     assert truth.final is False
     assert truth.q == [0.0, 1.0]
 
@@ -259,13 +299,15 @@ class _Unchecked(msgspec.Struct, frozen=True, array_like=True, tag="unchecked"):
     rows: list[list[float]]
 
 
-@pytest.mark.parametrize(("later", "reason"), [
-    (_Later(msgs.SCHEMA, [0.0, math.nan], {}), "nonfinite"),
-    (_Later(msgs.SCHEMA, [], {"a": math.inf}), "nonfinite"),
-    (_Later(msgs.SCHEMA, [], {}, {"a": codec.INT_MAX + 1}), "range"),
-])
-def test_codec_checks_a_new_fields_numbers_from_its_type_hints(later: _Later,
-                                                               reason: str) -> None:
+@pytest.mark.parametrize(
+    ("later", "reason"),
+    [
+        (_Later(msgs.SCHEMA, [0.0, math.nan], {}), "nonfinite"),
+        (_Later(msgs.SCHEMA, [], {"a": math.inf}), "nonfinite"),
+        (_Later(msgs.SCHEMA, [], {}, {"a": codec.INT_MAX + 1}), "range"),
+    ],
+)
+def test_codec_checks_a_new_fields_numbers_from_its_type_hints(later: _Later, reason: str) -> None:
     with pytest.raises(Rejected) as exc:
         codec.decode(codec.encode(later), _Later)
     assert exc.value.reason == reason

@@ -42,8 +42,9 @@ def test_single_integrator_matches_swarm(potential: Potential, rng: np.random.Ge
         grid = SpatialGrid(q, potential.d)
         u_all = single_integrator_swarm(q, edges, grid.pairs(), potential)
         nbrs = graph.neighbours(n, edges)
-        u_each = np.array([single_integrator(q[i], q[nbrs[i]], grid.offsets(i), potential)
-                           for i in range(n)])
+        u_each = np.array(
+            [single_integrator(q[i], q[nbrs[i]], grid.offsets(i), potential) for i in range(n)]
+        )
         assert u_all.shape == u_each.shape == (n, 2)
         assert np.max(np.abs(u_all - u_each)) <= 1e-12 * _scale(u_all)
         sensed += len(grid.pairs())
@@ -72,8 +73,9 @@ def test_single_integrator_three_agents_by_hand() -> None:
     pairs = SpatialGrid(q, LOG.d).pairs()
     assert sorted(map(tuple, pairs.tolist())) == [(0, 2), (2, 0)]
     expected = np.array([[2.0, -0.15], [-2.0, 0.0], [0.0, 0.15]])
-    np.testing.assert_allclose(single_integrator_swarm(q, edges, pairs, LOG), expected,
-                               rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        single_integrator_swarm(q, edges, pairs, LOG), expected, rtol=0, atol=1e-15
+    )
     # agent 2 has no links: an empty (0, 2) neighbour array
     u2 = single_integrator(q[2], np.zeros((0, 2)), np.array([[0.0, -0.5]]), LOG)
     np.testing.assert_allclose(u2, expected[2], rtol=0, atol=1e-15)
@@ -86,8 +88,9 @@ def test_single_integrator_swarm_empty_sets_give_zero() -> None:
 
 
 @pytest.mark.parametrize("potential", [LOG, PAPER], ids=["log_barrier", "paper"])
-def test_single_integrator_swarm_fixes_centre(potential: Potential,
-                                              rng: np.random.Generator) -> None:
+def test_single_integrator_swarm_fixes_centre(
+    potential: Potential, rng: np.random.Generator
+) -> None:
     # Lemma 3: Σ_i u_i = 0 (attraction and repulsion are both antisymmetric in i, j)
     for _ in range(40):
         q, edges = _random_case(rng)
@@ -130,10 +133,13 @@ def test_saturate_zero_means_none(ux: float, uy: float) -> None:
     assert np.array_equal(out_all, u[None, :])
 
 
-@given(rows=st.lists(st.tuples(finite, finite), min_size=1, max_size=20),
-       max_speed=st.sampled_from([0.0, 1e-3, 0.5, 1.0, 5.0, 100.0]))
-def test_saturate_all_equals_saturate_row_by_row(rows: list[tuple[float, float]],
-                                                 max_speed: float) -> None:
+@given(
+    rows=st.lists(st.tuples(finite, finite), min_size=1, max_size=20),
+    max_speed=st.sampled_from([0.0, 1e-3, 0.5, 1.0, 5.0, 100.0]),
+)
+def test_saturate_all_equals_saturate_row_by_row(
+    rows: list[tuple[float, float]], max_speed: float
+) -> None:
     u = np.array([*rows, (0.0, 0.0), (3.0, 4.0), (0.6, 0.8)])  # zero, 5 m/s, exactly 1 m/s
     out, sat = saturate_all(u, max_speed)
     assert out.shape == u.shape

@@ -30,10 +30,22 @@ DEPLOY = ROOT / "deploy"
 ROUTER_JSON5 = DEPLOY / "router.json5"
 ENV_FILE = DEPLOY / "zswarm.env"
 README = DEPLOY / "README.md"
-UNITS = ["zswarm-router.service", "zswarm-world.service", "zswarm-observer.service",
-         "zswarm-agent@.service", "zswarm-bridge.service"]
-REQUIRED_VARS = {"ZSWARM_ENDPOINT", "ZSWARM_SCENARIO", "ZSWARM_NAMESPACE", "ZSWARM_MODE",
-                 "ZSWARM_OUT", "ZSWARM_BIN", "ZSWARM_ZENOH_CONFIG"}
+UNITS = [
+    "zswarm-router.service",
+    "zswarm-world.service",
+    "zswarm-observer.service",
+    "zswarm-agent@.service",
+    "zswarm-bridge.service",
+]
+REQUIRED_VARS = {
+    "ZSWARM_ENDPOINT",
+    "ZSWARM_SCENARIO",
+    "ZSWARM_NAMESPACE",
+    "ZSWARM_MODE",
+    "ZSWARM_OUT",
+    "ZSWARM_BIN",
+    "ZSWARM_ZENOH_CONFIG",
+}
 
 
 # ---- (a) the router config ------------------------------------------------------------------
@@ -48,8 +60,9 @@ def test_router_config_loads_with_the_documented_settings() -> None:
 
 def test_router_listen_flag_replaces_the_config_endpoint() -> None:
     """What `zswarm router --config F [--listen E]` builds: --listen wins, else the file's."""
-    with_flag = zenoh_config("router", listen=["tcp/127.0.0.1:17447"],
-                             config_file=str(ROUTER_JSON5))
+    with_flag = zenoh_config(
+        "router", listen=["tcp/127.0.0.1:17447"], config_file=str(ROUTER_JSON5)
+    )
     assert json.loads(with_flag.get_json("listen/endpoints")) == ["tcp/127.0.0.1:17447"]
     assert json.loads(with_flag.get_json("transport/link/tx/lease")) == 1000
     assert json.loads(with_flag.get_json("scouting/multicast/enabled")) is False
@@ -71,12 +84,12 @@ def _tcp_listeners() -> dict[int, tuple[str, int]]:
             continue
         for line in lines:
             f = line.split()
-            if f[3] != "0A":                                   # TCP_LISTEN
+            if f[3] != "0A":  # TCP_LISTEN
                 continue
             addr_hex, port_hex = f[1].split(":")
             raw = bytes.fromhex(addr_hex)
             # the kernel prints each 32-bit word in host (little-endian) order
-            raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+            raw = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
             found[int(f[9])] = (str(ipaddress.ip_address(raw)), int(port_hex, 16))
     return found
 
@@ -120,14 +133,16 @@ def _client(endpoint: str) -> zenoh.Session:
 @pytest.mark.e2e
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc")
 def test_router_from_the_deploy_config_serves_clients_on_loopback(
-        zswarm: Zswarm, namespace: str, endpoint: str) -> None:
+    zswarm: Zswarm, namespace: str, endpoint: str
+) -> None:
     port = int(endpoint.rsplit(":", 1)[1])
     router = zswarm.start("router", "--config", str(ROUTER_JSON5), "--listen", endpoint)
     log = stderr_lines(router)
     # Ready = its log line, written once the session is open and SIGINT is handled.
     ready = f"router: listening on {endpoint}"
-    assert wait_until(lambda: router.poll() is not None or any(ready in x for x in log),
-                      30.0, poll_s=0.01), "the router never said it listens"
+    assert wait_until(
+        lambda: router.poll() is not None or any(ready in x for x in log), 30.0, poll_s=0.01
+    ), "the router never said it listens"
     assert router.poll() is None, "".join(log)
     # --listen replaced the config's tcp/0.0.0.0:7447: loopback only, the test's port only
     assert listening_addresses(router.pid) == {("127.0.0.1", port)}
@@ -135,14 +150,17 @@ def test_router_from_the_deploy_config_serves_clients_on_loopback(
     key = keys.alive(namespace, "agent", 0)
 
     with _client(endpoint) as holder, _client(endpoint) as watcher:
+
         def present() -> bool:
             replies = watcher.liveliness().get(keys.all_alive(namespace), timeout=1.0)
             return any(r.ok is not None and str(r.ok.key_expr) == key for r in replies)
 
         events: list[tuple[str, zenoh.SampleKind]] = []
         sub = watcher.liveliness().declare_subscriber(
-            keys.all_alive(namespace), lambda s: events.append((str(s.key_expr), s.kind)),
-            history=True)
+            keys.all_alive(namespace),
+            lambda s: events.append((str(s.key_expr), s.kind)),
+            history=True,
+        )
         token = holder.liveliness().declare_token(key)
         assert wait_until(present, 10.0, poll_s=0.01), "token not seen through the router"
         assert wait_until(lambda: (key, zenoh.SampleKind.PUT) in events, 10.0)
@@ -165,7 +183,7 @@ def env_file() -> dict[str, str]:
         stripped = line.strip()
         if stripped and not stripped.startswith(("#", ";")):
             m = re.fullmatch(r'([A-Z_][A-Z0-9_]*)=(?:"([^"$`\\]*)"|([^\s"\'$`\\]*))', stripped)
-            assert m, f"zswarm.env:{n}: not NAME=value or NAME=\"value\": {line!r}"
+            assert m, f'zswarm.env:{n}: not NAME=value or NAME="value": {line!r}'
             assert previous.startswith("#"), f"zswarm.env:{n}: {m[1]} has no comment above it"
             assert m[1] not in values, f"zswarm.env:{n}: {m[1]} set twice"
             values[m[1]] = m[2] if m[2] is not None else m[3]
@@ -175,9 +193,10 @@ def env_file() -> dict[str, str]:
 
 
 def unit(name: str) -> configparser.ConfigParser:
-    parser = configparser.ConfigParser(interpolation=None, strict=True,
-                                       comment_prefixes=("#", ";"), empty_lines_in_values=False)
-    parser.optionxform = str                      # type: ignore[assignment,method-assign]
+    parser = configparser.ConfigParser(
+        interpolation=None, strict=True, comment_prefixes=("#", ";"), empty_lines_in_values=False
+    )
+    parser.optionxform = str  # type: ignore[assignment,method-assign]
     parser.read_string((DEPLOY / name).read_text(), source=name)
     return parser
 
@@ -216,16 +235,21 @@ def test_env_file_defines_and_comments_every_variable() -> None:
     assert env["ZSWARM_BIN"].startswith("/")
     assert env["ZSWARM_BIN"].endswith("/zswarm")
     assert re.fullmatch(r"tcp/[\w.\-]+:\d+", env["ZSWARM_ENDPOINT"])
-    assert env["ZSWARM_ZENOH_CONFIG"] == ""          # optional: empty by default
+    assert env["ZSWARM_ZENOH_CONFIG"] == ""  # optional: empty by default
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="no bash")
 @pytest.mark.e2e
 def test_env_file_sources_in_a_shell_to_the_same_values() -> None:
     """README: `set -a; . /etc/zswarm/zswarm.env; set +a` before the commands by hand."""
-    script = f'set -a; . {shlex.quote(str(ENV_FILE))}; set +a; env -0'
-    r = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=30,
-                       env={"PATH": os.environ.get("PATH", "/usr/bin:/bin")})
+    script = f"set -a; . {shlex.quote(str(ENV_FILE))}; set +a; env -0"
+    r = subprocess.run(
+        ["bash", "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env={"PATH": os.environ.get("PATH", "/usr/bin:/bin")},
+    )
     assert r.returncode == 0, r.stderr
     sourced = dict(item.split("=", 1) for item in r.stdout.split("\0") if "=" in item)
     assert {k: v for k, v in sourced.items() if k in env_file()} == env_file()
@@ -243,9 +267,11 @@ def test_unit_file_is_well_formed(name: str) -> None:
     assert "network-online.target" in u["Unit"]["After"].split()
     assert "network-online.target" in u["Unit"]["Wants"].split()
     assert u["Install"]["WantedBy"] == "multi-user.target"
-    assert svc["Restart"] == ("no" if name in ("zswarm-observer.service",
-                                               "zswarm-world.service",
-                                               "zswarm-bridge.service") else "on-failure")
+    assert svc["Restart"] == (
+        "no"
+        if name in ("zswarm-observer.service", "zswarm-world.service", "zswarm-bridge.service")
+        else "on-failure"
+    )
     exec_start = svc["ExecStart"]
     assert exec_start.startswith("/"), "systemd needs a literal absolute program path"
     used = set(re.findall(r"\$\{?([A-Za-z_]\w*)\}?", exec_start))
@@ -258,10 +284,16 @@ def test_world_restarts_only_when_its_barrier_expired() -> None:
     assert "zswarm-world.service" in unit("zswarm-bridge.service")["Unit"]["Conflicts"]
 
 
-@pytest.mark.parametrize(("name", "command"), [
-    ("zswarm-router.service", "router"), ("zswarm-world.service", "world"),
-    ("zswarm-observer.service", "observer"), ("zswarm-agent@.service", "agent"),
-    ("zswarm-bridge.service", "bridge")])
+@pytest.mark.parametrize(
+    ("name", "command"),
+    [
+        ("zswarm-router.service", "router"),
+        ("zswarm-world.service", "world"),
+        ("zswarm-observer.service", "observer"),
+        ("zswarm-agent@.service", "agent"),
+        ("zswarm-bridge.service", "bridge"),
+    ],
+)
 def test_unit_command_lines_parse_with_zswarm(name: str, command: str) -> None:
     env = env_file()
     argv = expand_exec(unit(name)["Service"]["ExecStart"], env, instance="3")
@@ -270,25 +302,25 @@ def test_unit_command_lines_parse_with_zswarm(name: str, command: str) -> None:
     args = parse_zswarm(argv[2:])
     if command == "router":
         assert args.config == "/etc/zswarm/router.json5"
-        assert args.listen == []                    # the config's endpoint, tcp/0.0.0.0:7447
+        assert args.listen == []  # the config's endpoint, tcp/0.0.0.0:7447
         return
     assert args.scenario == env["ZSWARM_SCENARIO"]
     assert args.connect == [env["ZSWARM_ENDPOINT"]]
-    if command == "bridge":                         # real robots: realtime whatever the env
+    if command == "bridge":  # real robots: realtime whatever the env
         assert args.robots == "ros2"
         assert args.mode == "realtime"
-        assert args.dry_run                         # the shipped settings: a dry run first
+        assert args.dry_run  # the shipped settings: a dry run first
         assert ros2_cli.bridge_options(args).cmd_topic == "/robot{i}/cmd_vel"
     else:
         assert args.mode == env["ZSWARM_MODE"]
     assert args.namespace == env["ZSWARM_NAMESPACE"]
     assert args.zenoh_config == env["ZSWARM_ZENOH_CONFIG"]
-    config_from_args(args)                          # an empty --zenoh-config means none
+    config_from_args(args)  # an empty --zenoh-config means none
     if command == "agent":
-        assert args.agent_id == 3                   # %i
+        assert args.agent_id == 3  # %i
     if command == "observer":
         assert str(args.out) == env["ZSWARM_OUT"]
-        assert args.rerun_serve is None             # ZSWARM_OBSERVER_ARGS is empty
+        assert args.rerun_serve is None  # ZSWARM_OBSERVER_ARGS is empty
 
 
 def test_observer_unit_passes_its_extra_flags() -> None:
@@ -310,11 +342,19 @@ def test_systemd_analyze_verify_finds_nothing(tmp_path: Path) -> None:
     for name in UNITS:
         shutil.copy(DEPLOY / name, tmp_path / name)
     paths = [str(tmp_path / n) for n in UNITS if "@" not in n] + [
-        str(tmp_path / "zswarm-agent@3.service")]      # an instance of the template
-    r = subprocess.run(["systemd-analyze", "verify", "--man=no", *paths], capture_output=True,
-                       text=True, timeout=60)
-    ours = [line for line in (r.stdout + r.stderr).splitlines()
-            if str(tmp_path) in line or "zswarm" in line]
+        str(tmp_path / "zswarm-agent@3.service")
+    ]  # an instance of the template
+    r = subprocess.run(
+        ["systemd-analyze", "verify", "--man=no", *paths],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    ours = [
+        line
+        for line in (r.stdout + r.stderr).splitlines()
+        if str(tmp_path) in line or "zswarm" in line
+    ]
     assert not ours, "\n".join(ours)
 
 
@@ -343,8 +383,8 @@ def zswarm_argv(command: str) -> list[str] | None:
     words = shlex.split(command.replace("{}", "0"))
     if words and words[0] == "zswarm":
         return words[1:]
-    if "xargs" in words and "zswarm" in words[words.index("xargs"):]:
-        return words[words.index("zswarm", words.index("xargs")) + 1:]
+    if "xargs" in words and "zswarm" in words[words.index("xargs") :]:
+        return words[words.index("zswarm", words.index("xargs")) + 1 :]
     return None
 
 

@@ -15,8 +15,9 @@ pytestmark = pytest.mark.e2e
 FIG3 = str(SCENARIOS / "fig3.toml")
 
 
-def test_fig3_lockstep_equals_simulate_and_passes(zswarm: Zswarm, tmp_path: Path,
-                                                  namespace: str) -> None:
+def test_fig3_lockstep_equals_simulate_and_passes(
+    zswarm: Zswarm, tmp_path: Path, namespace: str
+) -> None:
     batch, out = tmp_path / "batch", tmp_path / "run"
     assert zswarm.run("simulate", FIG3, "--out", str(batch)).returncode == 0
     r = zswarm.run("run", FIG3, "--out", str(out), "--namespace", namespace)
@@ -44,8 +45,7 @@ def test_fig3_realtime_converges_without_collision(fig3_realtime: SharedRun) -> 
     assert report["checks"]["converged"]["passed"]
 
 
-def test_unicycle_leader_scenario_passes(zswarm: Zswarm, tmp_path: Path,
-                                         namespace: str) -> None:
+def test_unicycle_leader_scenario_passes(zswarm: Zswarm, tmp_path: Path, namespace: str) -> None:
     scenario = str(ROOT / "tests" / "data" / "unicycle_leader.toml")
     batch, out = tmp_path / "batch", tmp_path / "run"
     assert zswarm.run("simulate", scenario, "--out", str(batch)).returncode == 0

@@ -45,12 +45,14 @@ from world.node import WorldNode
 S = msgs.SCHEMA
 INT_MAX = codec.INT_MAX
 MESSAGE_TYPES: list[type[Any]] = [
-    getattr(msgs, name) for name in msgs.__all__
-    if isinstance(getattr(msgs, name), type) and issubclass(getattr(msgs, name), msgspec.Struct)]
+    getattr(msgs, name)
+    for name in msgs.__all__
+    if isinstance(getattr(msgs, name), type) and issubclass(getattr(msgs, name), msgspec.Struct)
+]
 TAGS = [t.__struct_config__.tag for t in MESSAGE_TYPES]
 
-VALID_ = "valid"      # the payload must decode to a valid message
-ANY = "any"           # a valid message or Rejected, nothing else
+VALID_ = "valid"  # the payload must decode to a valid message
+ANY = "any"  # a valid message or Rejected, nothing else
 
 # ---- an independent spec of a valid message, per field type ----------------------------------
 
@@ -75,8 +77,9 @@ def _field_kind(t: mi.Type) -> str:
             return "floats_or_none"
         case mi.DictType(key_type=mi.StrType(), value_type=mi.IntType()):
             return "counts"
-        case mi.UnionType(types=(mi.DictType(key_type=mi.StrType(), value_type=mi.FloatType()),
-                                 mi.NoneType())):
+        case mi.UnionType(
+            types=(mi.DictType(key_type=mi.StrType(), value_type=mi.FloatType()), mi.NoneType())
+        ):
             return "measures_or_none"
     raise AssertionError(f"no fuzz strategy for field type {t}: add one")
 
@@ -92,9 +95,15 @@ class Field:
 def _fields(t: type[Any]) -> list[Field]:
     info = mi.type_info(t)
     assert isinstance(info, mi.StructType)
-    return [Field(f.name, _field_kind(f.type), f.required,
-                  tuple(f.type.values) if isinstance(f.type, mi.LiteralType) else ())
-            for f in info.fields]
+    return [
+        Field(
+            f.name,
+            _field_kind(f.type),
+            f.required,
+            tuple(f.type.values) if isinstance(f.type, mi.LiteralType) else (),
+        )
+        for f in info.fields
+    ]
 
 
 FIELDS = {t: _fields(t) for t in MESSAGE_TYPES}
@@ -122,12 +131,16 @@ def assert_valid(msg: Any, kind: type[Any], key_id: int | None = None) -> None:
             "literal": lambda v, f=f: v in f.literal,
             "floats": lambda v: type(v) is list and all(_finite(x) for x in v),
             "bools": lambda v: type(v) is list and all(type(x) is bool for x in v),
-            "floats_or_none": lambda v: v is None or (
-                type(v) is list and len(v) % 2 == 0 and all(_finite(x) for x in v)),
-            "counts": lambda v: type(v) is dict and all(
-                type(k) is str and _in_range(c) for k, c in v.items()),
-            "measures_or_none": lambda v: v is None or (type(v) is dict and all(
-                type(k) is str and _finite(x) for k, x in v.items())),
+            "floats_or_none": lambda v: (
+                v is None or (type(v) is list and len(v) % 2 == 0 and all(_finite(x) for x in v))
+            ),
+            "counts": lambda v: (
+                type(v) is dict and all(type(k) is str and _in_range(c) for k, c in v.items())
+            ),
+            "measures_or_none": lambda v: (
+                v is None
+                or (type(v) is dict and all(type(k) is str and _finite(x) for k, x in v.items()))
+            ),
         }[f.kind](v)
         assert ok, f"{kind.__name__}.{f.name} = {v!r}"
     if key_id is not None and hasattr(msg, "agent_id"):
@@ -152,8 +165,8 @@ def outcome(decode: Callable[[], Any]) -> tuple[str | None, Any]:
 
 
 # ---- strategies: valid messages --------------------------------------------------------------
-FINITE = st.floats(allow_nan=False, allow_infinity=False)      # 1e308, -0.0, subnormals...
-MODERATE = st.floats(-1e6, 1e6)                # where a node does maths on an accepted value
+FINITE = st.floats(allow_nan=False, allow_infinity=False)  # 1e308, -0.0, subnormals...
+MODERATE = st.floats(-1e6, 1e6)  # where a node does maths on an accepted value
 IDS = st.integers(0, 20)
 TICKS = st.integers(0, INT_MAX)
 NONFINITE = st.sampled_from([math.nan, math.inf, -math.inf])
@@ -161,82 +174,122 @@ NONFINITE = st.sampled_from([math.nan, math.inf, -math.inf])
 
 def _pairs(floats: st.SearchStrategy[float], max_pairs: int = 5) -> st.SearchStrategy[list[float]]:
     return st.integers(0, max_pairs).flatmap(
-        lambda k: st.lists(floats, min_size=2 * k, max_size=2 * k))
+        lambda k: st.lists(floats, min_size=2 * k, max_size=2 * k)
+    )
 
 
 @st.composite
-def _truths(draw: st.DrawFn, floats: st.SearchStrategy[float] = FINITE,
-            n: int | None = None) -> msgs.Truth:
+def _truths(
+    draw: st.DrawFn, floats: st.SearchStrategy[float] = FINITE, n: int | None = None
+) -> msgs.Truth:
     n = draw(st.integers(0, 5)) if n is None else n
     fl = st.lists(floats, min_size=2 * n, max_size=2 * n)
-    return msgs.Truth(S, draw(TICKS), draw(floats), draw(fl),
-                      draw(st.lists(floats, min_size=n, max_size=n)), draw(fl),
-                      draw(st.lists(st.booleans(), min_size=n, max_size=n)),
-                      draw(st.lists(st.booleans(), min_size=n, max_size=n)), draw(st.booleans()))
+    return msgs.Truth(
+        S,
+        draw(TICKS),
+        draw(floats),
+        draw(fl),
+        draw(st.lists(floats, min_size=n, max_size=n)),
+        draw(fl),
+        draw(st.lists(st.booleans(), min_size=n, max_size=n)),
+        draw(st.lists(st.booleans(), min_size=n, max_size=n)),
+        draw(st.booleans()),
+    )
 
 
-def valid(kind: type[Any], floats: st.SearchStrategy[float] = FINITE,
-          n: int | None = None) -> st.SearchStrategy[Any]:
+def valid(
+    kind: type[Any], floats: st.SearchStrategy[float] = FINITE, n: int | None = None
+) -> st.SearchStrategy[Any]:
     """Valid messages of ``kind`` (``n``: the robots of a Truth)."""
     f = floats
     return {
         msgs.Pose: st.builds(msgs.Pose, st.just(S), IDS, TICKS, f, f, f, f),
         msgs.Cmd: st.builds(msgs.Cmd, st.just(S), IDS, TICKS, f, f, f, f, st.booleans()),
-        msgs.Odom: st.builds(msgs.Odom, st.just(S), IDS, TICKS, f, f, f, f,
-                             st.none() | _pairs(f)),
+        msgs.Odom: st.builds(msgs.Odom, st.just(S), IDS, TICKS, f, f, f, f, st.none() | _pairs(f)),
         msgs.Scan: st.builds(msgs.Scan, st.just(S), IDS, TICKS, f, _pairs(f)),
         msgs.Truth: _truths(f, n),
         msgs.Goal: st.builds(msgs.Goal, st.just(S), f, f, f),
         msgs.Control: st.builds(msgs.Control, st.just(S), st.sampled_from(["start", "stop"])),
-        msgs.Stats: st.builds(msgs.Stats, st.just(S), st.text(max_size=10), IDS,
-                              st.dictionaries(st.text(max_size=10), TICKS, max_size=4),
-                              st.none() | st.dictionaries(st.text(max_size=10), f,
-                                                          max_size=4)),
+        msgs.Stats: st.builds(
+            msgs.Stats,
+            st.just(S),
+            st.text(max_size=10),
+            IDS,
+            st.dictionaries(st.text(max_size=10), TICKS, max_size=4),
+            st.none() | st.dictionaries(st.text(max_size=10), f, max_size=4),
+        ),
     }[kind]
 
 
 # ---- strategies: what msgspec must refuse for each field type --------------------------------
-MSGPACK_INT = st.integers(-2**63, 2**64 - 1)    # what msgpack can carry
+MSGPACK_INT = st.integers(-(2**63), 2**64 - 1)  # what msgpack can carry
 MSGPACK = st.recursive(
-    st.none() | st.booleans() | MSGPACK_INT | st.floats()
-    | st.text(max_size=6) | st.binary(max_size=6),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4), inner,
-                                                                max_size=3),
-    max_leaves=8)
+    st.none()
+    | st.booleans()
+    | MSGPACK_INT
+    | st.floats()
+    | st.text(max_size=6)
+    | st.binary(max_size=6),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4), inner, max_size=3)
+    ),
+    max_leaves=8,
+)
 _NOT_NUMBER = st.text(max_size=4) | st.none() | st.booleans() | st.binary(max_size=4)
 
 
-def _with_one(good: st.SearchStrategy[Any], bad: st.SearchStrategy[Any]
-              ) -> st.SearchStrategy[list[Any]]:
+def _with_one(
+    good: st.SearchStrategy[Any], bad: st.SearchStrategy[Any]
+) -> st.SearchStrategy[list[Any]]:
     """A list of ``good`` items with one ``bad`` item inserted somewhere."""
     return st.tuples(st.lists(good, max_size=4), bad, st.integers(0, 4)).map(
-        lambda t: [*t[0][:t[2]], t[1], *t[0][t[2]:]])
+        lambda t: [*t[0][: t[2]], t[1], *t[0][t[2] :]]
+    )
 
 
 WRONG_TYPE: dict[str, st.SearchStrategy[Any]] = {
-    "float": _NOT_NUMBER | st.lists(FINITE, max_size=2) | st.dictionaries(st.text(max_size=2),
-                                                                          FINITE, max_size=2),
-    "int": st.floats() | st.text(max_size=4) | st.none() | st.booleans() | st.binary(max_size=4)
+    "float": _NOT_NUMBER
+    | st.lists(FINITE, max_size=2)
+    | st.dictionaries(st.text(max_size=2), FINITE, max_size=2),
+    "int": st.floats()
+    | st.text(max_size=4)
+    | st.none()
+    | st.booleans()
+    | st.binary(max_size=4)
     | st.lists(st.integers(0, 9), max_size=2),
     "bool": MSGPACK_INT | st.floats() | st.text(max_size=4) | st.none(),
-    "str": MSGPACK_INT | st.floats() | st.none() | st.booleans()
-    | st.binary(max_size=4) | st.lists(st.text(max_size=2), max_size=2),
+    "str": MSGPACK_INT
+    | st.floats()
+    | st.none()
+    | st.booleans()
+    | st.binary(max_size=4)
+    | st.lists(st.text(max_size=2), max_size=2),
     "literal": st.text(max_size=6).filter(lambda s: s not in ("start", "stop"))
-    | st.integers(0, 9) | st.none(),
+    | st.integers(0, 9)
+    | st.none(),
     "floats": st.text(max_size=4) | MSGPACK_INT | st.none() | _with_one(FINITE, _NOT_NUMBER),
-    "bools": st.text(max_size=4) | MSGPACK_INT | st.none()
+    "bools": st.text(max_size=4)
+    | MSGPACK_INT
+    | st.none()
     | _with_one(st.booleans(), st.integers(0, 9) | st.none() | st.text(max_size=2)),
-    "floats_or_none": st.text(max_size=4) | MSGPACK_INT | st.booleans()
+    "floats_or_none": st.text(max_size=4)
+    | MSGPACK_INT
+    | st.booleans()
     | _with_one(FINITE, _NOT_NUMBER),
-    "counts": st.lists(st.integers(0, 9), max_size=2) | st.text(max_size=4) | MSGPACK_INT
-    | st.dictionaries(st.text(max_size=3), st.floats() | st.text(max_size=2) | st.none(),
-                      min_size=1, max_size=2)
+    "counts": st.lists(st.integers(0, 9), max_size=2)
+    | st.text(max_size=4)
+    | MSGPACK_INT
+    | st.dictionaries(
+        st.text(max_size=3), st.floats() | st.text(max_size=2) | st.none(), min_size=1, max_size=2
+    )
     | st.dictionaries(st.integers(0, 9), st.integers(0, 9), min_size=1, max_size=2),
-    "measures_or_none": st.lists(FINITE, max_size=2) | st.text(max_size=4) | MSGPACK_INT
+    "measures_or_none": st.lists(FINITE, max_size=2)
+    | st.text(max_size=4)
+    | MSGPACK_INT
     | st.dictionaries(st.text(max_size=3), _NOT_NUMBER, min_size=1, max_size=2)
     | st.dictionaries(st.integers(0, 9), FINITE, min_size=1, max_size=2),
 }
-OUT_OF_RANGE = st.integers(INT_MAX + 1, 2**64 - 1) | st.integers(-2**63, -1)
+OUT_OF_RANGE = st.integers(INT_MAX + 1, 2**64 - 1) | st.integers(-(2**63), -1)
 
 
 # ---- strategies: near-valid payloads ----------------------------------------------------------
@@ -244,9 +297,9 @@ OUT_OF_RANGE = st.integers(INT_MAX + 1, 2**64 - 1) | st.integers(-2**63, -1)
 class Case:
     mutation: str
     payload: bytes
-    key_id: int | None         # the id named by the key it arrives on
-    expected: str              # a Rejected reason, VALID_ or ANY
-    original: Any = None       # the valid message it came from
+    key_id: int | None  # the id named by the key it arrives on
+    expected: str  # a Rejected reason, VALID_ or ANY
+    original: Any = None  # the valid message it came from
 
 
 def _raw(msg: Any) -> list[Any]:
@@ -255,11 +308,19 @@ def _raw(msg: Any) -> list[Any]:
 
 
 def _mutations(kind: type[Any]) -> list[str]:
-    out = ["valid", "wrong_type", "version", "tag", "truncate_fields", "extra_fields",
-           "truncate_bytes", "trailing_bytes", "other_kind"]
+    out = [
+        "valid",
+        "wrong_type",
+        "version",
+        "tag",
+        "truncate_fields",
+        "extra_fields",
+        "truncate_bytes",
+        "trailing_bytes",
+        "other_kind",
+    ]
     fields = FIELDS[kind]
-    if any(f.kind in ("float", "floats", "floats_or_none", "measures_or_none")
-           for f in fields):
+    if any(f.kind in ("float", "floats", "floats_or_none", "measures_or_none") for f in fields):
         out.append("nonfinite")
     if any(f.kind in ("int", "counts") for f in fields[1:]):
         out.append("range")
@@ -271,8 +332,13 @@ def _mutations(kind: type[Any]) -> list[str]:
 
 
 @st.composite
-def near_valid(draw: st.DrawFn, kind: type[Any], own: int | None = None,
-               floats: st.SearchStrategy[float] = FINITE, n: int | None = None) -> Case:
+def near_valid(
+    draw: st.DrawFn,
+    kind: type[Any],
+    own: int | None = None,
+    floats: st.SearchStrategy[float] = FINITE,
+    n: int | None = None,
+) -> Case:
     """A valid message of ``kind`` (with agent_id ``own`` if given) with one thing wrong,
     and what decoding it on its key must give."""
     msg = draw(valid(kind, floats, n))
@@ -294,7 +360,7 @@ def near_valid(draw: st.DrawFn, kind: type[Any], own: int | None = None,
                 spots.extend((1 + i, j) for j in range(len(v)))
             elif f.kind == "measures_or_none" and v:
                 spots.extend((1 + i, k) for k in v)
-        if spots:                                  # (a Stats without link measures has none)
+        if spots:  # (a Stats without link measures has none)
             where, j = draw(st.sampled_from(spots))
             bad = draw(NONFINITE)
             if j is None:
@@ -303,8 +369,9 @@ def near_valid(draw: st.DrawFn, kind: type[Any], own: int | None = None,
                 raw[where][j] = bad
             expected = "nonfinite"
     elif m == "range":
-        i = draw(st.sampled_from([i for i, f in enumerate(fields[1:], 1)
-                                  if f.kind in ("int", "counts")]))
+        i = draw(
+            st.sampled_from([i for i, f in enumerate(fields[1:], 1) if f.kind in ("int", "counts")])
+        )
         if fields[i].kind == "counts":
             raw[1 + i][draw(st.text(max_size=4))] = draw(OUT_OF_RANGE)
         else:
@@ -314,7 +381,7 @@ def near_valid(draw: st.DrawFn, kind: type[Any], own: int | None = None,
         key_id = draw(st.integers(0, INT_MAX).filter(lambda k: k != msg.agent_id))
         expected = "id_mismatch"
     elif m == "version":
-        raw[1] = draw(st.integers(-2**63, 2**64 - 1).filter(lambda s: s != S))
+        raw[1] = draw(st.integers(-(2**63), 2**64 - 1).filter(lambda s: s != S))
         expected = "version"
     elif m == "wrong_type":
         i = draw(st.integers(0, len(fields) - 1))
@@ -322,17 +389,20 @@ def near_valid(draw: st.DrawFn, kind: type[Any], own: int | None = None,
         expected = "decode"
     elif m == "tag":
         own_tag = raw[0]
-        raw[0] = draw(st.sampled_from([t for t in TAGS if t != own_tag])
-                      | st.text(max_size=6).filter(lambda t: t != own_tag) | st.integers(0, 9))
+        raw[0] = draw(
+            st.sampled_from([t for t in TAGS if t != own_tag])
+            | st.text(max_size=6).filter(lambda t: t != own_tag)
+            | st.integers(0, 9)
+        )
         expected = "decode"
     elif m == "truncate_fields":
         k = draw(st.integers(0, len(raw) - 1))
         raw = raw[:k]
         expected = "decode" if k < 1 + sum(f.required for f in fields) else VALID_
-    elif m == "extra_fields":                      # a newer sender: appended fields are ignored
+    elif m == "extra_fields":  # a newer sender: appended fields are ignored
         raw = raw + draw(st.lists(MSGPACK, min_size=1, max_size=3))
     elif m == "truncate_bytes":
-        enc = enc[:draw(st.integers(0, len(enc) - 1))]
+        enc = enc[: draw(st.integers(0, len(enc) - 1))]
         expected = "decode"
     elif m == "trailing_bytes":
         enc = enc + draw(st.binary(min_size=1, max_size=8))
@@ -350,13 +420,19 @@ def near_valid(draw: st.DrawFn, kind: type[Any], own: int | None = None,
                 raw[i] = raw[i][:-1]
             else:
                 raw[i] = [*raw[i], item]
-        else:                                      # Scan.offsets, Odom.scan: an odd length
+        else:  # Scan.offsets, Odom.scan: an odd length
             i = len(raw) - 1
-            raw[i] = draw(st.integers(0, 4).flatmap(
-                lambda k: st.lists(FINITE, min_size=2 * k + 1, max_size=2 * k + 1)))
+            raw[i] = draw(
+                st.integers(0, 4).flatmap(
+                    lambda k: st.lists(FINITE, min_size=2 * k + 1, max_size=2 * k + 1)
+                )
+            )
         expected = "shape"
-    payload = enc if m in ("truncate_bytes", "trailing_bytes", "other_kind") or m in (
-        "valid", "id") else msgspec.msgpack.encode(raw)
+    payload = (
+        enc
+        if m in ("truncate_bytes", "trailing_bytes", "other_kind") or m in ("valid", "id")
+        else msgspec.msgpack.encode(raw)
+    )
     return Case(m, payload, key_id, expected, msg)
 
 
@@ -365,7 +441,8 @@ def _random_payloads(kind: type[Any]) -> st.SearchStrategy[bytes]:
     a valid payload with some bytes overwritten."""
     tag = kind.__struct_config__.tag
     arrays = st.tuples(st.sampled_from([[tag], [tag, S]]), st.lists(MSGPACK, max_size=9)).map(
-        lambda t: msgspec.msgpack.encode(t[0] + t[1]))
+        lambda t: msgspec.msgpack.encode(t[0] + t[1])
+    )
 
     @st.composite
     def flipped(draw: st.DrawFn) -> bytes:
@@ -381,15 +458,16 @@ def _random_payloads(kind: type[Any]) -> st.SearchStrategy[bytes]:
 def test_fuzz_covers_every_message_type() -> None:
     assert len(MESSAGE_TYPES) == 8
     for kind in MESSAGE_TYPES:
-        assert valid(kind) is not None            # a KeyError here: add a strategy
+        assert valid(kind) is not None  # a KeyError here: add a strategy
         assert FIELDS[kind][0].name == "schema"
 
 
 @pytest.mark.parametrize("kind", MESSAGE_TYPES, ids=lambda t: t.__name__)
 @settings(max_examples=150)
 @given(data=st.data())
-def test_fuzz_decode_near_valid_gives_the_expected_outcome(kind: type[Any],
-                                                           data: st.DataObject) -> None:
+def test_fuzz_decode_near_valid_gives_the_expected_outcome(
+    kind: type[Any], data: st.DataObject
+) -> None:
     case = data.draw(near_valid(kind))
     event(case.mutation)
     reason, msg = outcome(lambda: codec.decode(case.payload, kind, agent_id=case.key_id))
@@ -405,8 +483,9 @@ def test_fuzz_decode_near_valid_gives_the_expected_outcome(kind: type[Any],
 @pytest.mark.parametrize("kind", MESSAGE_TYPES, ids=lambda t: t.__name__)
 @settings(max_examples=100)
 @given(data=st.data())
-def test_fuzz_decode_random_payloads_valid_or_rejected(kind: type[Any],
-                                                       data: st.DataObject) -> None:
+def test_fuzz_decode_random_payloads_valid_or_rejected(
+    kind: type[Any], data: st.DataObject
+) -> None:
     payload = data.draw(_random_payloads(kind))
     key_id = data.draw(st.none() | IDS)
     reason, msg = outcome(lambda: codec.decode(payload, kind, agent_id=key_id))
@@ -416,24 +495,50 @@ def test_fuzz_decode_random_payloads_valid_or_rejected(kind: type[Any],
 
 
 def _mb_of_floats(last: float) -> list[float]:
-    return [0.25] * (2**17 - 1) + [last]       # 131 072 floats: 1.2 MB of msgpack
+    return [0.25] * (2**17 - 1) + [last]  # 131 072 floats: 1.2 MB of msgpack
 
 
-@pytest.mark.parametrize(("kind", "payload", "expected"), [
-    (msgs.Pose, b"\xc1" * 2**20, "decode"),
-    (msgs.Pose, codec.encode(msgs.Pose(S, 3, 1, 0.0, 0.0, 0.0, 0.0))[:-1] + b"\xdd" * 2**20,
-     "decode"),
-    (msgs.Scan, codec.encode(msgs.Scan(S, 3, 1, 0.0, _mb_of_floats(math.nan))), "nonfinite"),
-    (msgs.Odom, codec.encode(msgs.Odom(S, 3, 1, 0.0, 0.0, 0.0, 0.0,
-                                       _mb_of_floats(1.0)[:-1])), "shape"),
-    (msgs.Truth, codec.encode(msgs.Truth(S, 1, 0.0, _mb_of_floats(1.0), [0.0], [0.0, 0.0],
-                                         [False], [True])), "shape"),
-    (msgs.Scan, codec.encode(msgs.Scan(S, 3, 1, 0.0, _mb_of_floats(1e308))), VALID_),
-    (msgs.Stats, codec.encode(msgs.Stats(S, "x" * 2**20, 3, {})), VALID_),
-    (msgs.Pose, msgspec.msgpack.encode(["pose", S, 3, 1, 0.0, 0.0, 0.0, 0.0, "x" * 2**20]),
-     VALID_),                                  # appended fields are ignored (newer sender)
-], ids=["garbage", "truncated", "scan-nan-last", "odom-odd", "truth-q", "scan-huge-valid",
-        "stats-long-role", "pose-extra-field"])
+@pytest.mark.parametrize(
+    ("kind", "payload", "expected"),
+    [
+        (msgs.Pose, b"\xc1" * 2**20, "decode"),
+        (
+            msgs.Pose,
+            codec.encode(msgs.Pose(S, 3, 1, 0.0, 0.0, 0.0, 0.0))[:-1] + b"\xdd" * 2**20,
+            "decode",
+        ),
+        (msgs.Scan, codec.encode(msgs.Scan(S, 3, 1, 0.0, _mb_of_floats(math.nan))), "nonfinite"),
+        (
+            msgs.Odom,
+            codec.encode(msgs.Odom(S, 3, 1, 0.0, 0.0, 0.0, 0.0, _mb_of_floats(1.0)[:-1])),
+            "shape",
+        ),
+        (
+            msgs.Truth,
+            codec.encode(
+                msgs.Truth(S, 1, 0.0, _mb_of_floats(1.0), [0.0], [0.0, 0.0], [False], [True])
+            ),
+            "shape",
+        ),
+        (msgs.Scan, codec.encode(msgs.Scan(S, 3, 1, 0.0, _mb_of_floats(1e308))), VALID_),
+        (msgs.Stats, codec.encode(msgs.Stats(S, "x" * 2**20, 3, {})), VALID_),
+        (
+            msgs.Pose,
+            msgspec.msgpack.encode(["pose", S, 3, 1, 0.0, 0.0, 0.0, 0.0, "x" * 2**20]),
+            VALID_,
+        ),  # appended fields are ignored (newer sender)
+    ],
+    ids=[
+        "garbage",
+        "truncated",
+        "scan-nan-last",
+        "odom-odd",
+        "truth-q",
+        "scan-huge-valid",
+        "stats-long-role",
+        "pose-extra-field",
+    ],
+)
 def test_fuzz_decode_oversize_payloads(kind: type[Any], payload: bytes, expected: str) -> None:
     assert len(payload) >= 2**20
     t0 = time.perf_counter()
@@ -452,19 +557,23 @@ def test_fuzz_decode_oversize_payloads(kind: type[Any], payload: bytes, expected
 
 def _scenario(namespace: str) -> Scenario:
     """Four robots on a path, 3 the leader."""
-    return parse_scenario({
-        "name": "fuzz", "namespace": namespace,
-        "graph": {"kind": "path"},
-        "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4], [2.2, 0.0]]},
-        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
-        "leader": {"id": 3, "goal": [3.0, 1.0]},
-        "run": {"dt": 0.01, "duration": 0.5, "max_speed": 5.0},
-    })
+    return parse_scenario(
+        {
+            "name": "fuzz",
+            "namespace": namespace,
+            "graph": {"kind": "path"},
+            "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4], [2.2, 0.0]]},
+            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+            "leader": {"id": 3, "goal": [3.0, 1.0]},
+            "run": {"dt": 0.01, "duration": 0.5, "max_speed": 5.0},
+        }
+    )
 
 
 @pytest.fixture(scope="module")
 def router() -> Iterator[str]:
     from support import free_port
+
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config("router", listen=[endpoint])):
         yield endpoint
@@ -522,16 +631,20 @@ def expect(reason: str | None) -> dict[str, int]:
     return {} if reason is None else {reason: 1}
 
 
-def payloads(kind: type[Any], own: st.SearchStrategy[int], *, n: int | None = None
-             ) -> st.SearchStrategy[bytes]:
+def payloads(
+    kind: type[Any], own: st.SearchStrategy[int], *, n: int | None = None
+) -> st.SearchStrategy[bytes]:
     """What a rogue sends on a key of ``kind``: mostly near-valid messages carrying an id from
     ``own``, random payloads, and now and then 1 MB of garbage or of floats."""
     near = own.flatmap(lambda i: near_valid(kind, own=i, floats=MODERATE, n=n)).map(
-        lambda c: c.payload)
-    oversize = st.sampled_from([b"\xc1" * 2**20, msgspec.msgpack.encode(
-        [kind.__struct_config__.tag, S, *([0.5] * 2**17)])])
+        lambda c: c.payload
+    )
+    oversize = st.sampled_from(
+        [b"\xc1" * 2**20, msgspec.msgpack.encode([kind.__struct_config__.tag, S, *([0.5] * 2**17)])]
+    )
     return st.sampled_from([near] * 6 + [_random_payloads(kind)] * 2 + [oversize]).flatmap(
-        lambda strategy: strategy)
+        lambda strategy: strategy
+    )
 
 
 def _raw_cmd(agent_id: int, tick: int) -> bytes:
@@ -542,7 +655,7 @@ def _raw_pose(agent_id: int, tick: int) -> bytes:
     return msgspec.msgpack.encode(["pose", S, agent_id, tick, 0.0, 0.1, 0.2, 0.0])
 
 
-BIG_TICK = 2**64 - 1                # msgpack's largest integer: it overflows an int64
+BIG_TICK = 2**64 - 1  # msgpack's largest integer: it overflows an int64
 
 
 NODE_SETTINGS = settings(max_examples=100)
@@ -550,9 +663,10 @@ MEMBER_IDS = st.sampled_from([0, 1, 2, 3]) | IDS
 
 
 @pytest.mark.integration
-def test_fuzz_member_pose_callback_counts_every_reject(client: zenoh.Session, namespace: str,
-                                                       samples: Samples) -> None:
-    agent = AgentNode(_scenario(namespace).member(1), client, "realtime")   # N_1 = {0, 2}
+def test_fuzz_member_pose_callback_counts_every_reject(
+    client: zenoh.Session, namespace: str, samples: Samples
+) -> None:
+    agent = AgentNode(_scenario(namespace).member(1), client, "realtime")  # N_1 = {0, 2}
     seen = {0: -1, 2: -1}
 
     @NODE_SETTINGS
@@ -584,12 +698,15 @@ def test_fuzz_member_pose_callback_counts_every_reject(client: zenoh.Session, na
 
 @pytest.mark.integration
 def test_fuzz_member_odom_and_control_handlers_count_every_reject(
-        client: zenoh.Session, namespace: str) -> None:
+    client: zenoh.Session, namespace: str
+) -> None:
     agent = AgentNode(_scenario(namespace).member(2), client, "realtime")
 
     @NODE_SETTINGS
-    @given(case=st.tuples(st.just("odom"), payloads(msgs.Odom, MEMBER_IDS))
-           | st.tuples(st.just("control"), payloads(msgs.Control, IDS)))
+    @given(
+        case=st.tuples(st.just("odom"), payloads(msgs.Odom, MEMBER_IDS))
+        | st.tuples(st.just("control"), payloads(msgs.Control, IDS))
+    )
     def check(case: tuple[str, bytes]) -> None:
         event, payload = case
         if event == "odom":
@@ -610,18 +727,20 @@ def test_fuzz_member_odom_and_control_handlers_count_every_reject(
 
 
 @pytest.mark.integration
-def test_fuzz_leader_goal_handler_counts_every_reject(client: zenoh.Session,
-                                                      namespace: str) -> None:
+def test_fuzz_leader_goal_handler_counts_every_reject(
+    client: zenoh.Session, namespace: str
+) -> None:
     leader = LeaderNode(_scenario(namespace), client, "realtime")
 
     @NODE_SETTINGS
     @given(payload=payloads(msgs.Goal, IDS))
-    @example(payload=codec.encode(msgs.Goal(S, 1.0, 2.0, -0.5)))       # epsilon <= 0
+    @example(payload=codec.encode(msgs.Goal(S, 1.0, 2.0, -0.5)))  # epsilon <= 0
     @example(payload=codec.encode(msgs.Goal(S, 1.0, 2.0, 0.5)))
     def check(payload: bytes) -> None:
         reason, goal = outcome(lambda: check_goal(codec.decode(payload, msgs.Goal)))
-        added, _ = counted(leader.drops,
-                           lambda: leader._handle("goal", keys.goal(namespace), payload))
+        added, _ = counted(
+            leader.drops, lambda: leader._handle("goal", keys.goal(namespace), payload)
+        )
         assert added == expect(reason)
         if goal is not None:
             assert leader.plan.waypoints == [(goal.x, goal.y)]
@@ -640,14 +759,16 @@ def _scan_replies(draw: st.DrawFn, tick: int) -> bytes:
     or a rogue's payload."""
     if draw(st.booleans()):
         scan = draw(valid(msgs.Scan, MODERATE))
-        return codec.encode(msgspec.structs.replace(
-            scan, agent_id=0, tick=draw(st.sampled_from([tick, scan.tick]))))
+        return codec.encode(
+            msgspec.structs.replace(scan, agent_id=0, tick=draw(st.sampled_from([tick, scan.tick])))
+        )
     return draw(payloads(msgs.Scan, st.just(0) | IDS))
 
 
 @pytest.mark.integration
-def test_fuzz_member_sense_reply_path_counts_every_reject(router: str, client: zenoh.Session,
-                                                          namespace: str) -> None:
+def test_fuzz_member_sense_reply_path_counts_every_reject(
+    router: str, client: zenoh.Session, namespace: str
+) -> None:
     """A rogue sense server: the agent's real querier asks, the reply is fuzzed."""
     agent = AgentNode(_scenario(namespace).member(0), client, "lockstep")
     reply: list[bytes] = []
@@ -659,7 +780,7 @@ def test_fuzz_member_sense_reply_path_counts_every_reject(router: str, client: z
     with zenoh.open(zenoh_config("client", connect=[router])) as rogue:
         server = rogue.declare_queryable(keys.sense(namespace, 0), serve)
         assert wait_until(lambda: agent._querier.matching_status.matching, timeout_s=5)
-        odom = msgs.Odom(S, 0, 7, 0.07, 0.0, 0.0, 0.0)        # no scan carried: ask
+        odom = msgs.Odom(S, 0, 7, 0.07, 0.0, 0.0, 0.0)  # no scan carried: ask
 
         @NODE_SETTINGS
         @given(payload=_scan_replies(tick=7))
@@ -670,9 +791,9 @@ def test_fuzz_member_sense_reply_path_counts_every_reject(router: str, client: z
             assert added == expect(reason)
             if scan is not None and scan.tick == 7:
                 assert offsets is not None
-                assert offsets == codec.offset_rows(scan.offsets)   # exactly the reply's
+                assert offsets == codec.offset_rows(scan.offsets)  # exactly the reply's
             else:
-                assert offsets is None             # nothing usable: the world retransmits
+                assert offsets is None  # nothing usable: the world retransmits
 
         try:
             check()
@@ -684,7 +805,8 @@ def test_fuzz_member_sense_reply_path_counts_every_reject(router: str, client: z
 
 @pytest.mark.integration
 def test_fuzz_world_cmd_and_control_handlers_count_every_reject(
-        client: zenoh.Session, namespace: str, samples: Samples) -> None:
+    client: zenoh.Session, namespace: str, samples: Samples
+) -> None:
     sc = _scenario(namespace)
     world = WorldNode(sc, client, "lockstep")
     newest = np.full(sc.n, -1)
@@ -692,20 +814,23 @@ def test_fuzz_world_cmd_and_control_handlers_count_every_reject(
     where = st.sampled_from([0, 1, 2, 3, 4, 99, "x", "-1"])
 
     @NODE_SETTINGS
-    @given(case=st.tuples(where, payloads(msgs.Cmd, MEMBER_IDS))
-           | st.tuples(st.just("control"), payloads(msgs.Control, IDS)))
-    @example(case=(1, _raw_cmd(1, BIG_TICK)))      # counted, not an OverflowError
+    @given(
+        case=st.tuples(where, payloads(msgs.Cmd, MEMBER_IDS))
+        | st.tuples(st.just("control"), payloads(msgs.Control, IDS))
+    )
+    @example(case=(1, _raw_cmd(1, BIG_TICK)))  # counted, not an OverflowError
     @example(case=(2, _raw_cmd(2, 2**63)))
     @example(case=(3, _raw_cmd(3, 4)))
     def check(case: tuple[int | str, bytes]) -> None:
         where, payload = case
         if where == "control":
             reason, _ = outcome(lambda: codec.decode(payload, msgs.Control))
-            added, _ = counted(world.drops, lambda: world._handle(
-                "control", keys.control(namespace), payload))
+            added, _ = counted(
+                world.drops, lambda: world._handle("control", keys.control(namespace), payload)
+            )
             assert added == expect(reason)
             return
-        key = f"{namespace}/agent/{where}/cmd"     # a key the world's agent/*/cmd matches
+        key = f"{namespace}/agent/{where}/cmd"  # a key the world's agent/*/cmd matches
         if isinstance(where, str):
             reason, msg = "bad_key", None
         elif where >= sc.n:
@@ -729,19 +854,26 @@ def test_fuzz_world_cmd_and_control_handlers_count_every_reject(
 
 
 @pytest.mark.integration
-def test_fuzz_world_counts_bad_sense_queries(router: str, client: zenoh.Session,
-                                             namespace: str) -> None:
+def test_fuzz_world_counts_bad_sense_queries(
+    router: str, client: zenoh.Session, namespace: str
+) -> None:
     world = WorldNode(_scenario(namespace), client, "lockstep")
     try:
         with zenoh.open(zenoh_config("client", connect=[router])) as asker:
+
             def ask(key: str) -> list[bytes]:
-                return [r.ok.payload.to_bytes() for r in asker.get(key, timeout=5.0)
-                        if r.ok is not None]
+                return [
+                    r.ok.payload.to_bytes() for r in asker.get(key, timeout=5.0) if r.ok is not None
+                ]
 
             assert wait_until(lambda: bool(ask(keys.sense(namespace, 1))), timeout_s=5)
             assert world.drops.counts == {}
-            for key in (keys.sense(namespace, 4), keys.sense(namespace, 2**70),
-                        f"{namespace}/sense/x", f"{namespace}/sense/**"):
+            for key in (
+                keys.sense(namespace, 4),
+                keys.sense(namespace, 2**70),
+                f"{namespace}/sense/x",
+                f"{namespace}/sense/**",
+            ):
                 assert ask(key) == []
             assert wait_until(lambda: world.drops.total == 4, timeout_s=5)
             assert world.drops.counts == {"unknown_id": 2, "bad_key": 2}
@@ -758,9 +890,13 @@ ROLES = st.sampled_from(["agent", "leader", "world", "observer"])
 @st.composite
 def _stats_on_keys(draw: st.DrawFn, ns: str) -> tuple[str, bytes]:
     """(key, payload): a rogue's payload, or a valid Stats on its own key or another's."""
-    payload = draw(payloads(msgs.Stats, IDS) | valid(msgs.Stats).map(codec.encode)
-                   | st.tuples(ROLES, IDS).map(lambda t: codec.encode(msgs.Stats(
-                       S, t[0], t[1], {"decode": 1}))))
+    payload = draw(
+        payloads(msgs.Stats, IDS)
+        | valid(msgs.Stats).map(codec.encode)
+        | st.tuples(ROLES, IDS).map(
+            lambda t: codec.encode(msgs.Stats(S, t[0], t[1], {"decode": 1}))
+        )
+    )
     other = keys.stats(ns, draw(ROLES), draw(IDS))
     try:
         stats = codec.decode(payload, msgs.Stats)
@@ -771,8 +907,9 @@ def _stats_on_keys(draw: st.DrawFn, ns: str) -> tuple[str, bytes]:
 
 
 @pytest.mark.integration
-def test_fuzz_observer_handlers_count_every_reject(client: zenoh.Session, namespace: str,
-                                                   samples: Samples, tmp_path: Path) -> None:
+def test_fuzz_observer_handlers_count_every_reject(
+    client: zenoh.Session, namespace: str, samples: Samples, tmp_path: Path
+) -> None:
     sc = _scenario(namespace)
     observer = ObserverNode(sc, client, tmp_path, "lockstep")
     validators = {"pose": observer._validator(msgs.Pose), "cmd": observer._validator(msgs.Cmd)}
@@ -792,29 +929,49 @@ def test_fuzz_observer_handlers_count_every_reject(client: zenoh.Session, namesp
         return reason
 
     where = st.sampled_from([0, 1, 3, 4, 50, "x"])
-    key_of = {"truth": keys.truth(namespace), "goal": keys.goal(namespace),
-              "control": keys.control(namespace)}
+    key_of = {
+        "truth": keys.truth(namespace),
+        "goal": keys.goal(namespace),
+        "control": keys.control(namespace),
+    }
 
     @NODE_SETTINGS
-    @given(case=st.tuples(st.sampled_from(["pose", "cmd"]), where).flatmap(
-               lambda t: st.tuples(st.just(t[0]), st.just(f"{namespace}/agent/{t[1]}/{t[0]}"),
-                                   payloads(msgs.Pose if t[0] == "pose" else msgs.Cmd,
-                                            MEMBER_IDS)))
-           | st.tuples(st.just("truth"), st.just(key_of["truth"]),
-                       payloads(msgs.Truth, IDS, n=sc.n) | payloads(msgs.Truth, IDS))
-           | st.tuples(st.just("goal"), st.just(key_of["goal"]), payloads(msgs.Goal, IDS))
-           | st.tuples(st.just("control"), st.just(key_of["control"]),
-                       payloads(msgs.Control, IDS))
-           | _stats_on_keys(namespace).map(lambda t: ("stats", *t)))
-    @example(case=("stats", keys.stats(namespace, "agent", 3),            # another's key
-                   codec.encode(msgs.Stats(S, "world", 0, {"decode": 9}))))
-    @example(case=("stats", keys.stats(namespace, "agent", 3), msgspec.msgpack.encode(
-        ["stats", S, "agent", 3, {"decode": BIG_TICK}])))
+    @given(
+        case=st.tuples(st.sampled_from(["pose", "cmd"]), where).flatmap(
+            lambda t: st.tuples(
+                st.just(t[0]),
+                st.just(f"{namespace}/agent/{t[1]}/{t[0]}"),
+                payloads(msgs.Pose if t[0] == "pose" else msgs.Cmd, MEMBER_IDS),
+            )
+        )
+        | st.tuples(
+            st.just("truth"),
+            st.just(key_of["truth"]),
+            payloads(msgs.Truth, IDS, n=sc.n) | payloads(msgs.Truth, IDS),
+        )
+        | st.tuples(st.just("goal"), st.just(key_of["goal"]), payloads(msgs.Goal, IDS))
+        | st.tuples(st.just("control"), st.just(key_of["control"]), payloads(msgs.Control, IDS))
+        | _stats_on_keys(namespace).map(lambda t: ("stats", *t))
+    )
+    @example(
+        case=(
+            "stats",
+            keys.stats(namespace, "agent", 3),  # another's key
+            codec.encode(msgs.Stats(S, "world", 0, {"decode": 9})),
+        )
+    )
+    @example(
+        case=(
+            "stats",
+            keys.stats(namespace, "agent", 3),
+            msgspec.msgpack.encode(["stats", S, "agent", 3, {"decode": BIG_TICK}]),
+        )
+    )
     def check(case: tuple[str, str, bytes]) -> None:
         which, key, payload = case
         if which in ("pose", "cmd"):
             kind = msgs.Pose if which == "pose" else msgs.Cmd
-            who = key[len(namespace) + 1:].split("/")[1]
+            who = key[len(namespace) + 1 :].split("/")[1]
             if not who.isdigit():
                 reason = "bad_key"
             elif int(who) >= sc.n:
@@ -843,49 +1000,66 @@ def test_fuzz_observer_handlers_count_every_reject(client: zenoh.Session, namesp
 
 @pytest.mark.integration
 def test_fuzz_rejects_through_real_subscriptions_are_all_counted(
-        router: str, client: zenoh.Session, namespace: str, tmp_path: Path) -> None:
+    router: str, client: zenoh.Session, namespace: str, tmp_path: Path
+) -> None:
     """The same payloads over the wire: the world's and the observer's direct callbacks on
     {ns}/agent/*/cmd count every one (a bounded burst, BLOCK so none is lost)."""
     sc = _scenario(namespace)
     world = WorldNode(sc, client, "lockstep")
-    with zenoh.open(zenoh_config("client", connect=[router])) as obs_s, \
-            zenoh.open(zenoh_config("client", connect=[router])) as rogue:
+    with (
+        zenoh.open(zenoh_config("client", connect=[router])) as obs_s,
+        zenoh.open(zenoh_config("client", connect=[router])) as rogue,
+    ):
         observer = ObserverNode(sc, obs_s, tmp_path, "lockstep")
         try:
-            pubs = {i: rogue.declare_publisher(keys.cmd(namespace, i),
-                                               congestion_control=zenoh.CongestionControl.BLOCK)
-                    for i in range(sc.n)}
-            assert wait_until(lambda: all(p.matching_status.matching for p in pubs.values()),
-                              timeout_s=5)
+            pubs = {
+                i: rogue.declare_publisher(
+                    keys.cmd(namespace, i), congestion_control=zenoh.CongestionControl.BLOCK
+                )
+                for i in range(sc.n)
+            }
+            assert wait_until(
+                lambda: all(p.matching_status.matching for p in pubs.values()), timeout_s=5
+            )
 
             # Matching says some subscriber is there, not both: each node declares its token
             # after its subscribers on the same session, so once the router answers for both
             # tokens it has both subscriptions.
             def present(role: str) -> bool:
-                return any(r.ok is not None for r in rogue.liveliness().get(
-                    keys.alive(namespace, role), timeout=1.0))
+                return any(
+                    r.ok is not None
+                    for r in rogue.liveliness().get(keys.alive(namespace, role), timeout=1.0)
+                )
 
             assert wait_until(lambda: present("world") and present("observer"), timeout_s=5)
             rng = np.random.default_rng(zlib.crc32(namespace.encode()))
             expected: dict[str, int] = {}
             for k in range(400):
                 i = int(rng.integers(sc.n))
-                bad = [b"\xc1" + rng.bytes(int(rng.integers(0, 40))),
-                       codec.encode(msgs.Cmd(S, i, k, 0.0, math.nan, 0.0)),
-                       codec.encode(msgs.Cmd(S, i + 1, k, 0.0, 0.0, 0.0)),
-                       msgspec.msgpack.encode(["cmd", S, i, 2**64 - 1, 0.0, 0.0, 0.0]),
-                       msgspec.msgpack.encode(["cmd", 2, i, k, 0.0, 0.0, 0.0])][k % 5]
+                bad = [
+                    b"\xc1" + rng.bytes(int(rng.integers(0, 40))),
+                    codec.encode(msgs.Cmd(S, i, k, 0.0, math.nan, 0.0)),
+                    codec.encode(msgs.Cmd(S, i + 1, k, 0.0, 0.0, 0.0)),
+                    msgspec.msgpack.encode(["cmd", S, i, 2**64 - 1, 0.0, 0.0, 0.0]),
+                    msgspec.msgpack.encode(["cmd", 2, i, k, 0.0, 0.0, 0.0]),
+                ][k % 5]
                 reason = outcome(lambda b=bad, i=i: codec.decode(b, msgs.Cmd, agent_id=i))[0]
                 assert reason is not None
                 expected[reason] = expected.get(reason, 0) + 1
                 pubs[i].put(bad)
-            assert expected == {"decode": 80, "nonfinite": 80, "id_mismatch": 80, "range": 80,
-                                "version": 80}
-            assert wait_until(lambda: world.drops.total == 400 and observer.drops.total == 400,
-                              timeout_s=10), (world.drops.counts, observer.drops.counts)
+            assert expected == {
+                "decode": 80,
+                "nonfinite": 80,
+                "id_mismatch": 80,
+                "range": 80,
+                "version": 80,
+            }
+            assert wait_until(
+                lambda: world.drops.total == 400 and observer.drops.total == 400, timeout_s=10
+            ), (world.drops.counts, observer.drops.counts)
             assert world.drops.counts == expected
             assert observer.drops.counts == expected
-            assert (world._cmd_tick == -1).all()   # nothing got through
+            assert (world._cmd_tick == -1).all()  # nothing got through
         finally:
             observer.close()
             observer._recorder.close()
@@ -894,26 +1068,30 @@ def test_fuzz_rejects_through_real_subscriptions_are_all_counted(
 
 @pytest.mark.integration
 def test_lockstep_member_ignores_a_valid_odom_older_than_its_tick(
-        client: zenoh.Session, namespace: str, samples: Samples) -> None:
+    client: zenoh.Session, namespace: str, samples: Samples
+) -> None:
     """A second odometry source (a spoofer, a stray bridge) sends a valid odom of an older
     tick while this member waits for its neighbours: it is ignored; taken in place of the odom
     in hand, it would break the tick in progress (FAULTS.md, "Wire messages")."""
-    agent = AgentNode(_scenario(namespace).member(1), client, "lockstep")   # N_1 = {0, 2}
-    scan = np.zeros((0, 2))                        # carried: no sense query on the tick
+    agent = AgentNode(_scenario(namespace).member(1), client, "lockstep")  # N_1 = {0, 2}
+    scan = np.zeros((0, 2))  # carried: no sense query on the tick
     try:
-        def odom(tick: int, x: float) -> bytes:
-            return codec.encode(codec.odom(1, tick, tick * 0.01, np.array([x, 0.1]), 0.0,
-                                           scan))
 
-        agent._handle("odom", keys.odom(namespace, 1), odom(5, 0.8))      # tick 5 pending
-        agent._handle("odom", keys.odom(namespace, 1), odom(3, 9.0))      # older: ignored
+        def odom(tick: int, x: float) -> bytes:
+            return codec.encode(codec.odom(1, tick, tick * 0.01, np.array([x, 0.1]), 0.0, scan))
+
+        agent._handle("odom", keys.odom(namespace, 1), odom(5, 0.8))  # tick 5 pending
+        agent._handle("odom", keys.odom(namespace, 1), odom(3, 9.0))  # older: ignored
         assert agent._odom is not None
         assert (agent._odom.tick, agent._odom.x) == (5, 0.8)
         for j in (0, 2):
-            agent._on_pose(samples.make(keys.pose(namespace, j),
-                                        codec.encode(codec.pose(j, 5, 0.05, np.zeros(2)))))
+            agent._on_pose(
+                samples.make(
+                    keys.pose(namespace, j), codec.encode(codec.pose(j, 5, 0.05, np.zeros(2)))
+                )
+            )
         agent._handle("ready", "", b"")
-        assert agent.ticks_done == 1               # tick 5 done, from the odom of tick 5
+        assert agent.ticks_done == 1  # tick 5 done, from the odom of tick 5
         assert agent.drops.counts == {}
     finally:
         agent.close()

@@ -22,8 +22,12 @@ def _valid(n: int, edges: np.ndarray) -> None:
 
 @pytest.mark.parametrize("n", [2, 3, 4, 9, 17])
 def test_graph_generators_sizes_and_connectivity(n: int) -> None:
-    for build, size in [(graph.path, n - 1), (graph.ring, n if n >= 3 else n - 1),
-                        (graph.star, n - 1), (graph.complete, n * (n - 1) // 2)]:
+    for build, size in [
+        (graph.path, n - 1),
+        (graph.ring, n if n >= 3 else n - 1),
+        (graph.star, n - 1),
+        (graph.complete, n * (n - 1) // 2),
+    ]:
         edges = build(n)
         _valid(n, edges)
         assert len(edges) == size, build.__name__
@@ -80,12 +84,15 @@ def _zero_eigenvalues(lap: np.ndarray) -> int:
     return int(np.sum(np.abs(np.linalg.eigvalsh(lap)) < 1e-9))
 
 
-@pytest.mark.parametrize("case", ["path", "ring", "star", "complete", "random", "split",
-                                  "isolated"])
+@pytest.mark.parametrize(
+    "case", ["path", "ring", "star", "complete", "random", "split", "isolated"]
+)
 def test_graph_laplacian_properties(case: str, rng: np.random.Generator) -> None:
     n = 8
     edges = {
-        "path": graph.path(n), "ring": graph.ring(n), "star": graph.star(n),
+        "path": graph.path(n),
+        "ring": graph.ring(n),
+        "star": graph.star(n),
         "complete": graph.complete(n),
         "random": graph.random_graph(n, 0.3, rng, connected=False),
         "split": graph.normalize([(0, 1), (1, 2), (2, 3), (4, 5), (5, 6), (6, 7)]),

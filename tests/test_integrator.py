@@ -31,12 +31,12 @@ from world.ode import ARRIVAL, INSTALL_HINT, Flow, can_rest, integrate
 from world.sim import simulate
 from zswarm.cli import main
 
-pytestmark = pytest.mark.heavy   # in process, but seconds per test (Radau)
+pytestmark = pytest.mark.heavy  # in process, but seconds per test (Radau)
 
-GAP_PER_DT = 1.0          # [m/s]: the Euler gap's bound per unit dt (twice fig1's)
-ORDER_SLACK = 0.1         # doubling dt multiplies the single-integrator gap by 2 ± this
-RICHARDSON_SHARE = 0.01   # the extrapolated gap, as a share of the gap at dt (3x fig1's)
-JACOBIAN_RTOL = 1e-6      # Flow.jacobian against central differences (far above their error)
+GAP_PER_DT = 1.0  # [m/s]: the Euler gap's bound per unit dt (twice fig1's)
+ORDER_SLACK = 0.1  # doubling dt multiplies the single-integrator gap by 2 ± this
+RICHARDSON_SHARE = 0.01  # the extrapolated gap, as a share of the gap at dt (3x fig1's)
+JACOBIAN_RTOL = 1e-6  # Flow.jacobian against central differences (far above their error)
 PAPER_FIG3_HORIZON = 90.0  # [s] of paper-fig3: past its first wall contacts (59.8 s), not to rest
 
 
@@ -61,7 +61,8 @@ def fig1_radau(fig1: Scenario) -> Trajectory:
 
 
 def test_integrator_trajectory_has_the_batch_simulators_shape(
-        fig1: Scenario, fig1_radau: Trajectory) -> None:
+    fig1: Scenario, fig1_radau: Trajectory
+) -> None:
     batch = simulate(fig1)
     ref = fig1_radau
     np.testing.assert_array_equal(ref.t, batch.t)
@@ -76,21 +77,23 @@ def test_integrator_trajectory_has_the_batch_simulators_shape(
         np.testing.assert_array_equal(ref.u[k], flow.u(ref.q[k]))
     report = build_report(fig1, ref, "batch", wall_s=ref.wall_s)
     assert report["passed"], report["checks"]
-    assert set(report["checks"]) == set(build_report(fig1, batch, "batch",
-                                                     wall_s=0.0)["checks"])
+    assert set(report["checks"]) == set(build_report(fig1, batch, "batch", wall_s=0.0)["checks"])
 
 
 def test_integrator_agrees_with_batch_simulator_to_first_order_in_dt(
-        fig1: Scenario, fig1_radau: Trajectory) -> None:
+    fig1: Scenario, fig1_radau: Trajectory
+) -> None:
     dt = 1e-3
     fine, coarse = simulate(fig1.with_run(dt=dt)), simulate(fig1.with_run(dt=2 * dt))
     gap, gap2 = _gap(fine, fig1_radau), _gap(coarse, fig1_radau)
     step, step2 = round(fig1.run.dt / dt), round(fig1.run.dt / (2 * dt))
     richardson = 2.0 * fine.q[::step] - coarse.q[::step2]
     rgap = float(np.linalg.norm(richardson - fig1_radau.q, axis=2).max())
-    print(f"fig1: max |q_euler - q_radau| = {gap:.3g} m at dt {dt:g} s, {gap2:.3g} m at "
-          f"{2 * dt:g} s (ratio {gap2 / gap:.3f}); Richardson {rgap:.3g} m; Radau "
-          f"{fig1_radau.wall_s:.2f} s")
+    print(
+        f"fig1: max |q_euler - q_radau| = {gap:.3g} m at dt {dt:g} s, {gap2:.3g} m at "
+        f"{2 * dt:g} s (ratio {gap2 / gap:.3f}); Richardson {rgap:.3g} m; Radau "
+        f"{fig1_radau.wall_s:.2f} s"
+    )
     assert gap <= GAP_PER_DT * dt
     assert abs(gap2 / gap - 2.0) <= ORDER_SLACK
     assert rgap <= RICHARDSON_SHARE * gap
@@ -109,13 +112,16 @@ def test_integrator_leader_stops_inside_epsilon() -> None:
     arrived = int(np.argmax(miss < lead.epsilon))
     assert 0 < arrived < len(ref.t) - 1
     assert miss[-1] == pytest.approx(ARRIVAL * lead.epsilon, rel=1e-9)
-    np.testing.assert_array_equal(ref.q[arrived:, i], np.broadcast_to(ref.q[-1, i],
-                                                                      ref.q[arrived:, i].shape))
+    np.testing.assert_array_equal(
+        ref.q[arrived:, i], np.broadcast_to(ref.q[-1, i], ref.q[arrived:, i].shape)
+    )
     assert not ref.u[arrived:, i].any()
     dt = 1e-3
     gap = _gap(simulate(fig2.with_run(dt=dt)), ref)
-    print(f"fig2 (10 s): leader within epsilon from t = {ref.t[arrived]:.2f} s, "
-          f"max |q_euler - q_radau| = {gap:.3g} m at dt {dt:g} s")
+    print(
+        f"fig2 (10 s): leader within epsilon from t = {ref.t[arrived]:.2f} s, "
+        f"max |q_euler - q_radau| = {gap:.3g} m at dt {dt:g} s"
+    )
     assert gap <= GAP_PER_DT * dt
 
 
@@ -135,7 +141,7 @@ def test_integrator_waypoints_switch_at_sample_instants() -> None:
     assert k < len(ref.t) - 1
     np.testing.assert_allclose(ref.u[k, i], -(ref.q[k, i] - second), rtol=1e-12)
     np.testing.assert_allclose(ref.u[k - 1, i], -(ref.q[k - 1, i] - first), rtol=1e-12)
-    plan = GoalPlan.from_leader(lead)                 # the report's replay agrees
+    plan = GoalPlan.from_leader(lead)  # the report's replay agrees
     for q in ref.q[: k + 1, i]:
         plan.advance(q)
     assert plan.index == 1
@@ -146,17 +152,21 @@ def _compact(s: Scenario, shrink: float, rng: np.random.Generator) -> np.ndarray
     return s.positions * shrink + rng.normal(0.0, 0.02 * s.potential.d, s.positions.shape)
 
 
-@pytest.mark.parametrize(("name", "shrink", "max_speed", "avoid", "inside"), [
-    ("fig1", 0.35, 0.0, False, False),
-    ("fig1", 0.35, 0.3, False, False),                # saturated rows
-    ("paper-fig1", 0.45, 0.0, False, False),          # the paper's stiff wall
-    ("fig2", 0.35, 0.0, False, False),                # law (11), outside ε
-    ("fig2", 0.35, 0.0, True, False),                 # with the repulsion
-    ("fig2", 0.35, 0.0, True, True),                  # inside ε: the repulsion alone
-    ("stationary", 0.35, 0.0, False, False),          # u = 0 throughout
-])
-def test_integrator_jacobian_is_exact(name: str, shrink: float, max_speed: float, avoid: bool,
-                                      inside: bool) -> None:
+@pytest.mark.parametrize(
+    ("name", "shrink", "max_speed", "avoid", "inside"),
+    [
+        ("fig1", 0.35, 0.0, False, False),
+        ("fig1", 0.35, 0.3, False, False),  # saturated rows
+        ("paper-fig1", 0.45, 0.0, False, False),  # the paper's stiff wall
+        ("fig2", 0.35, 0.0, False, False),  # law (11), outside ε
+        ("fig2", 0.35, 0.0, True, False),  # with the repulsion
+        ("fig2", 0.35, 0.0, True, True),  # inside ε: the repulsion alone
+        ("stationary", 0.35, 0.0, False, False),  # u = 0 throughout
+    ],
+)
+def test_integrator_jacobian_is_exact(
+    name: str, shrink: float, max_speed: float, avoid: bool, inside: bool
+) -> None:
     s = load_scenario(SCENARIOS / f"{name}.toml").with_run(max_speed=max_speed)
     if s.leader is not None:
         s = s.replace(leader=dataclasses.replace(s.leader, avoid=avoid))
@@ -177,12 +187,15 @@ def test_integrator_jacobian_is_exact(name: str, shrink: float, max_speed: float
     assert err <= JACOBIAN_RTOL
 
 
-@pytest.mark.parametrize(("name", "layer"), [
-    ("fig3", 0.0),            # clamped v and ω (max_speed, max_turn_rate)
-    ("fig3", 0.2),
-    ("paper-fig3", 0.0),      # the paper's stiff wall, unclamped
-    ("paper-fig3", 0.2),
-])
+@pytest.mark.parametrize(
+    ("name", "layer"),
+    [
+        ("fig3", 0.0),  # clamped v and ω (max_speed, max_turn_rate)
+        ("fig3", 0.2),
+        ("paper-fig3", 0.0),  # the paper's stiff wall, unclamped
+        ("paper-fig3", 0.2),
+    ],
+)
 def test_integrator_unicycle_jacobian_is_exact(name: str, layer: float) -> None:
     s = load_scenario(SCENARIOS / f"{name}.toml")
     flow = Flow(s, sign_layer=layer)
@@ -192,7 +205,7 @@ def test_integrator_unicycle_jacobian_is_exact(name: str, layer: float) -> None:
     y = np.concatenate([q.ravel(), theta])
     flow.start_heading(y)
     p = flow.heading(y)
-    assert len(flow.pairs(q)) >= 6                       # some pairs within the repulsion
+    assert len(flow.pairs(q)) >= 6  # some pairs within the repulsion
     if layer:
         # a robot inside the layer, its heading a little off the perpendicular to f
         theta[0] = p.phi[0] + math.pi / 2 - 0.5 * layer
@@ -201,7 +214,7 @@ def test_integrator_unicycle_jacobian_is_exact(name: str, layer: float) -> None:
         assert flow.heading(y).layer[0]
     jac = flow.jacobian(0.0, y)
     h = np.full(len(y), 1e-7 * s.potential.d)
-    h[2 * s.n:] = 1e-7
+    h[2 * s.n :] = 1e-7
     fd = np.empty_like(jac)
     for c in range(len(y)):
         e = np.zeros_like(y)
@@ -215,11 +228,16 @@ def test_integrator_unicycle_jacobian_is_exact(name: str, layer: float) -> None:
 def test_integrator_holds_unicycles_that_start_at_rest() -> None:
     # two linked unicycles at law (5)'s rest distance: 1 + 2ρ(β) = 0, β = 1/(1/d² + 1/(2k))
     beta = 1.0 / (1.0 + 1.0 / (2.0 * 0.05))
-    s = parse_scenario({
-        "name": "pair", "kinematics": "unicycle", "graph": {"edges": [[0, 1]]},
-        "agents": {"positions": [[0.0, 0.0], [math.sqrt(beta), 0.0]], "headings": [0.3, -2.0]},
-        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
-        "run": {"dt": 0.05, "duration": 1.0}})
+    s = parse_scenario(
+        {
+            "name": "pair",
+            "kinematics": "unicycle",
+            "graph": {"edges": [[0, 1]]},
+            "agents": {"positions": [[0.0, 0.0], [math.sqrt(beta), 0.0]], "headings": [0.3, -2.0]},
+            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+            "run": {"dt": 0.05, "duration": 1.0},
+        }
+    )
     traj = integrate(s)
     assert traj.at_rest_from == 0.0
     assert np.array_equal(traj.q[-1], traj.q[0])
@@ -227,11 +245,13 @@ def test_integrator_holds_unicycles_that_start_at_rest() -> None:
 
 
 def test_simulate_radau_says_when_the_robots_were_held_at_rest(
-        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
     """The pair above through the CLI: report.json's at_rest_from and the line that says it."""
     beta = 1.0 / (1.0 + 1.0 / (2.0 * 0.05))
     path = tmp_path / "pair.toml"
-    path.write_text(f"""name = "pair"
+    path.write_text(
+        f"""name = "pair"
 kinematics = "unicycle"
 [graph]
 edges = [[0, 1]]
@@ -245,10 +265,23 @@ k = 0.05
 [run]
 dt = 0.05
 duration = 1.0
-""", encoding="utf-8")
+""",
+        encoding="utf-8",
+    )
     out = tmp_path / "out"
-    code = main(["simulate", str(path), "--out", str(out), "--integrator", "radau",
-                 "--sign-layer", "0.2", "--no-figure"])
+    code = main(
+        [
+            "simulate",
+            str(path),
+            "--out",
+            str(out),
+            "--integrator",
+            "radau",
+            "--sign-layer",
+            "0.2",
+            "--no-figure",
+        ]
+    )
     printed = capsys.readouterr().out
     assert code == 0, printed
     assert "at rest from t = 0 s" in printed
@@ -260,10 +293,10 @@ duration = 1.0
 def test_integrator_rests_only_without_a_goal_still_ahead() -> None:
     plan = GoalPlan([(0.0, 0.0), (1.0, 0.0)], 0.1)
     assert can_rest(None, inside=False)
-    assert can_rest(GoalPlan([], 0.1), inside=False)            # a stationary leader
-    assert not can_rest(plan, inside=True)                      # a waypoint still ahead
+    assert can_rest(GoalPlan([], 0.1), inside=False)  # a stationary leader
+    assert not can_rest(plan, inside=True)  # a waypoint still ahead
     plan.index = 1
-    assert not can_rest(plan, inside=False)                     # travelling to the last
+    assert not can_rest(plan, inside=False)  # travelling to the last
     assert can_rest(plan, inside=True)
 
 
@@ -282,12 +315,20 @@ def test_integrator_unicycles_agree_with_batch_simulator() -> None:
 
 @pytest.mark.e2e
 def test_simulate_radau_passes_paper_fig1_and_writes_the_three_files(
-        zswarm: Zswarm, tmp_path: Path) -> None:
+    zswarm: Zswarm, tmp_path: Path
+) -> None:
     out = tmp_path / "out"
-    r = zswarm.run("simulate", str(SCENARIOS / "paper-fig1.toml"), "--out", str(out),
-                   "--integrator", "radau", "--no-figure")
+    r = zswarm.run(
+        "simulate",
+        str(SCENARIOS / "paper-fig1.toml"),
+        "--out",
+        str(out),
+        "--integrator",
+        "radau",
+        "--no-figure",
+    )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "warning" not in r.stderr                  # the stiffness warning is euler's
+    assert "warning" not in r.stderr  # the stiffness warning is euler's
     assert "verdict: PASSED" in r.stdout
     for name in ("trajectory.npz", "report.json", "run.rrd"):
         assert (out / name).stat().st_size > 0, name
@@ -300,16 +341,24 @@ def test_simulate_radau_passes_paper_fig1_and_writes_the_three_files(
         assert z["q"].shape == (s.run.ticks + 1, s.n, 2)
     # the euler path is the batch simulator's, unchanged
     out_e = tmp_path / "euler"
-    r = zswarm.run("simulate", str(SCENARIOS / "fig1.toml"), "--out", str(out_e),
-                   "--integrator", "euler", "--no-figure")
+    r = zswarm.run(
+        "simulate",
+        str(SCENARIOS / "fig1.toml"),
+        "--out",
+        str(out_e),
+        "--integrator",
+        "euler",
+        "--no-figure",
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     with np.load(out_e / "trajectory.npz") as z:
         np.testing.assert_array_equal(z["q"], simulate(load_scenario(SCENARIOS / "fig1.toml")).q)
 
 
 @pytest.mark.e2e
-def test_simulate_radau_carries_paper_fig3_through_its_wall_contacts(zswarm: Zswarm,
-                                                                     tmp_path: Path) -> None:
+def test_simulate_radau_carries_paper_fig3_through_its_wall_contacts(
+    zswarm: Zswarm, tmp_path: Path
+) -> None:
     """Six unicycles at the paper's scale, the first PAPER_FIG3_HORIZON s (the contacts with
     the stiff wall start at t = 59.8 s), boundary layer c0 = 0.2: Radau passes the sliding
     contacts and every check that a partial run can be judged by holds.
@@ -319,36 +368,50 @@ def test_simulate_radau_carries_paper_fig3_through_its_wall_contacts(zswarm: Zsw
     from 167 s to 198 s between hosts (issue 20). The whole run to rest is the benchmark
     bench/paper_fig3.py (BENCHMARKS.md, "paper-fig3 to rest"), with its spread."""
     out = tmp_path / "out"
-    r = zswarm.run("simulate", str(SCENARIOS / "paper-fig3.toml"), "--out", str(out),
-                   "--integrator", "radau", "--sign-layer", "0.2", "--no-figure",
-                   "--duration", str(PAPER_FIG3_HORIZON), timeout_s=600)
-    assert r.returncode in (0, 1), r.stdout + r.stderr            # a verdict, not an error
+    r = zswarm.run(
+        "simulate",
+        str(SCENARIOS / "paper-fig3.toml"),
+        "--out",
+        str(out),
+        "--integrator",
+        "radau",
+        "--sign-layer",
+        "0.2",
+        "--no-figure",
+        "--duration",
+        str(PAPER_FIG3_HORIZON),
+        timeout_s=600,
+    )
+    assert r.returncode in (0, 1), r.stdout + r.stderr  # a verdict, not an error
     assert "verdict: " in r.stdout
     report = json.loads((out / "report.json").read_text(encoding="utf-8"))
     assert report["sign_layer"] == 0.2
     for check in ("collision_free", "lyapunov_nonincreasing", "size_bound"):
         assert report["checks"][check]["passed"], (check, report["checks"][check])
     s = load_scenario(SCENARIOS / "paper-fig3.toml")
-    wall = s.potential.d / math.sqrt(3.0)          # the potential's C1 edge, beta = d^2/3
+    wall = s.potential.d / math.sqrt(3.0)  # the potential's C1 edge, beta = d^2/3
     with np.load(out / "trajectory.npz") as z:
         q, dmin, v = z["q"], z["min_distance"], z["V"]
     assert q.shape == (round(PAPER_FIG3_HORIZON / s.run.dt) + 1, s.n, 2)
     # the run reached the wall and went on past it: contacts, then more motion
     first = int(np.argmax(dmin <= wall * (1.0 + 1e-3)))
     assert dmin[first] <= wall * (1.0 + 1e-3)
-    assert first < len(dmin) - 100                  # at least 10 s of contacts integrated
+    assert first < len(dmin) - 100  # at least 10 s of contacts integrated
     assert float(np.abs(q[-1] - q[first]).max()) > 1e-6
-    assert v[-1] < v[first] < v[0]                  # V fell, through the contacts too
+    assert v[-1] < v[first] < v[0]  # V fell, through the contacts too
 
 
-@pytest.mark.parametrize(("scenario", "args", "says"), [
-    ("fig3.toml", ["--sign-layer", "0.2"], "only with --integrator radau"),
-    ("fig1.toml", ["--integrator", "radau", "--sign-layer", "0.2"], "single integrators"),
-    ("fig3.toml", ["--integrator", "radau", "--sign-layer", "-1"], "must be in [0, 1]"),
-])
+@pytest.mark.parametrize(
+    ("scenario", "args", "says"),
+    [
+        ("fig3.toml", ["--sign-layer", "0.2"], "only with --integrator radau"),
+        ("fig1.toml", ["--integrator", "radau", "--sign-layer", "0.2"], "single integrators"),
+        ("fig3.toml", ["--integrator", "radau", "--sign-layer", "-1"], "must be in [0, 1]"),
+    ],
+)
 def test_simulate_sign_layer_misuse_fails_in_one_line(
-        capsys: pytest.CaptureFixture[str], tmp_path: Path, scenario: str, args: list[str],
-        says: str) -> None:
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, scenario: str, args: list[str], says: str
+) -> None:
     out = tmp_path / "out"
     code = main(["simulate", str(SCENARIOS / scenario), "--out", str(out), *args])
     err = capsys.readouterr().err
@@ -359,14 +422,15 @@ def test_simulate_sign_layer_misuse_fails_in_one_line(
 
 
 def test_simulate_radau_without_scipy_fails_in_one_line(
-        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
-        tmp_path: Path) -> None:
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
     for name in [m for m in sys.modules if m == "scipy" or m.startswith("scipy.")]:
         monkeypatch.delitem(sys.modules, name)
-    monkeypatch.setitem(sys.modules, "scipy", None)   # import scipy raises ImportError
+    monkeypatch.setitem(sys.modules, "scipy", None)  # import scipy raises ImportError
     out = tmp_path / "out"
-    code = main(["simulate", str(SCENARIOS / "fig1.toml"), "--out", str(out),
-                 "--integrator", "radau"])
+    code = main(
+        ["simulate", str(SCENARIOS / "fig1.toml"), "--out", str(out), "--integrator", "radau"]
+    )
     err = capsys.readouterr().err
     assert code == 2
     assert err.count("\n") == 1, err
@@ -378,15 +442,18 @@ def test_paper_scenarios_have_the_papers_numbers() -> None:
     for name in ("paper-fig1", "paper-fig2", "paper-fig3"):
         s = load_scenario(SCENARIOS / f"{name}.toml")
         assert s.potential.kind == "paper"
-        assert s.potential.d ** 2 == pytest.approx(1e-5, rel=1e-15)
+        assert s.potential.d**2 == pytest.approx(1e-5, rel=1e-15)
         assert s.potential.gain == 1.0
-        assert 4.0 * s.potential.d ** 6 / 27.0 == pytest.approx(4.0 / 27.0 * 1e-15, rel=1e-14)
+        assert 4.0 * s.potential.d**6 / 27.0 == pytest.approx(4.0 / 27.0 * 1e-15, rel=1e-14)
         # a few mm apart, none within the repulsion's reach d/√3 at the start
         assert 1e-3 < metrics.min_pair_distance(s.positions) < 1e-2
         assert metrics.min_pair_distance(s.positions) > s.potential.d / math.sqrt(3.0)
     fig2 = load_scenario(SCENARIOS / "paper-fig2.toml")
     assert fig2.leader is not None
     assert fig2.leader.epsilon == 1e-10
-    assert (load_scenario(SCENARIOS / "paper-fig1.toml").n, fig2.n,
-            load_scenario(SCENARIOS / "paper-fig3.toml").n) == (9, 9, 6)
+    assert (
+        load_scenario(SCENARIOS / "paper-fig1.toml").n,
+        fig2.n,
+        load_scenario(SCENARIOS / "paper-fig3.toml").n,
+    ) == (9, 9, 6)
     assert load_scenario(SCENARIOS / "paper-fig3.toml").kinematics == "unicycle"

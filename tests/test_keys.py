@@ -49,7 +49,7 @@ def test_keys_are_valid_canonical_key_exprs(ns: str) -> None:
         assert not key.endswith("/"), name
         assert "//" not in key, name
         assert key == key.lower(), name
-        assert str(zenoh.KeyExpr(key)) == key, name   # zenoh accepts it as is (canonical)
+        assert str(zenoh.KeyExpr(key)) == key, name  # zenoh accepts it as is (canonical)
         assert key.startswith(ns + "/"), name
 
 
@@ -104,29 +104,36 @@ def test_keys_patterns_exclude_other_topics(ns: str) -> None:
 @pytest.mark.parametrize("ns", NAMESPACES)
 @pytest.mark.parametrize("agent_id", [0, 7, 42])
 def test_keys_agent_id_of_round_trips(ns: str, agent_id: int) -> None:
-    built = [keys.pose(ns, agent_id), keys.cmd(ns, agent_id), keys.odom(ns, agent_id),
-             keys.sense(ns, agent_id),
-             *[keys.alive(ns, r, agent_id) for r in ROLES],
-             *[keys.stats(ns, r, agent_id) for r in ROLES]]
+    built = [
+        keys.pose(ns, agent_id),
+        keys.cmd(ns, agent_id),
+        keys.odom(ns, agent_id),
+        keys.sense(ns, agent_id),
+        *[keys.alive(ns, r, agent_id) for r in ROLES],
+        *[keys.stats(ns, r, agent_id) for r in ROLES],
+    ]
     for key in built:
         assert keys.agent_id_of(ns, key) == agent_id, key
 
 
-@pytest.mark.parametrize("key", [
-    "other/agent/3/pose",        # another namespace
-    "zswarmx/agent/3/pose",      # a namespace that merely starts the same
-    "zswarm",                    # the namespace alone
-    "zswarm/world/truth",        # a key without an id
-    "zswarm/leader/goal",
-    "zswarm/run/control",
-    "zswarm/agent/x/pose",       # a non-integer id
-    "zswarm/agent/-1/pose",
-    "zswarm/agent/*/pose",       # a pattern, not a key
-    "zswarm/agent",              # the id is missing
-    "zswarm/alive/agent",
-    "zswarm/stats/world",
-    "zswarm/sense",
-])
+@pytest.mark.parametrize(
+    "key",
+    [
+        "other/agent/3/pose",  # another namespace
+        "zswarmx/agent/3/pose",  # a namespace that merely starts the same
+        "zswarm",  # the namespace alone
+        "zswarm/world/truth",  # a key without an id
+        "zswarm/leader/goal",
+        "zswarm/run/control",
+        "zswarm/agent/x/pose",  # a non-integer id
+        "zswarm/agent/-1/pose",
+        "zswarm/agent/*/pose",  # a pattern, not a key
+        "zswarm/agent",  # the id is missing
+        "zswarm/alive/agent",
+        "zswarm/stats/world",
+        "zswarm/sense",
+    ],
+)
 def test_keys_agent_id_of_rejects_foreign_keys(key: str) -> None:
     with pytest.raises(ValueError, match=r"namespace|no agent id"):
         keys.agent_id_of("zswarm", key)

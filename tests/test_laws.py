@@ -24,11 +24,16 @@ SQUARE = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
 
 
 def _scenario(law: dict[str, object], **run: object) -> Scenario:
-    return parse_scenario({
-        "name": "law", "graph": {"kind": "ring"},
-        "agents": {"positions": [[-1.5, -1.0], [2.0, -0.5], [1.5, 1.8], [-0.6, 1.2]]},
-        "potential": {"kind": "log_barrier", "d": 0.5, "k": 0.01},
-        "law": law, "run": {"dt": 0.02, "duration": 20.0, **run}})
+    return parse_scenario(
+        {
+            "name": "law",
+            "graph": {"kind": "ring"},
+            "agents": {"positions": [[-1.5, -1.0], [2.0, -0.5], [1.5, 1.8], [-0.6, 1.2]]},
+            "potential": {"kind": "log_barrier", "d": 0.5, "k": 0.01},
+            "law": law,
+            "run": {"dt": 0.02, "duration": 20.0, **run},
+        }
+    )
 
 
 def test_formation_reaches_its_shape_and_consensus_the_mean() -> None:
@@ -38,19 +43,20 @@ def test_formation_reaches_its_shape_and_consensus_the_mean() -> None:
     assert np.abs((q - q[0]) - (np.array(SQUARE) - SQUARE[0])).max() <= 1e-6
     cons = simulate(_scenario({"kind": "consensus", "params": {"gain": 0.5}}))
     start = cons.q[0].mean(axis=0)
-    assert np.abs(cons.q[-1] - start).max() <= 1e-6        # the mean of the start
+    assert np.abs(cons.q[-1] - start).max() <= 1e-6  # the mean of the start
 
 
 @pytest.mark.parametrize("kind", ["formation", "consensus"])
 def test_a_built_in_laws_batch_equals_its_agents(kind: str) -> None:
-    sc = _scenario({"kind": kind, "params": {"offsets": SQUARE}} if kind == "formation"
-                   else {"kind": kind})
+    sc = _scenario(
+        {"kind": kind, "params": {"offsets": SQUARE}} if kind == "formation" else {"kind": kind}
+    )
     law = laws.load(sc.law, sc.potential, sc.n)
     q = sc.positions + 0.1
     close = ordered_pairs(q, sc.potential.d)
     batch = law_commands(sc, law, q, np.zeros(sc.n), close, 3)
 
-    class PerAgent(laws.Law):                       # the same law, without its batch form
+    class PerAgent(laws.Law):  # the same law, without its batch form
         name, uses_scan = kind, False
         command = law.command
 
@@ -58,17 +64,21 @@ def test_a_built_in_laws_batch_equals_its_agents(kind: str) -> None:
     assert np.abs(batch - alone).max() <= 1e-12
 
 
-@pytest.mark.parametrize(("law", "says"), [
-    ({"kind": "flocking"}, "law.kind: expected one of aggregation, formation, consensus"),
-    ({"kind": "formation", "params": {"offsets": [[0.0, 0.0]]}}, "law.params.offsets"),
-    ({"kind": "consensus", "params": {"gain": -1.0}}, "law.params.gain"),
-    ({"module": "no_such_file.py"}, "law.module: no file"),
-    ({"module": "no_such_pkg.mod"}, "law.module 'no_such_pkg.mod' does not import"),
-    ({"module": "json"}, "defines no command(me, params)"),
-    ({"module": "x.py", "kind": "consensus"}, "give kind or module, not both"),
-])
-def test_a_bad_law_is_refused_with_the_scenario_in_one_line(law: dict[str, object],
-                                                            says: str) -> None:
+@pytest.mark.parametrize(
+    ("law", "says"),
+    [
+        ({"kind": "flocking"}, "law.kind: expected one of aggregation, formation, consensus"),
+        ({"kind": "formation", "params": {"offsets": [[0.0, 0.0]]}}, "law.params.offsets"),
+        ({"kind": "consensus", "params": {"gain": -1.0}}, "law.params.gain"),
+        ({"module": "no_such_file.py"}, "law.module: no file"),
+        ({"module": "no_such_pkg.mod"}, "law.module 'no_such_pkg.mod' does not import"),
+        ({"module": "json"}, "defines no command(me, params)"),
+        ({"module": "x.py", "kind": "consensus"}, "give kind or module, not both"),
+    ],
+)
+def test_a_bad_law_is_refused_with_the_scenario_in_one_line(
+    law: dict[str, object], says: str
+) -> None:
     with pytest.raises(ScenarioError, match=r"^<scenario>: ") as exc:
         _scenario(law)
     assert says in str(exc.value)
@@ -86,15 +96,23 @@ def _user_law(tmp_path: Path, body: str | None = None) -> Path:
     return tmp_path / "cohesion.toml"
 
 
-@pytest.mark.parametrize(("body", "says"), [
-    ("    return (float('nan'), 0.0) if me.tick >= 5 else (0.0, 0.0)",
-     "returned [nan, 0.0], expected two finite numbers"),
-    ("    return (0.0, 0.0, 0.0)", "returned [0.0, 0.0, 0.0]"),
-    ("    if me.tick == 7:\n        raise RuntimeError('boom')\n    return (0.0, 0.0)",
-     "tick 7: raised RuntimeError: boom"),
-])
+@pytest.mark.parametrize(
+    ("body", "says"),
+    [
+        (
+            "    return (float('nan'), 0.0) if me.tick >= 5 else (0.0, 0.0)",
+            "returned [nan, 0.0], expected two finite numbers",
+        ),
+        ("    return (0.0, 0.0, 0.0)", "returned [0.0, 0.0, 0.0]"),
+        (
+            "    if me.tick == 7:\n        raise RuntimeError('boom')\n    return (0.0, 0.0)",
+            "tick 7: raised RuntimeError: boom",
+        ),
+    ],
+)
 def test_a_law_that_fails_stops_the_batch_simulator_in_one_line(
-        zswarm: Zswarm, tmp_path: Path, body: str, says: str) -> None:
+    zswarm: Zswarm, tmp_path: Path, body: str, says: str
+) -> None:
     sc = load_scenario(_user_law(tmp_path, body))
     with pytest.raises(laws.LawError, match=re.escape(says)) as exc:
         simulate(sc)
@@ -103,20 +121,30 @@ def test_a_law_that_fails_stops_the_batch_simulator_in_one_line(
 
 @pytest.mark.e2e
 def test_a_user_law_from_its_own_folder_runs_as_processes_and_equals_simulate(
-        zswarm: Zswarm, tmp_path: Path, namespace: str) -> None:
+    zswarm: Zswarm, tmp_path: Path, namespace: str
+) -> None:
     scenario = _user_law(tmp_path)
     batch, run = tmp_path / "batch", tmp_path / "run"
     s = zswarm.run("simulate", str(scenario), "--out", str(batch), cwd=tmp_path)
     assert s.returncode == 0, s.stdout + s.stderr
-    r = zswarm.run("run", str(scenario), "--mode", "lockstep", "--out", str(run),
-                   "--namespace", namespace, cwd=tmp_path)
+    r = zswarm.run(
+        "run",
+        str(scenario),
+        "--mode",
+        "lockstep",
+        "--out",
+        str(run),
+        "--namespace",
+        namespace,
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     report = read_report(run)
     assert report["checks"]["law.spread"]["passed"], report["checks"]
     # the paper's theorem checks are not this law's: dropped and named
     assert {"lyapunov_nonincreasing", "size_bound"} <= set(report["law"]["not_judged"])
     assert not set(LAW_CHECKS) & set(report["checks"]), report["checks"]
-    assert "law.spread" in r.stdout                 # the CLI prints every check
+    assert "law.spread" in r.stdout  # the CLI prints every check
     a, b = np.load(run / "trajectory.npz"), np.load(batch / "trajectory.npz")
     assert a["q"].shape == b["q"].shape
     assert np.abs(a["q"] - b["q"]).max() <= 1e-9
@@ -125,47 +153,76 @@ def test_a_user_law_from_its_own_folder_runs_as_processes_and_equals_simulate(
 
 @pytest.mark.e2e
 def test_a_law_that_raises_in_an_agent_stops_it_at_zero_and_the_run_with_status_3(
-        zswarm: Zswarm, tmp_path: Path, namespace: str) -> None:
-    scenario = _user_law(tmp_path, "    if me.id == 4 and me.tick >= 30:\n"
-                                   "        raise ValueError('no data')\n"
-                                   "    return (0.1, 0.0)")
+    zswarm: Zswarm, tmp_path: Path, namespace: str
+) -> None:
+    scenario = _user_law(
+        tmp_path,
+        "    if me.id == 4 and me.tick >= 30:\n"
+        "        raise ValueError('no data')\n"
+        "    return (0.1, 0.0)",
+    )
     run = tmp_path / "run"
-    r = zswarm.run("run", str(scenario), "--mode", "lockstep", "--out", str(run),
-                   "--namespace", namespace, cwd=tmp_path)
+    r = zswarm.run(
+        "run",
+        str(scenario),
+        "--mode",
+        "lockstep",
+        "--out",
+        str(run),
+        "--namespace",
+        namespace,
+        cwd=tmp_path,
+    )
     assert r.returncode == 3, r.stdout + r.stderr
     log = (run / "logs" / "agent-4.log").read_text()
     line = f"law {tmp_path / 'cohesion.py'}: agent 4, tick 30: raised ValueError: no data"
     assert line in log, log
     assert "commanding zero and stopping" in log
-    assert line in r.stderr                          # the launcher shows the agent's log
+    assert line in r.stderr  # the launcher shows the agent's log
 
 
-@pytest.mark.parametrize("law", [
-    {"kind": "formation", "params": {"offsets": SQUARE, "gain": 2.0}},
-    {"module": str(EXAMPLE / "cohesion.py"),
-     "params": {"gain": 0.5, "push": 0.05, "bubble": 0.5, "spread_limit": 1.5,
-                "note": "a \"quoted\" string", "flags": [True, False], "nested": {"a": 1}}},
-])
+@pytest.mark.parametrize(
+    "law",
+    [
+        {"kind": "formation", "params": {"offsets": SQUARE, "gain": 2.0}},
+        {
+            "module": str(EXAMPLE / "cohesion.py"),
+            "params": {
+                "gain": 0.5,
+                "push": 0.05,
+                "bubble": 0.5,
+                "spread_limit": 1.5,
+                "note": 'a "quoted" string',
+                "flags": [True, False],
+                "nested": {"a": 1},
+            },
+        },
+    ],
+)
 def test_an_agent_config_carries_its_law(law: dict[str, object]) -> None:
     """``zswarm scenario agent-config`` writes [law]; an agent on another machine reads the
     same law back."""
     member = _scenario(law).member(1)
     back = parse_agent_config(tomllib.loads(member.to_toml()))
     assert back.law == member.law
-    assert laws.load(back.law, back.potential, None).name == laws.load(
-        member.law, member.potential, None).name
+    assert (
+        laws.load(back.law, back.potential, None).name
+        == laws.load(member.law, member.potential, None).name
+    )
 
 
 @pytest.mark.e2e
 @pytest.mark.parametrize("name", ["formation", "consensus"])
 def test_the_built_in_laws_scenarios_pass_as_processes_and_equal_simulate(
-        zswarm: Zswarm, tmp_path: Path, namespace: str, name: str) -> None:
+    zswarm: Zswarm, tmp_path: Path, namespace: str, name: str
+) -> None:
     """Formation reaches its hexagon within 0.01 m (law.shape), consensus gathers its bodies
     within 0.6 m of their centre, the barrier keeping them apart (law.gathered)."""
     scenario = str(ROOT / "scenarios" / f"{name}.toml")
     run = tmp_path / "run"
-    r = zswarm.run("run", scenario, "--mode", "lockstep", "--out", str(run),
-                   "--namespace", namespace)
+    r = zswarm.run(
+        "run", scenario, "--mode", "lockstep", "--out", str(run), "--namespace", namespace
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     check = {"formation": "law.shape", "consensus": "law.gathered"}[name]
     assert read_report(run)["checks"][check]["passed"]
@@ -176,13 +233,20 @@ def test_the_built_in_laws_scenarios_pass_as_processes_and_equal_simulate(
 def test_a_users_unicycle_command_is_taken_and_clamped(tmp_path: Path) -> None:
     (tmp_path / "spin.py").write_text(
         "def command(me, params):\n    return (0.0, 0.0)\n\n"
-        "def unicycle_command(me, params):\n    return (5.0, -9.0)\n", encoding="utf-8")
-    sc = parse_scenario({
-        "name": "spin", "kinematics": "unicycle", "graph": {"kind": "path"},
-        "agents": {"positions": [[0.0, 0.0], [1.0, 0.0]]},
-        "potential": {"kind": "log_barrier", "d": 0.5, "k": 0.01},
-        "law": {"module": str(tmp_path / "spin.py")},
-        "run": {"dt": 0.1, "duration": 0.3, "max_speed": 0.5, "max_turn_rate": 1.0}})
+        "def unicycle_command(me, params):\n    return (5.0, -9.0)\n",
+        encoding="utf-8",
+    )
+    sc = parse_scenario(
+        {
+            "name": "spin",
+            "kinematics": "unicycle",
+            "graph": {"kind": "path"},
+            "agents": {"positions": [[0.0, 0.0], [1.0, 0.0]]},
+            "potential": {"kind": "log_barrier", "d": 0.5, "k": 0.01},
+            "law": {"module": str(tmp_path / "spin.py")},
+            "run": {"dt": 0.1, "duration": 0.3, "max_speed": 0.5, "max_turn_rate": 1.0},
+        }
+    )
     traj = simulate(sc)
     assert np.array_equal(traj.u[:-1], np.broadcast_to([0.5, -1.0], traj.u[:-1].shape))
     assert traj.saturated.all()
@@ -198,4 +262,4 @@ def test_me_is_read_only() -> None:
         with pytest.raises(ValueError, match="read-only"):
             array[0] = 9.0
     with pytest.raises(TypeError):
-        me.neighbours[5] = np.zeros(2)             # type: ignore[index]
+        me.neighbours[5] = np.zeros(2)  # type: ignore[index]

@@ -54,8 +54,11 @@ def _violations(rule: str) -> list[str]:
 
 def _forbidden(rule: str, package: str, name: str) -> bool:
     if rule == "process":
-        return package in PROCESS_PACKAGES and name != package and (
-            name in PROCESS_PACKAGES or name == "zswarm")
+        return (
+            package in PROCESS_PACKAGES
+            and name != package
+            and (name in PROCESS_PACKAGES or name == "zswarm")
+        )
     if rule == "swarm-leaf":
         return package == "swarm" and name in set(PACKAGES) - {"swarm"}
     if rule == "rerun":
@@ -65,10 +68,12 @@ def _forbidden(rule: str, package: str, name: str) -> bool:
     if rule == "agent-deps":
         return package == "agent" and name in {"rerun", "scipy"}
     if rule == "swarm-deps":
-        return package == "swarm" and name != "swarm" and not (
-            name in sys.stdlib_module_names or name in SWARM_THIRD_PARTY)
+        return (
+            package == "swarm"
+            and name != "swarm"
+            and not (name in sys.stdlib_module_names or name in SWARM_THIRD_PARTY)
+        )
     raise AssertionError(rule)
-
 
 
 def test_layering_scan_finds_the_packages() -> None:
@@ -92,23 +97,26 @@ def test_layering_scanner_sees_every_import_form() -> None:
     assert imports_of(source, "agent") == {"os", "rerun", "typing", "agent", "world", "scipy"}
 
 
-@pytest.mark.parametrize(("rule", "package", "name", "forbidden"), [
-    ("process", "agent", "world", True),
-    ("process", "world", "zswarm", True),
-    ("process", "observer", "observer", False),
-    ("process", "zswarm", "world", False),      # zswarm is the composition root
-    ("swarm-leaf", "swarm", "agent", True),
-    ("swarm-leaf", "swarm", "swarm", False),
-    ("rerun", "zswarm", "rerun", True),
-    ("rerun", "observer", "rerun", False),
-    ("matplotlib", "zswarm", "matplotlib", True),
-    ("matplotlib", "observer", "matplotlib", False),
-    ("agent-deps", "agent", "scipy", True),
-    ("swarm-deps", "swarm", "scipy", True),
-    ("swarm-deps", "swarm", "rerun", True),
-    ("swarm-deps", "swarm", "tomllib", False),
-    ("swarm-deps", "swarm", "zenoh", False),
-])
+@pytest.mark.parametrize(
+    ("rule", "package", "name", "forbidden"),
+    [
+        ("process", "agent", "world", True),
+        ("process", "world", "zswarm", True),
+        ("process", "observer", "observer", False),
+        ("process", "zswarm", "world", False),  # zswarm is the composition root
+        ("swarm-leaf", "swarm", "agent", True),
+        ("swarm-leaf", "swarm", "swarm", False),
+        ("rerun", "zswarm", "rerun", True),
+        ("rerun", "observer", "rerun", False),
+        ("matplotlib", "zswarm", "matplotlib", True),
+        ("matplotlib", "observer", "matplotlib", False),
+        ("agent-deps", "agent", "scipy", True),
+        ("swarm-deps", "swarm", "scipy", True),
+        ("swarm-deps", "swarm", "rerun", True),
+        ("swarm-deps", "swarm", "tomllib", False),
+        ("swarm-deps", "swarm", "zenoh", False),
+    ],
+)
 def test_layering_rules_classify(rule: str, package: str, name: str, forbidden: bool) -> None:
     assert _forbidden(rule, package, name) is forbidden
 
@@ -128,7 +136,7 @@ def test_layering_only_observer_imports_rerun() -> None:
 def test_layering_only_observer_imports_matplotlib() -> None:
     assert _violations("matplotlib") == []
     users = {rel for rel, (_, names) in MODULES.items() if "matplotlib" in names}
-    assert users == {"observer/figure.py"}                 # and only lazily, in its functions
+    assert users == {"observer/figure.py"}  # and only lazily, in its functions
 
 
 def test_layering_agent_imports_neither_rerun_nor_scipy() -> None:
@@ -143,9 +151,12 @@ def test_layering_only_the_ros2_modules_import_rclpy() -> None:
     """The agents, world, observer and router never load the ROS 2 extra; the bridge and the
     rehearsal robots do, and their CLI (world/ros2_cli.py) only checks that it is there."""
     assert set(MODULES) >= ROS2_MODULES
-    bad = [f"{rel} imports {name}" for rel, (_, names) in MODULES.items()
-           for name in sorted(names & ROS2_NAMES)
-           if rel not in ROS2_MODULES and not (rel == "world/ros2_cli.py" and name == "rclpy")]
+    bad = [
+        f"{rel} imports {name}"
+        for rel, (_, names) in MODULES.items()
+        for name in sorted(names & ROS2_NAMES)
+        if rel not in ROS2_MODULES and not (rel == "world/ros2_cli.py" and name == "rclpy")
+    ]
     assert bad == []
     assert "rclpy" in MODULES["world/ros2.py"][1]
 

@@ -33,7 +33,7 @@ def test_goal_plan_holds_each_waypoint_until_reached() -> None:
     np.testing.assert_array_equal(plan.goal, [1.0, 0.0])
     assert plan.advance(np.array([0.95, 0.0]))
     np.testing.assert_array_equal(plan.goal, [2.0, 0.0])
-    assert not plan.advance(np.array([2.0, 0.0]))          # the last one is held
+    assert not plan.advance(np.array([2.0, 0.0]))  # the last one is held
     plan.replace((5.0, 5.0), 0.2)
     np.testing.assert_array_equal(plan.goal, [5.0, 5.0])
     assert plan.epsilon == 0.2
@@ -52,9 +52,10 @@ def test_avoiding_leader_adds_the_repulsive_term() -> None:
     q = np.array([0.0, 0.0])
     plain = leader_command(plan, q, offsets, POT, avoid=False)
     avoiding = leader_command(plan, q, offsets, POT, avoid=True)
-    np.testing.assert_allclose(avoiding - plain, control.repulsion(offsets, POT), rtol=0,
-                               atol=1e-15)
-    assert avoiding[0] < plain[0]                           # pushed away from the body ahead
+    np.testing.assert_allclose(
+        avoiding - plain, control.repulsion(offsets, POT), rtol=0, atol=1e-15
+    )
+    assert avoiding[0] < plain[0]  # pushed away from the body ahead
 
 
 @pytest.mark.parametrize("epsilon", [0.0, -1.0])
@@ -63,18 +64,25 @@ def test_goal_with_nonpositive_epsilon_is_rejected(epsilon: float) -> None:
         check_goal(msgs.Goal(msgs.SCHEMA, 1.0, 1.0, epsilon))
 
 
-@pytest.mark.parametrize(("leader", "field"), [
-    ({"id": 0, "goal": [1.0, 1.0], "waypoints": [[1.0, 1.0]]}, "leader.waypoints"),
-    ({"id": 0, "mode": "stationary", "goal": [1.0, 1.0]}, "leader.mode"),
-    ({"id": 0, "mode": "stationary", "avoid": True}, "leader.avoid"),
-    ({"id": 0}, "leader.goal"),
-    ({"id": 5, "goal": [1.0, 1.0]}, "leader.id"),
-    ({"id": 0, "goal": [1.0, "x"]}, "leader.goal"),
-])
+@pytest.mark.parametrize(
+    ("leader", "field"),
+    [
+        ({"id": 0, "goal": [1.0, 1.0], "waypoints": [[1.0, 1.0]]}, "leader.waypoints"),
+        ({"id": 0, "mode": "stationary", "goal": [1.0, 1.0]}, "leader.mode"),
+        ({"id": 0, "mode": "stationary", "avoid": True}, "leader.avoid"),
+        ({"id": 0}, "leader.goal"),
+        ({"id": 5, "goal": [1.0, 1.0]}, "leader.id"),
+        ({"id": 0, "goal": [1.0, "x"]}, "leader.goal"),
+    ],
+)
 def test_bad_leader_tables_name_the_field(leader: dict, field: str) -> None:
-    data = {"name": "x", "graph": {"kind": "path"},
-            "agents": {"positions": [[0.0, 0.0], [1.0, 0.0]]},
-            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05}, "leader": leader}
+    data = {
+        "name": "x",
+        "graph": {"kind": "path"},
+        "agents": {"positions": [[0.0, 0.0], [1.0, 0.0]]},
+        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+        "leader": leader,
+    }
     with pytest.raises(ScenarioError, match=f": {field}:"):
         parse_scenario(data)
 
@@ -89,7 +97,7 @@ def test_fig2_leader_reaches_the_goal_and_drags_the_swarm() -> None:
     assert "lyapunov_nonincreasing" not in report["checks"]
     assert np.linalg.norm(traj.q[-1, 8] - [3.0, 2.0]) < 0.01
     centre_moved = np.linalg.norm(traj.q[-1].mean(axis=0) - traj.q[0].mean(axis=0))
-    assert centre_moved > 1.0                              # the whole swarm was dragged
+    assert centre_moved > 1.0  # the whole swarm was dragged
 
 
 def test_waypoints_are_reached_in_order() -> None:
@@ -99,7 +107,7 @@ def test_waypoints_are_reached_in_order() -> None:
     assert report["passed"], report["checks"]
     assert report["waypoints_reached"] == 2
     first = np.argmax(np.linalg.norm(traj.q[:, 8] - [2.0, -1.0], axis=1) < 0.05)
-    assert 0 < first < traj.ticks - 1                       # passed by the first on the way
+    assert 0 < first < traj.ticks - 1  # passed by the first on the way
 
 
 def test_stationary_leader_stays_put_and_followers_gather_around_it() -> None:
@@ -108,6 +116,6 @@ def test_stationary_leader_stays_put_and_followers_gather_around_it() -> None:
     report = build_report(sc, traj, "batch", wall_s=0.0)
     assert report["passed"], report["checks"]
     np.testing.assert_array_equal(traj.q[:, 8], np.broadcast_to(sc.positions[8], (traj.ticks, 2)))
-    assert report["checks"]["lyapunov_nonincreasing"]["passed"]   # followers descend V
+    assert report["checks"]["lyapunov_nonincreasing"]["passed"]  # followers descend V
     gathered = np.linalg.norm(traj.q[-1] - sc.positions[8], axis=1).max()
     assert gathered < np.linalg.norm(sc.positions - sc.positions[8], axis=1).max() / 2

@@ -20,7 +20,7 @@ Q = np.array([[0.0, 0.0], [3.0, 4.0], [10.0, 0.0]])
 
 
 def test_metrics_pair_betas_by_hand() -> None:
-    assert metrics.pair_betas(Q).tolist() == [25.0, 100.0, 65.0]   # (0,1), (0,2), (1,2)
+    assert metrics.pair_betas(Q).tolist() == [25.0, 100.0, 65.0]  # (0,1), (0,2), (1,2)
 
 
 def test_metrics_min_pair_distance_by_hand() -> None:
@@ -56,10 +56,12 @@ def _lyapunov_brute(q: np.ndarray, edges: np.ndarray, p: Potential) -> float:
     return total
 
 
-@pytest.mark.parametrize("potential", [LOG, Potential("paper", 1.0, 1.0)],
-                         ids=["log_barrier", "paper"])
-def test_metrics_lyapunov_equals_brute_force(potential: Potential,
-                                             rng: np.random.Generator) -> None:
+@pytest.mark.parametrize(
+    "potential", [LOG, Potential("paper", 1.0, 1.0)], ids=["log_barrier", "paper"]
+)
+def test_metrics_lyapunov_equals_brute_force(
+    potential: Potential, rng: np.random.Generator
+) -> None:
     repulsive = 0
     for _ in range(20):
         n = int(rng.integers(2, 15))
@@ -77,11 +79,13 @@ def test_metrics_lyapunov_by_hand() -> None:
     expected = 0.25 + 2.0 * 0.05 * (np.log(4.0) - 0.75)
     assert metrics.lyapunov(q, graph.path(2), LOG) == pytest.approx(expected, rel=1e-14)
     assert metrics.lyapunov(q, np.zeros((0, 2), np.intp), LOG) == pytest.approx(
-        expected - 0.25, rel=1e-14)
+        expected - 0.25, rel=1e-14
+    )
 
 
-@pytest.mark.parametrize(("rho_bar", "n", "expected"), [
-    (0.05, 9, 57.6), (1.0, 2, 4.0), (0.5, 3, 12.0), (2.0, 1, 0.0)])
+@pytest.mark.parametrize(
+    ("rho_bar", "n", "expected"), [(0.05, 9, 57.6), (1.0, 2, 4.0), (0.5, 3, 12.0), (2.0, 1, 0.0)]
+)
 def test_metrics_size_bound_formula(rho_bar: float, n: int, expected: float) -> None:
     assert metrics.size_bound(rho_bar, n) == pytest.approx(expected, rel=1e-15)
     assert metrics.size_bound(rho_bar, n) == pytest.approx(2 * rho_bar * n * (n - 1) ** 2)
@@ -105,17 +109,22 @@ def test_metrics_stiffness_paper_scale_exceeds_fig1() -> None:
     assert dt * fig1_stiffness < 2.0, "fig1 is stable at its own dt"
     assert paper_stiffness > 1e3 * fig1_stiffness
     assert dt * paper_stiffness > 1.0
-    assert 1e6 < paper_stiffness < 1e7      # scenarios/fig1.toml: eigenvalues of order −5.7e6 1/s
+    assert 1e6 < paper_stiffness < 1e7  # scenarios/fig1.toml: eigenvalues of order −5.7e6 1/s
 
 
 @pytest.mark.parametrize("potential", [LOG, PAPER_SCALE], ids=["log_barrier", "paper"])
-def test_metrics_series_equal_the_per_configuration_values(potential: Potential,
-                                                           rng: np.random.Generator) -> None:
+def test_metrics_series_equal_the_per_configuration_values(
+    potential: Potential, rng: np.random.Generator
+) -> None:
     edges = graph.ring(7)
     qs = rng.uniform(-1.0, 1.0, (5, 7, 2)) * potential.d * 3
-    qs[2, 3] = qs[2, 4] + potential.d * 1e-3          # one close pair: repulsion counts
-    np.testing.assert_allclose(metrics.min_pair_distance_series(qs),
-                               [metrics.min_pair_distance(q) for q in qs], rtol=1e-15)
-    np.testing.assert_allclose(metrics.lyapunov_series(qs, edges, potential),
-                               [metrics.lyapunov(q, edges, potential) for q in qs], rtol=1e-12)
+    qs[2, 3] = qs[2, 4] + potential.d * 1e-3  # one close pair: repulsion counts
+    np.testing.assert_allclose(
+        metrics.min_pair_distance_series(qs), [metrics.min_pair_distance(q) for q in qs], rtol=1e-15
+    )
+    np.testing.assert_allclose(
+        metrics.lyapunov_series(qs, edges, potential),
+        [metrics.lyapunov(q, edges, potential) for q in qs],
+        rtol=1e-12,
+    )
     assert metrics.lyapunov_series(qs, np.zeros((0, 2), np.intp), potential).shape == (5,)

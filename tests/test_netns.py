@@ -41,17 +41,18 @@ from swarm.scenario import load_scenario
 pytestmark = [
     pytest.mark.netns,
     pytest.mark.e2e,
-    pytest.mark.skipif(netns_unavailable_reason() is not None,
-                       reason=netns_unavailable_reason() or ""),
+    pytest.mark.skipif(
+        netns_unavailable_reason() is not None, reason=netns_unavailable_reason() or ""
+    ),
 ]
 
 FIG1 = str(SCENARIOS / "fig1.toml")
-HOST_OF = {i: 2 if i < 5 else 3 for i in range(9)}      # agent id -> host
+HOST_OF = {i: 2 if i < 5 else 3 for i in range(9)}  # agent id -> host
 H2 = [i for i, h in HOST_OF.items() if h == 2]
 H3 = [i for i, h in HOST_OF.items() if h == 3]
-DT = load_scenario(FIG1).run.dt                         # [s]; the world ticks every DT
+DT = load_scenario(FIG1).run.dt  # [s]; the world ticks every DT
 OUTAGE_S = 2.0
-CUT_AT_TICK = 150          # 1.5 s into the run: the swarm still moves (fig1 settles by ~4 s)
+CUT_AT_TICK = 150  # 1.5 s into the run: the swarm still moves (fig1 settles by ~4 s)
 LOST = re.compile(r"^(\S+ \S+) WARNING world .*robot (\d+) lost its token at tick (\d+)")
 
 
@@ -60,7 +61,7 @@ def netbed() -> Iterator[NetBed]:
     reap_stale()
     with NetBed(3) as bed:
         yield bed
-    assert not our_namespaces(bed.tag), our_namespaces(bed.tag)   # none of ours left
+    assert not our_namespaces(bed.tag), our_namespaces(bed.tag)  # none of ours left
 
 
 @pytest.fixture
@@ -115,20 +116,52 @@ class LanRun:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.stopped_at = float("inf")
 
-    def _start(self, name: str, host: int, *args: str, env: dict[str, str] | None = None
-               ) -> None:
+    def _start(self, name: str, host: int, *args: str, env: dict[str, str] | None = None) -> None:
         self.procs[name] = self.bed.spawn(
-            host, sys.executable, "-m", "zswarm", *args, log=self.logs / f"{name}.log",
-            timeout_s=self.duration + 40, cwd=ROOT, env={"PYTHONUNBUFFERED": "1", **(env or {})})
+            host,
+            sys.executable,
+            "-m",
+            "zswarm",
+            *args,
+            log=self.logs / f"{name}.log",
+            timeout_s=self.duration + 40,
+            cwd=ROOT,
+            env={"PYTHONUNBUFFERED": "1", **(env or {})},
+        )
 
     def start(self) -> Tap:
-        self._start("router", 1, "router", "--listen", self.endpoint,
-                    "--listen", f"unixsock-stream/{self.sock}")
-        common = ["--connect", self.endpoint, "--namespace", self.ns, "--mode", "realtime",
-                  "--duration", f"{self.duration:g}"]
+        self._start(
+            "router",
+            1,
+            "router",
+            "--listen",
+            self.endpoint,
+            "--listen",
+            f"unixsock-stream/{self.sock}",
+        )
+        common = [
+            "--connect",
+            self.endpoint,
+            "--namespace",
+            self.ns,
+            "--mode",
+            "realtime",
+            "--duration",
+            f"{self.duration:g}",
+        ]
         self._start("world", 1, "world", FIG1, *common, "--start-timeout", "40")
-        self._start("observer", 1, "observer", FIG1, *common, "--out", str(self.out / "run"),
-                    "--timeout", f"{self.duration + 35:g}", env={"CI": "1"})
+        self._start(
+            "observer",
+            1,
+            "observer",
+            FIG1,
+            *common,
+            "--out",
+            str(self.out / "run"),
+            "--timeout",
+            f"{self.duration + 35:g}",
+            env={"CI": "1"},
+        )
         for i, host in HOST_OF.items():
             self._start(f"agent-{i}", host, "agent", FIG1, "--id", str(i), *common)
         assert wait_until(self.sock.exists, timeout_s=20, poll_s=0.02), self.tails()
@@ -136,10 +169,13 @@ class LanRun:
 
     def wait_ticking(self, tap: Tap, tick: int, timeout_s: float) -> None:
         """Until the tap has seen ``tick``; fails early if a process exits meanwhile."""
+
         def ready() -> bool:
             return tap.tick() >= tick or any(p.poll() is not None for p in self.procs.values())
-        assert wait_until(ready, timeout_s=timeout_s, poll_s=0.005), \
+
+        assert wait_until(ready, timeout_s=timeout_s, poll_s=0.005), (
             f"tick {tick} not reached in {timeout_s:g} s\n{self.tails()}"
+        )
         exited = {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
         assert tap.tick() >= tick, f"exited early: {exited}\n{self.tails()}"
 
@@ -147,8 +183,7 @@ class LanRun:
         try:
             return self.procs["observer"].wait(timeout=self.duration + 30)
         except subprocess.TimeoutExpired:
-            pytest.fail(f"the observer did not finish in {self.duration + 30:g} s\n"
-                        + self.tails())
+            pytest.fail(f"the observer did not finish in {self.duration + 30:g} s\n" + self.tails())
 
     def stop_rest(self) -> dict[str, int]:
         """One SIGTERM each: the world, then the agents, then the router; their exit codes.
@@ -164,9 +199,10 @@ class LanRun:
         return (self.logs / f"{name}.log").read_text(errors="replace")
 
     def tails(self, lines: int = 8) -> str:
-        return "\n".join(f"--- {p.stem}\n" + "\n".join(p.read_text(errors="replace")
-                                                      .splitlines()[-lines:])
-                         for p in sorted(self.logs.glob("*.log")))
+        return "\n".join(
+            f"--- {p.stem}\n" + "\n".join(p.read_text(errors="replace").splitlines()[-lines:])
+            for p in sorted(self.logs.glob("*.log"))
+        )
 
     def report(self) -> dict:
         return json.loads((self.out / "run" / "report.json").read_text())
@@ -197,8 +233,7 @@ def _assert_passed(run: LanRun, code: int) -> dict:
     return report
 
 
-def _by_tick(traj: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                     np.ndarray]:
+def _by_tick(traj: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """q (K, N, 2), u (K, N, 2), alive (K, N) indexed by tick, and which ticks are missing
     (NaN, NaN, False there): the observer keeps only the ticks it received."""
     ticks = np.rint(traj["t"] / DT).astype(int)
@@ -221,8 +256,7 @@ def _longest_run(mask: np.ndarray) -> tuple[int, int]:
     return best[1], best[0]
 
 
-def test_fig1_realtime_across_three_hosts(netbed: NetBed, tmp_path: Path,
-                                          sockdir: Path) -> None:
+def test_fig1_realtime_across_three_hosts(netbed: NetBed, tmp_path: Path, sockdir: Path) -> None:
     """fig1 in realtime over the LAN: passes (collision-free, converged, every tick), nobody's
     token is ever lost, and every process stops cleanly on one SIGTERM."""
     began = time.monotonic()
@@ -240,14 +274,17 @@ def test_fig1_realtime_across_three_hosts(netbed: NetBed, tmp_path: Path,
     traj = run.trajectory()
     assert traj["alive"].all()
     arrivals = np.diff([r[0] for r in tap.rows])
-    print(f"\nLAN fig1: ticking after {ticking:.2f} s, {report['ticks']} ticks in "
-          f"{report['wall_s']:.2f} s, min distance {report['min_distance']:.3f} m, final max "
-          f"speed {report['final_max_speed']:.2e} m/s, largest truth gap at the tap "
-          f"{arrivals.max() * 1e3:.0f} ms; test {time.monotonic() - began:.1f} s")
+    print(
+        f"\nLAN fig1: ticking after {ticking:.2f} s, {report['ticks']} ticks in "
+        f"{report['wall_s']:.2f} s, min distance {report['min_distance']:.3f} m, final max "
+        f"speed {report['final_max_speed']:.2e} m/s, largest truth gap at the tap "
+        f"{arrivals.max() * 1e3:.0f} ms; test {time.monotonic() - began:.1f} s"
+    )
 
 
-def test_fig1_realtime_survives_a_2s_partition_of_host_3(netbed: NetBed, tmp_path: Path,
-                                                          sockdir: Path) -> None:
+def test_fig1_realtime_survives_a_2s_partition_of_host_3(
+    netbed: NetBed, tmp_path: Path, sockdir: Path
+) -> None:
     """Host 3 (agents 5-8) is unplugged for 2 s, 1.5 s into the run. Its robots stop (the
     world's watchdog zeroes their stale commands, then their tokens go), host 2's robots keep
     moving, and once plugged back host 3's clients reconnect, their robots move again and the
@@ -259,18 +296,18 @@ def test_fig1_realtime_survives_a_2s_partition_of_host_3(netbed: NetBed, tmp_pat
         run.wait_ticking(tap, CUT_AT_TICK, timeout_s=45)
         k_cut, cut_wall, cut_mono = tap.tick(), time.time(), time.monotonic()
         netbed.port(3, up=False)
-        time.sleep(OUTAGE_S)                   # the outage itself (not a readiness wait)
+        time.sleep(OUTAGE_S)  # the outage itself (not a readiness wait)
         netbed.port(3, up=True)
         outage = time.monotonic() - cut_mono
         heal_mono = time.monotonic()
-        k_heal = k_cut + round(outage / DT)    # the world ticks every dt of wall time
+        k_heal = k_cut + round(outage / DT)  # the world ticks every dt of wall time
         code = run.wait_observer()
     finally:
         tap.close()
     codes = run.stop_rest()
     assert (run.out / "run" / "trajectory.npz").exists(), f"observer exit {code}\n{run.tails()}"
     q, u, alive, missing = _by_tick(run.trajectory())
-    moving = np.linalg.norm(u, axis=2) > 0                     # (K, N); False where missing
+    moving = np.linalg.norm(u, axis=2) > 0  # (K, N); False where missing
     still = np.concatenate([(q[1:] == q[:-1]).all(axis=2), np.zeros((1, q.shape[1]), bool)])
 
     # measurements, printed whatever the outcome
@@ -283,13 +320,15 @@ def test_fig1_realtime_survives_a_2s_partition_of_host_3(netbed: NetBed, tmp_pat
     h3_down = np.flatnonzero(~alive[:, H3].all(axis=1) & ~missing)
     h3_ok = [all(r[2][i] for i in H3) for r in rows]
     first_gone = next((j for j, r in enumerate(rows) if r[1] > k_cut and not h3_ok[j]), None)
-    back = [] if first_gone is None else [r for j, r in enumerate(rows)
-                                          if j > first_gone and h3_ok[j]]
+    back = (
+        [] if first_gone is None else [r for j, r in enumerate(rows) if j > first_gone and h3_ok[j]]
+    )
     win = slice(k_cut, k_heal)
     h2_all_moving = moving[win][:, H2].all(axis=1)
     h2_held_start, h2_held_len = _longest_run(~moving[win][:, H2].any(axis=1))
-    h3_stop_start, h3_stop_len = _longest_run((~moving[:, H3] & still[:, H3]).all(axis=1)
-                                              [k_cut:k_heal + 300])
+    h3_stop_start, h3_stop_len = _longest_run(
+        (~moving[:, H3] & still[:, H3]).all(axis=1)[k_cut : k_heal + 300]
+    )
     during = (arrive[:-1] > cut_mono) & (arrive[:-1] < heal_mono)
     summary = (
         f"\nLAN partition: cut at tick {k_cut} for {outage:.2f} s (ticks {k_cut}..{k_heal}); "
@@ -305,7 +344,8 @@ def test_fig1_realtime_survives_a_2s_partition_of_host_3(netbed: NetBed, tmp_pat
         f"{arrive[worst] - cut_mono:+.2f} s from the cut), during the outage "
         f"{gaps[during].max() if during.any() else float('nan'):.3f} s; "
         f"{int(missing.sum())} ticks missing; exit codes {codes}; "
-        f"test {time.monotonic() - began:.1f} s")
+        f"test {time.monotonic() - began:.1f} s"
+    )
     print(summary)
     _assert_passed(run, code)
 

@@ -35,33 +35,57 @@ from swarm import codec, msgs
 from swarm.scenario import Scenario, parse_scenario
 
 N = 3
-T = 10                                             # the final tick: 0.1 s at dt 0.01
+T = 10  # the final tick: 0.1 s at dt 0.01
 
 
 def _scenario(leader: dict[str, Any] | None = None) -> Scenario:
     data: dict[str, Any] = {
-        "name": "tri", "graph": {"kind": "path"},
+        "name": "tri",
+        "graph": {"kind": "path"},
         "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4]]},
         "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
-        "run": {"dt": 0.01, "duration": 0.1}}
+        "run": {"dt": 0.01, "duration": 0.1},
+    }
     if leader is not None:
         data["leader"] = leader
     return parse_scenario(data)
 
 
 def _truth(k: int, *, x: float = 0.0) -> msgs.Truth:
-    return msgs.Truth(msgs.SCHEMA, k, k * 0.01, [x + k, 0.0, 1.0, 0.0, 2.0, 0.0], [0.0] * N,
-                      [0.0] * (2 * N), [False] * N, [True] * N, final=k == T)
+    return msgs.Truth(
+        msgs.SCHEMA,
+        k,
+        k * 0.01,
+        [x + k, 0.0, 1.0, 0.0, 2.0, 0.0],
+        [0.0] * N,
+        [0.0] * (2 * N),
+        [False] * N,
+        [True] * N,
+        final=k == T,
+    )
 
 
-def _arrive(k: int, at: float, *, live: bool = True, x: float = 0.0, replay: bool = False,
-            wall: float = 1000.0) -> TruthArrived:
+def _arrive(
+    k: int,
+    at: float,
+    *,
+    live: bool = True,
+    x: float = 0.0,
+    replay: bool = False,
+    wall: float = 1000.0,
+) -> TruthArrived:
     msg = _truth(k, x=x)
     return TruthArrived(msg, codec.encode(msg), live, at, wall, replay)
 
 
-def _feed(obs: Observer, ticks: range | list[int], at: float = 0.0, *, step: float = 0.001,
-          live: bool = True) -> list[Output]:
+def _feed(
+    obs: Observer,
+    ticks: range | list[int],
+    at: float = 0.0,
+    *,
+    step: float = 0.001,
+    live: bool = True,
+) -> list[Output]:
     out: list[Output] = []
     for i, k in enumerate(ticks):
         out += obs.handle(_arrive(k, at + i * step, live=live))
@@ -97,7 +121,7 @@ def test_truth_in_order_completes_the_run_at_the_final_tick() -> None:
     assert outs[-1].rows[-1].tick == T
     assert obs.missing() == []
     assert obs.recovered == obs.superseded == 0
-    assert obs.handle(Timer(10.0)) == []           # nothing missing, final: nothing to ask
+    assert obs.handle(Timer(10.0)) == []  # nothing missing, final: nothing to ask
     assert obs.handle(LastCall(10.0)) == []
     end = _finish(obs)
     assert end.final
@@ -108,19 +132,20 @@ def test_truth_in_order_completes_the_run_at_the_final_tick() -> None:
 
 def test_ticks_go_to_rerun_in_batches_every_log_every_and_the_final_one() -> None:
     obs = Observer(_scenario(), log_every=3, now=0.0)
-    outs = _feed(obs, range(8), step=LOG_BATCH_S / 10)   # 0.07 s: no batch yet
+    outs = _feed(obs, range(8), step=LOG_BATCH_S / 10)  # 0.07 s: no batch yet
     assert _of(outs, LogTicks) == []
-    outs = obs.handle(_arrive(8, LOG_BATCH_S))   # a batch is due
+    outs = obs.handle(_arrive(8, LOG_BATCH_S))  # a batch is due
     assert _logged(outs) == [0, 3, 6]
     assert obs.handle(_arrive(9, LOG_BATCH_S + 0.01)) == [
-        Record(Kind.TRUTH, codec.encode(_truth(9)))]   # held, not yet sent
+        Record(Kind.TRUTH, codec.encode(_truth(9)))
+    ]  # held, not yet sent
     assert _logged(obs.handle(Quiet(LOG_BATCH_S + 0.02))) == [9]
-    assert obs.handle(Quiet(LOG_BATCH_S + 0.03)) == []   # nothing held
+    assert obs.handle(Quiet(LOG_BATCH_S + 0.03)) == []  # nothing held
     assert _logged(obs.handle(_arrive(T, LOG_BATCH_S + 0.04))) == [T]  # final: not a multiple
 
 
 def test_the_default_log_every_keeps_rerun_at_50_hz() -> None:
-    assert Observer(_scenario(), now=0.0).log_every == 2            # dt 0.01
+    assert Observer(_scenario(), now=0.0).log_every == 2  # dt 0.01
     assert Observer(_scenario(), log_every=5, now=0.0).log_every == 5
 
 
@@ -145,16 +170,16 @@ def test_a_gap_is_asked_from_history_retried_and_filled_by_the_reply() -> None:
     _feed(obs, [0, 1, 2, 5, 6], at=10.0)
     assert obs.missing() == [(3, 4)]
     assert obs.handle(Timer(10.01)) == [AskHistory(((3, 4),))]
-    assert obs.handle(Timer(10.01 + HISTORY_RETRY_S / 2)) == []   # asked just now
+    assert obs.handle(Timer(10.01 + HISTORY_RETRY_S / 2)) == []  # asked just now
     _feed(obs, [7], at=10.9)
-    assert obs.handle(Timer(10.01 + HISTORY_RETRY_S)) == [AskHistory(((3, 4),))]   # again
+    assert obs.handle(Timer(10.01 + HISTORY_RETRY_S)) == [AskHistory(((3, 4),))]  # again
     outs = obs.handle(_arrive(3, 11.1, live=False)) + obs.handle(_arrive(4, 11.1, live=False))
     assert [o.kind for o in _of(outs, Record)] == [Kind.TRUTH_HISTORY] * 2
     assert obs.recovered == 2
     assert obs.missing() == []
     _feed(obs, [8], at=11.9)
-    assert obs.handle(Timer(12.05)) == []          # nothing missing, the stream not quiet
-    assert obs.handle(Timer(11.9 + HISTORY_RETRY_S)) == [AskHistory(((9, -1),))]   # quiet
+    assert obs.handle(Timer(12.05)) == []  # nothing missing, the stream not quiet
+    assert obs.handle(Timer(11.9 + HISTORY_RETRY_S)) == [AskHistory(((9, -1),))]  # quiet
 
 
 def test_several_gaps_are_asked_in_one_go() -> None:
@@ -168,8 +193,8 @@ def test_a_quiet_stream_before_the_final_tick_asks_for_every_tick_after_the_last
     _feed(obs, range(4), at=5.0, step=0.0)
     assert obs.handle(Timer(5.0 + HISTORY_RETRY_S * 0.9)) == []
     assert obs.handle(Timer(5.0 + HISTORY_RETRY_S)) == [AskHistory(((4, -1),))]
-    assert obs.handle(Timer(5.0 + HISTORY_RETRY_S * 1.5)) == []    # not again at once
-    _feed(obs, [7], at=7.0)                        # a gap too: both asked
+    assert obs.handle(Timer(5.0 + HISTORY_RETRY_S * 1.5)) == []  # not again at once
+    _feed(obs, [7], at=7.0)  # a gap too: both asked
     assert obs.handle(Timer(8.0)) == [AskHistory(((4, 6), (8, -1)))]
 
 
@@ -181,11 +206,11 @@ def test_an_observer_that_never_heard_the_stream_asks_from_tick_0() -> None:
 
 def test_the_final_tick_with_gaps_gets_a_last_call_at_once_and_is_not_complete() -> None:
     obs = Observer(_scenario(), now=0.0)
-    assert obs.handle(LastCall(0.0)) == []         # no final tick: nothing to complete
+    assert obs.handle(LastCall(0.0)) == []  # no final tick: nothing to complete
     _feed(obs, [0, 1, 2, 6, 7, 8, 9, T])
     assert obs.handle(Timer(0.01)) == [AskHistory(((3, 5),))]
-    assert obs.handle(Timer(0.02)) == []           # the retry rule
-    assert obs.handle(LastCall(0.02)) == [AskHistory(((3, 5),))]    # forced
+    assert obs.handle(Timer(0.02)) == []  # the retry rule
+    assert obs.handle(LastCall(0.02)) == [AskHistory(((3, 5),))]  # forced
     _feed(obs, [3, 4], live=False)
     end = _finish(obs)
     assert end.final
@@ -209,7 +234,7 @@ def test_a_history_truth_of_a_tick_held_is_ignored() -> None:
     assert obs.handle(_arrive(2, 0.1, live=False, x=9.0)) == []
     assert obs.recovered == 0
     assert obs.rows[2].q[0] == 2.0
-    assert obs.handle(_arrive(2, 0.1, live=False)) == []     # the same again
+    assert obs.handle(_arrive(2, 0.1, live=False)) == []  # the same again
     assert len(obs.rows) == 4
 
 
@@ -217,12 +242,12 @@ def test_a_history_truth_of_a_tick_held_is_ignored() -> None:
 def test_a_live_truth_going_back_supersedes_the_later_rows() -> None:
     obs = Observer(_scenario(), log_every=1, now=0.0)
     _feed(obs, range(7))
-    outs = obs.handle(_arrive(4, 0.1, x=5.0))      # the world restarted from tick 4's state
-    assert outs[0] == Note("went_back", 4, 3)      # 4, 5, 6 superseded
+    outs = obs.handle(_arrive(4, 0.1, x=5.0))  # the world restarted from tick 4's state
+    assert outs[0] == Note("went_back", 4, 3)  # 4, 5, 6 superseded
     assert Record(Kind.TRUTH, codec.encode(_truth(4, x=5.0))) in outs
     assert obs.superseded == 3
     assert sorted(obs.rows) == [0, 1, 2, 3, 4]
-    assert obs.rows[4].q[0] == 9.0                 # the new one
+    assert obs.rows[4].q[0] == 9.0  # the new one
     assert obs.missing() == []
     assert obs.handle(Timer(0.1)) == []
     _feed(obs, range(5, T + 1), at=0.2, live=True)
@@ -245,7 +270,7 @@ def test_going_back_below_a_gap_drops_the_rows_above_it_and_the_gap_with_them() 
     _feed(obs, [0, 1, 5, 6])
     assert obs.missing() == [(2, 4)]
     outs = obs.handle(_arrive(1, 0.1))
-    assert outs[0] == Note("went_back", 1, 3)      # 1, 5, 6 (held), not 2-4 (missing)
+    assert outs[0] == Note("went_back", 1, 3)  # 1, 5, 6 (held), not 2-4 (missing)
     assert obs.missing() == []
     assert sorted(obs.rows) == [0, 1]
 
@@ -254,7 +279,7 @@ def test_a_history_truth_after_the_live_stream_is_not_going_back() -> None:
     obs = Observer(_scenario(), now=0.0)
     _feed(obs, [0, 5])
     assert _of(obs.handle(_arrive(3, 0.1, live=False)), Note) == []
-    outs = obs.handle(_arrive(6, 0.2))             # live, after the last live: no going back
+    outs = obs.handle(_arrive(6, 0.2))  # live, after the last live: no going back
     assert _of(outs, Note) == []
     assert obs.superseded == 0
 
@@ -288,21 +313,21 @@ def test_a_replay_rebuilds_the_state_without_journaling_it_again() -> None:
     outs: list[Output] = []
     for k in range(6):
         outs += obs.handle(_arrive(k, 1.0 + k, replay=True, wall=100.0 + k))
-    outs += obs.handle(_arrive(3, 7.0, replay=True, wall=107.0))    # the world went back
-    outs += obs.handle(_arrive(8, 8.0, live=False, replay=True))    # recovered from history
+    outs += obs.handle(_arrive(3, 7.0, replay=True, wall=107.0))  # the world went back
+    outs += obs.handle(_arrive(8, 8.0, live=False, replay=True))  # recovered from history
     outs += obs.handle(StatsArrived("world/0", {"decode": 1}, b"s", replay=True))
     outs += obs.handle(GoalArrived(msgs.Goal(msgs.SCHEMA, 1.0, 2.0, 0.1), b"g", replay=True))
     outs += obs.handle(ResumeMark())
-    assert outs == [LogGoal(1.0, 2.0, 0.1)]        # no Record, no LogTicks, no Note
+    assert outs == [LogGoal(1.0, 2.0, 0.1)]  # no Record, no LogTicks, no Note
     assert obs.superseded == 3
     assert obs.recovered == 1
     assert obs.resumes == 1
     assert obs.remote == {"world/0": {"decode": 1}}
     assert obs.goals == [(1.0, 2.0, 0.1)]
-    assert obs.first_wall == 100.0                 # the journal's time of the first truth
+    assert obs.first_wall == 100.0  # the journal's time of the first truth
     outs = obs.handle(ReplayDone(9.0))
-    assert _logged(outs) == [0, 2, 8]              # every held tick, by log_every, in one go
-    assert outs[-1] == Note("resumed", 8, 5)       # ticks 0-3 and 8
+    assert _logged(outs) == [0, 2, 8]  # every held tick, by log_every, in one go
+    assert outs[-1] == Note("resumed", 8, 5)  # ticks 0-3 and 8
     assert obs.resumes == 2
     assert obs.missing() == [(4, 7)]
     # the stream goes on: what comes now is journaled, and tick 3 was the last live one
@@ -325,4 +350,4 @@ def test_a_replay_of_a_finished_run_is_complete() -> None:
 def test_an_event_of_no_known_type_raises() -> None:
     """handle is exhaustive: an event it does not know is a bug, never taken as a Stop."""
     with pytest.raises(AssertionError):
-        Observer(_scenario(), now=0.0).handle(object())   # type: ignore[arg-type]
+        Observer(_scenario(), now=0.0).handle(object())  # type: ignore[arg-type]

@@ -57,8 +57,10 @@ converged_speed = 0.02
 @contextlib.contextmanager
 def cpu_hogs(n: int) -> Iterator[None]:
     """n busy loops beside the run, killed on the way out."""
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"],
-                             start_new_session=True) for _ in range(n)]
+    hogs = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+        for _ in range(n)
+    ]
     try:
         yield
     finally:
@@ -69,14 +71,15 @@ def cpu_hogs(n: int) -> Iterator[None]:
 
 
 def test_an_overloaded_realtime_run_holds_robots_and_stays_collision_free(
-        zswarm: Zswarm, tmp_path: Path) -> None:
+    zswarm: Zswarm, tmp_path: Path
+) -> None:
     scenario = tmp_path / "crowd.toml"
     scenario.write_text(CROWD)
     sc = load_scenario(scenario)
     out = tmp_path / "run"
     with cpu_hogs(HOGS):
         r = zswarm.run("run", str(scenario), "--out", str(out), timeout_s=240)
-    assert r.returncode in (0, 1), r.stdout + r.stderr       # a verdict, not a crash
+    assert r.returncode in (0, 1), r.stdout + r.stderr  # a verdict, not a crash
     report = read_report(out)
     print(report["overload"], "min distance", report["min_distance"])
 
@@ -89,7 +92,7 @@ def test_an_overloaded_realtime_run_holds_robots_and_stays_collision_free(
     assert load["overloaded"]
     assert load["held_share"] > 0.01
     assert "OVERLOADED: robots held for a late command on" in r.stdout
-    assert "expect an overloaded run" in r.stderr                  # said up front, too
+    assert "expect an overloaded run" in r.stderr  # said up front, too
     world_log = (out / "logs" / "world.log").read_text()
     assert "world: overloaded: robots held for a late command" in world_log
 
@@ -103,18 +106,19 @@ def test_an_overloaded_realtime_run_holds_robots_and_stays_collision_free(
 
 
 def test_the_capacity_warning_comes_past_what_the_cores_hold(
-        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
     text = (SCENARIOS / "fig1.toml").read_text().replace('mode = "lockstep"', 'mode = "realtime"')
     (tmp_path / "fig1.toml").write_text(text.replace("dt = 0.01 ", "dt = 0.005 "))
-    fig1 = load_scenario(tmp_path / "fig1.toml")            # 9 agents at 200 Hz: 1.44 cores
+    fig1 = load_scenario(tmp_path / "fig1.toml")  # 9 agents at 200 Hz: 1.44 cores
     assert fig1.run.mode == "realtime"
     assert fig1.run.dt == 0.005
     assert warn_capacity(fig1, cores=2) == pytest.approx(1.44)
     assert capsys.readouterr().err == ""
-    assert warn_capacity(fig1, cores=1) == pytest.approx(1.44)   # past 0.8 of one core
+    assert warn_capacity(fig1, cores=1) == pytest.approx(1.44)  # past 0.8 of one core
     err = capsys.readouterr().err
     assert "9 agents at 200 Hz need about 1.4 cores" in err
     assert "which hold about 5 at this rate" in err
     (tmp_path / "lockstep.toml").write_text(CROWD.replace('"realtime"', '"lockstep"'))
-    warn_capacity(load_scenario(tmp_path / "lockstep.toml"), cores=1)    # lockstep: waits
+    warn_capacity(load_scenario(tmp_path / "lockstep.toml"), cores=1)  # lockstep: waits
     assert capsys.readouterr().err == ""

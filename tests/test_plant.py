@@ -24,16 +24,20 @@ from world.plant import FloatArray, Observation, SimPlant
 
 pytestmark = pytest.mark.integration
 
-STALE_FROM, STALE_TO = 10, 25      # observations during which robot 1's pose is stale
+STALE_FROM, STALE_TO = 10, 25  # observations during which robot 1's pose is stale
 
 
 def _scenario(namespace: str) -> Scenario:
-    return parse_scenario({
-        "name": "tri", "namespace": namespace, "graph": {"kind": "path"},
-        "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4]]},
-        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
-        "run": {"mode": "realtime", "dt": 0.01, "duration": 0.5, "max_speed": 5.0},
-    })
+    return parse_scenario(
+        {
+            "name": "tri",
+            "namespace": namespace,
+            "graph": {"kind": "path"},
+            "agents": {"positions": [[0.0, 0.0], [0.8, 0.1], [1.5, -0.4]]},
+            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+            "run": {"mode": "realtime", "dt": 0.01, "duration": 0.5, "max_speed": 5.0},
+        }
+    )
 
 
 class ScriptedPlant:
@@ -47,8 +51,8 @@ class ScriptedPlant:
         self.q, self.theta = sc.positions.copy(), sc.headings.copy()
         self.never = list(never)
         self.observed = 0
-        self.applied: list[tuple[int, FloatArray]] = []   # (observations so far, u)
-        self.stops: list[int] = []                         # observations so far at each stop
+        self.applied: list[tuple[int, FloatArray]] = []  # (observations so far, u)
+        self.stops: list[int] = []  # observations so far at each stop
         self.closed = False
 
     def observe(self) -> Observation:
@@ -100,31 +104,32 @@ def _open(router: str, opened: list[zenoh.Session]) -> zenoh.Session:
 
 
 def test_lockstep_over_a_plant_that_cannot_step_is_refused(
-        router: str, client: list[zenoh.Session], namespace: str) -> None:
+    router: str, client: list[zenoh.Session], namespace: str
+) -> None:
     sc = _scenario(namespace)
     with pytest.raises(UsageError, match="realtime only"):
         WorldNode(sc, _open(router, client), "lockstep", plant=ScriptedPlant(sc))
-    assert SimPlant.steps                          # the simulator steps: lockstep is its own
+    assert SimPlant.steps  # the simulator steps: lockstep is its own
 
 
 def test_the_barrier_names_robots_without_a_pose(
-        router: str, client: list[zenoh.Session], namespace: str) -> None:
+    router: str, client: list[zenoh.Session], namespace: str
+) -> None:
     sc = _scenario(namespace)
     plant = ScriptedPlant(sc, never=(2,))
-    world = WorldNode(sc, _open(router, client), "realtime", expect_observer=False,
-                      plant=plant)
+    world = WorldNode(sc, _open(router, client), "realtime", expect_observer=False, plant=plant)
     try:
         with pytest.raises(BarrierTimeout, match=r"robots without a pose \[2\]"):
             world.wait_ready(timeout_s=0.5)
     finally:
         world.close()
     assert plant.closed
-    assert plant.stops                             # close commands zero first
+    assert plant.stops  # close commands zero first
 
 
 def test_a_stale_pose_holds_the_robot_flags_it_in_truth_and_logs_both_edges(
-        router: str, client: list[zenoh.Session], namespace: str,
-        caplog: pytest.LogCaptureFixture) -> None:
+    router: str, client: list[zenoh.Session], namespace: str, caplog: pytest.LogCaptureFixture
+) -> None:
     sc = _scenario(namespace)
     plant = ScriptedPlant(sc)
     truths: list[msgs.Truth] = []
@@ -134,13 +139,15 @@ def test_a_stale_pose_holds_the_robot_flags_it_in_truth_and_logs_both_edges(
 
     sub = _open(router, client).declare_subscriber(keys.truth(namespace), on_truth)
     agents = [AgentNode(sc.member(i), _open(router, client), "realtime") for i in range(sc.n)]
-    world = WorldNode(sc, _open(router, client), "realtime", scan_in_odom=True,
-                      expect_observer=False, plant=plant)
+    world = WorldNode(
+        sc, _open(router, client), "realtime", scan_in_odom=True, expect_observer=False, plant=plant
+    )
     caplog.set_level(logging.WARNING, logger="world.node")
     code: list[int] = []
     threads = [threading.Thread(target=a.run, daemon=True) for a in agents]
-    threads.append(threading.Thread(target=lambda: code.append(world.run(start_timeout_s=30)),
-                                    daemon=True))
+    threads.append(
+        threading.Thread(target=lambda: code.append(world.run(start_timeout_s=30)), daemon=True)
+    )
     for t in threads:
         t.start()
     try:
@@ -166,7 +173,7 @@ def test_a_stale_pose_holds_the_robot_flags_it_in_truth_and_logs_both_edges(
     assert all(not t.stale or t.stale == [False, True, False] for t in rows)
     for t in rows:
         if t.tick in flagged:
-            assert t.u[2:4] == [0.0, 0.0], t           # commanded zero while held
+            assert t.u[2:4] == [0.0, 0.0], t  # commanded zero while held
     # the plant got those zeros, and real commands otherwise (tick k is applied once k + 2
     # observations were made)
     by_obs = {obs: u for obs, u in plant.applied}
@@ -184,18 +191,24 @@ def test_a_stale_pose_holds_the_robot_flags_it_in_truth_and_logs_both_edges(
 
 
 def test_the_lag_bound_is_ticks_over_the_simulator_and_at_least_time_over_robots(
-        router: str, client: list[zenoh.Session], namespace: str) -> None:
+    router: str, client: list[zenoh.Session], namespace: str
+) -> None:
     """--max-lag's default: MAX_LAG_TICKS over the simulator; over a plant that cannot step,
     at least BRIDGE_MIN_LAG_S of ticks (the bridge's own round trip: BENCHMARKS.md, "Bridge
     to ROS 2"); a value given wins over both."""
     from world.node import BRIDGE_MIN_LAG_S, MAX_LAG_TICKS
+
     sc = _scenario(namespace)
     session = _open(router, client)
     want_robots = max(MAX_LAG_TICKS, round(BRIDGE_MIN_LAG_S / sc.run.dt))
-    for plant, given, want in ((None, None, MAX_LAG_TICKS), (ScriptedPlant(sc), None, want_robots),
-                               (ScriptedPlant(sc), 3, 3)):
-        world = WorldNode(sc, session, "realtime", expect_observer=False, plant=plant,
-                          max_lag_ticks=given)
+    for plant, given, want in (
+        (None, None, MAX_LAG_TICKS),
+        (ScriptedPlant(sc), None, want_robots),
+        (ScriptedPlant(sc), 3, 3),
+    ):
+        world = WorldNode(
+            sc, session, "realtime", expect_observer=False, plant=plant, max_lag_ticks=given
+        )
         try:
             assert world._max_lag == want, (plant, given)
         finally:

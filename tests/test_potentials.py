@@ -94,8 +94,9 @@ def test_potential_rho_nonpositive_inside(p: Potential, frac: float) -> None:
     assert p.value(np.array([frac * _cutoff(p)]))[0] >= 0.0
 
 
-@pytest.mark.parametrize(("d", "h"), [(1.0, 1.0), (float(np.sqrt(1e-5)), 1.0), (0.5, 3.0),
-                                      (2.0, 0.25)])
+@pytest.mark.parametrize(
+    ("d", "h"), [(1.0, 1.0), (float(np.sqrt(1e-5)), 1.0), (0.5, 3.0), (2.0, 0.25)]
+)
 def test_paper_a_formula(d: float, h: float) -> None:
     assert paper_a(d, h) == pytest.approx(4.0 * h * d**6 / 27.0, rel=1e-15)
     # a is what makes the unclipped a / (β (d² − β)²) − h vanish at d²/3

@@ -32,8 +32,11 @@ def test_a_swarm_held_still_from_the_start_has_not_converged() -> None:
     sc = load_scenario(FIG1)
     ran = simulate(sc)
     held = dataclasses.replace(
-        ran, q=np.broadcast_to(ran.q[0], ran.q.shape).copy(), u=np.zeros_like(ran.u),
-        alive=np.zeros_like(ran.alive))
+        ran,
+        q=np.broadcast_to(ran.q[0], ran.q.shape).copy(),
+        u=np.zeros_like(ran.u),
+        alive=np.zeros_like(ran.alive),
+    )
     report = build_report(sc, held, "lockstep", wall_s=0.0)
     assert speed_series(held).max() == 0.0
     assert report["checks"]["lyapunov_nonincreasing"]["passed"]
@@ -48,7 +51,7 @@ def test_a_robot_held_for_a_stale_pose_at_the_end_is_not_judged_converged_the_ot
     sc = load_scenario(FIG1)
     ran = simulate(sc)
     moved = ran.q.copy()
-    moved[-1, 3] += (0.3, 0.0)                 # robot 3 away from its equilibrium place
+    moved[-1, 3] += (0.3, 0.0)  # robot 3 away from its equilibrium place
     resid = metrics.equilibrium_residual(moved[-1], sc.edges, sc.potential)
     others = [j for j in range(sc.n) if j != 3]
     assert resid[3] > resid[others].max()
@@ -57,8 +60,9 @@ def test_a_robot_held_for_a_stale_pose_at_the_end_is_not_judged_converged_the_ot
     assert report["checks"]["converged"]["value"] == resid.max()
     stale = np.zeros_like(ran.alive)
     stale[-1, 3] = True
-    report = build_report(sc, dataclasses.replace(ran, q=moved, stale=stale), "realtime",
-                          wall_s=0.0)
+    report = build_report(
+        sc, dataclasses.replace(ran, q=moved, stale=stale), "realtime", wall_s=0.0
+    )
     assert report["held_at_end"] == [3]
     assert report["checks"]["converged"]["value"] == resid[others].max()
 

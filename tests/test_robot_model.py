@@ -26,10 +26,15 @@ from zswarm.cli import main
 
 
 def _pair(**tables: object) -> Scenario:
-    return parse_scenario({
-        "name": "pair", "graph": {"edges": [[0, 1]]},
-        "agents": {"positions": [[0.0, 0.0], [1.0, 0.0]]},
-        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05}, **tables})
+    return parse_scenario(
+        {
+            "name": "pair",
+            "graph": {"edges": [[0, 1]]},
+            "agents": {"positions": [[0.0, 0.0], [1.0, 0.0]]},
+            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+            **tables,
+        }
+    )
 
 
 def _motion(base: Base, t_end: float) -> list[tuple[float, list[float]]]:
@@ -47,31 +52,37 @@ def test_default_model_is_the_papers_ideal_points() -> None:
 
 
 def test_robot_model_keys_are_read_and_checked() -> None:
-    s = _pair(robots={"radius": 0.15, "max_accel": 2.0, "control_rate": 30.0,
-                      "latency": 0.04},
-              arena={"box": [[-3.0, -3.0], [3.0, 3.0]]},
-              safety={"filter": "barrier", "margin": 0.05})
+    s = _pair(
+        robots={"radius": 0.15, "max_accel": 2.0, "control_rate": 30.0, "latency": 0.04},
+        arena={"box": [[-3.0, -3.0], [3.0, 3.0]]},
+        safety={"filter": "barrier", "margin": 0.05},
+    )
     assert s.robots == RobotModel(0.15, 2.0, 0.0, 30.0, 0.04)
     assert not s.robots.ideal
     assert s.robots.loop_delay(0.01) == pytest.approx(1 / 30 + 0.04 + 0.01)
-    assert (s.arena.low, s.arena.high) == ((-3.0, -3.0), (3.0, 3.0))   # type: ignore[union-attr]
+    assert (s.arena.low, s.arena.high) == ((-3.0, -3.0), (3.0, 3.0))  # type: ignore[union-attr]
     assert (s.safety.filter, s.safety.margin) == ("barrier", 0.05)
     assert s.contact_distance == pytest.approx(0.3)
 
 
-@pytest.mark.parametrize(("tables", "says"), [
-    ({"robots": {"radius": -0.1}}, "robots.radius: must be >= 0"),
-    ({"robots": {"mass": 3.0}}, "robots.mass: unknown key"),
-    ({"robots": {"max_turn_accel": 1.0}}, "robots.max_turn_accel: only for kinematics"),
-    ({"robots": {"radius": 0.6}}, "collide at the start"),
-    ({"arena": {"box": [[1.0, 0.0], [0.0, 1.0]]}}, "arena.box: must be [[x0, y0], [x1, y1]]"),
-    ({"arena": {"box": 2.0}}, "arena.box: must be [[x0, y0], [x1, y1]], got float"),
-    ({"arena": {"box": [[-1.0, -1.0], [0.5, 1.0]]}}, "agent 1 at (1, 0) starts outside"),
-    ({"arena": {"box": [[-1.0, -1.0], [1.1, 1.0]]}, "robots": {"radius": 0.2}},
-     "its body of radius 0.2 m"),
-    ({"safety": {"filter": "cbf"}}, "safety.filter: must be one of 'off', 'barrier'"),
-    ({"safety": {"margin": -1.0}}, "safety.margin: must be >= 0"),
-])
+@pytest.mark.parametrize(
+    ("tables", "says"),
+    [
+        ({"robots": {"radius": -0.1}}, "robots.radius: must be >= 0"),
+        ({"robots": {"mass": 3.0}}, "robots.mass: unknown key"),
+        ({"robots": {"max_turn_accel": 1.0}}, "robots.max_turn_accel: only for kinematics"),
+        ({"robots": {"radius": 0.6}}, "collide at the start"),
+        ({"arena": {"box": [[1.0, 0.0], [0.0, 1.0]]}}, "arena.box: must be [[x0, y0], [x1, y1]]"),
+        ({"arena": {"box": 2.0}}, "arena.box: must be [[x0, y0], [x1, y1]], got float"),
+        ({"arena": {"box": [[-1.0, -1.0], [0.5, 1.0]]}}, "agent 1 at (1, 0) starts outside"),
+        (
+            {"arena": {"box": [[-1.0, -1.0], [1.1, 1.0]]}, "robots": {"radius": 0.2}},
+            "its body of radius 0.2 m",
+        ),
+        ({"safety": {"filter": "cbf"}}, "safety.filter: must be one of 'off', 'barrier'"),
+        ({"safety": {"margin": -1.0}}, "safety.margin: must be >= 0"),
+    ],
+)
 def test_bad_robot_model_is_refused_in_one_line(tables: dict[str, object], says: str) -> None:
     with pytest.raises(ScenarioError) as err:
         _pair(**tables)
@@ -89,16 +100,16 @@ def test_a_command_acts_after_the_latency() -> None:
 def test_a_command_acts_at_the_controllers_next_step() -> None:
     base = Base(RobotModel(control_rate=20.0), 1, width=2, linear=(0, 1))
     assert _motion(base, 0.01) == [(0.01, [0.0, 0.0])]
-    base.command(0.01, np.array([[0.0, 2.0]]))                  # between steps 0 and 1
+    base.command(0.01, np.array([[0.0, 2.0]]))  # between steps 0 and 1
     assert _motion(base, 0.1) == [(0.04, [0.0, 0.0]), (0.05, [0.0, 2.0])]
 
 
 def test_acceleration_is_limited_per_step_along_the_change() -> None:
     base = Base(RobotModel(control_rate=10.0, max_accel=2.0), 1, width=2, linear=(0, 1))
-    base.command(0.0, np.array([[0.6, 0.8]]))                   # |u| = 1: 0.2 per step
+    base.command(0.0, np.array([[0.6, 0.8]]))  # |u| = 1: 0.2 per step
     speeds = [math.hypot(*v) for _, v in _motion(base, 0.6)]
     assert speeds == pytest.approx([0.2, 0.4, 0.6, 0.8, 1.0, 1.0])
-    assert base.vel[0] == pytest.approx([0.6, 0.8])             # along the command
+    assert base.vel[0] == pytest.approx([0.6, 0.8])  # along the command
 
 
 def test_a_continuous_ramp_steps_at_the_continuous_period() -> None:
@@ -111,22 +122,32 @@ def test_a_continuous_ramp_steps_at_the_continuous_period() -> None:
 
 
 def test_unicycle_turn_rate_has_its_own_limit() -> None:
-    base = Base(RobotModel(control_rate=10.0, max_accel=1.0, max_turn_accel=5.0), 1, width=2,
-                linear=(0,), angular=1)
+    base = Base(
+        RobotModel(control_rate=10.0, max_accel=1.0, max_turn_accel=5.0),
+        1,
+        width=2,
+        linear=(0,),
+        angular=1,
+    )
     base.command(0.0, np.array([[1.0, -2.0]]))
     first = _motion(base, 0.1)
     assert first == [(0.1, pytest.approx([0.1, -0.5]))]
 
 
 @settings(max_examples=60, deadline=None)
-@given(rate=st.sampled_from([0.0, 20.0, 30.0, 100.0]),
-       accel=st.sampled_from([0.0, 0.5, 3.0]),
-       latency=st.sampled_from([0.0, 0.013, 0.04]),
-       cmds=st.lists(st.tuples(st.floats(0.0, 0.2), st.floats(-2.0, 2.0),
-                               st.floats(-2.0, 2.0)), min_size=1, max_size=12))
+@given(
+    rate=st.sampled_from([0.0, 20.0, 30.0, 100.0]),
+    accel=st.sampled_from([0.0, 0.5, 3.0]),
+    latency=st.sampled_from([0.0, 0.013, 0.04]),
+    cmds=st.lists(
+        st.tuples(st.floats(0.0, 0.2), st.floats(-2.0, 2.0), st.floats(-2.0, 2.0)),
+        min_size=1,
+        max_size=12,
+    ),
+)
 def test_bases_never_exceed_their_limits_or_lose_time(
-        rate: float, accel: float, latency: float,
-        cmds: list[tuple[float, float, float]]) -> None:
+    rate: float, accel: float, latency: float, cmds: list[tuple[float, float, float]]
+) -> None:
     """Over any commands: the stretches add up to the time asked for, the velocity changes
     by at most max_accel per controller period, and never leaves the hull of the commands
     (no faster than the fastest command)."""
@@ -170,7 +191,7 @@ def test_simulator_runs_the_model_and_equals_its_bases() -> None:
         for h, v in ref.segments((k + 1) * 0.01):
             q = q + v * h
     np.testing.assert_allclose(plant.observe().q, q, rtol=0, atol=1e-15)
-    assert float(np.abs(q - s.positions).max()) > 0.0           # it moved, late and slowly
+    assert float(np.abs(q - s.positions).max()) > 0.0  # it moved, late and slowly
 
 
 def test_fig1_behind_slow_bases_moves_later_but_rests_alike() -> None:
@@ -178,16 +199,18 @@ def test_fig1_behind_slow_bases_moves_later_but_rests_alike() -> None:
     slow = fig1.replace(robots=RobotModel(control_rate=30.0, latency=0.04, max_accel=3.0))
     ideal, late = simulate(fig1), simulate(slow)
     assert not np.array_equal(late.q, ideal.q)
-    assert np.array_equal(late.q[1], fig1.positions)             # nothing moved by tick 1
-    def shape(q: np.ndarray) -> np.ndarray:              # every pair's distance
+    assert np.array_equal(late.q[1], fig1.positions)  # nothing moved by tick 1
+
+    def shape(q: np.ndarray) -> np.ndarray:  # every pair's distance
         return np.linalg.norm(q[:, None] - q[None], axis=2)
+
     np.testing.assert_allclose(shape(late.q[-1]), shape(ideal.q[-1]), atol=1e-3)
 
 
 # ---- checks with bodies and walls -------------------------------------------------------------
 def test_collision_free_judges_bodies_and_in_arena_the_walls() -> None:
     fig1 = load_scenario(SCENARIOS / "fig1.toml")
-    traj = simulate(fig1)                       # rests with its closest pair 0.39 m apart
+    traj = simulate(fig1)  # rests with its closest pair 0.39 m apart
     as_points = build_report(fig1, traj, "batch", wall_s=0.0)
     assert as_points["checks"]["collision_free"]["passed"]
     assert "in_arena" not in as_points["checks"]
@@ -199,9 +222,9 @@ def test_collision_free_judges_bodies_and_in_arena_the_walls() -> None:
     walled = parse_scenario({**_fig1_table(), "arena": {"box": [[-2.5, -2.5], [2.5, 2.5]]}})
     inside = build_report(walled, traj, "batch", wall_s=0.0)["checks"]["in_arena"]
     assert inside["passed"]
-    assert inside["value"] == pytest.approx(0.4)     # agents 5 and 6 start 2.1 m out, at most
+    assert inside["value"] == pytest.approx(0.4)  # agents 5 and 6 start 2.1 m out, at most
     walled = walled.replace(robots=RobotModel(radius=0.15))
-    drifted = dataclasses.replace(traj, q=traj.q + np.array([0.6, 0.0]))   # agent 3: x 2.6
+    drifted = dataclasses.replace(traj, q=traj.q + np.array([0.6, 0.0]))  # agent 3: x 2.6
     outside = build_report(walled, drifted, "batch", wall_s=0.0)["checks"]["in_arena"]
     assert not outside["passed"]
     assert outside["value"] == pytest.approx(2.5 - 2.6 - 0.15)
@@ -209,6 +232,7 @@ def test_collision_free_judges_bodies_and_in_arena_the_walls() -> None:
 
 def _fig1_table() -> dict[str, object]:
     import tomllib
+
     return tomllib.loads((SCENARIOS / "fig1.toml").read_text(encoding="utf-8"))
 
 
@@ -222,26 +246,38 @@ def test_fig1_as_shipped_is_too_fast_for_30_hz_bases_with_40_ms() -> None:
     assert p is not None
     assert not p.stable
     assert p.product >= STABLE
-    assert 0.5 < p.safe_speed < p.peak_speed                    # a slower cap would do
+    assert 0.5 < p.safe_speed < p.peak_speed  # a slower cap would do
 
 
 def test_fig1_at_half_a_metre_per_second_and_50_hz_is_not() -> None:
     t = _fig1_table()
-    slow = parse_scenario({**t, "robots": BASES_30HZ,
-                           "run": {**t["run"], "max_speed": 0.5, "dt": 0.02,  # type: ignore[dict-item]
-                                   "duration": 30.0}})
+    slow = parse_scenario(
+        {
+            **t,
+            "robots": BASES_30HZ,
+            "run": {
+                **t["run"],
+                "max_speed": 0.5,
+                "dt": 0.02,  # type: ignore[dict-item]
+                "duration": 30.0,
+            },
+        }
+    )
     p = predict(slow)
     assert p is not None
     assert p.stable
-    assert predict(load_scenario(SCENARIOS / "fig1.toml")) is None   # the ideal model
+    assert predict(load_scenario(SCENARIOS / "fig1.toml")) is None  # the ideal model
 
 
-def test_scenario_check_warns_in_one_line(capsys: pytest.CaptureFixture[str],
-                                          tmp_path: Path) -> None:
+def test_scenario_check_warns_in_one_line(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
     text = (SCENARIOS / "fig1.toml").read_text(encoding="utf-8")
     path = tmp_path / "fig1-bases.toml"
-    path.write_text(text + "\n[robots]\ncontrol_rate = 30.0\nlatency = 0.04\n"
-                    "max_accel = 3.0\n", encoding="utf-8")
+    path.write_text(
+        text + "\n[robots]\ncontrol_rate = 30.0\nlatency = 0.04\nmax_accel = 3.0\n",
+        encoding="utf-8",
+    )
     assert main(["scenario", "check", str(path)]) == 0
     out, err = capsys.readouterr()
     assert "robots: points, controller 30 Hz, latency 0.04 s" in out
@@ -254,9 +290,9 @@ def test_scenario_check_warns_in_one_line(capsys: pytest.CaptureFixture[str],
 def test_link_stats_measure_periods_and_ages_where_the_clocks_agree() -> None:
     link = LinkStats(2)
     for k in range(50):
-        t = 10.0 + k / 30.0                            # robot 0: 30 Hz, stamped 20 ms before
+        t = 10.0 + k / 30.0  # robot 0: 30 Hz, stamped 20 ms before
         link.pose(0, t, 1000.0 + t, 1000.0 + t - 0.02)
-        link.pose(1, t + 0.005, 5.0 + t, 1000.0 + t)   # robot 1: stamps on another clock
+        link.pose(1, t + 0.005, 5.0 + t, 1000.0 + t)  # robot 1: stamps on another clock
     assert link.ready()
     s = link.summary()
     assert s["pose_period_p50"] == pytest.approx(1 / 30)
@@ -285,7 +321,7 @@ def _followed(delay: float, pose_hz: float, cmd_hz: float, seed: int) -> LinkSta
     pos = np.zeros(2)
     last = 0.0
     for t in seen:
-        for k in range(sent.size):               # the pieces between last and t
+        for k in range(sent.size):  # the pieces between last and t
             a, b = max(last, edges[k]), min(t, edges[k + 1])
             if b > a:
                 pos = pos + vel[k] * (b - a)
@@ -295,10 +331,15 @@ def _followed(delay: float, pose_hz: float, cmd_hz: float, seed: int) -> LinkSta
 
 
 @settings(max_examples=25, deadline=None)
-@given(delay=st.floats(0.0, 0.3), pose_hz=st.floats(20.0, 100.0),
-       cmd_hz=st.floats(10.0, 50.0), seed=st.integers(0, 2**16))
-def test_link_stats_find_the_command_to_motion_lag(delay: float, pose_hz: float,
-                                                    cmd_hz: float, seed: int) -> None:
+@given(
+    delay=st.floats(0.0, 0.3),
+    pose_hz=st.floats(20.0, 100.0),
+    cmd_hz=st.floats(10.0, 50.0),
+    seed=st.integers(0, 2**16),
+)
+def test_link_stats_find_the_command_to_motion_lag(
+    delay: float, pose_hz: float, cmd_hz: float, seed: int
+) -> None:
     """Whatever the rates, the fit finds a pure delay to within half a pose period (the
     poses' differences average the motion over one) and the fit's step."""
     lag = _followed(delay, pose_hz, cmd_hz, seed).motion_lag(0)
@@ -317,5 +358,5 @@ def test_link_report_has_no_lag_where_the_commands_did_not_change() -> None:
     assert report["cmd_to_motion_s"] == {"p50": None, "p99": None, "worst": None}
     assert report["cmd_to_motion_robots"] == 0
     assert report["pose_period_s"]["p50"] == pytest.approx(1 / 30)
-    assert report["pose_age_s"]["p50"] is None        # no stamps
+    assert report["pose_age_s"]["p50"] is None  # no stamps
     assert report["robots"] == 2

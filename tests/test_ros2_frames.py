@@ -27,7 +27,8 @@ def test_yaw_of_a_yaw_quaternion_is_the_yaw_whatever_its_norm(yaw: float, norm: 
 
 @given(coords, coords, angles, coords, coords, angles)
 def test_compose_maps_odometry_from_the_start_pose_into_the_world(
-        x0: float, y0: float, t0: float, x: float, y: float, yaw: float) -> None:
+    x0: float, y0: float, t0: float, x: float, y: float, yaw: float
+) -> None:
     """A robot that drove (x, y) in its odom frame from start (x0, y0, θ0): the world sees it
     at p0 + R(θ0) (x, y), heading θ0 + yaw; the origin is the start itself."""
     xw, yw, tw = compose((x0, y0, t0), x, y, yaw)
@@ -43,7 +44,8 @@ def test_compose_maps_odometry_from_the_start_pose_into_the_world(
 
 @given(coords, coords, angles)
 def test_a_world_velocity_in_the_body_frame_points_the_same_way_in_the_world(
-        vx: float, vy: float, theta: float) -> None:
+    vx: float, vy: float, theta: float
+) -> None:
     """Single integrator: (vx, vy) world frame rotated by −θ; the robot rotates it back."""
     bx, by, wz = twist_of((vx, vy), theta, unicycle=False, max_speed=0.0, max_turn_rate=0.0)
     assert wz == 0.0
@@ -62,11 +64,17 @@ def test_wrap_keeps_the_angle_and_lands_in_minus_pi_to_pi(a: float) -> None:
 
 def test_commands_are_clamped_as_the_world_clamps_them() -> None:
     bx, by, _ = twist_of((3.0, 4.0), 0.0, unicycle=False, max_speed=1.0, max_turn_rate=0.0)
-    assert np.allclose((bx, by), (0.6, 0.8))               # scaled: the direction is kept
-    assert twist_of((-2.0, 5.0), 1.0, unicycle=True, max_speed=0.5,
-                    max_turn_rate=2.0) == (-0.5, 0.0, 2.0)
-    assert twist_of((0.3, -0.7), 1.0, unicycle=True, max_speed=0.0,
-                    max_turn_rate=0.0) == (0.3, 0.0, -0.7)  # v forward, ω, no strafing
+    assert np.allclose((bx, by), (0.6, 0.8))  # scaled: the direction is kept
+    assert twist_of((-2.0, 5.0), 1.0, unicycle=True, max_speed=0.5, max_turn_rate=2.0) == (
+        -0.5,
+        0.0,
+        2.0,
+    )
+    assert twist_of((0.3, -0.7), 1.0, unicycle=True, max_speed=0.0, max_turn_rate=0.0) == (
+        0.3,
+        0.0,
+        -0.7,
+    )  # v forward, ω, no strafing
 
 
 def test_topic_templates_take_the_robot_id() -> None:

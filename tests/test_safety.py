@@ -26,7 +26,7 @@ from world.plant import SimPlant
 from world.sensing import SpatialGrid
 from world.sim import simulate
 
-ROUNDING = 1e-9            # [m] the clearance the check forgives (float rounding)
+ROUNDING = 1e-9  # [m] the clearance the check forgives (float rounding)
 
 
 def test_project_is_the_closest_feasible_point() -> None:
@@ -55,8 +55,9 @@ def test_project_leaves_a_safe_command_alone() -> None:
     assert project(0.3, -0.2, [(1.0, 0.0, 0.5), (0.0, 1.0, 0.0)], 1.0) == (0.3, -0.2)
 
 
-def _crowd(rng: np.random.Generator, n: int, radius: float, margin: float,
-           half: float) -> np.ndarray | None:
+def _crowd(
+    rng: np.random.Generator, n: int, radius: float, margin: float, half: float
+) -> np.ndarray | None:
     """n centres in [-half, half]², every clearance at least the margin (walls included)."""
     keep = radius + margin
     placed: list[np.ndarray] = []
@@ -70,19 +71,41 @@ def _crowd(rng: np.random.Generator, n: int, radius: float, margin: float,
 
 
 @settings(max_examples=80, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 7),
-       radius=st.sampled_from([0.0, 0.1, 0.15, 0.25]), margin=st.sampled_from([0.02, 0.05, 0.1]),
-       rate=st.sampled_from([0.0, 20.0, 30.0, 100.0]), latency=st.sampled_from([0.0, 0.02, 0.04]),
-       accel=st.sampled_from([0.0, 1.0, 3.0]), dt=st.sampled_from([0.01, 0.02, 0.05]),
-       lag=st.sampled_from([0, 1]), speed=st.sampled_from([0.5, 1.0, 3.0]),
-       true_share=st.sampled_from([0.0, 0.5, 1.0]), rush=st.booleans(),
-       unicycle=st.booleans(), turn=st.sampled_from([0.0, 1.0, 4.0, 10.0]),
-       turn_accel=st.sampled_from([0.0, 5.0]))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(2, 7),
+    radius=st.sampled_from([0.0, 0.1, 0.15, 0.25]),
+    margin=st.sampled_from([0.02, 0.05, 0.1]),
+    rate=st.sampled_from([0.0, 20.0, 30.0, 100.0]),
+    latency=st.sampled_from([0.0, 0.02, 0.04]),
+    accel=st.sampled_from([0.0, 1.0, 3.0]),
+    dt=st.sampled_from([0.01, 0.02, 0.05]),
+    lag=st.sampled_from([0, 1]),
+    speed=st.sampled_from([0.5, 1.0, 3.0]),
+    true_share=st.sampled_from([0.0, 0.5, 1.0]),
+    rush=st.booleans(),
+    unicycle=st.booleans(),
+    turn=st.sampled_from([0.0, 1.0, 4.0, 10.0]),
+    turn_accel=st.sampled_from([0.0, 5.0]),
+)
 @pytest.mark.heavy
 def test_no_two_bodies_ever_come_within_the_margin(
-        seed: int, n: int, radius: float, margin: float, rate: float, latency: float,
-        accel: float, dt: float, lag: int, speed: float, true_share: float,
-        rush: bool, unicycle: bool, turn: float, turn_accel: float) -> None:
+    seed: int,
+    n: int,
+    radius: float,
+    margin: float,
+    rate: float,
+    latency: float,
+    accel: float,
+    dt: float,
+    lag: int,
+    speed: float,
+    true_share: float,
+    rush: bool,
+    unicycle: bool,
+    turn: float,
+    turn_accel: float,
+) -> None:
     """The guarantee (README "Robots, not points"): a robot model whose loop delay bounds
     the real one (the bases' latency is ``true_share`` of the stated one; poses ``lag``
     ticks old, which the stated latency covers), every robot's desired command at full speed
@@ -95,37 +118,55 @@ def test_no_two_bodies_ever_come_within_the_margin(
     d, half = 1.0, 1.2
     q0 = _crowd(rng, n, radius, margin, half)
     if q0 is None:
-        return                                          # no room for this crowd
+        return  # no room for this crowd
     turn_accel = turn_accel if unicycle else 0.0
-    stated = RobotModel(radius=radius, max_accel=accel, control_rate=rate,
-                        latency=latency + lag * dt, max_turn_accel=turn_accel)
-    real = RobotModel(radius=radius, max_accel=accel, control_rate=rate,
-                      latency=latency * true_share, max_turn_accel=turn_accel)
+    stated = RobotModel(
+        radius=radius,
+        max_accel=accel,
+        control_rate=rate,
+        latency=latency + lag * dt,
+        max_turn_accel=turn_accel,
+    )
+    real = RobotModel(
+        radius=radius,
+        max_accel=accel,
+        control_rate=rate,
+        latency=latency * true_share,
+        max_turn_accel=turn_accel,
+    )
     arena = Arena((-half, -half), (half, half))
-    barrier = Barrier.of(stated, Safety("barrier", margin), arena, d, dt, speed,
-                         unicycle=unicycle, max_turn_rate=turn)
+    barrier = Barrier.of(
+        stated,
+        Safety("barrier", margin),
+        arena,
+        d,
+        dt,
+        speed,
+        unicycle=unicycle,
+        max_turn_rate=turn,
+    )
     assert barrier is not None
     theta0 = rng.uniform(-math.pi, math.pi, n)
-    plant = SimPlant(q0, theta0, unicycle=unicycle, max_speed=0.0, max_turn_rate=turn,
-                     model=real)
+    plant = SimPlant(q0, theta0, unicycle=unicycle, max_speed=0.0, max_turn_rate=turn, model=real)
     seen = [(q0.copy(), theta0.copy())] * (lag + 1)
     worst, wall = math.inf, math.inf
     for _ in range(round(3.0 / dt)):
-        q, theta = seen[0]                              # what the agents see: lag ticks old
+        q, theta = seen[0]  # what the agents see: lag ticks old
         grid = SpatialGrid(q, d)
         u = np.zeros((n, 2))
         centre = q.mean(axis=0)
         for i in range(n):
             aim = centre - q[i] if rush else rng.normal(size=2)
             aim = aim / max(float(np.hypot(*aim)), 1e-12) * speed
-            if unicycle:                                # (v, ω): ahead or back, turning
+            if unicycle:  # (v, ω): ahead or back, turning
                 ahead = math.cos(theta[i]) * aim[0] + math.sin(theta[i]) * aim[1]
                 v = speed * (1.0 if (ahead >= 0.0 if rush else rng.random() < 0.5) else -1.0)
                 aim = np.array([v, rng.uniform(-1.0, 1.0) * (turn or 10.0)])
-            u[i], _ = barrier.command(float(q[i, 0]), float(q[i, 1]), grid.offsets(i), aim,
-                                      float(theta[i]))
+            u[i], _ = barrier.command(
+                float(q[i, 0]), float(q[i, 1]), grid.offsets(i), aim, float(theta[i])
+            )
         plant.apply(u)
-        for _ in range(4):                              # the bodies between two ticks too
+        for _ in range(4):  # the bodies between two ticks too
             plant.advance(dt / 4)
             now = plant.observe().q
             gaps = np.linalg.norm(now[:, None] - now[None], axis=2) + np.eye(n) * 1e9
@@ -146,7 +187,7 @@ def test_fig1_with_fat_bodies_rests_at_the_margin_with_the_filter() -> None:
     gaps = np.linalg.norm(traj.q[:, :, None] - traj.q[:, None], axis=3)
     gaps += np.eye(fig1.n) * 1e9
     assert float(gaps.min()) >= 0.55 - ROUNDING
-    assert float(np.linalg.norm(traj.u[-1], axis=1).max()) < 1e-6      # at rest
+    assert float(np.linalg.norm(traj.u[-1], axis=1).max()) < 1e-6  # at rest
     assert traj.filtered.any()
     off = simulate(fig1.replace(robots=RobotModel(radius=0.25)))
     assert float(np.linalg.norm(off.q[-1, 0] - off.q[-1, 1:], axis=1).min()) < 0.5
@@ -155,8 +196,9 @@ def test_fig1_with_fat_bodies_rests_at_the_margin_with_the_filter() -> None:
 def test_filter_off_leaves_the_law_untouched() -> None:
     fig1 = load_scenario(SCENARIOS / "fig1.toml")
     assert Barrier.of(fig1.robots, fig1.safety, None, 1.0, 0.01, 5.0) is None
-    np.testing.assert_array_equal(simulate(fig1.replace(safety=Safety("off", 0.2))).q,
-                                  simulate(fig1).q)
+    np.testing.assert_array_equal(
+        simulate(fig1.replace(safety=Safety("off", 0.2))).q, simulate(fig1).q
+    )
 
 
 def test_speed_cap_comes_from_the_delay_the_range_and_the_brakes() -> None:
@@ -164,42 +206,60 @@ def test_speed_cap_comes_from_the_delay_the_range_and_the_brakes() -> None:
     b = Barrier.of(model, Safety("barrier", 0.05), None, 1.0, 0.01, 5.0)
     assert b is not None
     tau = 1 / 30 + 0.04 + 0.01
-    assert b.delay == pytest.approx(tau + 2 * b.cap / 3.0)       # the brakes' lag counts
+    assert b.delay == pytest.approx(tau + 2 * b.cap / 3.0)  # the brakes' lag counts
     assert b.kappa == pytest.approx(1 / (8 * b.delay))
-    assert b.cap == pytest.approx(b.kappa * 0.65, rel=1e-5)      # v̄ = κ (d − 2r − margin)
-    assert b.cap == pytest.approx(0.292, abs=1e-3)                # README's worked number
-    stiff = Barrier.of(RobotModel(radius=0.15, control_rate=30.0, latency=0.04),
-                       Safety("barrier", 0.05), None, 1.0, 0.01, 5.0)
+    assert b.cap == pytest.approx(b.kappa * 0.65, rel=1e-5)  # v̄ = κ (d − 2r − margin)
+    assert b.cap == pytest.approx(0.292, abs=1e-3)  # README's worked number
+    stiff = Barrier.of(
+        RobotModel(radius=0.15, control_rate=30.0, latency=0.04),
+        Safety("barrier", 0.05),
+        None,
+        1.0,
+        0.01,
+        5.0,
+    )
     assert stiff is not None
-    assert stiff.kappa == pytest.approx(1 / (8 * tau))            # no limit: no lag
+    assert stiff.kappa == pytest.approx(1 / (8 * tau))  # no limit: no lag
     assert stiff.cap == pytest.approx(stiff.kappa * 0.65, rel=1e-5)
     slow = Barrier.of(model, Safety("barrier", 0.05), None, 1.0, 0.01, 0.2)
     assert slow is not None
-    assert slow.cap == 0.2                                        # max_speed below it
-    assert slow.kappa > b.kappa                                   # less to brake from
+    assert slow.cap == 0.2  # max_speed below it
+    assert slow.kappa > b.kappa  # less to brake from
 
 
 def test_the_barrier_is_refused_where_it_cannot_hold() -> None:
     fig1 = tomllib.loads((SCENARIOS / "fig1.toml").read_text(encoding="utf-8"))
     with pytest.raises(ScenarioError, match=r"2 \* robots.radius \+ margin is 1.05 m"):
-        parse_scenario({**fig1, "robots": {"radius": 0.45}, "safety": {"filter": "barrier",
-                                                                       "margin": 0.15}})
+        parse_scenario(
+            {**fig1, "robots": {"radius": 0.45}, "safety": {"filter": "barrier", "margin": 0.15}}
+        )
 
 
 # ---- the world's guard ------------------------------------------------------------------------
-def _guarded_run(q0: np.ndarray, model: RobotModel, margin: float, dt: float, steps: int,
-                 aim: Callable[[int, np.ndarray], np.ndarray],
-                 arena: Arena | None = None) -> tuple[float, float, np.ndarray]:
+def _guarded_run(
+    q0: np.ndarray,
+    model: RobotModel,
+    margin: float,
+    dt: float,
+    steps: int,
+    aim: Callable[[int, np.ndarray], np.ndarray],
+    arena: Arena | None = None,
+) -> tuple[float, float, np.ndarray]:
     """Wrong agents (``aim``: tick, positions -> commands), the guard in between, SimPlant
     behind it: (smallest clearance between bodies, smallest to a wall, guarded (K, N))."""
     n = len(q0)
-    sc = parse_scenario({
-        "name": "g", "graph": {"edges": [[0, 1]]}, "agents": {"positions": q0.tolist()},
-        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
-        "run": {"dt": dt, "duration": steps * dt},
-        "robots": {f.name: getattr(model, f.name) for f in dataclasses.fields(RobotModel)},
-        "safety": {"margin": margin, "guard": True},
-        **({"arena": {"box": [list(arena.low), list(arena.high)]}} if arena else {})})
+    sc = parse_scenario(
+        {
+            "name": "g",
+            "graph": {"edges": [[0, 1]]},
+            "agents": {"positions": q0.tolist()},
+            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+            "run": {"dt": dt, "duration": steps * dt},
+            "robots": {f.name: getattr(model, f.name) for f in dataclasses.fields(RobotModel)},
+            "safety": {"margin": margin, "guard": True},
+            **({"arena": {"box": [list(arena.low), list(arena.high)]}} if arena else {}),
+        }
+    )
     guard = Guard.of(sc)
     assert guard is not None
     plant = SimPlant.of(sc)
@@ -221,14 +281,19 @@ def _guarded_run(q0: np.ndarray, model: RobotModel, margin: float, dt: float, st
 
 
 @settings(max_examples=60, deadline=None)
-@given(speed=st.sampled_from([0.3, 1.0, 2.0]), accel=st.sampled_from([0.0, 1.0, 3.0]),
-       rate=st.sampled_from([0.0, 30.0]), latency=st.sampled_from([0.0, 0.04]),
-       dt=st.sampled_from([0.01, 0.05]), radius=st.sampled_from([0.0, 0.15]),
-       gap=st.floats(0.2, 2.0))
+@given(
+    speed=st.sampled_from([0.3, 1.0, 2.0]),
+    accel=st.sampled_from([0.0, 1.0, 3.0]),
+    rate=st.sampled_from([0.0, 30.0]),
+    latency=st.sampled_from([0.0, 0.04]),
+    dt=st.sampled_from([0.01, 0.05]),
+    radius=st.sampled_from([0.0, 0.15]),
+    gap=st.floats(0.2, 2.0),
+)
 @pytest.mark.heavy
 def test_the_guard_stops_two_robots_driven_into_each_other(
-        speed: float, accel: float, rate: float, latency: float, dt: float, radius: float,
-        gap: float) -> None:
+    speed: float, accel: float, rate: float, latency: float, dt: float, radius: float, gap: float
+) -> None:
     """Agents that are wrong (full speed straight at each other, no filter): the guard holds
     them in time, so no clearance falls below half the margin."""
     margin = 0.1
@@ -253,8 +318,8 @@ def test_the_guard_stops_a_robot_at_a_wall_and_releases_it_when_it_turns_back() 
 
     _, wall, flags = _guarded_run(q0, model, 0.1, 0.01, 250, east_then_west, arena)
     assert wall >= 0.05 - ROUNDING, wall
-    assert flags[100:150, 0].any()                  # held at the wall
-    assert not flags[-1, 0]                         # released once it went back
+    assert flags[100:150, 0].any()  # held at the wall
+    assert not flags[-1, 0]  # released once it went back
 
 
 @pytest.mark.heavy
@@ -266,4 +331,5 @@ def test_the_guard_leaves_a_safe_swarm_alone() -> None:
     traj = simulate(s)
     assert not traj.guarded.any()
     np.testing.assert_array_equal(
-        traj.q, simulate(s.replace(safety=Safety("barrier", 0.05, guard=False))).q)
+        traj.q, simulate(s.replace(safety=Safety("barrier", 0.05, guard=False))).q
+    )

@@ -21,7 +21,7 @@ from swarm import metrics
 
 N = 10_000
 TICKS = 20
-RSS_LIMIT_MB = 1024          # [MB] several times a linear footprint, far below a quadratic one
+RSS_LIMIT_MB = 1024  # [MB] several times a linear footprint, far below a quadratic one
 SCENARIO = f"""
 name = "scale"
 kinematics = "single_integrator"
@@ -50,9 +50,9 @@ def brute_min_and_max(q: np.ndarray, block: int = 500) -> tuple[float, float]:
     """(min, max) of ‖q_i − q_j‖² over every pair i ≠ j, in blocks of rows."""
     lo, hi = np.inf, 0.0
     for a in range(0, len(q), block):
-        diff = q[a:a + block, None, :] - q[None, :, :]
+        diff = q[a : a + block, None, :] - q[None, :, :]
         d2 = np.einsum("ijk,ijk->ij", diff, diff)
-        d2[np.arange(len(d2)), np.arange(a, a + len(d2))] = np.inf      # i = j
+        d2[np.arange(len(d2)), np.arange(a, a + len(d2))] = np.inf  # i = j
         lo = min(lo, float(d2.min()))
         d2[np.isinf(d2)] = 0.0
         hi = max(hi, float(d2.max()))
@@ -62,8 +62,9 @@ def brute_min_and_max(q: np.ndarray, block: int = 500) -> tuple[float, float]:
 def run_measured(argv: list[str], log: Path, timeout_s: float) -> tuple[int, float]:
     """Run argv to its end (bounded); (exit status, its own peak RSS [MB]) from wait4."""
     with log.open("w") as f:
-        proc = subprocess.Popen(argv, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
-                                env={**os.environ, "CI": "1"})
+        proc = subprocess.Popen(
+            argv, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "CI": "1"}
+        )
     reaped: list[tuple[int, int, resource.struct_rusage]] = []
     waiter = threading.Thread(target=lambda: reaped.append(os.wait4(proc.pid, 0)), daemon=True)
     waiter.start()
@@ -73,18 +74,20 @@ def run_measured(argv: list[str], log: Path, timeout_s: float) -> tuple[int, flo
         waiter.join(10)
         raise AssertionError(f"{argv} still running after {timeout_s} s:\n{log.read_text()}")
     _, status, usage = reaped[0]
-    proc.returncode = os.waitstatus_to_exitcode(status)           # reaped: tell Popen
+    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped: tell Popen
     return proc.returncode, usage.ru_maxrss / 1024
 
 
 @pytest.mark.e2e
-def test_ten_thousand_agents_simulate_with_exact_metrics_in_linear_memory(
-        tmp_path: Path) -> None:
+def test_ten_thousand_agents_simulate_with_exact_metrics_in_linear_memory(tmp_path: Path) -> None:
     scenario, out = tmp_path / "scale.toml", tmp_path / "out"
     scenario.write_text(SCENARIO)
     log = tmp_path / "simulate.log"
-    code, peak_mb = run_measured([sys.executable, "-m", "zswarm", "simulate", str(scenario),
-                                  "--out", str(out)], log, timeout_s=300)
+    code, peak_mb = run_measured(
+        [sys.executable, "-m", "zswarm", "simulate", str(scenario), "--out", str(out)],
+        log,
+        timeout_s=300,
+    )
     print(f"{N} agents, {TICKS} ticks: peak RSS {peak_mb:.0f} MB; {log.read_text()}")
     # exit 1: the verdict says FAILED (20 ticks do not converge a random crowd), not a crash
     assert code == 1, log.read_text()
@@ -107,7 +110,8 @@ def test_ten_thousand_agents_simulate_with_exact_metrics_in_linear_memory(
 
 
 def test_the_process_benchmarks_ring_is_at_rest_on_its_circle_and_passes_in_batch(
-        tmp_path: Path) -> None:
+    tmp_path: Path,
+) -> None:
     """bench/processes.py's default layout: law (5) is zero on the unperturbed circle, and
     the perturbed ring passes every check at 20 Hz in the batch simulator (what a realtime
     run of it is held to)."""
@@ -123,13 +127,16 @@ def test_the_process_benchmarks_ring_is_at_rest_on_its_circle_and_passes_in_batc
     n = 40
     spacing = _common.ring_rest_spacing(n)
     q = _common.circle(n, spacing)
-    sc = load_scenario(_common.write_ring_scenario(tmp_path / "ring.toml", n, mode="realtime",
-                                                   dt=0.05, duration=10.0))
+    sc = load_scenario(
+        _common.write_ring_scenario(
+            tmp_path / "ring.toml", n, mode="realtime", dt=0.05, duration=10.0
+        )
+    )
     pot = sc.potential
     u = single_integrator_swarm(q, sc.edges, ordered_pairs(q, pot.d), pot)
     assert np.abs(u).max() < 1e-12
-    assert 0.3 * pot.d < spacing < 0.5 * pot.d      # second neighbours within d too
-    assert np.abs(sc.positions - q).max() <= 0.02   # the perturbation, and no more
+    assert 0.3 * pot.d < spacing < 0.5 * pot.d  # second neighbours within d too
+    assert np.abs(sc.positions - q).max() <= 0.02  # the perturbation, and no more
     assert sc.run.mode == "realtime"
     assert sc.run.ticks == 200
     traj = simulate(sc)

@@ -95,31 +95,31 @@ ERROR_CASES: list[tuple[str, Any, str]] = [
     ("run.dt", "x", "run.dt"),
     ("run.dt", -0.01, "run.dt"),
     ("run.dt", 0.0, "run.dt"),
-    ("run.dt", 2.0, "run.dt"),                  # dt > duration
+    ("run.dt", 2.0, "run.dt"),  # dt > duration
     ("run.duration", float("inf"), "run.duration"),
     ("run.mode", "fast", "run.mode"),
     ("run.max_speed", -1.0, "run.max_speed"),
     ("graph.edges", [[0, 1], [1, 3]], "graph.edges[1]"),
     ("graph.edges", [[0, 1], [-1, 2]], "graph.edges[1]"),
     ("graph.edges", [[0, 1], [2, 2]], "graph.edges[1]"),
-    ("graph.edges", [[0, 1], [1, 2], [1, 0]], "graph.edges[2]"),     # undirected duplicate
-    ("run.duration", 1e300, "run.duration"),    # 1e302 ticks
+    ("graph.edges", [[0, 1], [1, 2], [1, 0]], "graph.edges[2]"),  # undirected duplicate
+    ("run.duration", 1e300, "run.duration"),  # 1e302 ticks
     ("graph.edges", [[0, 1], [1]], "graph.edges[1]"),
     ("graph.edges", [[0, 1.0]], "graph.edges[0]"),
     ("graph.edges", "0-1", "graph.edges"),
-    ("graph.kind", "path", "graph.edges"),      # both edges and kind
-    ("graph", {}, "graph.edges"),               # neither
+    ("graph.kind", "path", "graph.edges"),  # both edges and kind
+    ("graph", {}, "graph.edges"),  # neither
     ("graph.weights", 1, "graph.weights"),
     ("agents.positions", [[0.0, 0.0], [1.0, 0.5], [0.0, 0.0]], "agents.positions"),
     ("agents.positions", [[0.0, 0.0]], "agents.positions"),
     ("agents.positions", [[0.0, 0.0], [float("nan"), 0.5], [2.0, 0.0]], "agents.positions"),
     ("agents.positions", [[0.0, 0.0], [1.0], [2.0, 0.0]], "agents.positions"),
     ("agents.headings", [0.0], "agents.headings"),
-    ("agents.count", 3, "agents.positions"),    # both positions and count
+    ("agents.count", 3, "agents.positions"),  # both positions and count
     ("potential.kind", "gaussian", "potential.kind"),
     ("potential.d", -1.0, "potential.d"),
     ("potential.k", ..., "potential.k"),
-    ("potential.h", 1.0, "potential.h"),        # h given for log_barrier
+    ("potential.h", 1.0, "potential.h"),  # h given for log_barrier
     ("leader", {"id": 3, "goal": [1.0, 1.0]}, "leader.id"),
     ("leader", {"id": -1, "goal": [1.0, 1.0]}, "leader.id"),
     ("leader", {"id": 0}, "leader.goal"),
@@ -138,9 +138,11 @@ ERROR_CASES: list[tuple[str, Any, str]] = [
 ]
 
 
-@pytest.mark.parametrize(("path", "value", "field"), ERROR_CASES,
-                         ids=[f"{p}={'missing' if v is ... else repr(v)}"
-                              for p, v, _ in ERROR_CASES])
+@pytest.mark.parametrize(
+    ("path", "value", "field"),
+    ERROR_CASES,
+    ids=[f"{p}={'missing' if v is ... else repr(v)}" for p, v, _ in ERROR_CASES],
+)
 def test_scenario_error_names_field(path: str, value: Any, field: str) -> None:
     message = _error(_with(path, value))
     assert f" {field}: " in message, message
@@ -150,7 +152,7 @@ def test_scenario_error_names_field(path: str, value: Any, field: str) -> None:
 # (swarm.scenario._why).
 EXACT_ERRORS: list[tuple[str, Any, str]] = [
     ("run.dt", "x", "run.dt: must be a number, got str 'x'"),
-    ("run.dt", True, "run.dt: must be a number, got bool True"),     # TOML true is no number
+    ("run.dt", True, "run.dt: must be a number, got bool True"),  # TOML true is no number
     ("run.dt", 0, "run.dt: must be > 0, got 0"),
     ("run.dt", float("nan"), "run.dt: must be finite, got nan"),
     ("run.duration", float("inf"), "run.duration: must be finite, got inf"),
@@ -165,63 +167,97 @@ EXACT_ERRORS: list[tuple[str, Any, str]] = [
     ("seed", -1, "seed: must be >= 0, got -1"),
     ("name", ..., "name: missing"),
     ("colour", "red", "colour: unknown key"),
-    ("namespace", "zswarm\n", "namespace: must be key chunks of letters, digits, '_' or '-', "
-                              "separated by '/', got 'zswarm\\n'"),
-    ("kinematics", "bicycle",
-     "kinematics: must be one of 'single_integrator', 'unicycle', got 'bicycle'"),
+    (
+        "namespace",
+        "zswarm\n",
+        "namespace: must be key chunks of letters, digits, '_' or '-', "
+        "separated by '/', got 'zswarm\\n'",
+    ),
+    (
+        "kinematics",
+        "bicycle",
+        "kinematics: must be one of 'single_integrator', 'unicycle', got 'bicycle'",
+    ),
     ("potential", ..., "potential: missing table"),
     ("potential.d", ..., "potential.d: missing"),
     ("potential.k", ..., "potential.k: missing"),
     ("potential.h", 1.0, "potential.h: only for kind = 'paper' (log_barrier uses k)"),
     ("graph", "ring", "graph: must be a table, got str"),
     ("graph.edges", "0-1", "graph.edges: must be a list of [i, j] pairs"),
-    ("graph.edges", [[0, 1], [1, True]],
-     "graph.edges[1]: must be a pair of agent ids [i, j], got [1, True]"),
-    ("graph.edges", [[0, 1], [1, 2, 0]],
-     "graph.edges[1]: must be a pair of agent ids [i, j], got [1, 2, 0]"),
-    ("graph.edges", [[0, 1], [1, 3]],
-     "graph.edges[1]: links agent 3, which does not exist (ids are 0..2)"),
-    ("graph.p", 0.5, "graph.p: unknown key"),                        # only for kind = "random"
+    (
+        "graph.edges",
+        [[0, 1], [1, True]],
+        "graph.edges[1]: must be a pair of agent ids [i, j], got [1, True]",
+    ),
+    (
+        "graph.edges",
+        [[0, 1], [1, 2, 0]],
+        "graph.edges[1]: must be a pair of agent ids [i, j], got [1, 2, 0]",
+    ),
+    (
+        "graph.edges",
+        [[0, 1], [1, 3]],
+        "graph.edges[1]: links agent 3, which does not exist (ids are 0..2)",
+    ),
+    ("graph.p", 0.5, "graph.p: unknown key"),  # only for kind = "random"
     ("agents.positions", "here", "agents.positions: must be a list of [x, y] pairs, got str"),
-    ("agents.positions", [[0.0, 0.0], [1.0], [2.0, 0.0]],
-     "agents.positions: [1] must be a pair [x, y], got [1.0]"),
-    ("agents.positions", [[0.0, 0.0], [1.0, "x"], [2.0, 0.0]],
-     "agents.positions: [1] must be a number, got str 'x'"),
-    ("agents.positions", [[0.0, 0.0], [1.0, 0.5], [2.0, -float("inf")]],
-     "agents.positions: [2] must be finite, got -inf"),
+    (
+        "agents.positions",
+        [[0.0, 0.0], [1.0], [2.0, 0.0]],
+        "agents.positions: [1] must be a pair [x, y], got [1.0]",
+    ),
+    (
+        "agents.positions",
+        [[0.0, 0.0], [1.0, "x"], [2.0, 0.0]],
+        "agents.positions: [1] must be a number, got str 'x'",
+    ),
+    (
+        "agents.positions",
+        [[0.0, 0.0], [1.0, 0.5], [2.0, -float("inf")]],
+        "agents.positions: [2] must be finite, got -inf",
+    ),
     ("agents.headings", "x", "agents.headings: must be a list of 3 angles [rad]"),
     ("agents.headings", [0.0, "x", 1.0], "agents.headings: must be a number, got str 'x'"),
     ("agents.random", {"box": [0.0, 1.0], "min_separation": 0.1}, "agents.random: unknown key"),
     ("leader", 8, "leader: must be a table, got int"),
     ("leader", {"goal": [1.0, 1.0]}, "leader.id: missing"),
     ("leader", {"id": 0, "goal": [1.0, 1.0], "x": 1}, "leader.x: unknown key"),
-    ("leader", {"id": 0, "goal": [1.0, 1.0], "avoid": 1},
-     "leader.avoid: must be true or false, got 1"),
+    (
+        "leader",
+        {"id": 0, "goal": [1.0, 1.0], "avoid": 1},
+        "leader.avoid: must be true or false, got 1",
+    ),
     ("leader", {"id": 0, "goal": "x"}, "leader.goal: must be a pair [x, y], got 'x'"),
     ("leader", {"id": 0, "goal": [1.0, float("nan")]}, "leader.goal: must be finite, got nan"),
-    ("leader", {"id": 0, "waypoints": [[1.0, 1.0], [2.0]]},
-     "leader.waypoints: [1] must be a pair [x, y], got [2.0]"),
+    (
+        "leader",
+        {"id": 0, "waypoints": [[1.0, 1.0], [2.0]]},
+        "leader.waypoints: [1] must be a pair [x, y], got [2.0]",
+    ),
     ("leader", {"id": 0, "waypoints": []}, "leader.waypoints: must list at least one [x, y]"),
     ("checks.min_distance", -0.1, "checks.min_distance: must be >= 0, got -0.1"),
 ]
 
 
-@pytest.mark.parametrize(("path", "value", "line"), EXACT_ERRORS,
-                         ids=[f"{p}={'missing' if v is ... else repr(v)}"
-                              for p, v, _ in EXACT_ERRORS])
+@pytest.mark.parametrize(
+    ("path", "value", "line"),
+    EXACT_ERRORS,
+    ids=[f"{p}={'missing' if v is ... else repr(v)}" for p, v, _ in EXACT_ERRORS],
+)
 def test_scenario_error_words_are_kept(path: str, value: Any, line: str) -> None:
     assert _error(_with(path, value)) == f"case.toml: {line}"
 
 
 def test_scenario_ints_are_numbers_but_bools_are_not() -> None:
-    data = _with("run.dt", 1)                                # TOML 1 for a float field
+    data = _with("run.dt", 1)  # TOML 1 for a float field
     data["agents"]["positions"] = [[0, 0], [1, 0], [2, 0]]
     s = parse_scenario(data)
     assert s.run.dt == 1.0
     assert type(s.run.dt) is float
     assert s.positions.dtype == np.float64
     assert " agents.count: must be an integer, got bool True" in _error(
-        _with("agents", {"count": True, "random": {"box": [0.0, 1.0], "min_separation": 0.1}}))
+        _with("agents", {"count": True, "random": {"box": [0.0, 1.0], "min_separation": 0.1}})
+    )
 
 
 def test_scenario_with_run_checks_as_the_file() -> None:
@@ -254,8 +290,7 @@ def test_scenario_error_missing_tables() -> None:
 
 
 def _random_agents(seed: int, count: int = 12, sep: float = 0.5) -> dict[str, Any]:
-    data = _with("agents", {"count": count,
-                            "random": {"box": [-2.0, 2.0], "min_separation": sep}})
+    data = _with("agents", {"count": count, "random": {"box": [-2.0, 2.0], "min_separation": sep}})
     data["seed"] = seed
     data["graph"] = {"kind": "ring"}
     return data
@@ -318,8 +353,10 @@ def test_scenario_load_invalid_toml(tmp_path: Path, text: str) -> None:
 
 def test_scenario_load_reports_field_with_file_name(tmp_path: Path) -> None:
     path = tmp_path / "x.toml"
-    path.write_text((SCENARIOS / "fig1.toml").read_text(encoding="utf-8")
-                    + "\n[extra]\nfoo = 1\n", encoding="utf-8")
+    path.write_text(
+        (SCENARIOS / "fig1.toml").read_text(encoding="utf-8") + "\n[extra]\nfoo = 1\n",
+        encoding="utf-8",
+    )
     with pytest.raises(ScenarioError, match=r"x\.toml: extra: unknown key"):
         load_scenario(path)
 
@@ -338,43 +375,58 @@ def test_agent_config_round_trips_through_toml() -> None:
         assert back.kinematics == "unicycle"
 
 
-@pytest.mark.parametrize(("edit", "field"), [
-    ({"agent_id": -1}, "agent_id"),
-    ({"neighbours": [3]}, "neighbours"),
-    ({"neighbours": [1, 1]}, "neighbours"),
-    ({"colour": "red"}, "colour"),
-    ({"run": {"dt": 0}}, "run.dt"),
-])
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        ({"agent_id": -1}, "agent_id"),
+        ({"neighbours": [3]}, "neighbours"),
+        ({"neighbours": [1, 1]}, "neighbours"),
+        ({"colour": "red"}, "colour"),
+        ({"run": {"dt": 0}}, "run.dt"),
+    ],
+)
 def test_agent_config_errors_name_the_field(edit: dict, field: str) -> None:
     from swarm.scenario import parse_agent_config
 
-    data = {"agent_id": 3, "neighbours": [1, 2],
-            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05}, **edit}
+    data = {
+        "agent_id": 3,
+        "neighbours": [1, 2],
+        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+        **edit,
+    }
     with pytest.raises(ScenarioError, match=f": {field}:"):
         parse_agent_config(data, "a.toml")
 
 
-@pytest.mark.parametrize(("edit", "line"), [
-    ({"agent_id": -1}, "agent_id: must be >= 0, got -1"),
-    ({"agent_id": True}, "agent_id: must be an integer, got bool True"),
-    ({"neighbours": "1"}, "neighbours: must be a list of agent ids"),
-    ({"neighbours": [1, True]}, "neighbours: must be an integer, got bool True"),
-    ({"neighbours": [1, 1]}, "neighbours: must be distinct ids >= 0 other than 3, got [1, 1]"),
-    ({"potential": {"kind": "log_barrier", "d": 1.0}}, "potential.k: missing"),
-    ({"run": {"dt": 0}}, "run.dt: must be > 0, got 0"),
-])
+@pytest.mark.parametrize(
+    ("edit", "line"),
+    [
+        ({"agent_id": -1}, "agent_id: must be >= 0, got -1"),
+        ({"agent_id": True}, "agent_id: must be an integer, got bool True"),
+        ({"neighbours": "1"}, "neighbours: must be a list of agent ids"),
+        ({"neighbours": [1, True]}, "neighbours: must be an integer, got bool True"),
+        ({"neighbours": [1, 1]}, "neighbours: must be distinct ids >= 0 other than 3, got [1, 1]"),
+        ({"potential": {"kind": "log_barrier", "d": 1.0}}, "potential.k: missing"),
+        ({"run": {"dt": 0}}, "run.dt: must be > 0, got 0"),
+    ],
+)
 def test_agent_config_error_words_are_kept(edit: dict, line: str) -> None:
     from swarm.scenario import parse_agent_config
 
-    data = {"agent_id": 3, "neighbours": [1, 2],
-            "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05}, **edit}
+    data = {
+        "agent_id": 3,
+        "neighbours": [1, 2],
+        "potential": {"kind": "log_barrier", "d": 1.0, "k": 0.05},
+        **edit,
+    }
     with pytest.raises(ScenarioError) as info:
         parse_agent_config(data, "a.toml")
     assert str(info.value) == f"a.toml: {line}"
 
 
-def _place_apart_all_pairs(count: int, box: tuple[float, float], sep: float,
-                           rng: np.random.Generator) -> np.ndarray | None:
+def _place_apart_all_pairs(
+    count: int, box: tuple[float, float], sep: float, rng: np.random.Generator
+) -> np.ndarray | None:
     """The reference placement: every candidate checked against every point placed."""
     placed: list[np.ndarray] = []
     for _ in range(200 * count):
@@ -388,8 +440,9 @@ def _place_apart_all_pairs(count: int, box: tuple[float, float], sep: float,
 
 @given(st.integers(2, 60), st.floats(0.5, 6.0), st.floats(0.05, 1.5), st.integers(0, 2**32))
 @pytest.mark.heavy
-def test_random_placement_on_a_grid_decides_as_all_pairs_did(count: int, half: float,
-                                                            sep: float, seed: int) -> None:
+def test_random_placement_on_a_grid_decides_as_all_pairs_did(
+    count: int, half: float, sep: float, seed: int
+) -> None:
     """The grid only skips points that are farther than sep: the same seed gives the same
     positions (or the same refusal) as the all-pairs check."""
     box = (-half, half)

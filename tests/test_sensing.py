@@ -45,15 +45,16 @@ def test_spatial_grid_matches_brute_force_random(d: float, rng: np.random.Genera
     total = 0
     for _ in range(30):
         n = int(rng.integers(1, 60))
-        centre = rng.uniform(-20.0, 20.0, size=2) * d       # negative coordinates too
+        centre = rng.uniform(-20.0, 20.0, size=2) * d  # negative coordinates too
         q = centre + rng.uniform(-3.0, 3.0, size=(n, 2)) * d
         total += _check_grid(q, d)
     assert total > 0
 
 
 @pytest.mark.parametrize("d", [1.0, 0.1, 0.3, 0.7])
-def test_spatial_grid_matches_brute_force_on_cell_borders(d: float,
-                                                          rng: np.random.Generator) -> None:
+def test_spatial_grid_matches_brute_force_on_cell_borders(
+    d: float, rng: np.random.Generator
+) -> None:
     # integer multiples of d put points on cell borders and pairs exactly d apart
     total = 0
     for _ in range(30):
@@ -64,19 +65,24 @@ def test_spatial_grid_matches_brute_force_on_cell_borders(d: float,
     assert total > 0
 
 
-@pytest.mark.parametrize(("q", "d", "expected"), [
-    # exactly d apart across cells; -1e-17 / d rounds into cell −1, 1.0 into cell 1
-    ([[-1e-17, 0.0], [1.0, 0.0]], 1.0, [[1], [0]]),
-    ([[0.0, -1e-17], [0.0, 1.0]], 1.0, [[1], [0]]),
-    ([[-1.5e-323, 0.0], [2.2330047246343403, 0.0]], 2.2330047246343403, [[1], [0]]),
-    ([[-1e-300, 0.0], [0.1, 0.0]], 0.1, [[1], [0]]),
-    ([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], 1.0, [[1], [0, 2], [1]]),
-    ([[-1.0, -1.0], [-1.0, 0.0], [0.0, 0.0]], 1.0, [[1], [0, 2], [1]]),
-    ([[0.0, 0.0], [np.nextafter(1.0, 2.0), 0.0]], 1.0, [[], []]),
-    ([[0.5, 0.5], [0.5, 0.5]], 1.0, [[1], [0]]),          # coincident bodies see each other
-], ids=["x-border", "y-border", "denormal", "tiny", "chain", "negative", "beyond", "coincident"])
-def test_spatial_grid_border_cases(q: list[list[float]], d: float,
-                                   expected: list[list[int]]) -> None:
+@pytest.mark.parametrize(
+    ("q", "d", "expected"),
+    [
+        # exactly d apart across cells; -1e-17 / d rounds into cell −1, 1.0 into cell 1
+        ([[-1e-17, 0.0], [1.0, 0.0]], 1.0, [[1], [0]]),
+        ([[0.0, -1e-17], [0.0, 1.0]], 1.0, [[1], [0]]),
+        ([[-1.5e-323, 0.0], [2.2330047246343403, 0.0]], 2.2330047246343403, [[1], [0]]),
+        ([[-1e-300, 0.0], [0.1, 0.0]], 0.1, [[1], [0]]),
+        ([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], 1.0, [[1], [0, 2], [1]]),
+        ([[-1.0, -1.0], [-1.0, 0.0], [0.0, 0.0]], 1.0, [[1], [0, 2], [1]]),
+        ([[0.0, 0.0], [np.nextafter(1.0, 2.0), 0.0]], 1.0, [[], []]),
+        ([[0.5, 0.5], [0.5, 0.5]], 1.0, [[1], [0]]),  # coincident bodies see each other
+    ],
+    ids=["x-border", "y-border", "denormal", "tiny", "chain", "negative", "beyond", "coincident"],
+)
+def test_spatial_grid_border_cases(
+    q: list[list[float]], d: float, expected: list[list[int]]
+) -> None:
     arr = np.array(q)
     grid = SpatialGrid(arr, d)
     assert [grid.near(i).tolist() for i in range(len(arr))] == expected
@@ -101,14 +107,15 @@ def test_spatial_grid_no_pairs() -> None:
 def test_single_integrator_step_by_hand() -> None:
     q = np.array([[0.0, 0.0], [1.0, 1.0]])
     u = np.array([[1.0, -2.0], [0.0, 0.5]])
-    np.testing.assert_allclose(single_integrator_step(q, u, 0.1, 0.0),
-                               [[0.1, -0.2], [1.0, 1.05]], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        single_integrator_step(q, u, 0.1, 0.0), [[0.1, -0.2], [1.0, 1.05]], rtol=0, atol=1e-15
+    )
     assert np.array_equal(q, [[0.0, 0.0], [1.0, 1.0]]), "the input is not modified"
 
 
 def test_single_integrator_step_saturates() -> None:
     q = np.zeros((2, 2))
-    u = np.array([[3.0, 4.0], [0.3, 0.4]])   # 5 m/s and 0.5 m/s
+    u = np.array([[3.0, 4.0], [0.3, 0.4]])  # 5 m/s and 0.5 m/s
     out = single_integrator_step(q, u, 0.5, 1.0)
     np.testing.assert_allclose(out, [[0.3, 0.4], [0.15, 0.2]], rtol=0, atol=1e-15)
 
@@ -134,9 +141,10 @@ def test_simulate_fig1_steps_follow_the_law(fig1_run) -> None:  # type: ignore[n
     for k in (0, 1, 100, scenario.run.ticks - 1):
         u, _ = swarm_command(scenario, traj.q[k])
         assert np.array_equal(traj.u[k], u)
-        assert np.array_equal(traj.q[k + 1],
-                              single_integrator_step(traj.q[k], u, scenario.run.dt,
-                                                     scenario.run.max_speed))
+        assert np.array_equal(
+            traj.q[k + 1],
+            single_integrator_step(traj.q[k], u, scenario.run.dt, scenario.run.max_speed),
+        )
 
 
 def test_simulate_fig1_centre_fixed(fig1_run) -> None:  # type: ignore[no-untyped-def]

@@ -27,44 +27,56 @@ angle = st.floats(-math.pi, math.pi)
 component = st.floats(-3.0, 3.0)
 
 
-def _step(f: np.ndarray, theta: float, dt: float, max_speed: float,
-          max_turn_rate: float) -> tuple[np.ndarray, tuple[float, float]]:
+def _step(
+    f: np.ndarray, theta: float, dt: float, max_speed: float, max_turn_rate: float
+) -> tuple[np.ndarray, tuple[float, float]]:
     """The chord Δq (2,) a robot at the origin drives holding law (14)-(15)'s command for dt."""
     cmd, wz, _ = control.robot_command(-f, theta, "unicycle", max_speed, max_turn_rate, dt)
-    q, _ = unicycle_step(np.zeros((1, 2)), np.array([theta]), cmd[:1], np.array([wz]), dt,
-                         max_speed, max_turn_rate)
+    q, _ = unicycle_step(
+        np.zeros((1, 2)), np.array([theta]), cmd[:1], np.array([wz]), dt, max_speed, max_turn_rate
+    )
     return q[0], (float(cmd[0]), wz)
 
 
 def test_v_takes_its_sign_from_the_heading_over_the_period() -> None:
-    f = np.array([1.0, 0.0])                  # f along x; the heading just past a right angle
+    f = np.array([1.0, 0.0])  # f along x; the heading just past a right angle
     theta = math.pi / 2 + 0.01
-    v0, omega0 = control.unicycle(f, theta)               # the paper's (14): sgn(f·h(θ)) < 0
+    v0, omega0 = control.unicycle(f, theta)  # the paper's (14): sgn(f·h(θ)) < 0
     assert v0 == 1.0
-    v, omega = control.unicycle(f, theta, 0.1)            # θ̄ = θ + ω dt/2 < π/2: f·h̄ > 0
+    v, omega = control.unicycle(f, theta, 0.1)  # θ̄ = θ + ω dt/2 < π/2: f·h̄ > 0
     assert omega == omega0 == -theta
     assert v == -1.0
     dq, _ = _step(f, theta, 0.1, 0.0, 0.0)
-    assert 2 * f @ dq < 0                                 # V falls to first order
-    dq0 = np.array([math.cos(theta + omega * 0.05), math.sin(theta + omega * 0.05)]) \
-        * v0 * 0.1 * np.sinc(omega * 0.1 / (2 * math.pi))
-    assert 2 * f @ dq0 > 0                                # with (14)'s sign it rose
+    assert 2 * f @ dq < 0  # V falls to first order
+    dq0 = (
+        np.array([math.cos(theta + omega * 0.05), math.sin(theta + omega * 0.05)])
+        * v0
+        * 0.1
+        * np.sinc(omega * 0.1 / (2 * math.pi))
+    )
+    assert 2 * f @ dq0 > 0  # with (14)'s sign it rose
 
 
 def test_the_sign_follows_the_clamped_turn() -> None:
     f = np.array([1.0, 0.0])
-    theta = math.pi / 2 + 0.05          # unclamped ω·dt/2 = 0.081 would cross π/2; clamped to
-    v, omega = control.unicycle(f, theta, 0.1, 0.5)       # 0.5 rad/s it turns 0.025: not
+    theta = math.pi / 2 + 0.05  # unclamped ω·dt/2 = 0.081 would cross π/2; clamped to
+    v, omega = control.unicycle(f, theta, 0.1, 0.5)  # 0.5 rad/s it turns 0.025: not
     assert omega == -0.5
-    assert v == 1.0                                       # still f·h̄ < 0: drive forward
-    assert control.unicycle(f, theta, 0.0) == control.unicycle(f, theta)   # dt 0: law (14)
+    assert v == 1.0  # still f·h̄ < 0: drive forward
+    assert control.unicycle(f, theta, 0.0) == control.unicycle(f, theta)  # dt 0: law (14)
 
 
-@given(fx=component, fy=component, theta=angle, dt=st.floats(1e-4, 3.0),
-       max_speed=st.sampled_from([0.0, 0.3, 1.0]), max_turn_rate=st.sampled_from([0.0, 0.5, 2.0]))
+@given(
+    fx=component,
+    fy=component,
+    theta=angle,
+    dt=st.floats(1e-4, 3.0),
+    max_speed=st.sampled_from([0.0, 0.3, 1.0]),
+    max_turn_rate=st.sampled_from([0.0, 0.5, 2.0]),
+)
 def test_a_held_command_never_raises_v_to_first_order(
-        fx: float, fy: float, theta: float, dt: float, max_speed: float,
-        max_turn_rate: float) -> None:
+    fx: float, fy: float, theta: float, dt: float, max_speed: float, max_turn_rate: float
+) -> None:
     f = np.array([fx, fy])
     dq, (v, _) = _step(f, theta, dt, max_speed, max_turn_rate)
     assert 2 * f @ dq <= 1e-15 * (abs(v) * dt * np.linalg.norm(f) + 1e-300)
@@ -72,16 +84,17 @@ def test_a_held_command_never_raises_v_to_first_order(
 
 @given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(["log_barrier", "paper"]))
 def test_a_step_raises_v_by_at_most_its_bound_beyond_the_first_order_term(
-        seed: int, kind: str) -> None:
+    seed: int, kind: str
+) -> None:
     """Any step Δq (not only the law's): V(q + Δq) − V(q) − ∇V(q)·Δq ≤ the bound."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(2, 7))
     pot = Potential(kind, 1.0, 0.05 if kind == "log_barrier" else 1.0)
     q = rng.uniform(-0.8, 0.8, (n, 2))
     if n > 1 and np.min(metrics.pair_betas(q)) < 0.15**2:
-        q *= 0.15 / math.sqrt(np.min(metrics.pair_betas(q)))        # apart by 0.15 m or more
+        q *= 0.15 / math.sqrt(np.min(metrics.pair_betas(q)))  # apart by 0.15 m or more
     dq = rng.normal(0.0, 10.0 ** rng.uniform(-4, -1.5), (n, 2))
-    edges = np.array([[i, i + 1] for i in range(n - 1)])                   # a path
+    edges = np.array([[i, i + 1] for i in range(n - 1)])  # a path
     grad = -2.0 * single_integrator_swarm(q, edges, ordered_pairs(q, pot.d), pot)
     v0 = metrics.lyapunov(q, edges, pot)
     v1 = metrics.lyapunov(q + dq, edges, pot)
@@ -180,13 +193,17 @@ converged_speed = 1.0
 
 
 def test_the_report_fails_a_swarm_that_takes_vs_sign_from_theta(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     sc = _crossing_swarm(tmp_path)
     good = build_report(sc, simulate(sc), "batch", wall_s=0.0)["checks"]
     assert good["lyapunov_nonincreasing"]["passed"], good
-    paper = control.robot_command                  # (each member's, through swarm.laws)
-    monkeypatch.setattr(control, "robot_command",
-                        lambda u, th, kin, vmax, wmax, dt: paper(u, th, kin, vmax, wmax, 0.0))
+    paper = control.robot_command  # (each member's, through swarm.laws)
+    monkeypatch.setattr(
+        control,
+        "robot_command",
+        lambda u, th, kin, vmax, wmax, dt: paper(u, th, kin, vmax, wmax, 0.0),
+    )
     traj = simulate(sc)
     assert metrics.first_order_rise(traj.q, sc.edges, sc.potential).max() > 1e-6
     bad = build_report(sc, traj, "batch", wall_s=0.0)["checks"]["lyapunov_nonincreasing"]
@@ -201,4 +218,4 @@ def test_unsaturated_unicycles_get_no_center_check(tmp_path: Path) -> None:
     assert not traj.saturated.any()
     report = build_report(sc, traj, "batch", wall_s=0.0)
     assert "center_fixed" not in report["checks"]
-    assert report["center_drift"] > 1e-3                  # it would have failed (limit 1e-9)
+    assert report["center_drift"] > 1e-3  # it would have failed (limit 1e-9)

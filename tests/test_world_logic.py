@@ -45,8 +45,9 @@ FRESH = np.ones(N, dtype=bool)
 
 
 def _cmd(i: int, tick: int, vx: float = 0.1, at: float = 0.0) -> CmdArrived:
-    return CmdArrived(i, msgs.Cmd(msgs.SCHEMA, i, tick, tick * DT, vx, -vx, 0.0,
-                                  saturated=vx > 0.5), at)
+    return CmdArrived(
+        i, msgs.Cmd(msgs.SCHEMA, i, tick, tick * DT, vx, -vx, 0.0, saturated=vx > 0.5), at
+    )
 
 
 def _one(outputs: list[Output], kind: type[T]) -> T:
@@ -67,7 +68,7 @@ def _lockstep(ticks: int = 10, n: int = N) -> World:
     odom = _one(w.handle(Start(0.0)), SendOdom)
     assert odom == SendOdom(0, tuple(range(n)), retransmit=False)
     assert w.busy
-    assert w.handle(Sent(0.0)) == []               # nobody has answered: nothing to step
+    assert w.handle(Sent(0.0)) == []  # nobody has answered: nothing to step
     assert not w.busy
     return w
 
@@ -88,12 +89,12 @@ def test_lockstep_tick_is_completed_by_the_last_command() -> None:
     w = _lockstep()
     assert w.handle(_cmd(0, 0, 0.1)) == []
     assert w.handle(_cmd(2, 0, 0.3)) == []
-    step = _one(w.handle(_cmd(1, 0, 0.2)), Step)   # the last one in: the tick is complete
+    step = _one(w.handle(_cmd(1, 0, 0.2)), Step)  # the last one in: the tick is complete
     assert (step.tick, step.final) == (0, False)
     assert not step.still.any()
     np.testing.assert_array_equal(step.u, [[0.1, -0.1], [0.2, -0.2], [0.3, -0.3]])
-    assert w.busy                                  # the token is out
-    assert w.handle(_cmd(0, 0, 0.1)) == []         # a repeat while it is out: no second Step
+    assert w.busy  # the token is out
+    assert w.handle(_cmd(0, 0, 0.1)) == []  # a repeat while it is out: no second Step
     _finish_step(w, step, 0.01)
     assert w.tick == 1
     assert not w.busy
@@ -110,29 +111,29 @@ def test_lockstep_older_command_is_ignored_and_final_tick_ends_the_run() -> None
             out += w.handle(_cmd(i, k))
         step = _one(out, Step)
         assert step.final == (k == 1)
-        assert w.handle(_cmd(0, k - 1)) == []      # older than the one held: ignored
+        assert w.handle(_cmd(0, k - 1)) == []  # older than the one held: ignored
         assert w.cmd_tick[0] == k
         after = _finish_step(w, step, 0.01 * (k + 1))
         assert (after == []) == step.final
     assert w.finished
     assert w.tick == 2
     assert not w.busy
-    assert w.handle(Poll(100.0)) == []             # nothing to retransmit after the end
+    assert w.handle(Poll(100.0)) == []  # nothing to retransmit after the end
 
 
 def test_lockstep_late_command_triggers_a_retransmit_to_that_robot_only() -> None:
     w = _lockstep()
     w.handle(_cmd(0, 0))
     w.handle(_cmd(2, 0))
-    assert w.handle(Poll(0.2)) == []               # not yet retransmit_s since odom_0 went
+    assert w.handle(Poll(0.2)) == []  # not yet retransmit_s since odom_0 went
     again = _one(w.handle(Poll(0.3)), SendOdom)
     assert again == SendOdom(0, (1,), retransmit=True)
-    assert w.handle(Poll(0.31)) == []              # the token is out while it is sent
+    assert w.handle(Poll(0.31)) == []  # the token is out while it is sent
     assert w.handle(Sent(0.31)) == []
-    assert w.handle(Poll(0.5)) == []               # 0.19 s since the retransmit
+    assert w.handle(Poll(0.5)) == []  # 0.19 s since the retransmit
     assert _one(w.handle(Poll(0.6)), SendOdom).robots == (1,)
     w.handle(Sent(0.6))
-    step = _one(w.handle(_cmd(1, 0)), Step)        # the late answer completes the tick
+    step = _one(w.handle(_cmd(1, 0)), Step)  # the late answer completes the tick
     assert step.tick == 0
 
 
@@ -141,14 +142,14 @@ def test_lockstep_robot_lost_is_not_waited_for_and_held_then_back() -> None:
     w.handle(_cmd(0, 0))
     w.handle(_cmd(1, 0))
     lost = w.handle(RobotToken(2, False, 123.5))
-    assert lost == [RobotLost(2, 0, 123.5)]        # a token's loss does not step by itself
-    step = _one(w.handle(Poll(0.05)), Step)        # the loop's turn: no longer waited for
+    assert lost == [RobotLost(2, 0, 123.5)]  # a token's loss does not step by itself
+    step = _one(w.handle(Poll(0.05)), Step)  # the loop's turn: no longer waited for
     np.testing.assert_array_equal(step.still, [False, False, True])
     np.testing.assert_array_equal(step.alive, [True, True, False])
     assert (step.u[2] == 0.0).all()
     assert (step.u[:2] != 0.0).all()
     out = _finish_step(w, step, 0.02)
-    assert _one(out, SendOdom).robots == (0, 1)    # odometry to the live ones only
+    assert _one(out, SendOdom).robots == (0, 1)  # odometry to the live ones only
     # tick 1: completes without robot 2
     w.handle(_cmd(0, 1))
     step = _one(w.handle(_cmd(1, 1)), Step)
@@ -159,7 +160,7 @@ def test_lockstep_robot_lost_is_not_waited_for_and_held_then_back() -> None:
     back = w.handle(RobotToken(2, True, 125.0))
     assert back == [RobotBack(2, 2, pytest.approx(1.5), 125.0)]
     w.handle(_cmd(0, 2))
-    assert w.handle(_cmd(1, 2)) == []              # robot 2's cmd_2 is missing now
+    assert w.handle(_cmd(1, 2)) == []  # robot 2's cmd_2 is missing now
     assert _one(w.handle(Poll(0.5)), SendOdom).robots == (2,)
     w.handle(Sent(0.5))
     step = _one(w.handle(_cmd(2, 2)), Step)
@@ -201,10 +202,26 @@ def test_stale_pose_is_stepped_still_and_noted_with_its_wall_time() -> None:
 
 
 # ---- realtime --------------------------------------------------------------------------------
-def _realtime(*, tick: int = 0, ticks: int = 1000, cmd_timeout_s: float = 0.05,
-              max_lag: int = 5, now: float = 0.0, forward: bool = False) -> World:
-    w = World(N, ticks, DT, "realtime", cmd_timeout_s=cmd_timeout_s, max_lag=max_lag,
-              tick=tick, now=now, forward=forward)
+def _realtime(
+    *,
+    tick: int = 0,
+    ticks: int = 1000,
+    cmd_timeout_s: float = 0.05,
+    max_lag: int = 5,
+    now: float = 0.0,
+    forward: bool = False,
+) -> World:
+    w = World(
+        N,
+        ticks,
+        DT,
+        "realtime",
+        cmd_timeout_s=cmd_timeout_s,
+        max_lag=max_lag,
+        tick=tick,
+        now=now,
+        forward=forward,
+    )
     for i in range(N):
         w.handle(RobotToken(i, True, 0.0))
     odom = _one(w.handle(Start(now)), SendOdom)
@@ -227,11 +244,11 @@ def _tick(w: World, *, late: float = 0.0, wall: float = 0.0) -> tuple[Step, list
 
 def test_realtime_commands_do_not_step_and_are_applied_at_the_tick() -> None:
     w = _realtime()
-    assert w.handle(_cmd(0, 0, 0.2, at=0.0)) == []   # realtime: only stored
+    assert w.handle(_cmd(0, 0, 0.2, at=0.0)) == []  # realtime: only stored
     step, _ = _tick(w)
     assert step.u[0, 0] == 0.2
     assert step.still.tolist() == [False, True, True]
-    assert not step.held.any()                     # 1 and 2 never commanded: not a load
+    assert not step.held.any()  # 1 and 2 never commanded: not a load
 
 
 def test_forwarding_sends_a_command_on_arrival_under_the_rules_of_the_tick() -> None:
@@ -240,22 +257,22 @@ def test_forwarding_sends_a_command_on_arrival_under_the_rules_of_the_tick() -> 
     before = World(N, 1000, DT, "realtime", max_lag=2, forward=True)
     for i in range(N):
         before.handle(RobotToken(i, True, 0.0))
-    assert before.handle(_cmd(0, 0, 0.2)) == []    # not started: nothing moves yet
+    assert before.handle(_cmd(0, 0, 0.2)) == []  # not started: nothing moves yet
     w = _realtime(max_lag=2, forward=True)
     fwd = _one(w.handle(_cmd(0, 0, 0.2)), Forward)
     assert (fwd.i, fwd.u.tolist(), fwd.seq) == (0, [0.2, -0.2], 1)
     step, _ = _tick(w)
     assert step.seq == 1
-    assert step.u[0, 0] == 0.2                     # the tick still applies it
+    assert step.u[0, 0] == 0.2  # the tick still applies it
     for _ in range(3):
         _tick(w)
-    assert w.handle(_cmd(1, w.tick - 3)) == []     # lagging: held at the tick, not sent
-    assert w.handle(_cmd(1, w.tick + 1)) == []     # a tick ahead (before a resume): not ours
+    assert w.handle(_cmd(1, w.tick - 3)) == []  # lagging: held at the tick, not sent
+    assert w.handle(_cmd(1, w.tick + 1)) == []  # a tick ahead (before a resume): not ours
     assert _one(w.handle(_cmd(1, w.tick - 2)), Forward).seq == 4
     w.handle(RobotToken(2, False, 0.0))
-    assert w.handle(_cmd(2, w.tick)) == []         # gone
+    assert w.handle(_cmd(2, w.tick)) == []  # gone
     w.handle(Observed(np.array([True, False, True]), 0.0))
-    assert w.handle(_cmd(1, w.tick)) == []         # its pose stale
+    assert w.handle(_cmd(1, w.tick)) == []  # its pose stale
     step, _ = _tick(w)
     assert step.seq == 6
 
@@ -266,7 +283,7 @@ def test_forwarding_stops_before_the_final_tick_and_is_off_in_lockstep() -> None
     _tick(w)
     _one(w.handle(_cmd(0, 1)), Forward)
     _tick(w)
-    assert w.handle(_cmd(0, 2)) == []              # the final tick is the zero: nothing after
+    assert w.handle(_cmd(0, 2)) == []  # the final tick is the zero: nothing after
     assert _tick(w)[0].final
     lock = World(N, 10, DT, "lockstep", forward=True)
     assert not lock.forward
@@ -274,7 +291,7 @@ def test_forwarding_stops_before_the_final_tick_and_is_off_in_lockstep() -> None
 
 def test_realtime_stale_command_is_stopped_by_the_watchdog_and_brief_stop_counted() -> None:
     w = _realtime(cmd_timeout_s=0.05)
-    for k in range(3):                             # fresh commands: applied
+    for k in range(3):  # fresh commands: applied
         for i in range(N):
             w.handle(_cmd(i, k, at=w.due))
         step, out = _tick(w)
@@ -336,10 +353,10 @@ def test_realtime_first_lasting_stop_is_logged_once_with_its_start() -> None:
     for k in range(8):
         _, out = _tick(w, wall=float(k))
         lines += [o for o in out if isinstance(o, WatchdogStopping)]
-    assert len(lines) == 1                         # one line for a stall that stops them all
+    assert len(lines) == 1  # one line for a stall that stops them all
     robots = lines[0].robots
     assert [r[0] for r in robots] == [0, 1, 2]
-    began_tick = 3                                 # first tick with age 0.03 > 0.025
+    began_tick = 3  # first tick with age 0.03 > 0.025
     assert all(r[1] == pytest.approx(began_tick * DT) and r[2] == began_tick for r in robots)
     assert w.watchdog_stops == 3
 
@@ -353,7 +370,7 @@ def test_realtime_lagging_command_is_held() -> None:
         assert not step.held.any()
     # robot 0 answers odometry 3 ticks old (fresh by arrival, lagging by tick): held
     w.handle(_cmd(0, w.tick - 3, at=w.due))
-    w.handle(_cmd(1, w.tick - 2, at=w.due))        # 2 ticks old: still applied
+    w.handle(_cmd(1, w.tick - 2, at=w.due))  # 2 ticks old: still applied
     w.handle(_cmd(2, w.tick, at=w.due))
     step, _ = _tick(w)
     np.testing.assert_array_equal(step.held, [True, False, False])
@@ -387,12 +404,12 @@ def test_realtime_overload_window_warns_past_the_bound_and_last_window_is_judged
     # robot-ticks, 4 held: 1.3 % > OVERLOAD_SHARE, one warning at that tick
     assert OVERLOAD_SHARE < 4 / 303
     out = run(100, {10, 20, 30, 40})
-    _none(out, Overloaded)                         # not judged before the second is over
+    _none(out, Overloaded)  # not judged before the second is over
     assert w.overload["held"] == 4
     assert w.overload["lagging"] == 4
-    out = run(101, set())                          # ticks 100..200: two windows close
+    out = run(101, set())  # ticks 100..200: two windows close
     warned = [o for o in out if isinstance(o, Overloaded)]
-    assert len(warned) == 1                        # the second one (101..200) held nobody
+    assert len(warned) == 1  # the second one (101..200) held nobody
     assert warned[0].share == pytest.approx(4 / 303)
     assert (warned[0].tick, warned[0].span_s) == (100, pytest.approx(1.0))
     # a partial last window (ticks 201..250), 5 of its 150 robot-ticks held: judged at the end
@@ -401,7 +418,7 @@ def test_realtime_overload_window_warns_past_the_bound_and_last_window_is_judged
     assert len(last) == 1
     assert isinstance(last[0], Overloaded)
     assert last[0].share == pytest.approx(5 / 150)
-    assert w.handle(RunOver(w.due + 0.1)) == []    # that window is judged: a new empty one
+    assert w.handle(RunOver(w.due + 0.1)) == []  # that window is judged: a new empty one
     assert w.overload["robot_ticks"] == 3 * 251
     assert w.overload["held"] == 9
 
@@ -426,7 +443,7 @@ def test_realtime_late_tick_is_counted_and_slipping_moves_the_clock() -> None:
     due = w.due
     step, out = _tick(w, late=SLIP_S + 0.05)
     assert _one(out, Behind).tick == 1
-    assert w.due == pytest.approx(due + SLIP_S + 0.05 + DT)   # the clock goes on from now
+    assert w.due == pytest.approx(due + SLIP_S + 0.05 + DT)  # the clock goes on from now
 
 
 def test_resumed_world_ticks_go_back() -> None:
@@ -434,16 +451,16 @@ def test_resumed_world_ticks_go_back() -> None:
     dead world's later ticks, then its own, which are lower: those are taken (realtime takes
     the latest), and a command of a tick ahead of the world's is not applied (not ours)."""
     w = _realtime(tick=500, ticks=600, now=7.0)
-    assert w.due == pytest.approx(7.0)             # tick 500 is due at once
+    assert w.due == pytest.approx(7.0)  # tick 500 is due at once
     for i in range(N):
-        w.handle(_cmd(i, 540, at=7.0))             # answers the dead world's tick 540
+        w.handle(_cmd(i, 540, at=7.0))  # answers the dead world's tick 540
     step, _ = _tick(w)
     assert step.tick == 500
     assert step.still.all()
     assert step.held.all()
     assert w.overload["lagging"] == 3
     for i in range(N):
-        w.handle(_cmd(i, 500, at=w.due))           # the tick went back: taken
+        w.handle(_cmd(i, 500, at=w.due))  # the tick went back: taken
     assert (w.cmd_tick == 500).all()
     step, _ = _tick(w)
     assert step.tick == 501
@@ -456,7 +473,7 @@ def test_resumed_world_ticks_go_back() -> None:
     assert step.final
     assert step.tick == 600
     assert w.tick == 601
-    assert w.handle(TickDue(w.due, 0.0)) == []     # no tick after the final one
+    assert w.handle(TickDue(w.due, 0.0)) == []  # no tick after the final one
 
 
 def test_resumed_world_barrier_present_robots() -> None:
@@ -483,10 +500,10 @@ def test_realtime_robot_lost_and_back_waits_for_a_new_command() -> None:
     step, _ = _tick(w)
     assert step.still[0]
     assert not step.alive[0]
-    assert not step.held[0]                        # gone: not a load
+    assert not step.held[0]  # gone: not a load
     assert w.handle(RobotToken(0, True, 10.5)) == [RobotBack(0, 2, 0.5, 10.5)]
-    step, _ = _tick(w)                             # its old command is within the timeout,
-    assert step.still[0]                           # but it stands still until a new one
+    step, _ = _tick(w)  # its old command is within the timeout,
+    assert step.still[0]  # but it stands still until a new one
     assert not step.held[0]
     w.handle(_cmd(0, w.tick, at=w.due))
     step, _ = _tick(w)
@@ -496,4 +513,4 @@ def test_realtime_robot_lost_and_back_waits_for_a_new_command() -> None:
 def test_an_event_of_no_known_type_raises() -> None:
     """handle is exhaustive: an event it does not know is a bug, never taken as another."""
     with pytest.raises(AssertionError):
-        World(2, 2, DT, "realtime").handle(object())   # type: ignore[arg-type]
+        World(2, 2, DT, "realtime").handle(object())  # type: ignore[arg-type]

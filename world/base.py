@@ -30,8 +30,8 @@ from swarm.scenario import RobotModel
 
 FloatArray = npt.NDArray[np.float64]
 
-CONTINUOUS_PERIOD = 1e-3   # [s]: the step of a continuous ramp (control_rate 0, accel limited)
-_SAME = 1e-9               # [s]: instants this close are one (k·T against t + latency)
+CONTINUOUS_PERIOD = 1e-3  # [s]: the step of a continuous ramp (control_rate 0, accel limited)
+_SAME = 1e-9  # [s]: instants this close are one (k·T against t + latency)
 
 
 class Base:
@@ -45,26 +45,35 @@ class Base:
         angular: the column of the turn rate (limited by max_turn_accel), if any.
     """
 
-    def __init__(self, model: RobotModel, n: int, *, width: int, linear: tuple[int, ...],
-                 angular: int | None = None, t0: float = 0.0) -> None:
+    def __init__(
+        self,
+        model: RobotModel,
+        n: int,
+        *,
+        width: int,
+        linear: tuple[int, ...],
+        angular: int | None = None,
+        t0: float = 0.0,
+    ) -> None:
         self._model = model
         self._linear, self._angular = list(linear), angular
         limited = model.max_accel > 0 or (angular is not None and model.max_turn_accel > 0)
         self._period = model.controller_period or (CONTINUOUS_PERIOD if limited else 0.0)
         self._t0 = t0
-        self.t = t0                                   # the motion is known up to here
-        self._step = 0                                # the next controller step's index
-        self.vel = np.zeros((n, width))               # what the robots do now
-        self._target = np.zeros((n, width))           # the latest command in effect
-        self._due: list[tuple[float, int, FloatArray]] = []   # (effect time, order, command)
+        self.t = t0  # the motion is known up to here
+        self._step = 0  # the next controller step's index
+        self.vel = np.zeros((n, width))  # what the robots do now
+        self._target = np.zeros((n, width))  # the latest command in effect
+        self._due: list[tuple[float, int, FloatArray]] = []  # (effect time, order, command)
         self._order = 0
 
     @classmethod
     def of_wire(cls, model: RobotModel, n: int, *, unicycle: bool) -> Base:
         """Bases for the wire's commands (N, 2): a single integrator's (vx, vy), one vector,
         or a unicycle's (v, ω)."""
-        return cls(model, n, width=2, linear=(0,) if unicycle else (0, 1),
-                   angular=1 if unicycle else None)
+        return cls(
+            model, n, width=2, linear=(0,) if unicycle else (0, 1), angular=1 if unicycle else None
+        )
 
     def command(self, t: float, u: FloatArray, *, delayed: bool = True) -> None:
         """Commands ``u`` (n, width) that arrived at ``t`` [s]: in effect at t + latency
@@ -80,13 +89,13 @@ class Base:
         while self.t < t_end:
             if self._period > 0.0:
                 step_at = self._t0 + self._step * self._period
-                if step_at <= self.t + _SAME:         # the controller steps now
+                if step_at <= self.t + _SAME:  # the controller steps now
                     self._take(step_at)
                     self.vel = self._limit(self.vel, self._target)
                     self._step += 1
                     continue
                 until = min(step_at, t_end)
-            else:                                     # acts when a command takes effect
+            else:  # acts when a command takes effect
                 self._take(self.t)
                 self.vel = self._target
                 until = min(self._due[0][0], t_end) if self._due else t_end
@@ -115,4 +124,3 @@ class Base:
             cap = m.max_turn_accel * h
             out[:, a] = vel[:, a] + np.clip(target[:, a] - vel[:, a], -cap, cap)
         return out
-

@@ -17,10 +17,15 @@ from world.serve import add_world_args, serve_world
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="zswarm bridge",
-                                description="Serve the world's contract with real robots.")
-    p.add_argument("robots", choices=sorted(PLANTS), help="how the robots are reached: "
-                   + "; ".join(f"{k.name}: {k.help}" for k in PLANTS.values()))
+    p = argparse.ArgumentParser(
+        prog="zswarm bridge", description="Serve the world's contract with real robots."
+    )
+    p.add_argument(
+        "robots",
+        choices=sorted(PLANTS),
+        help="how the robots are reached: "
+        + "; ".join(f"{k.name}: {k.help}" for k in PLANTS.values()),
+    )
     add_world_args(p)
     for kind in PLANTS.values():
         kind.add_args(p)
@@ -40,8 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     def plant_of(scenario: Scenario) -> Plant:
         return kind.factory(scenario, options)
 
-    return serve_world(args, "bridge", plant_of=plant_of,
-                       check=lambda scenario: kind.check(scenario, command, options))
+    return serve_world(
+        args,
+        "bridge",
+        plant_of=plant_of,
+        check=lambda scenario: kind.check(scenario, command, options),
+    )
 
 
 if __name__ == "__main__":

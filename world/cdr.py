@@ -17,8 +17,17 @@ from __future__ import annotations
 
 import struct
 
-__all__ = ["CdrError", "odometry", "pose_of_odometry", "pose_of_pose_stamped", "pose_stamped",
-           "twist", "twist_stamped", "velocity_of_twist", "velocity_of_twist_stamped"]
+__all__ = [
+    "CdrError",
+    "odometry",
+    "pose_of_odometry",
+    "pose_of_pose_stamped",
+    "pose_stamped",
+    "twist",
+    "twist_stamped",
+    "velocity_of_twist",
+    "velocity_of_twist_stamped",
+]
 
 LITTLE = b"\x00\x01\x00\x00"
 _SIX = struct.Struct("<6d")
@@ -121,8 +130,7 @@ def twist(lx: float, ly: float, az: float) -> bytes:
     return LITTLE + _SIX.pack(lx, ly, 0.0, 0.0, 0.0, az)
 
 
-def twist_stamped(sec: int, nanosec: int, frame_id: str, lx: float, ly: float,
-                  az: float) -> bytes:
+def twist_stamped(sec: int, nanosec: int, frame_id: str, lx: float, ly: float, az: float) -> bytes:
     """A geometry_msgs/msg/TwistStamped (see :func:`twist`)."""
     body = _header(sec, nanosec, frame_id)
     _pad(body, 8)
@@ -130,8 +138,9 @@ def twist_stamped(sec: int, nanosec: int, frame_id: str, lx: float, ly: float,
     return LITTLE + bytes(body)
 
 
-def pose_stamped(sec: int, nanosec: int, frame_id: str, x: float, y: float, qz: float,
-                 qw: float) -> bytes:
+def pose_stamped(
+    sec: int, nanosec: int, frame_id: str, x: float, y: float, qz: float, qw: float
+) -> bytes:
     """A geometry_msgs/msg/PoseStamped at (x, y, 0), orientation (0, 0, qz, qw)."""
     body = _header(sec, nanosec, frame_id)
     _pad(body, 8)
@@ -139,8 +148,19 @@ def pose_stamped(sec: int, nanosec: int, frame_id: str, x: float, y: float, qz: 
     return LITTLE + bytes(body)
 
 
-def odometry(sec: int, nanosec: int, frame_id: str, child_frame_id: str, x: float, y: float,
-             qz: float, qw: float, vx: float, vy: float, wz: float) -> bytes:
+def odometry(
+    sec: int,
+    nanosec: int,
+    frame_id: str,
+    child_frame_id: str,
+    x: float,
+    y: float,
+    qz: float,
+    qw: float,
+    vx: float,
+    vy: float,
+    wz: float,
+) -> bytes:
     """A nav_msgs/msg/Odometry: pose (x, y, 0) with orientation (0, 0, qz, qw), twist linear
     (vx, vy, 0) and angular (0, 0, wz), zero covariances."""
     body = _header(sec, nanosec, frame_id)

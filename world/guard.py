@@ -48,7 +48,7 @@ class Guard:
     def __init__(self, scenario: Scenario) -> None:
         m, arena = scenario.robots, scenario.arena
         self.radius, self.margin = m.radius, scenario.safety.margin
-        self.delay = m.loop_delay(scenario.run.dt)   # [s] from the world's zero to its effect
+        self.delay = m.loop_delay(scenario.run.dt)  # [s] from the world's zero to its effect
         self.max_accel, self.controller = m.max_accel, m.controller_period
         self.kinematics = scenario.kinematics
         self.unicycle = self.kinematics == "unicycle"
@@ -58,7 +58,7 @@ class Guard:
         n = scenario.n
         self.guarded = np.zeros(n, dtype=bool)
         self.may_forward = np.zeros(n, dtype=bool)  # (forwarding: see the module docstring)
-        self._fastest = scenario.run.max_speed       # [m/s] (0: no limit)
+        self._fastest = scenario.run.max_speed  # [m/s] (0: no limit)
         self._base = Base.of_wire(m, n, unicycle=self.unicycle)
         self._ticks = 0
         self._sent: deque[FloatArray] = deque(maxlen=max(1, math.ceil(self.delay / self.dt)))
@@ -82,8 +82,9 @@ class Guard:
             return np.asarray(v * self.delay + brake, dtype=np.float64)
         return np.asarray(np.maximum(now, ask) * self.delay, dtype=np.float64)
 
-    def _tight(self, q: FloatArray, u: FloatArray,
-               reach: FloatArray) -> tuple[BoolArray, BoolArray]:
+    def _tight(
+        self, q: FloatArray, u: FloatArray, reach: FloatArray
+    ) -> tuple[BoolArray, BoolArray]:
         """(the robots with a clearance under margin/2 once ``reach`` is counted, those of
         them whose command ``u`` closes in)."""
         n = len(q)
@@ -103,8 +104,10 @@ class Guard:
         if self.low is not None and self.high is not None:
             for i in range(n):
                 for axis in (0, 1):
-                    for sign, gap in ((1.0, self.high[axis] - q[i, axis]),
-                                      (-1.0, q[i, axis] - self.low[axis])):
+                    for sign, gap in (
+                        (1.0, self.high[axis] - q[i, axis]),
+                        (-1.0, q[i, axis] - self.low[axis]),
+                    ):
                         if float(gap) - self.radius - reach[i] >= 0.5 * self.margin:
                             continue
                         guarded[i] = True
@@ -112,8 +115,9 @@ class Guard:
                             hold[i] = True
         return guarded, hold
 
-    def step(self, q: FloatArray, u: FloatArray, *,
-             forwarding: bool = False) -> tuple[FloatArray, BoolArray]:
+    def step(
+        self, q: FloatArray, u: FloatArray, *, forwarding: bool = False
+    ) -> tuple[FloatArray, BoolArray]:
         """The commands u (N, 2) the robots at q (N, 2) are about to get, guarded: (u with
         the guarded robots' approaching commands zeroed, which robots are guarded (N,)).
         ``forwarding``: also judge :attr:`may_forward` (see the module docstring)."""
@@ -130,4 +134,3 @@ class Guard:
         self._base.segments(self._ticks * self.dt)
         self._sent.append(out)
         return out, guarded
-

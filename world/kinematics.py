@@ -10,8 +10,7 @@ from swarm.control import saturate_all
 FloatArray = npt.NDArray[np.float64]
 
 
-def single_integrator_step(q: FloatArray, u: FloatArray, dt: float,
-                           max_speed: float) -> FloatArray:
+def single_integrator_step(q: FloatArray, u: FloatArray, dt: float, max_speed: float) -> FloatArray:
     """q_{k+1} = q_k + sat(u_k) dt for every robot; q, u (N, 2) [m], [m/s]; dt [s].
 
     The world clamps to ``max_speed`` as a motor driver would; an agent that already
@@ -21,9 +20,15 @@ def single_integrator_step(q: FloatArray, u: FloatArray, dt: float,
     return np.asarray(q + u_sat * dt, dtype=np.float64)
 
 
-def unicycle_step(q: FloatArray, theta: FloatArray, v: FloatArray, omega: FloatArray,
-                  dt: float, max_speed: float, max_turn_rate: float,
-                  ) -> tuple[FloatArray, FloatArray]:
+def unicycle_step(
+    q: FloatArray,
+    theta: FloatArray,
+    v: FloatArray,
+    omega: FloatArray,
+    dt: float,
+    max_speed: float,
+    max_turn_rate: float,
+) -> tuple[FloatArray, FloatArray]:
     """The exact motion of unicycles (12) holding (v, ω) for dt: an arc of radius v/ω (a
     straight line when ω = 0).
 
@@ -46,7 +51,7 @@ def unicycle_step(q: FloatArray, theta: FloatArray, v: FloatArray, omega: FloatA
     # sin(θ+a) − sin θ = 2 cos(θ + a/2) sin(a/2), and likewise for cos: the arc as
     # v dt · sinc(a/2) along the mean heading, exact for every ω and free of the cancellation
     # v/ω (sin(θ+a) − sin θ) suffers as ω → 0 (a straight line at ω = 0).
-    chord = v * dt * np.sinc(turn / (2.0 * np.pi))      # np.sinc(x) = sin(πx) / (πx)
+    chord = v * dt * np.sinc(turn / (2.0 * np.pi))  # np.sinc(x) = sin(πx) / (πx)
     mid = theta + 0.5 * turn
     dx = chord * np.cos(mid)
     dy = chord * np.sin(mid)

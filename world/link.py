@@ -23,13 +23,13 @@ from collections import deque
 
 import numpy as np
 
-WINDOW = 600               # arrivals kept per robot (20 s at 30 Hz)
+WINDOW = 600  # arrivals kept per robot (20 s at 30 Hz)
 # [s] a stamp this far from the bridge's clock (ahead, or behind by more than a second) means
 # the robot's clock is not the bridge's: its age is not measured, its period still is
 CLOCK_AHEAD_S, CLOCK_BEHIND_S = 0.05, 1.0
-MOTION_WINDOW_S = 10.0     # [s] of commands and poses the command-to-motion lag is fitted on
-MAX_MOTION_LAG_S = 0.5     # [s] the longest lag looked for
-MOTION_STEP_S = 0.002      # [s] the lag's resolution (and the resampling grid's)
+MOTION_WINDOW_S = 10.0  # [s] of commands and poses the command-to-motion lag is fitted on
+MAX_MOTION_LAG_S = 0.5  # [s] the longest lag looked for
+MOTION_STEP_S = 0.002  # [s] the lag's resolution (and the resampling grid's)
 # [m/s] spread of the commands (rms about their mean) below which there is nothing to fit
 MIN_MOTION_SPEED = 0.01
 MIN_CORRELATION = 0.5
@@ -42,12 +42,14 @@ class LinkStats:
         self._last = [-math.inf] * n
         self.periods: list[deque[float]] = [deque(maxlen=WINDOW) for _ in range(n)]
         self.ages: list[deque[float]] = [deque(maxlen=WINDOW) for _ in range(n)]
-        self.unsynced = [0] * n            # stamps too far from the bridge's clock
+        self.unsynced = [0] * n  # stamps too far from the bridge's clock
         # (time [s, monotonic], x, y): commands sent (world-frame velocity), poses seen
         self.commands: list[deque[tuple[float, float, float]]] = [
-            deque(maxlen=4 * WINDOW) for _ in range(n)]
+            deque(maxlen=4 * WINDOW) for _ in range(n)
+        ]
         self.positions: list[deque[tuple[float, float, float]]] = [
-            deque(maxlen=WINDOW) for _ in range(n)]
+            deque(maxlen=WINDOW) for _ in range(n)
+        ]
 
     def frozen(self) -> LinkStats:
         """A copy to compute on away from the lock (the rows are copied, not their
@@ -65,8 +67,14 @@ class LinkStats:
         """Robot i was sent the world-frame velocity (vx, vy) [m/s] at monotonic ``sent``."""
         self.commands[i].append((sent, vx, vy))
 
-    def pose(self, i: int, arrived: float, wall: float, stamp: float | None,
-             xy: tuple[float, float] | None = None) -> None:
+    def pose(
+        self,
+        i: int,
+        arrived: float,
+        wall: float,
+        stamp: float | None,
+        xy: tuple[float, float] | None = None,
+    ) -> None:
         """Robot i's pose ``xy`` [m, world] arrived at monotonic ``arrived`` [s], wall clock
         ``wall`` [s], stamped ``stamp`` [s, wall] (None: no stamp)."""
         if self._last[i] > -math.inf:
@@ -90,7 +98,7 @@ class LinkStats:
         p = np.array(self.positions[i])
         c = np.array(self.commands[i])
         dt = np.diff(p[:, 0])
-        keep = np.flatnonzero(dt > 0.0)                       # (a stamp repeated: no motion)
+        keep = np.flatnonzero(dt > 0.0)  # (a stamp repeated: no motion)
         if keep.size < 2:
             return math.nan
         t_mid = 0.5 * (p[keep, 0] + p[keep + 1, 0])
@@ -106,16 +114,16 @@ class LinkStats:
         cmd = c[np.maximum(np.searchsorted(c[:, 0], ext, side="right") - 1, 0), 1:]
         m = grid.size
         if float(np.sqrt(np.sum(np.var(cmd[shifts:], axis=0)))) < MIN_MOTION_SPEED:
-            return math.nan                        # (a steady command says nothing of a lag)
+            return math.nan  # (a steady command says nothing of a lag)
         # Pearson's r of cmd shifted by L against v: r[k] = sum_g cmd[k + g] . (v[g] - mean v)
         # over the centred norms (cumulative sums); the lag L = (shifts - k) steps
         v = v - v.mean(axis=0)
         r = sum(np.correlate(cmd[:, k], v[:, k], mode="valid") for k in (0, 1))
         total = np.concatenate([[[0.0, 0.0]], np.cumsum(cmd, axis=0)])
-        energy = np.concatenate([[0.0], np.cumsum(np.sum(cmd ** 2, axis=-1))])
+        energy = np.concatenate([[0.0], np.cumsum(np.sum(cmd**2, axis=-1))])
         mean = (total[m:] - total[:-m]) / m
-        spread = energy[m:] - energy[:-m] - m * np.sum(mean ** 2, axis=-1)
-        norm = np.sqrt(np.maximum(spread, 0.0) * float(np.sum(v ** 2)))
+        spread = energy[m:] - energy[:-m] - m * np.sum(mean**2, axis=-1)
+        norm = np.sqrt(np.maximum(spread, 0.0) * float(np.sum(v**2)))
         corr = np.divide(r, norm, out=np.zeros_like(r), where=norm > 0.0)[::-1]
         best = int(np.argmax(corr))
         return best * MOTION_STEP_S if corr[best] >= MIN_CORRELATION else math.nan
@@ -131,22 +139,30 @@ class LinkStats:
         out: dict[str, float] = {}
         for name, rows in (("pose_period", self.periods), ("pose_age", self.ages)):
             pooled = [x for r in rows for x in r]
-            p50, p99 = (np.percentile(pooled, [50, 99]) if pooled else (math.nan, math.nan))
+            p50, p99 = np.percentile(pooled, [50, 99]) if pooled else (math.nan, math.nan)
             worst = max((float(np.percentile(r, 99)) for r in rows if r), default=math.nan)
-            out |= {f"{name}_p50": float(p50), f"{name}_p99": float(p99),
-                    f"{name}_p99_worst": worst}
+            out |= {
+                f"{name}_p50": float(p50),
+                f"{name}_p99": float(p99),
+                f"{name}_p99_worst": worst,
+            }
         lags = [x for x in map(self.motion_lag, range(len(self.periods))) if not math.isnan(x)]
         p50, p99 = np.percentile(lags, [50, 99]) if lags else (math.nan, math.nan)
-        out |= {"cmd_to_motion_p50": float(p50), "cmd_to_motion_p99": float(p99),
-                "cmd_to_motion_worst": max(lags, default=math.nan),
-                "cmd_to_motion_robots": float(len(lags))}
+        out |= {
+            "cmd_to_motion_p50": float(p50),
+            "cmd_to_motion_p99": float(p99),
+            "cmd_to_motion_worst": max(lags, default=math.nan),
+            "cmd_to_motion_robots": float(len(lags)),
+        }
         return out
 
     def wire(self) -> dict[str, float]:
         """What goes to the observer (``msgs.Stats.link``): :meth:`summary` without the
         measures not taken, and the robots' count (``robots``)."""
-        return {"robots": float(len(self.periods)),
-                **{k: v for k, v in self.summary().items() if not math.isnan(v)}}
+        return {
+            "robots": float(len(self.periods)),
+            **{k: v for k, v in self.summary().items() if not math.isnan(v)},
+        }
 
     def line(self, s: dict[str, float] | None = None) -> str:
         """One log line of :meth:`summary` (or the one given), in ms."""
@@ -155,12 +171,17 @@ class LinkStats:
         def ms(key: str) -> str:
             return "?" if math.isnan(s[key]) else f"{1e3 * s[key]:.1f}"
 
-        clocks = ("" if not any(self.unsynced) else
-                  f"; robots {[i for i, k in enumerate(self.unsynced) if k]} stamp on another "
-                  f"clock (their age is not measured)")
-        return (f"link: pose period p50 {ms('pose_period_p50')} ms, p99 "
-                f"{ms('pose_period_p99')} ms (worst robot {ms('pose_period_p99_worst')}); "
-                f"pose age p50 {ms('pose_age_p50')} ms, p99 {ms('pose_age_p99')} ms (worst "
-                f"robot {ms('pose_age_p99_worst')}); command to motion p50 "
-                f"{ms('cmd_to_motion_p50')} ms, p99 {ms('cmd_to_motion_p99')} ms "
-                f"({int(s['cmd_to_motion_robots'])} robots measured){clocks}")
+        clocks = (
+            ""
+            if not any(self.unsynced)
+            else f"; robots {[i for i, k in enumerate(self.unsynced) if k]} stamp on another "
+            f"clock (their age is not measured)"
+        )
+        return (
+            f"link: pose period p50 {ms('pose_period_p50')} ms, p99 "
+            f"{ms('pose_period_p99')} ms (worst robot {ms('pose_period_p99_worst')}); "
+            f"pose age p50 {ms('pose_age_p50')} ms, p99 {ms('pose_age_p99')} ms (worst "
+            f"robot {ms('pose_age_p99_worst')}); command to motion p50 "
+            f"{ms('cmd_to_motion_p50')} ms, p99 {ms('cmd_to_motion_p99')} ms "
+            f"({int(s['cmd_to_motion_robots'])} robots measured){clocks}"
+        )

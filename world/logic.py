@@ -53,11 +53,35 @@ import numpy.typing as npt
 from swarm import msgs
 from swarm.trajectory import OVERLOAD_SHARE
 
-__all__ = ["MAX_LAG_TICKS", "SLIP_S", "Behind", "CmdArrived", "CommandsFresh", "Event",
-           "Forward", "Notice", "Observed", "Output", "Overloaded", "Poll", "PoseFresh",
-           "PoseStale", "Present", "RobotBack", "RobotLost", "RobotToken", "RunOver",
-           "SendOdom", "Sent", "Start", "Step", "Stepped", "TickDue", "WatchdogStopping",
-           "World"]
+__all__ = [
+    "MAX_LAG_TICKS",
+    "SLIP_S",
+    "Behind",
+    "CmdArrived",
+    "CommandsFresh",
+    "Event",
+    "Forward",
+    "Notice",
+    "Observed",
+    "Output",
+    "Overloaded",
+    "Poll",
+    "PoseFresh",
+    "PoseStale",
+    "Present",
+    "RobotBack",
+    "RobotLost",
+    "RobotToken",
+    "RunOver",
+    "SendOdom",
+    "Sent",
+    "Start",
+    "Step",
+    "Stepped",
+    "TickDue",
+    "WatchdogStopping",
+    "World",
+]
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -140,8 +164,9 @@ class RunOver(msgspec.Struct, frozen=True, gc=False):
     now: float
 
 
-Event = (CmdArrived | RobotToken | Present | Observed | Start | Sent | Stepped | Poll
-         | TickDue | RunOver)
+Event = (
+    CmdArrived | RobotToken | Present | Observed | Start | Sent | Stepped | Poll | TickDue | RunOver
+)
 
 
 # ---- outputs (what the shell does) ------------------------------------------------------------
@@ -242,8 +267,16 @@ class Overloaded(msgspec.Struct, frozen=True, gc=False):
 
 
 # the outputs that are a log line for the shell
-Notice = (RobotLost | RobotBack | PoseStale | PoseFresh | Behind | WatchdogStopping
-          | CommandsFresh | Overloaded)
+Notice = (
+    RobotLost
+    | RobotBack
+    | PoseStale
+    | PoseFresh
+    | Behind
+    | WatchdogStopping
+    | CommandsFresh
+    | Overloaded
+)
 Output = Step | Forward | SendOdom | Notice
 
 
@@ -262,19 +295,30 @@ class World:
         forward: realtime: forward each command as it arrives (see the module docstring).
     """
 
-    def __init__(self, n: int, ticks: int, dt: float, mode: str, *, unicycle: bool = False,
-                 cmd_timeout_s: float | None = None, max_lag: int = MAX_LAG_TICKS,
-                 retransmit_s: float = 0.25, tick: int = 0, now: float = 0.0,
-                 forward: bool = False) -> None:
+    def __init__(
+        self,
+        n: int,
+        ticks: int,
+        dt: float,
+        mode: str,
+        *,
+        unicycle: bool = False,
+        cmd_timeout_s: float | None = None,
+        max_lag: int = MAX_LAG_TICKS,
+        retransmit_s: float = 0.25,
+        tick: int = 0,
+        now: float = 0.0,
+        forward: bool = False,
+    ) -> None:
         self.n, self.ticks, self.dt, self.mode, self._unicycle = n, ticks, dt, mode, unicycle
         self.forward = forward and mode == "realtime"
-        self.seq = 0                               # decisions taken (commands arrived)
+        self.seq = 0  # decisions taken (commands arrived)
         self.cmd_timeout = cmd_timeout_s if cmd_timeout_s is not None else 5 * dt
         self.max_lag, self.retransmit = max_lag, retransmit_s
         self.tick = tick
         self.alive = np.zeros(n, dtype=bool)
         self.cmd_tick = np.full(n, -1)
-        self._waiting: int | None = None           # live robots without a command for tick
+        self._waiting: int | None = None  # live robots without a command for tick
         self.cmd_at = np.full(n, -np.inf)
         self.u = np.zeros((n, 2))
         self.sat = np.zeros(n, dtype=bool)
@@ -282,23 +326,23 @@ class World:
         # fresh until observed otherwise: a robot without a pose yet (a resumed bridge's)
         # then gets its PoseStale at the first observation
         self.pose_fresh = np.ones(n, dtype=bool)
-        self._stale_since = np.full(n, np.nan)     # wall time a robot's pose went stale
+        self._stale_since = np.full(n, np.nan)  # wall time a robot's pose went stale
         self.pose_stale_events = 0
-        self._lost_at: dict[int, float] = {}       # robot -> wall time its token went
+        self._lost_at: dict[int, float] = {}  # robot -> wall time its token went
         self.started = False
-        self.busy = False                          # the tick token is out
-        self._sent_at = 0.0                        # lockstep: when odom_k last went out
-        self._t0 = 0.0                             # realtime: tick k is due at t0 + k dt
+        self.busy = False  # the tick token is out
+        self._sent_at = 0.0  # lockstep: when odom_k last went out
+        self._t0 = 0.0  # realtime: tick k is due at t0 + k dt
         self._cmd_stale = np.zeros(n, dtype=bool)  # realtime watchdog holding the robot
         self._stop_open = np.zeros(n, dtype=bool)  # a logged stop not yet over
-        self._stop_began = np.zeros((n, 2))        # (command age [s], wall time) at a stop
+        self._stop_began = np.zeros((n, 2))  # (command age [s], wall time) at a stop
         self.watchdog_stops = self.brief_stops = self._brief_logged = 0
         # overload (realtime): robots held this tick for a late command, how late the tick
         # was [s], and the run's counts (robot-ticks) for the summary and the warning
         self.held = np.zeros(n, dtype=bool)
         self.late = 0.0
         self.overload = {"robot_ticks": 0, "held": 0, "lagging": 0, "late_ticks": 0}
-        self._window = [0, 0, now]                 # robot-ticks, held, since
+        self._window = [0, 0, now]  # robot-ticks, held, since
 
     @property
     def finished(self) -> bool:
@@ -349,7 +393,7 @@ class World:
         # earlier state the ticks go back, and a single publisher's samples arrive in order
         if self.mode == "lockstep" and c.tick < self.cmd_tick[i]:
             return []
-        if self._waiting is not None and self.alive[i]:   # kept per command: cheaper than a scan
+        if self._waiting is not None and self.alive[i]:  # kept per command: cheaper than a scan
             self._waiting += int(c.tick < self.tick) - int(self.cmd_tick[i] < self.tick)
         self.cmd_tick[i], self.cmd_at[i] = c.tick, ev.at
         # single integrator: (vx, vy) world frame; unicycle: (v, ω) body frame
@@ -358,8 +402,13 @@ class World:
         self.seq += 1
         if self.forward:
             lag = self.tick - c.tick
-            if (self.started and self.tick < self.ticks and self.alive[i]
-                    and self.pose_fresh[i] and 0 <= lag <= self.max_lag):
+            if (
+                self.started
+                and self.tick < self.ticks
+                and self.alive[i]
+                and self.pose_fresh[i]
+                and 0 <= lag <= self.max_lag
+            ):
                 return [Forward(i, self.u[i].copy(), self.seq)]
             return []
         return self._try_step()
@@ -369,7 +418,7 @@ class World:
         when it comes back, with the wall time it was seen."""
         i = ev.i
         if ev.up and not self.alive[i]:
-            self.cmd_at[i] = -np.inf               # no command yet: held until its first
+            self.cmd_at[i] = -np.inf  # no command yet: held until its first
         self.alive[i] = ev.up
         self._waiting = None
         if not ev.up:
@@ -389,7 +438,7 @@ class World:
                 self._stale_since[i] = wall
                 self.pose_stale_events += 1
                 out.append(PoseStale(i, self.tick, wall))
-            elif not np.isnan(self._stale_since[i]):   # (not a first pose)
+            elif not np.isnan(self._stale_since[i]):  # (not a first pose)
                 out.append(PoseFresh(i, self.tick, wall - float(self._stale_since[i]), wall))
         return out
 
@@ -407,14 +456,26 @@ class World:
         self.u[still] = 0.0
         self.sat[still] = self.filtered[still] = False
         self.busy = True
-        return [Step(self.tick, self.tick == self.ticks, still, self.u.copy(), self.sat.copy(),
-                     self.alive.copy(), ~self.pose_fresh, self.held.copy(), self.late,
-                     self.filtered.copy(), self.seq)]
+        return [
+            Step(
+                self.tick,
+                self.tick == self.ticks,
+                still,
+                self.u.copy(),
+                self.sat.copy(),
+                self.alive.copy(),
+                ~self.pose_fresh,
+                self.held.copy(),
+                self.late,
+                self.filtered.copy(),
+                self.seq,
+            )
+        ]
 
     def _stepped(self, ev: Stepped) -> list[Output]:
         self.tick += 1
         self._waiting = None
-        if ev.fresh is None:                       # the final tick
+        if ev.fresh is None:  # the final tick
             self.busy = False
             return []
         out = self._observed(ev.fresh, ev.wall)
@@ -423,10 +484,15 @@ class World:
     # ---- lockstep -----------------------------------------------------------------------------
     def _try_step(self) -> list[Output]:
         """Lockstep: the Step of tick k if it is complete (and the token is in)."""
-        if (self.mode != "lockstep" or not self.started or self.busy or self.finished
-                or self._waiting_count()):
+        if (
+            self.mode != "lockstep"
+            or not self.started
+            or self.busy
+            or self.finished
+            or self._waiting_count()
+        ):
             return []
-        return self._step(~self.alive | (self.cmd_tick != self.tick))   # no token: still
+        return self._step(~self.alive | (self.cmd_tick != self.tick))  # no token: still
 
     def _waiting_count(self) -> int:
         """How many live robots have no command for the tick in hand yet."""
@@ -435,7 +501,7 @@ class World:
         return self._waiting
 
     def _poll(self, now: float) -> list[Output]:
-        out = self._try_step()                     # (a token gone: no longer waited for)
+        out = self._try_step()  # (a token gone: no longer waited for)
         if out or self.mode != "lockstep" or not self.started or self.busy or self.finished:
             return out
         if now - self._sent_at > self.retransmit:
@@ -449,13 +515,13 @@ class World:
         k = self.tick
         out: list[Output] = []
         self.late = now - self.due
-        if self.late > SLIP_S:                     # stopped or starved: no burst of ticks
+        if self.late > SLIP_S:  # stopped or starved: no burst of ticks
             out.append(Behind(self.late, k))
             self._t0 += self.late
-        answered = self.alive & (now - self.cmd_at <= self.cmd_timeout)   # else: watchdog
-        lag = k - self.cmd_tick                    # (< 0: a command to the world before a
-        lagging = answered & ((lag > self.max_lag) | (lag < 0))   # resume: not ours)
-        started = np.isfinite(self.cmd_at)         # (not yet: the start, not a load)
+        answered = self.alive & (now - self.cmd_at <= self.cmd_timeout)  # else: watchdog
+        lag = k - self.cmd_tick  # (< 0: a command to the world before a
+        lagging = answered & ((lag > self.max_lag) | (lag < 0))  # resume: not ours)
+        started = np.isfinite(self.cmd_at)  # (not yet: the start, not a load)
         out += self._watch_commands(answered, now, wall)
         fresh = answered & ~lagging
         self.held = self.alive & started & ~fresh & self.pose_fresh
@@ -472,25 +538,34 @@ class World:
         summary."""
         stale = self.alive & np.isfinite(self.cmd_at) & ~answered
         if not stale.any() and not self._cmd_stale.any():
-            return []                              # the usual tick: nothing to say
+            return []  # the usual tick: nothing to say
         out: list[Output] = []
-        self._stop_open &= self.alive              # a robot gone is held for that reason
+        self._stop_open &= self.alive  # a robot gone is held for that reason
         began = stale & ~self._cmd_stale
         self.watchdog_stops += int(began.sum())
         self._stop_began[began, 0] = (now - self.cmd_at)[began]
         self._stop_began[began, 1] = wall
         lasting = np.flatnonzero(stale & self._cmd_stale & ~self._stop_open)
         if lasting.size:
-            out.append(WatchdogStopping(
-                tuple((int(i), float(self._stop_began[i, 0]), float(self._stop_began[i, 1]))
-                      for i in lasting), self.brief_stops - self._brief_logged))
+            out.append(
+                WatchdogStopping(
+                    tuple(
+                        (int(i), float(self._stop_began[i, 0]), float(self._stop_began[i, 1]))
+                        for i in lasting
+                    ),
+                    self.brief_stops - self._brief_logged,
+                )
+            )
             self._brief_logged = self.brief_stops
             self._stop_open[lasting] = True
         ended = self._cmd_stale & ~stale & self.alive
         over = np.flatnonzero(ended & self._stop_open)
         if over.size:
-            out.append(CommandsFresh(tuple((int(i), wall - float(self._stop_began[i, 1]))
-                                           for i in over), wall))
+            out.append(
+                CommandsFresh(
+                    tuple((int(i), wall - float(self._stop_began[i, 1])) for i in over), wall
+                )
+            )
         self.brief_stops += int((ended & ~self._stop_open).sum())
         self._stop_open &= ~ended
         self._cmd_stale = stale

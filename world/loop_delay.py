@@ -33,9 +33,9 @@ from world.sim import simulate
 
 FloatArray = npt.NDArray[np.float64]
 
-STABLE = math.pi / 2.0     # λτ below this: a delayed first-order loop is stable
-MAX_STATES = 200           # states of the batch run the rate is taken at (evenly spaced)
-DENSE_MAX = 64             # robots: above, Gershgorin's bound stands for the spectral radius
+STABLE = math.pi / 2.0  # λτ below this: a delayed first-order loop is stable
+MAX_STATES = 200  # states of the batch run the rate is taken at (evenly spaced)
+DENSE_MAX = 64  # robots: above, Gershgorin's bound stands for the spectral radius
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,7 @@ class LoopPrediction:
     peak_speed: float
     rate: float
     safe_speed: float
-    closest: float              # [m] the closest pair of the batch run
+    closest: float  # [m] the closest pair of the batch run
 
     @property
     def product(self) -> float:
@@ -62,19 +62,24 @@ class LoopPrediction:
     def warning(self, scenario: Scenario) -> str:
         """One line: what is too fast for the robots, and what to change."""
         m, run = scenario.robots, scenario.run
-        parts = [f"controller {m.controller_period:.3g}" if m.control_rate else "",
-                 f"latency {m.latency:g}" if m.latency else "", f"dt {run.dt:g}"]
+        parts = [
+            f"controller {m.controller_period:.3g}" if m.control_rate else "",
+            f"latency {m.latency:g}" if m.latency else "",
+            f"dt {run.dt:g}",
+        ]
         gain = "k" if scenario.potential.kind == "log_barrier" else "h"
         rate = f"{self.rate:.3g} 1/s" if self.rate < 1e6 else "over 1e6 1/s"
-        return (f"the loop is too fast for these robots: they move at up to "
-                f"{self.peak_speed:.3g} m/s, so within one loop delay of {self.delay:.3g} s "
-                f"({' + '.join(p for p in parts if p)}) a pair can close by "
-                f"{2 * self.peak_speed * self.delay:.3g} m (the batch run's closest pair is "
-                f"{self.closest:.3g} m apart), where the law's rate reaches {rate}: rate x "
-                f"delay must stay below pi/2; expect oscillation and close approaches. Lower "
-                f"run.max_speed to at most {self.safe_speed:.2g} m/s, or shorten run.dt, "
-                f"lower potential.{gain}, or use faster bases (robots.control_rate, "
-                f"robots.latency)")
+        return (
+            f"the loop is too fast for these robots: they move at up to "
+            f"{self.peak_speed:.3g} m/s, so within one loop delay of {self.delay:.3g} s "
+            f"({' + '.join(p for p in parts if p)}) a pair can close by "
+            f"{2 * self.peak_speed * self.delay:.3g} m (the batch run's closest pair is "
+            f"{self.closest:.3g} m apart), where the law's rate reaches {rate}: rate x "
+            f"delay must stay below pi/2; expect oscillation and close approaches. Lower "
+            f"run.max_speed to at most {self.safe_speed:.2g} m/s, or shorten run.dt, "
+            f"lower potential.{gain}, or use faster bases (robots.control_rate, "
+            f"robots.latency)"
+        )
 
 
 def predict(scenario: Scenario, traj: Trajectory | None = None) -> LoopPrediction | None:
@@ -110,7 +115,7 @@ def predict(scenario: Scenario, traj: Trajectory | None = None) -> LoopPredictio
     lam = rate(peak)
     if lam * tau < STABLE or peak == 0.0:
         return LoopPrediction(tau, peak, lam, peak, closest)
-    lo, hi = 0.0, peak                              # rate(lo) τ < π/2 <= rate(hi) τ
+    lo, hi = 0.0, peak  # rate(lo) τ < π/2 <= rate(hi) τ
     if rate(lo) * tau >= STABLE:
         return LoopPrediction(tau, peak, lam, 0.0, closest)
     for _ in range(30):
@@ -129,4 +134,4 @@ def _spectral_radius(jac: FloatArray) -> float:
         return math.inf
     if len(jac) <= 2 * DENSE_MAX:
         return float(np.abs(np.linalg.eigvals(jac)).max()) if len(jac) else 0.0
-    return float(np.abs(jac).sum(axis=1).max())     # Gershgorin: a bound on it
+    return float(np.abs(jac).sum(axis=1).max())  # Gershgorin: a bound on it

@@ -25,14 +25,15 @@ class MixedPlant:
 
     steps = False
 
-    def __init__(self, n: int, real: Sequence[int], real_plant: Plant, sim: SimPlant,
-                 dt: float) -> None:
+    def __init__(
+        self, n: int, real: Sequence[int], real_plant: Plant, sim: SimPlant, dt: float
+    ) -> None:
         self.n, self._dt = n, dt
         self.real = np.array(sorted(real), dtype=np.intp)
         self.virtual = np.array([i for i in range(n) if i not in set(real)], dtype=np.intp)
         self._real, self._sim = real_plant, sim
         self.forwards = real_plant.forwards
-        self._local = {int(i): k for k, i in enumerate(self.real)}   # scenario id -> real k
+        self._local = {int(i): k for k, i in enumerate(self.real)}  # scenario id -> real k
 
     def observe(self) -> Observation:
         r, s = self._real.observe(), self._sim.observe()
@@ -48,11 +49,11 @@ class MixedPlant:
     def apply(self, u: FloatArray, only: BoolArray | None = None) -> None:
         self._real.apply(u[self.real], None if only is None else only[self.real])
         self._sim.apply(u[self.virtual])
-        self._sim.advance(self._dt)                # one period per tick, as the sim world
+        self._sim.advance(self._dt)  # one period per tick, as the sim world
 
     def forward(self, i: int, u: FloatArray) -> None:
         k = self._local.get(i)
-        if k is not None:                          # a simulated robot: the tick applies it
+        if k is not None:  # a simulated robot: the tick applies it
             self._real.forward(k, u)
 
     def advance(self, dt: float) -> None:

@@ -122,8 +122,16 @@ from world.plant import Plant, SimPlant
 from world.sensing import SpatialGrid
 from world.state import StateWriter, WorldState, snapshot
 
-__all__ = ["BRIDGE_MIN_LAG_S", "INLINE_BURST_MAX", "KEEPALIVE_S", "MAX_LAG_TICKS",
-           "RESUME_WAIT_S", "SLIP_S", "BarrierTimeout", "WorldNode"]
+__all__ = [
+    "BRIDGE_MIN_LAG_S",
+    "INLINE_BURST_MAX",
+    "KEEPALIVE_S",
+    "MAX_LAG_TICKS",
+    "RESUME_WAIT_S",
+    "SLIP_S",
+    "BarrierTimeout",
+    "WorldNode",
+]
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +144,7 @@ BRIDGE_MIN_LAG_S = 0.1
 # default; the rehearsal robots' --cmd-timeout 0.5 s) zeroes a command not repeated, so a
 # steady command (a saturated one, a robot at rest) must go on arriving well within it
 KEEPALIVE_S = 0.1
-RESUME_WAIT_S = 5.0   # [s] a resumed world waits at most this long for its subscribers
+RESUME_WAIT_S = 5.0  # [s] a resumed world waits at most this long for its subscribers
 # [bytes] lockstep: a tick whose odometry and truth took more than this is stepped on the
 # loop's thread. The command callback runs on a zenoh worker that also sends
 # (swarm.bus.CLIENT_RUNTIME): a burst beyond the send queue (2 batches of 64 KB) would block it
@@ -175,16 +183,28 @@ class WorldNode:
         UsageError: lockstep with a plant that cannot step on demand.
     """
 
-    def __init__(self, scenario: Scenario, session: zenoh.Session,
-                 mode: Literal["lockstep", "realtime"], *, scan_in_odom: bool = False,
-                 expect_observer: bool = True, cmd_timeout_s: float | None = None,
-                 max_lag_ticks: int | None = None,
-                 retransmit_s: float = 0.25, state_path: Path | None = None,
-                 resume: WorldState | None = None, history_s: float = 30.0,
-                 inline_burst_max: int = INLINE_BURST_MAX, plant: Plant | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        session: zenoh.Session,
+        mode: Literal["lockstep", "realtime"],
+        *,
+        scan_in_odom: bool = False,
+        expect_observer: bool = True,
+        cmd_timeout_s: float | None = None,
+        max_lag_ticks: int | None = None,
+        retransmit_s: float = 0.25,
+        state_path: Path | None = None,
+        resume: WorldState | None = None,
+        history_s: float = 30.0,
+        inline_burst_max: int = INLINE_BURST_MAX,
+        plant: Plant | None = None,
+    ) -> None:
         if plant is not None and mode == "lockstep" and not plant.steps:
-            raise UsageError("--mode lockstep: these robots cannot be stepped on demand; "
-                                "a bridge to real robots runs in realtime only")
+            raise UsageError(
+                "--mode lockstep: these robots cannot be stepped on demand; "
+                "a bridge to real robots runs in realtime only"
+            )
         self.scenario, self.mode, self._session = scenario, mode, session
         ns = self._ns = scenario.namespace
         n = self.n = scenario.n
@@ -196,26 +216,37 @@ class WorldNode:
         if plant is None:
             plant = SimPlant.of(scenario, *(resume.arrays() if resume is not None else ()))
         self._plant = plant
-        self._guard = Guard.of(scenario)           # the last line ([safety] guard)
+        self._guard = Guard.of(scenario)  # the last line ([safety] guard)
         self._guarded_ids: set[int] = set()
-        max_lag = (max_lag_ticks if max_lag_ticks is not None
-                   else MAX_LAG_TICKS if plant.steps
-                   else max(MAX_LAG_TICKS, math.ceil(BRIDGE_MIN_LAG_S / self._dt - 1e-9)))
+        max_lag = (
+            max_lag_ticks
+            if max_lag_ticks is not None
+            else MAX_LAG_TICKS
+            if plant.steps
+            else max(MAX_LAG_TICKS, math.ceil(BRIDGE_MIN_LAG_S / self._dt - 1e-9))
+        )
         self._forwards = mode == "realtime" and plant.forwards
-        self.world = World(n, scenario.run.ticks, self._dt, mode,
-                           unicycle=scenario.kinematics == "unicycle",
-                           cmd_timeout_s=cmd_timeout_s, max_lag=max_lag,
-                           retransmit_s=retransmit_s,
-                           tick=resume.tick if resume is not None else 0, now=time.monotonic(),
-                           forward=self._forwards)
+        self.world = World(
+            n,
+            scenario.run.ticks,
+            self._dt,
+            mode,
+            unicycle=scenario.kinematics == "unicycle",
+            cmd_timeout_s=cmd_timeout_s,
+            max_lag=max_lag,
+            retransmit_s=retransmit_s,
+            tick=resume.tick if resume is not None else 0,
+            now=time.monotonic(),
+            forward=self._forwards,
+        )
         # forwarding: the plant's commands, the newest decision first (world.logic): what
         # each robot was last sent and the number of that decision, under _plant_lock
         self._plant_lock = threading.Lock()
         self._sent_u = np.zeros((n, 2))
         self._sent_seq = np.zeros(n, dtype=np.int64)
-        self._sent_at = np.full(n, -math.inf)      # [s, monotonic] when each was last sent
-        self._halted = False                       # every robot commanded zero for good
-        self.forwarded = 0                         # commands sent on arrival
+        self._sent_at = np.full(n, -math.inf)  # [s, monotonic] when each was last sent
+        self._halted = False  # every robot commanded zero for good
+        self.forwarded = 0  # commands sent on arrival
         # forwarding: the latest Forward of each robot not yet sent, for the sender thread
         # (a command's callback only hands it over: a publish there, releasing and taking
         # the GIL back once per command, would hold up every later sample behind it)
@@ -223,23 +254,21 @@ class WorldNode:
         self._outbox_ready = threading.Condition()
         self._sender: threading.Thread | None = None
         if self._forwards:
-            self._sender = threading.Thread(target=self._send_forwards, name="forward",
-                                            daemon=True)
+            self._sender = threading.Thread(target=self._send_forwards, name="forward", daemon=True)
             self._sender.start()
         self._link_sent = False
         seen = plant.observe()
         self.q, self.theta = seen.q, seen.theta
-        self._history: deque[tuple[int, bytes]] = deque(
-            maxlen=max(1, round(history_s / self._dt)))
+        self._history: deque[tuple[int, bytes]] = deque(maxlen=max(1, round(history_s / self._dt)))
         self._published: tuple[int, npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None
         self.drops = DropCounter("world", log)
         self.stop_event = threading.Event()
         self._events = Inbox()
-        self._lock = threading.Lock()              # the thread rule: see the module docstring
+        self._lock = threading.Lock()  # the thread rule: see the module docstring
         self._inline_burst_max = inline_burst_max
-        self._burst = 0                            # bytes the tick in hand sent (token's)
-        self._handed: Step | None = None           # a Step handed to the loop (token's)
-        self.loop_steps = 0                        # lockstep: Steps handed to the loop's thread
+        self._burst = 0  # bytes the tick in hand sent (token's)
+        self._handed: Step | None = None  # a Step handed to the loop (token's)
+        self.loop_steps = 0  # lockstep: Steps handed to the loop's thread
         self._grid = SpatialGrid(self.q.copy(), scenario.potential.d)
         self._grid_tick = 0
         self._parent: ParentWatch | None = None
@@ -247,31 +276,38 @@ class WorldNode:
         # Not express: a tick's odometry (and truth) leave in one burst that zenoh batches into
         # a few writes, which the router reads at once (BENCHMARKS.md, "lockstep after the
         # callback-driven tick").
-        self._odom_pubs = [session.declare_publisher(keys.odom(ns, i),
-                                                     congestion_control=stream_congestion(mode))
-                           for i in range(n)]
+        self._odom_pubs = [
+            session.declare_publisher(keys.odom(ns, i), congestion_control=stream_congestion(mode))
+            for i in range(n)
+        ]
         # truth goes to the observer, which records every tick it gets: must-arrive
         self._truth_pub = session.declare_publisher(
-            keys.truth(ns), congestion_control=zenoh.CongestionControl.BLOCK)
-        self._subs = [session.declare_subscriber(keys.all_cmds(ns), direct(self._on_cmd)),
-                      session.declare_subscriber(keys.control(ns), self._events.handler("control"))]
+            keys.truth(ns), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._subs = [
+            session.declare_subscriber(keys.all_cmds(ns), direct(self._on_cmd)),
+            session.declare_subscriber(keys.control(ns), self._events.handler("control")),
+        ]
         self._alive_sub = session.liveliness().declare_subscriber(
-            keys.alive_of(ns, "agent"), direct(self._on_robot_token), history=True)
+            keys.alive_of(ns, "agent"), direct(self._on_robot_token), history=True
+        )
         self._observer_sub = session.liveliness().declare_subscriber(
-            keys.alive(ns, "observer"), self._events.liveliness(), history=True)
+            keys.alive(ns, "observer"), self._events.liveliness(), history=True
+        )
         self.observer_alive = False
-        self._sense = session.declare_queryable(keys.all_sense(ns),
-                                                zenoh.handlers.FifoChannel(1024))
-        self._sense_thread = threading.Thread(target=self._serve_sense, name="sense",
-                                              daemon=True)
+        self._sense = session.declare_queryable(
+            keys.all_sense(ns), zenoh.handlers.FifoChannel(1024)
+        )
+        self._sense_thread = threading.Thread(target=self._serve_sense, name="sense", daemon=True)
         self._sense_thread.start()
-        self._history_q = session.declare_queryable(keys.history(ns),
-                                                    zenoh.handlers.FifoChannel(16))
-        self._history_thread = threading.Thread(target=self._serve_history, name="history",
-                                                daemon=True)
+        self._history_q = session.declare_queryable(
+            keys.history(ns), zenoh.handlers.FifoChannel(16)
+        )
+        self._history_thread = threading.Thread(
+            target=self._serve_history, name="history", daemon=True
+        )
         self._history_thread.start()
-        self._writer = (StateWriter(state_path, self._state) if state_path is not None
-                        else None)
+        self._writer = StateWriter(state_path, self._state) if state_path is not None else None
         self._stats = StatsReporter(session, keys.stats(ns, "world"), "world", 0, self.drops)
         self._token = session.liveliness().declare_token(keys.alive(ns, "world"))
 
@@ -329,9 +365,9 @@ class WorldNode:
             match out:
                 case Step():
                     if self.mode == "lockstep" and self.stop_event.is_set():
-                        return                     # stopping: the token stays out
+                        return  # stopping: the token stays out
                     if not on_loop and self._burst > self._inline_burst_max:
-                        self._handed = out         # too much to queue on zenoh's thread
+                        self._handed = out  # too much to queue on zenoh's thread
                         self._events.put("advance")
                         return
                     todo.extend(self._step(out))
@@ -339,8 +375,16 @@ class WorldNode:
                     todo.extend(self._send_odom(out))
                 case Forward():
                     self._forward(out)
-                case (RobotLost() | RobotBack() | PoseStale() | PoseFresh() | Behind()
-                      | WatchdogStopping() | CommandsFresh() | Overloaded()):
+                case (
+                    RobotLost()
+                    | RobotBack()
+                    | PoseStale()
+                    | PoseFresh()
+                    | Behind()
+                    | WatchdogStopping()
+                    | CommandsFresh()
+                    | Overloaded()
+                ):
                     self._log(out)
                 case _:
                     assert_never(out)
@@ -348,35 +392,73 @@ class WorldNode:
     def _log(self, out: Notice) -> None:
         match out:
             case RobotLost():
-                log.warning("world: robot %d lost its token at tick %d; holding it (wall "
-                            "%.6f)", out.i, out.tick, out.wall)
+                log.warning(
+                    "world: robot %d lost its token at tick %d; holding it (wall %.6f)",
+                    out.i,
+                    out.tick,
+                    out.wall,
+                )
             case RobotBack():
-                log.warning("world: robot %d is back at tick %d after %.2f s; its odometry "
-                            "resumes (wall %.6f)", out.i, out.tick, out.after_s, out.wall)
+                log.warning(
+                    "world: robot %d is back at tick %d after %.2f s; its odometry "
+                    "resumes (wall %.6f)",
+                    out.i,
+                    out.tick,
+                    out.after_s,
+                    out.wall,
+                )
             case PoseStale():
-                log.warning("world: robot %d's pose is stale at tick %d; holding it "
-                            "(commanded zero) at its last pose (%.3f, %.3f) (wall %.6f)",
-                            out.i, out.tick, self.q[out.i, 0], self.q[out.i, 1], out.wall)
+                log.warning(
+                    "world: robot %d's pose is stale at tick %d; holding it "
+                    "(commanded zero) at its last pose (%.3f, %.3f) (wall %.6f)",
+                    out.i,
+                    out.tick,
+                    self.q[out.i, 0],
+                    self.q[out.i, 1],
+                    out.wall,
+                )
             case PoseFresh():
-                log.warning("world: robot %d's pose is fresh again at tick %d after %.2f s "
-                            "(wall %.6f)", out.i, out.tick, out.after_s, out.wall)
+                log.warning(
+                    "world: robot %d's pose is fresh again at tick %d after %.2f s (wall %.6f)",
+                    out.i,
+                    out.tick,
+                    out.after_s,
+                    out.wall,
+                )
             case Behind():
-                log.warning("world: %.2f s behind the clock at tick %d; %s", out.late,
-                            out.tick, "going on from now" if self._plant.steps else
-                            "the robots ran on their last commands meanwhile (up to their own "
-                            "command timeout)")
+                log.warning(
+                    "world: %.2f s behind the clock at tick %d; %s",
+                    out.late,
+                    out.tick,
+                    "going on from now"
+                    if self._plant.steps
+                    else "the robots ran on their last commands meanwhile (up to their own "
+                    "command timeout)",
+                )
             case WatchdogStopping():
-                log.warning("world: watchdog stopping %s (> %.3f s; %d brief stop(s) before)",
-                            ", ".join(f"robot {i} (command {age:.3f} s old at wall {wall:.6f})"
-                                      for i, age, wall in out.robots),
-                            self.world.cmd_timeout, out.brief)
+                log.warning(
+                    "world: watchdog stopping %s (> %.3f s; %d brief stop(s) before)",
+                    ", ".join(
+                        f"robot {i} (command {age:.3f} s old at wall {wall:.6f})"
+                        for i, age, wall in out.robots
+                    ),
+                    self.world.cmd_timeout,
+                    out.brief,
+                )
             case CommandsFresh():
-                log.info("world: commands fresh again: %s (wall %.6f)", ", ".join(
-                    f"robot {i} after {after:.3f} s" for i, after in out.robots), out.wall)
+                log.info(
+                    "world: commands fresh again: %s (wall %.6f)",
+                    ", ".join(f"robot {i} after {after:.3f} s" for i, after in out.robots),
+                    out.wall,
+                )
             case Overloaded():
-                log.warning("world: overloaded: robots held for a late command on %.1f %% of "
-                            "robot-ticks over the last %.1f s (tick %d)", 100.0 * out.share,
-                            out.span_s, out.tick)
+                log.warning(
+                    "world: overloaded: robots held for a late command on %.1f %% of "
+                    "robot-ticks over the last %.1f s (tick %d)",
+                    100.0 * out.share,
+                    out.span_s,
+                    out.tick,
+                )
             case _:
                 assert_never(out)
 
@@ -407,7 +489,7 @@ class WorldNode:
             return
         with self._lock:
             outputs = self.world.handle(RobotToken(i, up, time.time()))
-        self._do(outputs, on_loop=False)           # (its log lines)
+        self._do(outputs, on_loop=False)  # (its log lines)
         if not up and self.mode == "lockstep":
             self._events.put("robot")
 
@@ -417,8 +499,8 @@ class WorldNode:
 
     # ---- sensing --------------------------------------------------------------------------
     def _serve_sense(self) -> None:
-        for query in self._sense:                  # ends when the queryable is undeclared
-            with query:                            # no reply to a bad query: counted
+        for query in self._sense:  # ends when the queryable is undeclared
+            with query:  # no reply to a bad query: counted
                 key = str(query.key_expr)
                 i = self.drops.or_count(self._lock, key, keys.member_of, self._ns, key, self.n)
                 if i is None:
@@ -431,7 +513,7 @@ class WorldNode:
     def _serve_history(self) -> None:
         """Replies to ``{ns}/world/history?from=K;to=L``: every truth held with K <= tick <= L,
         in tick order (both bounds optional)."""
-        for query in self._history_q:              # ends when the queryable is undeclared
+        for query in self._history_q:  # ends when the queryable is undeclared
             with query:
                 try:
                     lo = int(query.parameters.get("from") or 0)
@@ -461,7 +543,7 @@ class WorldNode:
     def _handle(self, kind: str, key: str = "", payload: bytes = b"") -> None:
         if kind == "stop":
             return
-        if kind == "advance":                      # a Step (and the token) from a callback
+        if kind == "advance":  # a Step (and the token) from a callback
             self.loop_steps += 1
             step, self._handed = self._handed, None
             if step is not None:
@@ -470,7 +552,7 @@ class WorldNode:
         if kind == "alive" and key == keys.alive(self._ns, "observer"):
             self.observer_alive = payload == b"1"
             return
-        if kind == "robot":                        # lockstep: a token gone, no longer waited for
+        if kind == "robot":  # lockstep: a token gone, no longer waited for
             self._feed(Poll(time.monotonic()), on_loop=True)
             return
         if kind == "control":
@@ -492,8 +574,10 @@ class WorldNode:
                     present.add(keys.agent_id_of(ns, str(reply.ok.key_expr)))
                 except ValueError:
                     continue
-        observer = any(r.ok is not None for r in self._session.liveliness().get(
-            keys.alive(ns, "observer"), timeout=2.0))
+        observer = any(
+            r.ok is not None
+            for r in self._session.liveliness().get(keys.alive(ns, "observer"), timeout=2.0)
+        )
         self._feed(Present(tuple(sorted(i for i in present if 0 <= i < self.n))), on_loop=True)
         self.observer_alive = self.observer_alive or observer
         deadline = time.monotonic() + timeout_s
@@ -504,9 +588,13 @@ class WorldNode:
             if odom_ok and truth_ok:
                 break
         self._observe()
-        log.warning("world: resumed at tick %d (t = %.2f s) with robots %s present%s",
-                    self.tick, self.tick * self._dt, sorted(np.flatnonzero(self.alive).tolist()),
-                    "" if self.observer_alive else "; no observer")
+        log.warning(
+            "world: resumed at tick %d (t = %.2f s) with robots %s present%s",
+            self.tick,
+            self.tick * self._dt,
+            sorted(np.flatnonzero(self.alive).tolist()),
+            "" if self.observer_alive else "; no observer",
+        )
 
     def wait_ready(self, timeout_s: float) -> None:
         """The start barrier.
@@ -520,7 +608,8 @@ class WorldNode:
             self._drain(0.01)
             odom_ok = all(matching(p) for p in self._odom_pubs)
             truth_ok = not self._expect_observer or (
-                self.observer_alive and matching(self._truth_pub))
+                self.observer_alive and matching(self._truth_pub)
+            )
             no_pose = self._plant.missing()
             if self.alive.all() and odom_ok and truth_ok and not no_pose:
                 self._observe()
@@ -530,14 +619,19 @@ class WorldNode:
             poses = f", robots without a pose {no_pose}" if no_pose else ""
             if now >= deadline:
                 missing = [i for i in range(self.n) if not self.alive[i]]
-                raise BarrierTimeout(f"world: start barrier timed out: agents missing "
-                                     f"{missing}, observer {'ok' if truth_ok else 'missing'}"
-                                     f"{poses}")
+                raise BarrierTimeout(
+                    f"world: start barrier timed out: agents missing "
+                    f"{missing}, observer {'ok' if truth_ok else 'missing'}"
+                    f"{poses}"
+                )
             if now - last_report > 5.0:
                 last_report = now
-                log.info("world: waiting for agents %s%s%s",
-                         [i for i in range(self.n) if not self.alive[i]],
-                         "" if truth_ok else " and the observer", poses)
+                log.info(
+                    "world: waiting for agents %s%s%s",
+                    [i for i in range(self.n) if not self.alive[i]],
+                    "" if truth_ok else " and the observer",
+                    poses,
+                )
 
     def _observe(self) -> None:
         """The barrier's observation: the plant's poses become q_k (a robot whose pose is
@@ -568,24 +662,36 @@ class WorldNode:
         else:
             self._run_realtime()
         wall = time.monotonic() - t0
-        log.info("world: %d ticks in %.2f s (%.0f ticks/s)", self.tick, wall,
-                 self.tick / wall if wall > 0 else 0.0)
-        self._halt()                               # the run is over: every robot to zero
+        log.info(
+            "world: %d ticks in %.2f s (%.0f ticks/s)",
+            self.tick,
+            wall,
+            self.tick / wall if wall > 0 else 0.0,
+        )
+        self._halt()  # the run is over: every robot to zero
         self._send_link()
         if self._forwards:
-            log.info("world: %d commands forwarded to the robots as they arrived",
-                     self.forwarded)
+            log.info("world: %d commands forwarded to the robots as they arrived", self.forwarded)
         if self.mode == "realtime":
             self._feed(RunOver(time.monotonic()), on_loop=True)
-            log.info("world: the watchdog stopped a robot %d times, %d of them for one tick",
-                     self.watchdog_stops, self.brief_stops)
+            log.info(
+                "world: the watchdog stopped a robot %d times, %d of them for one tick",
+                self.watchdog_stops,
+                self.brief_stops,
+            )
             o = self.overload
-            log.info("world: robots held for a late command on %d of %d robot-ticks "
-                     "(%.2f %%), %d of them for a command computed from odometry over %d "
-                     "ticks old; %d ticks ran over a period late", o["held"],
-                     o["robot_ticks"], 100.0 * o["held"] / max(o["robot_ticks"], 1),
-                     o["lagging"], self._max_lag, o["late_ticks"])
-        while not self._should_stop():             # keep serving sense until told to stop
+            log.info(
+                "world: robots held for a late command on %d of %d robot-ticks "
+                "(%.2f %%), %d of them for a command computed from odometry over %d "
+                "ticks old; %d ticks ran over a period late",
+                o["held"],
+                o["robot_ticks"],
+                100.0 * o["held"] / max(o["robot_ticks"], 1),
+                o["lagging"],
+                self._max_lag,
+                o["late_ticks"],
+            )
+        while not self._should_stop():  # keep serving sense until told to stop
             self._drain(0.2)
             self._stats.poll()
         self._stats.poll(force=True)
@@ -630,8 +736,9 @@ class WorldNode:
         grid = self._grid if out.retransmit else self._snapshot(out.tick)
         for i in out.robots:
             scan = grid.offset_rows(i) if self._scan_in_odom else None
-            payload = codec.encode(codec.odom(i, out.tick, out.tick * self._dt, self.q[i],
-                                              float(self.theta[i]), scan))
+            payload = codec.encode(
+                codec.odom(i, out.tick, out.tick * self._dt, self.q[i], float(self.theta[i]), scan)
+            )
             self._burst += len(payload)
             self._odom_pubs[i].put(payload)
         with self._lock:
@@ -657,7 +764,8 @@ class WorldNode:
                     return
                 for out in todo:
                     if out.seq <= self._sent_seq[out.i] or (
-                            self._guard is not None and not self._guard.may_forward[out.i]):
+                        self._guard is not None and not self._guard.may_forward[out.i]
+                    ):
                         continue
                     self._plant.forward(out.i, out.u)
                     self._sent_u[out.i], self._sent_seq[out.i] = out.u, out.seq
@@ -668,30 +776,41 @@ class WorldNode:
         """Publish truth_k and, unless final, apply the commands and let the plant advance
         one period, then observe (token's); then Stepped back to the machine."""
         self._burst = 0
-        with self._plant_lock:                     # (forwarding: the newest decision wins)
+        with self._plant_lock:  # (forwarding: the newest decision wins)
             u, guarded = out.u, None
             if self._forwards:
                 newer = self._sent_seq > out.seq
                 if newer.any():
                     u = u.copy()
                     u[newer] = self._sent_u[newer]
-            if self._guard is not None and not out.final:   # the last line: before anything
+            if self._guard is not None and not out.final:  # the last line: before anything
                 u, guarded = self._guard.step(self.q, u, forwarding=self._forwards)
                 self._log_guard(out.tick, guarded)
-            truth = codec.encode(codec.truth(out.tick, out.tick * self._dt, self.q,
-                                             self.theta, u, out.saturated, out.alive,
-                                             final=out.final, stale=out.stale, held=out.held,
-                                             late=out.late, filtered=out.filtered,
-                                             guarded=guarded))
+            truth = codec.encode(
+                codec.truth(
+                    out.tick,
+                    out.tick * self._dt,
+                    self.q,
+                    self.theta,
+                    u,
+                    out.saturated,
+                    out.alive,
+                    final=out.final,
+                    stale=out.stale,
+                    held=out.held,
+                    late=out.late,
+                    filtered=out.filtered,
+                    guarded=guarded,
+                )
+            )
             # the robots first: the truth's put may block (BLOCK) while the router is congested
             if out.final:
-                self._halted = True                # (the sender ends at _halt)
+                self._halted = True  # (the sender ends at _halt)
                 self._plant.stop_all()
-                self._send_link()                  # before the final truth: in the report
-            elif self._forwards:                   # the robots whose command changed, and
-                now = time.monotonic()             # any not sent one for KEEPALIVE_S
-                resend = ((u != self._sent_u).any(axis=1)
-                          | (now - self._sent_at >= KEEPALIVE_S))
+                self._send_link()  # before the final truth: in the report
+            elif self._forwards:  # the robots whose command changed, and
+                now = time.monotonic()  # any not sent one for KEEPALIVE_S
+                resend = (u != self._sent_u).any(axis=1) | (now - self._sent_at >= KEEPALIVE_S)
                 self._plant.apply(u, resend)
                 self._sent_at[resend] = now
             else:
@@ -704,9 +823,9 @@ class WorldNode:
         with self._lock:
             self._history.append((out.tick, truth))
         self._burst += len(truth)
-        self._truth_pub.put(truth)                 # outside the lock: put may block
+        self._truth_pub.put(truth)  # outside the lock: put may block
         with self._lock:
-            self._published = (out.tick, self.q, self.theta)   # observing makes new arrays
+            self._published = (out.tick, self.q, self.theta)  # observing makes new arrays
         if out.final:
             with self._lock:
                 return self.world.handle(Stepped(None, time.time()))
@@ -720,11 +839,14 @@ class WorldNode:
         now = {int(i) for i in np.flatnonzero(guarded)}
         before = self._guarded_ids
         if now - before:
-            log.warning("world: guard: robots %s too close to a body or a wall at tick %d; "
-                        "holding any command that closes in", sorted(now - before), tick)
+            log.warning(
+                "world: guard: robots %s too close to a body or a wall at tick %d; "
+                "holding any command that closes in",
+                sorted(now - before),
+                tick,
+            )
         if before - now:
-            log.info("world: guard: robots %s clear again at tick %d", sorted(before - now),
-                     tick)
+            log.info("world: guard: robots %s clear again at tick %d", sorted(before - now), tick)
         self._guarded_ids = now
 
     def _send_link(self) -> None:
@@ -759,13 +881,19 @@ class WorldNode:
     def close(self) -> None:
         try:
             try:
-                self._halt()                       # on every way out, before anything else
+                self._halt()  # on every way out, before anything else
             finally:
                 self._plant.close()
         finally:
-            undeclare_all(self._token, *self._subs, self._alive_sub, self._observer_sub,
-                          self._sense, self._history_q)
+            undeclare_all(
+                self._token,
+                *self._subs,
+                self._alive_sub,
+                self._observer_sub,
+                self._sense,
+                self._history_q,
+            )
             self._sense_thread.join(timeout=2.0)
             self._history_thread.join(timeout=2.0)
             if self._writer is not None:
-                self._writer.close()               # the last state, on disk
+                self._writer.close()  # the last state, on disk

@@ -72,19 +72,19 @@ IntArray = npt.NDArray[np.intp]
 BoolArray = npt.NDArray[np.bool_]
 
 INSTALL_HINT = "--integrator radau needs scipy: pip install 'zswarm[ode]'"
-RTOL = 1e-10               # Radau's relative tolerance
-ATOL_PER_D = 1e-12         # its absolute tolerance on positions, relative to d [m/m]
-ATOL_THETA = 1e-10         # and on headings [rad]
-ARRIVAL = 1.0 - 1e-6       # the leader stops at ARRIVAL ε (strictly inside the open ε ball)
-MAX_SWITCHES = 10_000      # leader branch changes (events) over a run before giving up
-MAX_RESTARTS = 200_000     # unicycles: restarts at wrap and recentre events before giving up
+RTOL = 1e-10  # Radau's relative tolerance
+ATOL_PER_D = 1e-12  # its absolute tolerance on positions, relative to d [m/m]
+ATOL_THETA = 1e-10  # and on headings [rad]
+ARRIVAL = 1.0 - 1e-6  # the leader stops at ARRIVAL ε (strictly inside the open ε ball)
+MAX_SWITCHES = 10_000  # leader branch changes (events) over a run before giving up
+MAX_RESTARTS = 200_000  # unicycles: restarts at wrap and recentre events before giving up
 # Unicycles: the tolerances that carried paper-fig3 through its wall contacts in under a
 # minute (1e-10 took 285 s for 169 s of it); tests/test_integrator.py holds them to the batch
 # simulator at fig3's scale.
 UNICYCLE_RTOL = 1e-8
 UNICYCLE_ATOL_PER_D = 1e-10
-CLOSEST = 1e-6             # [d]: field_jacobian's pairs brought closer stop this far apart
-RECENTRE = 3.0             # [rad] φ's reference is moved when φ is this far from it (< π)
+CLOSEST = 1e-6  # [d]: field_jacobian's pairs brought closer stop this far apart
+RECENTRE = 3.0  # [rad] φ's reference is moved when φ is this far from it (< π)
 TWO_PI = 2.0 * math.pi
 
 
@@ -126,15 +126,23 @@ class _Heading:
     w_clamped: BoolArray
 
     @classmethod
-    def of(cls, scenario: Scenario, q: FloatArray, theta: FloatArray, f: FloatArray,
-           phi: FloatArray, delta: FloatArray, sign_layer: float) -> _Heading:
+    def of(
+        cls,
+        scenario: Scenario,
+        q: FloatArray,
+        theta: FloatArray,
+        f: FloatArray,
+        phi: FloatArray,
+        delta: FloatArray,
+        sign_layer: float,
+    ) -> _Heading:
         nf = np.sqrt(np.einsum("ia,ia->i", f, f))
         cos_d = np.cos(delta)
         if sign_layer > 0.0:
             sigma, layer = np.clip(cos_d / sign_layer, -1.0, 1.0), np.abs(cos_d) < sign_layer
-        else:                                       # the paper's sgn, with sgn(0) = 1
+        else:  # the paper's sgn, with sgn(0) = 1
             sigma, layer = np.where(cos_d >= 0.0, 1.0, -1.0), np.zeros(len(q), dtype=bool)
-        live = nf > 0.0                             # f = 0: v = ω = 0 (control._unicycle)
+        live = nf > 0.0  # f = 0: v = ω = 0 (control._unicycle)
         v = np.where(live, -sigma * nf * nf, 0.0)
         omega = np.where(live, -delta, 0.0)
         run = scenario.run
@@ -173,10 +181,10 @@ class Flow:
         self._j: IntArray | None = None
         if self.n <= metrics.ALL_PAIRS_MAX:
             i, j = np.meshgrid(np.arange(self.n), np.arange(self.n), indexing="ij")
-            off_diagonal = i != j                   # all N (N − 1) ordered pairs, i then j
+            off_diagonal = i != j  # all N (N − 1) ordered pairs, i then j
             self._i, self._j = i[off_diagonal].astype(np.intp), j[off_diagonal].astype(np.intp)
         if scenario.leader is not None:
-            self._held = GoalPlan([], scenario.leader.epsilon)   # stationary until held
+            self._held = GoalPlan([], scenario.leader.epsilon)  # stationary until held
 
     def hold(self, goal: FloatArray | None, inside: bool) -> None:
         """The leader's goal (2,) [m] over the next integration, and its branch of law (11):
@@ -184,8 +192,7 @@ class Flow:
         A one-waypoint plan with ε = ∞ or 0 gives exactly that branch and never advances."""
         if self._held is None or goal is None:
             return
-        self._held = GoalPlan([(float(goal[0]), float(goal[1]))],
-                              math.inf if inside else 0.0)
+        self._held = GoalPlan([(float(goal[0]), float(goal[1]))], math.inf if inside else 0.0)
         self._inside = inside
         self._parts_of = None
 
@@ -224,11 +231,18 @@ class Flow:
         if self._parts_of is not None and self._parts_of[0] == key:
             return self._parts_of[1]
         n = self.n
-        q, theta = y[:2 * n].reshape(n, 2), y[2 * n:]
+        q, theta = y[: 2 * n].reshape(n, 2), y[2 * n :]
         f = self.field(q, self._held)
         phi = self.phi_ref + wrap_all(np.arctan2(f[:, 1], f[:, 0]) - self.phi_ref)
-        p = _Heading.of(self.scenario, q.copy(), theta, f, phi,
-                        theta - phi - TWO_PI * self.branch, self.sign_layer)
+        p = _Heading.of(
+            self.scenario,
+            q.copy(),
+            theta,
+            f,
+            phi,
+            theta - phi - TWO_PI * self.branch,
+            self.sign_layer,
+        )
         self._parts_of = (key, p)
         return p
 
@@ -253,19 +267,22 @@ class Flow:
         """
         n = self.n
         p = self.heading(y)
-        jf = -self.field_jacobian(p.q, saturate=False,
-                                  closer=closer).reshape(n, 2, 2 * n)          # ∂f_i/∂q
+        jf = -self.field_jacobian(p.q, saturate=False, closer=closer).reshape(
+            n, 2, 2 * n
+        )  # ∂f_i/∂q
         live = p.nf > 0.0
         nf = np.where(live, p.nf, 1.0)
         hp = np.stack([-p.h[:, 1], p.h[:, 0]], axis=1)
-        f_jf = np.einsum("ia,iab->ib", p.f, jf)                  # ‖f‖ ∂‖f‖/∂q
-        c = np.einsum("ia,ia->i", p.f, p.h)                      # f·h
+        f_jf = np.einsum("ia,iab->ib", p.f, jf)  # ‖f‖ ∂‖f‖/∂q
+        c = np.einsum("ia,ia->i", p.f, p.h)  # f·h
         c0 = self.sign_layer
         if c0 > 0.0:
             h_jf = np.einsum("ia,iab->ib", p.h, jf)
-            dv_q = np.where(p.layer[:, None],
-                            -(nf[:, None] * h_jf + (c / nf)[:, None] * f_jf) / c0,
-                            -2.0 * p.sigma[:, None] * f_jf)
+            dv_q = np.where(
+                p.layer[:, None],
+                -(nf[:, None] * h_jf + (c / nf)[:, None] * f_jf) / c0,
+                -2.0 * p.sigma[:, None] * f_jf,
+            )
             dv_th = np.where(p.layer, -nf * np.einsum("ia,ia->i", p.f, hp) / c0, 0.0)
         else:
             dv_q = -2.0 * p.sigma[:, None] * f_jf
@@ -277,17 +294,16 @@ class Flow:
         free_w = live & ~p.w_clamped
         dw_q[~free_w] = 0.0
         jac = np.zeros((3 * n, 3 * n))
-        jac[:2 * n, :2 * n] = (p.h[:, :, None] * dv_q[:, None, :]).reshape(2 * n, 2 * n)
+        jac[: 2 * n, : 2 * n] = (p.h[:, :, None] * dv_q[:, None, :]).reshape(2 * n, 2 * n)
         robots = np.arange(n)
         d_th = p.h * dv_th[:, None] + p.v[:, None] * hp
         jac[2 * robots, 2 * n + robots] = d_th[:, 0]
         jac[2 * robots + 1, 2 * n + robots] = d_th[:, 1]
-        jac[2 * n:, :2 * n] = dw_q
+        jac[2 * n :, : 2 * n] = dw_q
         jac[2 * n + robots, 2 * n + robots] = np.where(free_w, -1.0, 0.0)
         return jac
 
-    def field_jacobian(self, q: FloatArray, *, saturate: bool,
-                       closer: float = 0.0) -> FloatArray:
+    def field_jacobian(self, q: FloatArray, *, saturate: bool, closer: float = 0.0) -> FloatArray:
         """∂F/∂q (2N, 2N) of the single integrators' field at q (N, 2), exactly; with
         ``saturate`` its saturated rows too; with ``closer`` [m] every pair's repulsion terms
         taken as if it were that much closer (at least :data:`CLOSEST` d apart: the loop
@@ -305,7 +321,7 @@ class Flow:
         wall, where ρ′ jumps at d²/3, renew it every step or two).
         """
         n = self.n
-        blocks = np.zeros((n, n, 2, 2))          # blocks[i, j] = ∂F_i/∂q_j
+        blocks = np.zeros((n, n, 2, 2))  # blocks[i, j] = ∂F_i/∂q_j
         eye = np.eye(2)
         close = self.pairs(q) if closer <= 0.0 else ordered_pairs(q, self._d + closer)
         if len(close):
@@ -317,23 +333,27 @@ class Flow:
                 near = np.maximum(s - closer, CLOSEST * self._d)
                 off, beta = off * (near / s)[:, None], near * near
             pot = self.scenario.potential
-            g = (2.0 * pot.rho(beta)[:, None, None] * eye
-                 + 4.0 * (pot.curvature(beta) / beta)[:, None, None]
-                 * off[:, :, None] * off[:, None, :])
+            g = (
+                2.0 * pot.rho(beta)[:, None, None] * eye
+                + 4.0
+                * (pot.curvature(beta) / beta)[:, None, None]
+                * off[:, :, None]
+                * off[:, None, :]
+            )
             np.add.at(blocks, (i, j), g)
             np.add.at(blocks, (i, i), -g)
         lead, plan = self.scenario.leader, self._held
         goal = plan.goal if plan is not None else None
         row = np.zeros((n, 2, 2))
         if lead is not None and lead.avoid and goal is not None:
-            row = blocks[lead.agent_id].copy()   # its pairs' terms, before the links'
+            row = blocks[lead.agent_id].copy()  # its pairs' terms, before the links'
         edges = self.scenario.edges
         if len(edges):
             a, b = edges[:, 0], edges[:, 1]
             for x, z in ((a, b), (b, a)):
                 np.add.at(blocks, (x, z), eye)
                 np.add.at(blocks, (x, x), -eye)
-        if lead is not None:                     # law (11); a stationary leader's is 0
+        if lead is not None:  # law (11); a stationary leader's is 0
             blocks[lead.agent_id] = row
             if goal is not None and not self._inside:
                 blocks[lead.agent_id, lead.agent_id] -= eye
@@ -347,8 +367,9 @@ class Flow:
                 blocks[m] = np.einsum("ab,jbc->jac", scale, blocks[m])
         return np.asarray(blocks.transpose(0, 2, 1, 3).reshape(2 * n, 2 * n), dtype=np.float64)
 
-    def unicycle_command(self, q: FloatArray, theta: FloatArray,
-                         plan: GoalPlan | None) -> tuple[FloatArray, BoolArray]:
+    def unicycle_command(
+        self, q: FloatArray, theta: FloatArray, plan: GoalPlan | None
+    ) -> tuple[FloatArray, BoolArray]:
         """Every unicycle's (v [m/s], ω [rad/s]) (N, 2) of laws (14)-(15) with v's sign at θ
         (the continuous-time law; inside the sign layer, as integrated), and the saturation
         flags (N,)."""
@@ -366,26 +387,30 @@ class Flow:
         out: list[tuple[str, int, Callable[..., float]]] = []
         for i in range(self.n):
             for sign in (1.0, -1.0):
+
                 def wrap_event(_t: float, y: FloatArray, i: int = i, sign: float = sign) -> float:
                     return float(self.heading(y).delta[i]) - sign * math.pi
-                wrap_event.terminal, wrap_event.direction = True, sign   # type: ignore[attr-defined]
+
+                wrap_event.terminal, wrap_event.direction = True, sign  # type: ignore[attr-defined]
                 out.append(("wrap+" if sign > 0 else "wrap-", i, wrap_event))
 
             def recentre(_t: float, y: FloatArray, i: int = i) -> float:
                 return abs(float(self.heading(y).phi[i] - self.phi_ref[i])) - RECENTRE
-            recentre.terminal, recentre.direction = True, 1.0           # type: ignore[attr-defined]
+
+            recentre.terminal, recentre.direction = True, 1.0  # type: ignore[attr-defined]
             out.append(("recentre", i, recentre))
 
         def rest(_t: float, y: FloatArray) -> float:
             return float(self.heading(y).nf.max()) - floor
-        rest.terminal, rest.direction = True, -1.0                      # type: ignore[attr-defined]
+
+        rest.terminal, rest.direction = True, -1.0  # type: ignore[attr-defined]
         out.append(("rest", -1, rest))
         return out
 
     def start_heading(self, y: FloatArray) -> None:
         """φ's reference and law (15)'s branch at the start state y: δ in [−π, π]."""
         n = self.n
-        q, theta = y[:2 * n].reshape(n, 2), y[2 * n:]
+        q, theta = y[: 2 * n].reshape(n, 2), y[2 * n :]
         f = self.field(q, self._held)
         self.phi_ref = np.arctan2(f[:, 1], f[:, 0])
         self.branch = np.round((theta - self.phi_ref) / TWO_PI)
@@ -399,8 +424,9 @@ class Flow:
             self.branch[i] += 1.0 if kind == "wrap+" else -1.0
         self._parts_of = None
 
-    def command(self, q: FloatArray, theta: FloatArray,
-                plan: GoalPlan | None) -> tuple[FloatArray, BoolArray]:
+    def command(
+        self, q: FloatArray, theta: FloatArray, plan: GoalPlan | None
+    ) -> tuple[FloatArray, BoolArray]:
         """The law's command at a sample and its saturation flags, with the scenario's
         ``plan`` (which advances, as the leader's does each tick)."""
         if self.unicycle:
@@ -415,12 +441,13 @@ class Flow:
         """(q (N, 2), θ (N,) unwrapped; the scenario's headings for single integrators)."""
         n = self.n
         if self.unicycle:
-            return y[:2 * n].reshape(n, 2).copy(), y[2 * n:].copy()
+            return y[: 2 * n].reshape(n, 2).copy(), y[2 * n :].copy()
         return y.reshape(n, 2).copy(), self.scenario.headings.copy()
 
 
-def _arrival_event(i: int, goal: FloatArray, epsilon: float,
-                   inside: bool) -> Callable[[float, FloatArray], float]:
+def _arrival_event(
+    i: int, goal: FloatArray, epsilon: float, inside: bool
+) -> Callable[[float, FloatArray], float]:
     """The terminal event that ends leader ``i``'s branch of law (11): reaching ARRIVAL ε of
     ``goal`` from outside, or (``avoid``) leaving the ε ball from inside."""
     radius = epsilon if inside else ARRIVAL * epsilon
@@ -428,21 +455,25 @@ def _arrival_event(i: int, goal: FloatArray, epsilon: float,
     def event(_t: float, y: FloatArray) -> float:
         return math.hypot(float(y[2 * i] - goal[0]), float(y[2 * i + 1] - goal[1])) - radius
 
-    event.terminal = True                           # type: ignore[attr-defined]
-    event.direction = 1.0 if inside else -1.0       # type: ignore[attr-defined]
+    event.terminal = True  # type: ignore[attr-defined]
+    event.direction = 1.0 if inside else -1.0  # type: ignore[attr-defined]
     return event
 
 
 def _failure(scenario: Scenario, t: float, message: str, sign_layer: float) -> str:
     why = ""
     if scenario.kinematics == "unicycle" and sign_layer > 0.0:
-        why = (f" (with the sign layer c0 = {sign_layer:g}: a wider layer, or tighter "
-               "tolerances, may carry it further; see world/ode.py)")
+        why = (
+            f" (with the sign layer c0 = {sign_layer:g}: a wider layer, or tighter "
+            "tolerances, may carry it further; see world/ode.py)"
+        )
     elif scenario.kinematics == "unicycle":
-        why = (" (most likely a sliding mode of law (14): sgn(f·h) pushes a robot back onto "
-               "f·h = 0 from both sides, where the continuous-time law has no classical "
-               "solution; --sign-layer 0.2 integrates the law with a boundary layer on the "
-               "sign instead, see world/ode.py)")
+        why = (
+            " (most likely a sliding mode of law (14): sgn(f·h) pushes a robot back onto "
+            "f·h = 0 from both sides, where the continuous-time law has no classical "
+            "solution; --sign-layer 0.2 integrates the law with a boundary layer on the "
+            "sign instead, see world/ode.py)"
+        )
     return f"{scenario.source}: Radau stopped at t = {t:.6g} s: {message}{why}"
 
 
@@ -471,14 +502,18 @@ def check_sign_layer(scenario: Scenario, sign_layer: float, *, radau: bool = Tru
     Raises:
         UsageError: c0 outside [0, 1], or given for single integrators or without Radau.
     """
-    if not 0.0 <= sign_layer <= 1.0:                # (NaN too)
+    if not 0.0 <= sign_layer <= 1.0:  # (NaN too)
         raise UsageError(f"--sign-layer: c0 must be in [0, 1], got {sign_layer:g}")
     if sign_layer and not radau:
-        raise UsageError("--sign-layer: only with --integrator radau (the sampled loop takes "
-                         "law (14)'s sign over each period)")
+        raise UsageError(
+            "--sign-layer: only with --integrator radau (the sampled loop takes "
+            "law (14)'s sign over each period)"
+        )
     if sign_layer and scenario.kinematics != "unicycle":
-        raise UsageError(f"--sign-layer: {scenario.source} has single integrators; the "
-                         "layer is on the unicycles' law (14)")
+        raise UsageError(
+            f"--sign-layer: {scenario.source} has single integrators; the "
+            "layer is on the unicycles' law (14)"
+        )
 
 
 def can_rest(plan: GoalPlan | None, inside: bool) -> bool:
@@ -489,8 +524,13 @@ def can_rest(plan: GoalPlan | None, inside: bool) -> bool:
     return inside and plan.index + 1 >= len(plan.waypoints)
 
 
-def integrate(scenario: Scenario, rtol: float | None = None,
-              atol_per_d: float | None = None, *, sign_layer: float = 0.0) -> Integrated:
+def integrate(
+    scenario: Scenario,
+    rtol: float | None = None,
+    atol_per_d: float | None = None,
+    *,
+    sign_layer: float = 0.0,
+) -> Integrated:
     """Integrate ``scenario``'s continuous-time closed loop with Radau over run.duration and
     sample it every run.dt (the module docstring says how).
 
@@ -524,13 +564,15 @@ def integrate(scenario: Scenario, rtol: float | None = None,
     flow = Flow(scenario, sign_layer)
     uni = flow.unicycle
     rtol = rtol if rtol is not None else UNICYCLE_RTOL if uni else RTOL
-    atol_per_d = (atol_per_d if atol_per_d is not None
-                  else UNICYCLE_ATOL_PER_D if uni else ATOL_PER_D)
+    atol_per_d = (
+        atol_per_d if atol_per_d is not None else UNICYCLE_ATOL_PER_D if uni else ATOL_PER_D
+    )
     lead = scenario.leader
     plan = GoalPlan.from_leader(lead) if lead is not None else None
-    atol = np.full(len(flow.state(scenario.positions, scenario.headings)),
-                   atol_per_d * scenario.potential.d)
-    atol[2 * n:] = ATOL_THETA
+    atol = np.full(
+        len(flow.state(scenario.positions, scenario.headings)), atol_per_d * scenario.potential.d
+    )
+    atol[2 * n :] = ATOL_THETA
     floor = rest_floor(scenario, atol_per_d * scenario.potential.d)
 
     y = flow.state(scenario.positions, scenario.headings)
@@ -540,14 +582,19 @@ def integrate(scenario: Scenario, rtol: float | None = None,
     t0, k, switches, restarts = 0.0, 0, 0, 0
     rest_at: float | None = None
     inside = _inside(plan, q[0], lead)
-    new_law = True                      # f may have jumped (start, leader's branch or goal)
+    new_law = True  # f may have jumped (start, leader's branch or goal)
     while k < k_end:
         goal = plan.goal if plan is not None else None
         flow.hold(goal, inside)
         events: list[tuple[str, int, Callable[..., float]]] = []
         if goal is not None and plan is not None and lead is not None:
-            events.append(("arrival", lead.agent_id,
-                           _arrival_event(lead.agent_id, goal, plan.epsilon, inside)))
+            events.append(
+                (
+                    "arrival",
+                    lead.agent_id,
+                    _arrival_event(lead.agent_id, goal, plan.epsilon, inside),
+                )
+            )
         rest_now = False
         if uni:
             if new_law:
@@ -556,16 +603,23 @@ def integrate(scenario: Scenario, rtol: float | None = None,
             rest_now = armed and float(flow.heading(y).nf.max()) <= floor
             events += flow.unicycle_events(floor if armed else -1.0)
         new_law = False
-        if rest_now:                                         # already at rest: held from here
+        if rest_now:  # already at rest: held from here
             rest_at = t0
             _hold(flow, y, k, q, theta, u, sat)
             break
-        sol = solve_ivp(flow, (t0, float(t[-1])), y, method="Radau", rtol=rtol, atol=atol,
-                        jac=flow.jacobian, dense_output=True,
-                        events=[e for _, _, e in events] or None)
+        sol = solve_ivp(
+            flow,
+            (t0, float(t[-1])),
+            y,
+            method="Radau",
+            rtol=rtol,
+            atol=atol,
+            jac=flow.jacobian,
+            dense_output=True,
+            events=[e for _, _, e in events] or None,
+        )
         if sol.status < 0:
-            raise UsageError(_failure(scenario, float(sol.t[-1]), str(sol.message),
-                                      sign_layer))
+            raise UsageError(_failure(scenario, float(sol.t[-1]), str(sol.message), sign_layer))
         t_stop = float(sol.t[-1])
         index = plan.index if plan is not None else 0
         new_goal = False
@@ -575,7 +629,7 @@ def integrate(scenario: Scenario, rtol: float | None = None,
             q[k], raw = flow.pose(y_k)
             theta[k] = wrap_all(raw)
             u[k], sat[k] = flow.command(q[k], raw, plan)
-            if plan is not None and plan.index != index:     # the next waypoint, at t_k
+            if plan is not None and plan.index != index:  # the next waypoint, at t_k
                 t0, y, new_goal = float(t[k]), y_k, True
                 break
         if new_goal:
@@ -584,38 +638,60 @@ def integrate(scenario: Scenario, rtol: float | None = None,
         if sol.status != 1:
             continue
         t0, y = t_stop, sol.y[:, -1]
-        fired = [(kind, i) for (kind, i, _), te in zip(events, sol.t_events, strict=True)
-                 if len(te)]
+        fired = [
+            (kind, i) for (kind, i, _), te in zip(events, sol.t_events, strict=True) if len(te)
+        ]
         for kind, i in fired:
-            if kind == "arrival":                            # the leader's branch changed
+            if kind == "arrival":  # the leader's branch changed
                 inside, switches, new_law = not inside, switches + 1, True
                 if switches > MAX_SWITCHES:
-                    raise UsageError(f"{scenario.source}: the leader switched law (11)'s "
-                                     f"branch {switches} times by t = {t_stop:.6g} s (it "
-                                     f"chatters on its ε circle): use --integrator euler")
+                    raise UsageError(
+                        f"{scenario.source}: the leader switched law (11)'s "
+                        f"branch {switches} times by t = {t_stop:.6g} s (it "
+                        f"chatters on its ε circle): use --integrator euler"
+                    )
             elif kind != "rest":
                 flow.on_event(kind, i, y)
                 restarts += 1
                 if restarts > MAX_RESTARTS:
-                    raise UsageError(f"{scenario.source}: Radau restarted at {restarts} "
-                                     f"wrap and recentre events by t = {t_stop:.6g} s: a "
-                                     "robot's f keeps turning (near f = 0?)")
-        if any(kind == "rest" for kind, _ in fired):         # at rest: held from here on
+                    raise UsageError(
+                        f"{scenario.source}: Radau restarted at {restarts} "
+                        f"wrap and recentre events by t = {t_stop:.6g} s: a "
+                        "robot's f keeps turning (near f = 0?)"
+                    )
+        if any(kind == "rest" for kind, _ in fired):  # at rest: held from here on
             rest_at = t_stop
             _hold(flow, y, k, q, theta, u, sat)
             break
     wall = time.perf_counter() - start
-    return Integrated(t, q, theta, u, sat, scenario.edges,
-                      lead.agent_id if lead is not None else -1, wall,
-                      kinematics=scenario.kinematics, at_rest_from=rest_at, rest_floor=floor)
+    return Integrated(
+        t,
+        q,
+        theta,
+        u,
+        sat,
+        scenario.edges,
+        lead.agent_id if lead is not None else -1,
+        wall,
+        kinematics=scenario.kinematics,
+        at_rest_from=rest_at,
+        rest_floor=floor,
+    )
 
 
-def _hold(flow: Flow, y: FloatArray, k: int, q: FloatArray, theta: FloatArray,
-          u: FloatArray, sat: BoolArray) -> None:
+def _hold(
+    flow: Flow,
+    y: FloatArray,
+    k: int,
+    q: FloatArray,
+    theta: FloatArray,
+    u: FloatArray,
+    sat: BoolArray,
+) -> None:
     """Samples k+1 on at state y, held at rest: u = 0."""
     q_rest, raw = flow.pose(y)
-    q[k + 1:], theta[k + 1:] = q_rest, wrap_all(raw)
-    u[k + 1:], sat[k + 1:] = 0.0, False
+    q[k + 1 :], theta[k + 1 :] = q_rest, wrap_all(raw)
+    u[k + 1 :], sat[k + 1 :] = 0.0, False
 
 
 def _inside(plan: GoalPlan | None, q: FloatArray, lead: Leader | None) -> bool:

@@ -98,8 +98,16 @@ class SimPlant:
     steps = True
     forwards = False
 
-    def __init__(self, q: FloatArray, theta: FloatArray, *, unicycle: bool, max_speed: float,
-                 max_turn_rate: float, model: RobotModel | None = None) -> None:
+    def __init__(
+        self,
+        q: FloatArray,
+        theta: FloatArray,
+        *,
+        unicycle: bool,
+        max_speed: float,
+        max_turn_rate: float,
+        model: RobotModel | None = None,
+    ) -> None:
         self.q = np.array(q, dtype=np.float64)
         self.theta = np.array(theta, dtype=np.float64)
         self._unicycle = unicycle
@@ -109,18 +117,26 @@ class SimPlant:
         # the plant's clock: periods advanced (time = periods · dt, not a running sum)
         self._periods = 0
         self._dt = 0.0
-        self._base = (Base.of_wire(model, len(self.q), unicycle=unicycle)
-                      if model is not None and not model.ideal else None)
+        self._base = (
+            Base.of_wire(model, len(self.q), unicycle=unicycle)
+            if model is not None and not model.ideal
+            else None
+        )
 
     @classmethod
-    def of(cls, scenario: Scenario, q: FloatArray | None = None,
-           theta: FloatArray | None = None) -> SimPlant:
+    def of(
+        cls, scenario: Scenario, q: FloatArray | None = None, theta: FloatArray | None = None
+    ) -> SimPlant:
         """The robots of ``scenario``, at its initial poses unless ``q`` and ``theta``."""
         run = scenario.run
-        return cls(scenario.positions if q is None else q,
-                   scenario.headings if theta is None else theta,
-                   unicycle=scenario.kinematics == "unicycle", max_speed=run.max_speed,
-                   max_turn_rate=run.max_turn_rate, model=scenario.robots)
+        return cls(
+            scenario.positions if q is None else q,
+            scenario.headings if theta is None else theta,
+            unicycle=scenario.kinematics == "unicycle",
+            max_speed=run.max_speed,
+            max_turn_rate=run.max_turn_rate,
+            model=scenario.robots,
+        )
 
     def observe(self) -> Observation:
         # Integration makes new arrays, so these stay what they were when observed.
@@ -151,14 +167,15 @@ class SimPlant:
 
     def _move(self, u: FloatArray, dt: float) -> None:
         if self._unicycle:
-            self.q, self.theta = unicycle_step(self.q, self.theta, u[:, 0], u[:, 1], dt,
-                                               self._max_speed, self._max_turn_rate)
+            self.q, self.theta = unicycle_step(
+                self.q, self.theta, u[:, 0], u[:, 1], dt, self._max_speed, self._max_turn_rate
+            )
         else:
             self.q = single_integrator_step(self.q, u, dt, self._max_speed)
 
     def stop_all(self) -> None:
         self._u = np.zeros_like(self._u)
-        if self._base is not None:                 # the bases brake within their limits
+        if self._base is not None:  # the bases brake within their limits
             self._base.command(self._now(), self._u)
 
     def link_report(self) -> dict[str, float] | None:

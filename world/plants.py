@@ -23,10 +23,10 @@ __all__ = ["PLANTS", "PlantKind"]
 @dataclass(frozen=True)
 class PlantKind:
     """One plant: ``add_args(parser)`` adds its options (one argument group), ``options(args)``
-    checks them (UsageError, one line), ``argv(args)`` gives them back as flags for a bridge
-    process, ``check(scenario, command, options)`` refuses what it cannot run before anything
-starts,
-    and ``factory(scenario, options)`` builds it."""
+        checks them (UsageError, one line), ``argv(args)`` gives them back as flags for a bridge
+        process, ``check(scenario, command, options)`` refuses what it cannot run before anything
+    starts,
+        and ``factory(scenario, options)`` builds it."""
 
     name: str
     help: str
@@ -38,7 +38,13 @@ starts,
 
 
 PLANTS: dict[str, PlantKind] = {
-    "ros2": PlantKind("ros2", "robots on ROS 2 (Twist or TwistStamped, Odometry or PoseStamped)",
-                      ros2_cli.add_bridge_args, ros2_cli.bridge_options, ros2_cli.bridge_argv,
-                      ros2_cli.check, ros2_cli.plant),
+    "ros2": PlantKind(
+        "ros2",
+        "robots on ROS 2 (Twist or TwistStamped, Odometry or PoseStamped)",
+        ros2_cli.add_bridge_args,
+        ros2_cli.bridge_options,
+        ros2_cli.bridge_argv,
+        ros2_cli.check,
+        ros2_cli.plant,
+    ),
 }

@@ -33,9 +33,9 @@ from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.duration import Duration
 
-try:                                   # Iron and later
+try:  # Iron and later
     from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-except ImportError:                    # Humble
+except ImportError:  # Humble
     from rclpy.qos_event import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -61,24 +61,34 @@ log = logging.getLogger(__name__)
 
 CMD_MESSAGES: dict[str, Any] = {"twist": Twist, "twist_stamped": TwistStamped}
 POSE_MESSAGES: dict[str, Any] = {"odom": Odometry, "pose": PoseStamped}
-ROS_TYPE_NAMES = {Twist: "geometry_msgs/msg/Twist", TwistStamped: "geometry_msgs/msg/TwistStamped",
-                  Odometry: "nav_msgs/msg/Odometry", PoseStamped: "geometry_msgs/msg/PoseStamped"}
+ROS_TYPE_NAMES = {
+    Twist: "geometry_msgs/msg/Twist",
+    TwistStamped: "geometry_msgs/msg/TwistStamped",
+    Odometry: "nav_msgs/msg/Odometry",
+    PoseStamped: "geometry_msgs/msg/PoseStamped",
+}
 
 # Commands must arrive: reliable, as base drivers and ros2_control subscribe.
-COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+COMMAND_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 # Poses: best effort volatile is requested, so reliable and sensor-data publishers both match.
-POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                      reliability=ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.VOLATILE)
-SENSOR_QOS = POSE_QOS                              # what odometry publishers usually offer
-ZERO_ACK_S = 1.0   # [s] the last zero waits at most this long for the robots' acknowledgement
+POSE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=5,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
+SENSOR_QOS = POSE_QOS  # what odometry publishers usually offer
+ZERO_ACK_S = 1.0  # [s] the last zero waits at most this long for the robots' acknowledgement
 NO_EVENTS_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 NO_EVENTS_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 GRAPH_CHECK_S = 1.0  # [s] between two looks at who publishes and subscribes on our topics
-LINK_LOG_S = 60.0    # [s] between two link lines (the first once every robot has reported)
-UNNAMED_LOOKS = 3    # looks to wait for an endpoint's node name before reporting it
+LINK_LOG_S = 60.0  # [s] between two link lines (the first once every robot has reported)
+UNNAMED_LOOKS = 3  # looks to wait for an endpoint's node name before reporting it
 
 
 def topic(template: str, i: int) -> str:
@@ -97,8 +107,9 @@ def quaternion_of_yaw(yaw: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
 
 
-def compose(start: tuple[float, float, float], x: float, y: float, yaw: float
-            ) -> tuple[float, float, float]:
+def compose(
+    start: tuple[float, float, float], x: float, y: float, yaw: float
+) -> tuple[float, float, float]:
     """The world pose of a pose (x, y, yaw) given in a frame whose origin is ``start`` (x0,
     y0, θ0) in the world: p_w = p0 + R(θ0) p, θ_w = θ0 + yaw."""
     x0, y0, t0 = start
@@ -106,16 +117,18 @@ def compose(start: tuple[float, float, float], x: float, y: float, yaw: float
     return x0 + c * x - s * y, y0 + s * x + c * y, wrap(t0 + yaw)
 
 
-def limited(vx: float, vy: float, wz: float, max_speed: float,
-            max_turn_rate: float) -> tuple[float, float, float]:
+def limited(
+    vx: float, vy: float, wz: float, max_speed: float, max_turn_rate: float
+) -> tuple[float, float, float]:
     """(vx, vy) scaled to ``max_speed`` (the direction kept) and wz clamped to
     ``max_turn_rate`` (0: no limit), as the members and the simulated world limit them."""
     (vx, vy), _ = saturate(np.array([vx, vy]), max_speed)
     return float(vx), float(vy), clamp(wz, max_turn_rate)[0]
 
 
-def twist_of(u: tuple[float, float], theta: float, *, unicycle: bool, max_speed: float,
-             max_turn_rate: float) -> tuple[float, float, float]:
+def twist_of(
+    u: tuple[float, float], theta: float, *, unicycle: bool, max_speed: float, max_turn_rate: float
+) -> tuple[float, float, float]:
     """A command (vx, vy) world frame, or (v, ω), as body-frame (linear.x, linear.y,
     angular.z), clamped to ``max_speed`` and ``max_turn_rate`` (0: no limit)."""
     if unicycle:
@@ -141,7 +154,7 @@ def make_executor(context: rclpy.Context, events: bool = True) -> Any:
     handled in C++), else the SingleThreadedExecutor, which walks every entity of the wait
     set in Python on each wake-up (BENCHMARKS.md, "What one ROS 2 message received costs")."""
     if events:
-        try:                                       # (untyped: not in rclpy's stubs)
+        try:  # (untyped: not in rclpy's stubs)
             events_executor: Any = importlib.import_module("rclpy.experimental").EventsExecutor
         except (ImportError, AttributeError):
             pass
@@ -165,25 +178,29 @@ class RosContext:
     def node(self, name: str) -> Node:
         # No parameter services and no rosout: six services and a publisher per node that
         # every spin of the executor would otherwise wait on.
-        n = rclpy.create_node(name, context=self.context, start_parameter_services=False,
-                              enable_rosout=False)
+        n = rclpy.create_node(
+            name, context=self.context, start_parameter_services=False, enable_rosout=False
+        )
         self.executor.add_node(n)
         self.nodes.append(n)
         return n
 
-    def spin_in_background(self, also: Callable[[], None] | None = None,
-                           every_s: float = 1.0) -> None:
+    def spin_in_background(
+        self, also: Callable[[], None] | None = None, every_s: float = 1.0
+    ) -> None:
         """Spin on a thread; call ``also`` there every ``every_s``."""
+
         def spin() -> None:
             last = 0.0
             while not self._closing.is_set():
-                try:                           # a callback's exception must not end the
-                    self.executor.spin_once(timeout_sec=0.05)      # reception of poses
+                try:  # a callback's exception must not end the
+                    self.executor.spin_once(timeout_sec=0.05)  # reception of poses
                     if also is not None and time.monotonic() - last >= every_s:
                         last = time.monotonic()
                         also()
                 except Exception:
                     log.exception("ROS 2: error in a callback (the executor goes on)")
+
         self._thread = threading.Thread(target=spin, name="rclpy", daemon=True)
         self._thread.start()
 
@@ -200,10 +217,18 @@ class RosContext:
 
 def incompatible_qos_logger(what: str, name: str) -> Callable[[Any], None]:
     """An event callback logging one line per new incompatibility on topic ``name``."""
+
     def on_event(event: Any) -> None:
         policy = qos_policy_name_from_kind(event.last_policy_kind)
-        log.error("ROS 2: %s: %s with an incompatible QoS (policy %s, %d so far): nothing "
-                  "passes between them", name, what, policy, event.total_count)
+        log.error(
+            "ROS 2: %s: %s with an incompatible QoS (policy %s, %d so far): nothing "
+            "passes between them",
+            name,
+            what,
+            policy,
+            event.total_count,
+        )
+
     return on_event
 
 
@@ -225,29 +250,36 @@ class Ros2Plant:
 
     steps = False
 
-    def __init__(self, scenario: Scenario, options: BridgeOptions,
-                 ids: Sequence[int] | None = None) -> None:
+    def __init__(
+        self, scenario: Scenario, options: BridgeOptions, ids: Sequence[int] | None = None
+    ) -> None:
         self.options = options
         self.forwards = options.forward == "arrival"
         self.ids = list(range(scenario.n)) if ids is None else [int(i) for i in ids]
         n = self.n = len(self.ids)
         self._unicycle = scenario.kinematics == "unicycle"
         self._max_speed, self._max_turn_rate = scenario.run.max_speed, scenario.run.max_turn_rate
-        self._start = [(float(scenario.positions[i, 0]), float(scenario.positions[i, 1]),
-                        float(scenario.headings[i])) for i in self.ids]
+        self._start = [
+            (
+                float(scenario.positions[i, 0]),
+                float(scenario.positions[i, 1]),
+                float(scenario.headings[i]),
+            )
+            for i in self.ids
+        ]
         self._lock = threading.Lock()
         self._q = scenario.positions[self.ids].copy()
         self._theta = scenario.headings[self.ids].copy()
-        self._at = np.full(n, -np.inf)              # monotonic time of each robot's last pose
+        self._at = np.full(n, -np.inf)  # monotonic time of each robot's last pose
         self._poses = np.zeros(n, dtype=np.int64)
         self.commands_sent = 0
-        self.commands_withheld = 0                 # dry run
-        self._withheld = [(0.0, 0.0, 0.0)] * n     # dry run: each robot's last twist
+        self.commands_withheld = 0  # dry run
+        self._withheld = [(0.0, 0.0, 0.0)] * n  # dry run: each robot's last twist
         self.bad_poses = 0
         self._last_dry_log = 0.0
         self._reported: set[str] = set()
         self._unnamed: dict[str, int] = {}
-        self._link = LinkStats(n)                  # the link's delays (world.link)
+        self._link = LinkStats(n)  # the link's delays (world.link)
         self._link_logged = -math.inf
         self._ros = RosContext()
         try:
@@ -270,24 +302,47 @@ class Ros2Plant:
         # another type is told by _check_graph); the command publishers get only the one
         # that tells a subscriber the bridge's QoS cannot reach.
         self._subs = [
-            node.create_subscription(pose_msg, self._pose_topics[i], self._on_pose_of(i),
-                                     POSE_QOS, event_callbacks=NO_EVENTS_SUB, raw=True)
-            for i in range(n)]
-        self._pubs = [] if options.dry_run else [
-            node.create_publisher(
-                cmd_msg, self._cmd_topics[i], COMMAND_QOS,
-                event_callbacks=PublisherEventCallbacks(
-                    incompatible_qos=incompatible_qos_logger("a command subscriber",
-                                                             self._cmd_topics[i]),
-                    use_default_callbacks=False))
-            for i in range(n)]
+            node.create_subscription(
+                pose_msg,
+                self._pose_topics[i],
+                self._on_pose_of(i),
+                POSE_QOS,
+                event_callbacks=NO_EVENTS_SUB,
+                raw=True,
+            )
+            for i in range(n)
+        ]
+        self._pubs = (
+            []
+            if options.dry_run
+            else [
+                node.create_publisher(
+                    cmd_msg,
+                    self._cmd_topics[i],
+                    COMMAND_QOS,
+                    event_callbacks=PublisherEventCallbacks(
+                        incompatible_qos=incompatible_qos_logger(
+                            "a command subscriber", self._cmd_topics[i]
+                        ),
+                        use_default_callbacks=False,
+                    ),
+                )
+                for i in range(n)
+            ]
+        )
         for i in range(n):
-            log.info("bridge: robot %d: commands %s on %s%s; poses %s on %s (%s)", self.ids[i],
-                     ROS_TYPE_NAMES[cmd_msg], self._cmd_topics[i],
-                     " (dry run: not published)" if options.dry_run else "",
-                     ROS_TYPE_NAMES[pose_msg], self._pose_topics[i],
-                     "its odom frame, from its start pose" if options.pose_source == "odom"
-                     else "world frame")
+            log.info(
+                "bridge: robot %d: commands %s on %s%s; poses %s on %s (%s)",
+                self.ids[i],
+                ROS_TYPE_NAMES[cmd_msg],
+                self._cmd_topics[i],
+                " (dry run: not published)" if options.dry_run else "",
+                ROS_TYPE_NAMES[pose_msg],
+                self._pose_topics[i],
+                "its odom frame, from its start pose"
+                if options.pose_source == "odom"
+                else "world frame",
+            )
         self._ros.spin_in_background(self._each_second, GRAPH_CHECK_S)
 
     def _each_second(self) -> None:
@@ -296,10 +351,11 @@ class Ros2Plant:
         with self._lock:
             due = self._link.ready() and now - self._link_logged >= LINK_LOG_S
             link = self._link.frozen() if due else None
-        if link is not None:                       # (a fit per robot: off the executor)
+        if link is not None:  # (a fit per robot: off the executor)
             self._link_logged = now
-            threading.Thread(target=lambda: log.info("bridge: %s", link.line()),
-                             name="link", daemon=True).start()
+            threading.Thread(
+                target=lambda: log.info("bridge: %s", link.line()), name="link", daemon=True
+            ).start()
 
     def link_report(self) -> dict[str, float]:
         with self._lock:
@@ -333,43 +389,74 @@ class Ros2Plant:
                 self._link.pose(i, arrived, wall, cdr.stamp_of(raw), (xw, yw))
             if first:
                 self._check_frame(i, (x, y, yaw), (xw, yw, tw))
+
         return on_pose
 
     def _bad_pose(self, i: int, why: str) -> None:
         """A pose that cannot be used: dropped, counted, logged (the first, then every 100th)."""
         self.bad_poses += 1
         if self.bad_poses == 1 or self.bad_poses % 100 == 0:
-            log.warning("bridge: robot %d: dropped a pose on %s: %s (%d dropped so far)",
-                        self.ids[i],
-                        self._pose_topics[i], why, self.bad_poses)
+            log.warning(
+                "bridge: robot %d: dropped a pose on %s: %s (%d dropped so far)",
+                self.ids[i],
+                self._pose_topics[i],
+                why,
+                self.bad_poses,
+            )
 
-    def _check_frame(self, i: int, raw: tuple[float, float, float],
-                     world: tuple[float, float, float]) -> None:
+    def _check_frame(
+        self, i: int, raw: tuple[float, float, float], world: tuple[float, float, float]
+    ) -> None:
         """The first pose of robot i against where the scenario starts it (the frames
         check of the first-run checklist)."""
         x0, y0, t0 = self._start[i]
         off = math.hypot(world[0] - x0, world[1] - y0)
-        log.info("bridge: robot %d: first pose (%.3f, %.3f, %.3f rad) in the world; the "
-                 "scenario starts it at (%.3f, %.3f, %.3f rad): %.3f m off", self.ids[i],
-                 *world,
-                 x0, y0, t0, off)
+        log.info(
+            "bridge: robot %d: first pose (%.3f, %.3f, %.3f rad) in the world; the "
+            "scenario starts it at (%.3f, %.3f, %.3f rad): %.3f m off",
+            self.ids[i],
+            *world,
+            x0,
+            y0,
+            t0,
+            off,
+        )
         if off <= self.options.frame_tolerance_m:
             return
         if self.options.pose_source == "odom":
-            log.warning("bridge: robot %d: its odometry starts at (%.3f, %.3f), not at its "
-                        "origin: reset its odometry and place it where the scenario says",
-                        self.ids[i], raw[0], raw[1])
+            log.warning(
+                "bridge: robot %d: its odometry starts at (%.3f, %.3f), not at its "
+                "origin: reset its odometry and place it where the scenario says",
+                self.ids[i],
+                raw[0],
+                raw[1],
+            )
         else:
-            log.warning("bridge: robot %d is %.3f m from where the scenario starts it: check "
-                        "the motion-capture frame, or place the robot", self.ids[i], off)
+            log.warning(
+                "bridge: robot %d is %.3f m from where the scenario starts it: check "
+                "the motion-capture frame, or place the robot",
+                self.ids[i],
+                off,
+            )
 
     def _check_graph(self) -> None:
         """One line for each node on our topics that uses another message type."""
         for topics, msg, offers, they, we in (
-                (self._pose_topics, self._pose_msg, self._node.get_publishers_info_by_topic,
-                 "publishes", "reads"),
-                (self._cmd_topics, self._cmd_msg, self._node.get_subscriptions_info_by_topic,
-                 "takes", "sends")):
+            (
+                self._pose_topics,
+                self._pose_msg,
+                self._node.get_publishers_info_by_topic,
+                "publishes",
+                "reads",
+            ),
+            (
+                self._cmd_topics,
+                self._cmd_msg,
+                self._node.get_subscriptions_info_by_topic,
+                "takes",
+                "sends",
+            ),
+        ):
             want = ROS_TYPE_NAMES[msg]
             for name in topics:
                 for info in offers(name):
@@ -383,11 +470,21 @@ class Ros2Plant:
                     if unnamed and self._unnamed[key] < UNNAMED_LOOKS:
                         continue
                     self._reported.add(key)
-                    who = ("an unnamed DDS endpoint" if unnamed else
-                           f"node {info.node_namespace.rstrip('/')}/{info.node_name}")
-                    log.error("ROS 2: %s: %s %s %s, the bridge %s %s: they do not connect "
-                              "(see --cmd-type and --pose-source)", name, who, they,
-                              info.topic_type, we, want)
+                    who = (
+                        "an unnamed DDS endpoint"
+                        if unnamed
+                        else f"node {info.node_namespace.rstrip('/')}/{info.node_name}"
+                    )
+                    log.error(
+                        "ROS 2: %s: %s %s %s, the bridge %s %s: they do not connect "
+                        "(see --cmd-type and --pose-source)",
+                        name,
+                        who,
+                        they,
+                        info.topic_type,
+                        we,
+                        want,
+                    )
 
     # ---- the plant ------------------------------------------------------------------------
     def _fresh(self) -> npt.NDArray[np.bool_]:
@@ -409,9 +506,17 @@ class Ros2Plant:
         with self._lock:
             theta = float(self._theta[i])
             fresh = bool(time.monotonic() - self._at[i] <= self.options.pose_timeout_s)
-        twist = (twist_of((float(u[0]), float(u[1])), theta, unicycle=self._unicycle,
-                          max_speed=self._max_speed, max_turn_rate=self._max_turn_rate)
-                 if fresh else (0.0, 0.0, 0.0))
+        twist = (
+            twist_of(
+                (float(u[0]), float(u[1])),
+                theta,
+                unicycle=self._unicycle,
+                max_speed=self._max_speed,
+                max_turn_rate=self._max_turn_rate,
+            )
+            if fresh
+            else (0.0, 0.0, 0.0)
+        )
         try:
             self._send(i, *twist)
         except Exception as exc:
@@ -435,9 +540,13 @@ class Ros2Plant:
             if not fresh[i]:
                 twists[i] = (0.0, 0.0, 0.0)
             else:
-                twists[i] = twist_of((rows[i][0], rows[i][1]), float(theta[i]),
-                                     unicycle=self._unicycle, max_speed=self._max_speed,
-                                     max_turn_rate=self._max_turn_rate)
+                twists[i] = twist_of(
+                    (rows[i][0], rows[i][1]),
+                    float(theta[i]),
+                    unicycle=self._unicycle,
+                    max_speed=self._max_speed,
+                    max_turn_rate=self._max_turn_rate,
+                )
         self._send_all(twists)
         now = time.monotonic()
         with self._lock:
@@ -454,8 +563,11 @@ class Ros2Plant:
             except Exception as exc:
                 failed.append((i, exc))
         if failed:
-            log.error("bridge: publishing failed for robots %s: %s",
-                      [self.ids[i] for i, _ in failed], failed[0][1])
+            log.error(
+                "bridge: publishing failed for robots %s: %s",
+                [self.ids[i] for i, _ in failed],
+                failed[0][1],
+            )
             raise failed[0][1]
 
     def _send(self, i: int, lx: float, ly: float, az: float) -> None:
@@ -466,8 +578,9 @@ class Ros2Plant:
         if self.options.cmd_type == "twist":
             self._pubs[i].publish(cdr.twist(lx, ly, az))
         else:
-            self._pubs[i].publish(cdr.twist_stamped(*stamp_now(), self.options.cmd_frame, lx,
-                                                    ly, az))
+            self._pubs[i].publish(
+                cdr.twist_stamped(*stamp_now(), self.options.cmd_frame, lx, ly, az)
+            )
         self.commands_sent += 1
 
     def _dry_log(self) -> None:
@@ -476,9 +589,13 @@ class Ros2Plant:
         if not self.options.dry_run or now - self._last_dry_log < 1.0:
             return
         self._last_dry_log = now
-        log.info("bridge: dry run, not published (linear.x, linear.y, angular.z): %s",
-                 "; ".join(f"robot {self.ids[i]} ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f})"
-                           for i, t in enumerate(self._withheld)))
+        log.info(
+            "bridge: dry run, not published (linear.x, linear.y, angular.z): %s",
+            "; ".join(
+                f"robot {self.ids[i]} ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f})"
+                for i, t in enumerate(self._withheld)
+            ),
+        )
 
     def advance(self, dt: float) -> None:
         raise AssertionError("real robots move in their own time (steps is False)")
@@ -496,18 +613,29 @@ class Ros2Plant:
         just before (``stop_all``), so that a lost sample is still retransmitted, then leave
         ROS."""
         try:
-            deadline = time.monotonic() + ZERO_ACK_S   # one wait for all: a gone robot never
-            unacked = [self.ids[i] for i, pub in enumerate(self._pubs)
-                       if not pub.wait_for_all_acked(Duration(nanoseconds=int(
-                           max(0.0, deadline - time.monotonic()) * 1e9)))]
-            log.info("bridge: %d commands published, %d withheld by the dry run, %d poses "
-                     "dropped", self.commands_sent, self.commands_withheld, self.bad_poses)
+            deadline = time.monotonic() + ZERO_ACK_S  # one wait for all: a gone robot never
+            unacked = [
+                self.ids[i]
+                for i, pub in enumerate(self._pubs)
+                if not pub.wait_for_all_acked(
+                    Duration(nanoseconds=int(max(0.0, deadline - time.monotonic()) * 1e9))
+                )
+            ]
+            log.info(
+                "bridge: %d commands published, %d withheld by the dry run, %d poses dropped",
+                self.commands_sent,
+                self.commands_withheld,
+                self.bad_poses,
+            )
             with self._lock:
                 link = self._link.frozen()
             log.info("bridge: at the end, %s", link.line())
-            if unacked:                            # sent all the same (synchronously)
-                log.info("bridge: the last zero command not yet acknowledged after %g s by "
-                         "robots %s (gone, or acknowledging on DDS's heartbeat)", ZERO_ACK_S,
-                         unacked)
+            if unacked:  # sent all the same (synchronously)
+                log.info(
+                    "bridge: the last zero command not yet acknowledged after %g s by "
+                    "robots %s (gone, or acknowledging on DDS's heartbeat)",
+                    ZERO_ACK_S,
+                    unacked,
+                )
         finally:
             self._ros.close()

@@ -35,13 +35,13 @@ class BridgeOptions:
     cmd_type: Literal["twist", "twist_stamped"] = "twist"
     cmd_topic: str = "/robot{i}/cmd_vel"
     pose_source: Literal["odom", "pose"] = "odom"
-    pose_topic: str | None = None                  # None: /robot{i}/odom or /robot{i}/pose
+    pose_topic: str | None = None  # None: /robot{i}/odom or /robot{i}/pose
     pose_timeout_s: float = 0.5
     dry_run: bool = False
     cmd_frame: str = "base_link"
     frame_tolerance_m: float = 0.1
     forward: Literal["arrival", "tick"] = "arrival"
-    ids: tuple[int, ...] | None = None             # the robots on ROS 2; None: all
+    ids: tuple[int, ...] | None = None  # the robots on ROS 2; None: all
 
     @property
     def pose_template(self) -> str:
@@ -55,47 +55,90 @@ def pose_template(source: str, given: str | None) -> str:
     return "/robot{i}/odom" if source == "odom" else "/robot{i}/pose"
 
 
-INSTALL_HINT = ("rclpy is not importable: pip install 'zswarm[ros2]' (ROS 2 from pip), or "
-                "source a ROS 2 installation")
+INSTALL_HINT = (
+    "rclpy is not importable: pip install 'zswarm[ros2]' (ROS 2 from pip), or "
+    "source a ROS 2 installation"
+)
 
 
 def add_topic_args(g: argparse._ActionsContainer) -> None:
     """The topics and message types, the same for the bridge and the rehearsal robots."""
-    g.add_argument("--cmd-type", choices=["twist", "twist_stamped"], default="twist",
-                   help="geometry_msgs/msg/Twist (older bases) or TwistStamped (ROS 2 Jazzy "
-                        "and later diff_drive_controller, Nav2)")
-    g.add_argument("--cmd-topic", default="/robot{i}/cmd_vel", metavar="TEMPLATE",
-                   help="each robot's command topic; {i} is its id (default /robot{i}/cmd_vel)")
-    g.add_argument("--pose-source", choices=["odom", "pose"], default="odom",
-                   help="odom: nav_msgs/msg/Odometry in each robot's own odom frame, mapped "
-                        "from its start pose in the scenario; pose: geometry_msgs/msg/"
-                        "PoseStamped already in the world frame (motion capture)")
-    g.add_argument("--pose-topic", default=None, metavar="TEMPLATE",
-                   help="each robot's pose topic (default /robot{i}/odom, or /robot{i}/pose "
-                        "with --pose-source pose)")
+    g.add_argument(
+        "--cmd-type",
+        choices=["twist", "twist_stamped"],
+        default="twist",
+        help="geometry_msgs/msg/Twist (older bases) or TwistStamped (ROS 2 Jazzy "
+        "and later diff_drive_controller, Nav2)",
+    )
+    g.add_argument(
+        "--cmd-topic",
+        default="/robot{i}/cmd_vel",
+        metavar="TEMPLATE",
+        help="each robot's command topic; {i} is its id (default /robot{i}/cmd_vel)",
+    )
+    g.add_argument(
+        "--pose-source",
+        choices=["odom", "pose"],
+        default="odom",
+        help="odom: nav_msgs/msg/Odometry in each robot's own odom frame, mapped "
+        "from its start pose in the scenario; pose: geometry_msgs/msg/"
+        "PoseStamped already in the world frame (motion capture)",
+    )
+    g.add_argument(
+        "--pose-topic",
+        default=None,
+        metavar="TEMPLATE",
+        help="each robot's pose topic (default /robot{i}/odom, or /robot{i}/pose "
+        "with --pose-source pose)",
+    )
 
 
 def add_bridge_args(p: argparse.ArgumentParser) -> None:
     """The flags that say how the bridge reaches the robots."""
     g = p.add_argument_group("ROS 2 robots")
     add_topic_args(g)
-    g.add_argument("--pose-timeout", type=float, default=0.5, metavar="S",
-                   help="a robot whose pose is older than S seconds is held (commanded zero) "
-                        "and flagged stale in truth")
-    g.add_argument("--dry-run", action="store_true",
-                   help="read the robots and serve the contract, but publish no command")
-    g.add_argument("--cmd-frame", default="base_link", metavar="FRAME",
-                   help="header.frame_id of TwistStamped commands")
-    g.add_argument("--frame-tolerance", type=float, default=0.1, metavar="M",
-                   help="warn when a robot's first pose is more than M metres from where the "
-                        "scenario starts it")
-    g.add_argument("--forward", choices=["arrival", "tick"], default="arrival",
-                   help="when a command goes to its robot: as it arrives (default), or held "
-                        "to the bridge's next tick (up to a period more of loop delay)")
-    g.add_argument("--ros2-ids", default=None, metavar="I,J,...",
-                   help="only these robots are on ROS 2; the world simulates the others "
-                        "beside them, and every robot senses every other (default: all on "
-                        "ROS 2)")
+    g.add_argument(
+        "--pose-timeout",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="a robot whose pose is older than S seconds is held (commanded zero) "
+        "and flagged stale in truth",
+    )
+    g.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="read the robots and serve the contract, but publish no command",
+    )
+    g.add_argument(
+        "--cmd-frame",
+        default="base_link",
+        metavar="FRAME",
+        help="header.frame_id of TwistStamped commands",
+    )
+    g.add_argument(
+        "--frame-tolerance",
+        type=float,
+        default=0.1,
+        metavar="M",
+        help="warn when a robot's first pose is more than M metres from where the "
+        "scenario starts it",
+    )
+    g.add_argument(
+        "--forward",
+        choices=["arrival", "tick"],
+        default="arrival",
+        help="when a command goes to its robot: as it arrives (default), or held "
+        "to the bridge's next tick (up to a period more of loop delay)",
+    )
+    g.add_argument(
+        "--ros2-ids",
+        default=None,
+        metavar="I,J,...",
+        help="only these robots are on ROS 2; the world simulates the others "
+        "beside them, and every robot senses every other (default: all on "
+        "ROS 2)",
+    )
 
 
 def bridge_options(args: argparse.Namespace) -> BridgeOptions:
@@ -115,19 +158,38 @@ def bridge_options(args: argparse.Namespace) -> BridgeOptions:
             raise UsageError(f"--ros2-ids {args.ros2_ids!r}: expected ids like 0,1,2") from None
         if not ids or len(set(ids)) != len(ids) or min(ids) < 0:
             raise UsageError(f"--ros2-ids {args.ros2_ids!r}: expected distinct ids >= 0")
-    return BridgeOptions(cmd_type=args.cmd_type, cmd_topic=args.cmd_topic,
-                         pose_source=args.pose_source, pose_topic=args.pose_topic,
-                         pose_timeout_s=args.pose_timeout, dry_run=args.dry_run,
-                         cmd_frame=args.cmd_frame, frame_tolerance_m=args.frame_tolerance,
-                         forward=args.forward, ids=ids)
+    return BridgeOptions(
+        cmd_type=args.cmd_type,
+        cmd_topic=args.cmd_topic,
+        pose_source=args.pose_source,
+        pose_topic=args.pose_topic,
+        pose_timeout_s=args.pose_timeout,
+        dry_run=args.dry_run,
+        cmd_frame=args.cmd_frame,
+        frame_tolerance_m=args.frame_tolerance,
+        forward=args.forward,
+        ids=ids,
+    )
 
 
 def bridge_argv(args: argparse.Namespace) -> list[str]:
     """The flags of ``add_bridge_args`` as given, to pass on to a bridge process."""
-    out = ["--cmd-type", args.cmd_type, "--cmd-topic", args.cmd_topic, "--pose-source",
-           args.pose_source, "--pose-timeout", str(args.pose_timeout), "--cmd-frame",
-           args.cmd_frame, "--frame-tolerance", str(args.frame_tolerance), "--forward",
-           args.forward]
+    out = [
+        "--cmd-type",
+        args.cmd_type,
+        "--cmd-topic",
+        args.cmd_topic,
+        "--pose-source",
+        args.pose_source,
+        "--pose-timeout",
+        str(args.pose_timeout),
+        "--cmd-frame",
+        args.cmd_frame,
+        "--frame-tolerance",
+        str(args.frame_tolerance),
+        "--forward",
+        args.forward,
+    ]
     if args.pose_topic is not None:
         out += ["--pose-topic", args.pose_topic]
     if args.dry_run:
@@ -140,9 +202,11 @@ def bridge_argv(args: argparse.Namespace) -> list[str]:
 def refuse_lockstep(scenario: Scenario) -> None:
     """Raises UsageError for a lockstep scenario: real robots cannot be stepped on demand."""
     if scenario.run.mode != "realtime":
-        raise UsageError(f"--mode {scenario.run.mode}: the robots on ROS 2 move in their own "
-                         f"time and cannot be stepped on demand; a bridge runs in realtime "
-                         f"only (pass --mode realtime)")
+        raise UsageError(
+            f"--mode {scenario.run.mode}: the robots on ROS 2 move in their own "
+            f"time and cannot be stepped on demand; a bridge runs in realtime "
+            f"only (pass --mode realtime)"
+        )
 
 
 # A ROS 2 topic name: tokens of letters, digits and underscores, none starting with a digit,
@@ -162,11 +226,14 @@ def check_templates(args: argparse.Namespace) -> None:
         except (KeyError, IndexError, ValueError) as exc:
             raise UsageError(f"{flag} {template!r}: not a template with {{i}} ({exc})") from None
         if one == two:
-            raise UsageError(f"{flag} {template!r}: must contain {{i}} (each robot has its own "
-                             f"topic)")
+            raise UsageError(
+                f"{flag} {template!r}: must contain {{i}} (each robot has its own topic)"
+            )
         if not TOPIC_NAME.fullmatch(one):
-            raise UsageError(f"{flag} {template!r}: {one!r} is not a ROS 2 topic name "
-                             f"(letters, digits, underscores; no token starts with a digit)")
+            raise UsageError(
+                f"{flag} {template!r}: {one!r} is not a ROS 2 topic name "
+                f"(letters, digits, underscores; no token starts with a digit)"
+            )
 
 
 def require_rclpy(command: str) -> None:
@@ -177,36 +244,43 @@ def require_rclpy(command: str) -> None:
         raise UsageError(f"{command}: {INSTALL_HINT}") from None
 
 
-def check(scenario: Scenario, command: str = "bridge ros2",
-          options: BridgeOptions | None = None) -> None:
+def check(
+    scenario: Scenario, command: str = "bridge ros2", options: BridgeOptions | None = None
+) -> None:
     """Refuse, before anything starts, what the ROS 2 plant cannot run (lockstep; no rclpy;
     ``--ros2-ids`` past the scenario's robots); warn of speeds it would pass on unclamped."""
     ids = options.ids if options is not None else None
     if ids is not None and max(ids) >= scenario.n:
-        raise UsageError(f"--ros2-ids {','.join(map(str, ids))}: the scenario's robots are "
-                         f"0..{scenario.n - 1}")
+        raise UsageError(
+            f"--ros2-ids {','.join(map(str, ids))}: the scenario's robots are 0..{scenario.n - 1}"
+        )
     refuse_lockstep(scenario)
     require_rclpy(command)
-    if scenario.run.max_speed <= 0 or (scenario.kinematics == "unicycle"
-                                        and scenario.run.max_turn_rate <= 0):
-        print(f"zswarm: {command}: warning: {scenario.source}: run.max_speed or "
-              f"run.max_turn_rate is 0 (no limit): the robots get the law's speeds "
-              f"unclamped", file=sys.stderr)
+    if scenario.run.max_speed <= 0 or (
+        scenario.kinematics == "unicycle" and scenario.run.max_turn_rate <= 0
+    ):
+        print(
+            f"zswarm: {command}: warning: {scenario.source}: run.max_speed or "
+            f"run.max_turn_rate is 0 (no limit): the robots get the law's speeds "
+            f"unclamped",
+            file=sys.stderr,
+        )
 
 
 def plant(scenario: Scenario, options: BridgeOptions) -> Plant:
     """The robots on ROS 2, or with ``--ros2-ids`` those beside simulated ones
     (``world.mixed``)."""
     from world.ros2 import Ros2Plant
+
     if options.ids is None or sorted(options.ids) == list(range(scenario.n)):
         return Ros2Plant(scenario, options)
     from world.mixed import MixedPlant
     from world.plant import SimPlant
+
     real = sorted(options.ids)
     virtual = [i for i in range(scenario.n) if i not in set(real)]
     sim = SimPlant.of(scenario, scenario.positions[virtual], scenario.headings[virtual])
-    return MixedPlant(scenario.n, real, Ros2Plant(scenario, options, real), sim,
-                      scenario.run.dt)
+    return MixedPlant(scenario.n, real, Ros2Plant(scenario, options, real), sim, scenario.run.dt)
 
 
 # ---- zswarm robots ros2 --------------------------------------------------------------------
@@ -214,41 +288,87 @@ def plant(scenario: Scenario, options: BridgeOptions) -> Plant:
 # scenario's [robots] value.
 MODEL_FLAGS = (
     ("latency", "S", "a command takes effect S seconds after it arrives"),
-    ("control_rate", "HZ", "the base's controller: a command acts at its next step; 0: on "
-                           "arrival"),
+    ("control_rate", "HZ", "the base's controller: a command acts at its next step; 0: on arrival"),
     ("max_accel", "M_S2", "the base's acceleration limit, 0: none"),
     ("max_turn_accel", "RAD_S2", "a differential drive's angular one, 0: none"),
 )
+
+
 def build_robots_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="zswarm robots",
-                                description="ROS 2 robots for rehearsal, without hardware.")
+    p = argparse.ArgumentParser(
+        prog="zswarm robots", description="ROS 2 robots for rehearsal, without hardware."
+    )
     p.add_argument("robots", choices=["ros2"], help="the robots' interface")
     p.add_argument("scenario", help="scenario TOML file (the robots' start poses, kinematics)")
-    p.add_argument("--ids", default=None, metavar="I,J,...",
-                   help="the robots this process runs (default: all)")
+    p.add_argument(
+        "--ids", default=None, metavar="I,J,...", help="the robots this process runs (default: all)"
+    )
     add_topic_args(p)
-    p.add_argument("--odom-topic", default="/robot{i}/odom", metavar="TEMPLATE",
-                   help="Odometry topic (own odom frame), published in every case")
-    p.add_argument("--rate", type=float, default=50.0, metavar="HZ",
-                   help="integration and odometry rate")
-    p.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
-                   help="stop by itself when no command came for S seconds")
+    p.add_argument(
+        "--odom-topic",
+        default="/robot{i}/odom",
+        metavar="TEMPLATE",
+        help="Odometry topic (own odom frame), published in every case",
+    )
+    p.add_argument(
+        "--rate", type=float, default=50.0, metavar="HZ", help="integration and odometry rate"
+    )
+    p.add_argument(
+        "--cmd-timeout",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="stop by itself when no command came for S seconds",
+    )
     for key, metavar, what in MODEL_FLAGS:
-        p.add_argument("--" + key.replace("_", "-"), type=float, default=None, metavar=metavar,
-                       help=f"{what} (default: the scenario's robots.{key})")
-    p.add_argument("--pose-noise", type=float, default=0.0, metavar="M",
-                   help="Gaussian noise on the published position [m, 1 sigma]")
-    p.add_argument("--heading-noise", type=float, default=0.0, metavar="RAD",
-                   help="Gaussian noise on the published heading [rad, 1 sigma]")
-    p.add_argument("--max-speed", type=float, default=0.0, metavar="M_S",
-                   help="the base's own speed limit (0: none)")
-    p.add_argument("--max-turn-rate", type=float, default=0.0, metavar="RAD_S",
-                   help="the base's own turn-rate limit (0: none)")
-    p.add_argument("--reliable-odom", action="store_true",
-                   help="publish poses reliable (default: best effort, sensor-data QoS)")
+        p.add_argument(
+            "--" + key.replace("_", "-"),
+            type=float,
+            default=None,
+            metavar=metavar,
+            help=f"{what} (default: the scenario's robots.{key})",
+        )
+    p.add_argument(
+        "--pose-noise",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="Gaussian noise on the published position [m, 1 sigma]",
+    )
+    p.add_argument(
+        "--heading-noise",
+        type=float,
+        default=0.0,
+        metavar="RAD",
+        help="Gaussian noise on the published heading [rad, 1 sigma]",
+    )
+    p.add_argument(
+        "--max-speed",
+        type=float,
+        default=0.0,
+        metavar="M_S",
+        help="the base's own speed limit (0: none)",
+    )
+    p.add_argument(
+        "--max-turn-rate",
+        type=float,
+        default=0.0,
+        metavar="RAD_S",
+        help="the base's own turn-rate limit (0: none)",
+    )
+    p.add_argument(
+        "--reliable-odom",
+        action="store_true",
+        help="publish poses reliable (default: best effort, sensor-data QoS)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the pose noise")
-    p.add_argument("--report", type=Path, default=None, metavar="FILE",
-                   help="at exit, write each robot's last command received and pose (JSON)")
+    p.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="at exit, write each robot's last command received and pose (JSON)",
+    )
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -259,8 +379,11 @@ def robots_main(argv: list[str] | None = None) -> int:
     try:
         check_templates(args)
         scenario = load_scenario(args.scenario)
-        ids = (list(range(scenario.n)) if args.ids is None
-               else [int(x) for x in args.ids.split(",") if x.strip()])
+        ids = (
+            list(range(scenario.n))
+            if args.ids is None
+            else [int(x) for x in args.ids.split(",") if x.strip()]
+        )
         if not ids or any(not 0 <= i < scenario.n for i in ids):
             raise UsageError(f"--ids {args.ids}: robots are 0..{scenario.n - 1}")
         if not (args.rate > 0 and args.cmd_timeout > 0):
@@ -274,7 +397,7 @@ def robots_main(argv: list[str] | None = None) -> int:
                 raise UsageError(f"--{key.replace('_', '-')} {value}: must be a number >= 0")
             model = dataclasses.replace(model, **{key: value})
         require_rclpy("robots ros2")
-    except ValueError as exc:                      # ScenarioError, a bad --ids
+    except ValueError as exc:  # ScenarioError, a bad --ids
         print(f"zswarm: robots ros2: {exc}", file=sys.stderr)
         return 2
     except UsageError as exc:
@@ -282,14 +405,22 @@ def robots_main(argv: list[str] | None = None) -> int:
         return 2
     stop = stop_on_signals()
     from world.ros2_robots import RobotOptions, run_robots
+
     options = RobotOptions(
-        cmd_type=args.cmd_type, cmd_topic=args.cmd_topic, odom_topic=args.odom_topic,
-        pose_topic=(pose_template("pose", args.pose_topic) if args.pose_source == "pose"
-                    else None),
-        rate_hz=args.rate, cmd_timeout_s=args.cmd_timeout, model=model,
-        pose_noise_m=args.pose_noise, heading_noise_rad=args.heading_noise,
-        max_speed=args.max_speed, max_turn_rate=args.max_turn_rate,
-        reliable_odom=args.reliable_odom, seed=args.seed)
+        cmd_type=args.cmd_type,
+        cmd_topic=args.cmd_topic,
+        odom_topic=args.odom_topic,
+        pose_topic=(pose_template("pose", args.pose_topic) if args.pose_source == "pose" else None),
+        rate_hz=args.rate,
+        cmd_timeout_s=args.cmd_timeout,
+        model=model,
+        pose_noise_m=args.pose_noise,
+        heading_noise_rad=args.heading_noise,
+        max_speed=args.max_speed,
+        max_turn_rate=args.max_turn_rate,
+        reliable_odom=args.reliable_odom,
+        seed=args.seed,
+    )
     return run_robots(scenario, ids, options, stop, args.report)
 
 

@@ -62,16 +62,16 @@ class RobotOptions:
     cmd_type: str = "twist"
     cmd_topic: str = "/robot{i}/cmd_vel"
     odom_topic: str = "/robot{i}/odom"
-    pose_topic: str | None = None                  # also publish PoseStamped there
+    pose_topic: str | None = None  # also publish PoseStamped there
     rate_hz: float = 50.0
     cmd_timeout_s: float = 0.5
     # latency, controller, acceleration limits
     model: RobotModel = field(default_factory=RobotModel)
     pose_noise_m: float = 0.0
     heading_noise_rad: float = 0.0
-    max_speed: float = 0.0                         # [m/s], 0: no limit
-    max_turn_rate: float = 0.0                     # [rad/s], 0: no limit
-    reliable_odom: bool = False                    # default: sensor-data QoS (best effort)
+    max_speed: float = 0.0  # [m/s], 0: no limit
+    max_turn_rate: float = 0.0  # [rad/s], 0: no limit
+    reliable_odom: bool = False  # default: sensor-data QoS (best effort)
     world_frame: str = "world"
     seed: int = 0
 
@@ -86,36 +86,58 @@ class Robot:
     velocity the motors hold (not the command).
     """
 
-    def __init__(self, ros: RosContext, i: int, start: tuple[float, float, float],
-                 holonomic: bool, options: RobotOptions, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        ros: RosContext,
+        i: int,
+        start: tuple[float, float, float],
+        holonomic: bool,
+        options: RobotOptions,
+        rng: np.random.Generator,
+    ) -> None:
         self.i, self.start, self._holonomic = i, start, holonomic
         self._opt, self._rng = options, rng
         self.node = ros.node(f"robot{i}")
-        self.pose = (0.0, 0.0, 0.0)                # odom frame: the origin at the start
-        self.cmd = (0.0, 0.0, 0.0)                 # the command in effect (limited)
-        self.last_cmd: tuple[float, float, float] | None = None   # last command received
+        self.pose = (0.0, 0.0, 0.0)  # odom frame: the origin at the start
+        self.cmd = (0.0, 0.0, 0.0)  # the command in effect (limited)
+        self.last_cmd: tuple[float, float, float] | None = None  # last command received
         self.commands = 0
         self.last_cmd_wall = 0.0
-        self.zeroed_wall = 0.0                     # when a zero last followed a motion
+        self.zeroed_wall = 0.0  # when a zero last followed a motion
         self.timeouts = 0
-        self._cmd_at = -math.inf                   # monotonic time the command took effect
-        self._moved_at = time.monotonic()          # the pose is integrated up to here
-        self._base = Base(options.model, 1, width=3,
-                          linear=(0, 1) if holonomic else (0,),
-                          angular=None if holonomic else 2, t0=self._moved_at)
+        self._cmd_at = -math.inf  # monotonic time the command took effect
+        self._moved_at = time.monotonic()  # the pose is integrated up to here
+        self._base = Base(
+            options.model,
+            1,
+            width=3,
+            linear=(0, 1) if holonomic else (0,),
+            angular=None if holonomic else 2,
+            t0=self._moved_at,
+        )
         self._pending: deque[tuple[float, tuple[float, float, float]]] = deque()
         self._stopped_for_timeout = True
         self._lock = threading.Lock()
         self._sub = self.node.create_subscription(
-            CMD_MESSAGES[options.cmd_type], topic(options.cmd_topic, i), self._on_cmd,
-            COMMAND_QOS, event_callbacks=NO_EVENTS_SUB, raw=True)
+            CMD_MESSAGES[options.cmd_type],
+            topic(options.cmd_topic, i),
+            self._on_cmd,
+            COMMAND_QOS,
+            event_callbacks=NO_EVENTS_SUB,
+            raw=True,
+        )
         self._decode = DECODE_CMD[options.cmd_type]
         odom_qos = COMMAND_QOS if options.reliable_odom else POSE_QOS
-        self._odom_pub = self.node.create_publisher(Odometry, topic(options.odom_topic, i),
-                                                    odom_qos, event_callbacks=NO_EVENTS_PUB)
-        self._pose_pub = (self.node.create_publisher(PoseStamped, topic(options.pose_topic, i),
-                                                     odom_qos, event_callbacks=NO_EVENTS_PUB)
-                          if options.pose_topic is not None else None)
+        self._odom_pub = self.node.create_publisher(
+            Odometry, topic(options.odom_topic, i), odom_qos, event_callbacks=NO_EVENTS_PUB
+        )
+        self._pose_pub = (
+            self.node.create_publisher(
+                PoseStamped, topic(options.pose_topic, i), odom_qos, event_callbacks=NO_EVENTS_PUB
+            )
+            if options.pose_topic is not None
+            else None
+        )
         self._odom_frame, self._base_frame = f"robot{i}/odom", f"robot{i}/base_link"
         self.bad_commands = 0
 
@@ -133,7 +155,7 @@ class Robot:
         now = time.monotonic()
         with self._lock:
             if not any(v) and self.last_cmd is not None and any(self.last_cmd):
-                self.zeroed_wall = time.time()     # told to stop, after moving
+                self.zeroed_wall = time.time()  # told to stop, after moving
             self.last_cmd, self.commands, self.last_cmd_wall = v, self.commands + 1, time.time()
             self._pending.append((now + self._opt.model.latency, v))
         if self._opt.model.latency == 0:
@@ -146,7 +168,7 @@ class Robot:
             while self._pending and self._pending[0][0] <= now:
                 due.append(self._pending.popleft())
         for at, cmd in due:
-            self._watchdog(at)                     # (the old one may have expired first)
+            self._watchdog(at)  # (the old one may have expired first)
             self._move_to(at)
             self._set(at, cmd)
             self._cmd_at, self._stopped_for_timeout = at, False
@@ -156,7 +178,7 @@ class Robot:
         """The command in effect from monotonic time ``at`` (the latency is behind it)."""
         vx, vy, wz = cmd
         if not self._holonomic:
-            vy = 0.0                               # a differential drive cannot strafe
+            vy = 0.0  # a differential drive cannot strafe
         self.cmd = limited(vx, vy, wz, self._opt.max_speed, self._opt.max_turn_rate)
         self._base.command(at, np.array([self.cmd]), delayed=False)
 
@@ -168,11 +190,12 @@ class Robot:
             return
         self._move_to(stop_at)
         self._stopped_for_timeout = True
-        if any(self.cmd):                          # (a robot told zero is stopped already)
+        if any(self.cmd):  # (a robot told zero is stopped already)
             self._set(stop_at, (0.0, 0.0, 0.0))
             self.timeouts += 1
-            log.info("robots: robot %d: no command for %.2f s; stopped", self.i,
-                     self._opt.cmd_timeout_s)
+            log.info(
+                "robots: robot %d: no command for %.2f s; stopped", self.i, self._opt.cmd_timeout_s
+            )
 
     def _move_to(self, t: float) -> None:
         """Integrate the pose up to monotonic time ``t``, over each stretch of the velocity
@@ -186,11 +209,21 @@ class Robot:
             if self._holonomic:
                 mid = yaw + 0.5 * wz * dt
                 c, s = math.cos(mid), math.sin(mid)
-                self.pose = (x + (c * vx - s * vy) * dt, y + (s * vx + c * vy) * dt,
-                             wrap(yaw + wz * dt))
+                self.pose = (
+                    x + (c * vx - s * vy) * dt,
+                    y + (s * vx + c * vy) * dt,
+                    wrap(yaw + wz * dt),
+                )
             else:
-                q, th = unicycle_step(np.array([[x, y]]), np.array([yaw]), np.array([vx]),
-                                      np.array([wz]), dt, 0.0, 0.0)
+                q, th = unicycle_step(
+                    np.array([[x, y]]),
+                    np.array([yaw]),
+                    np.array([vx]),
+                    np.array([wz]),
+                    dt,
+                    0.0,
+                    0.0,
+                )
                 self.pose = (float(q[0, 0]), float(q[0, 1]), float(th[0]))
 
     def tick(self, now: float) -> None:
@@ -209,8 +242,9 @@ class Robot:
             yaw = wrap(yaw + self._rng.normal(0, o.heading_noise_rad))
         sec, ns = stamp_now()
         _, _, qz, qw = quaternion_of_yaw(yaw)
-        self._odom_pub.publish(cdr.odometry(sec, ns, self._odom_frame, self._base_frame, x, y,
-                                            qz, qw, vx, vy, wz))
+        self._odom_pub.publish(
+            cdr.odometry(sec, ns, self._odom_frame, self._base_frame, x, y, qz, qw, vx, vy, wz)
+        )
         if self._pose_pub is not None:
             xw, yw, tw = compose(self.start, x, y, yaw)
             _, _, qz, qw = quaternion_of_yaw(tw)
@@ -219,24 +253,45 @@ class Robot:
     def summary(self) -> dict[str, Any]:
         with self._lock:
             last = list(self.last_cmd) if self.last_cmd is not None else None
-            return {"last_command": last, "commands": self.commands,
-                    "last_command_wall": self.last_cmd_wall, "zeroed_wall": self.zeroed_wall,
-                    "timeouts": self.timeouts,
-                    "bad_commands": self.bad_commands,
-                    "pose_odom": list(self.pose),
-                    "pose_world": list(compose(self.start, *self.pose))}
+            return {
+                "last_command": last,
+                "commands": self.commands,
+                "last_command_wall": self.last_cmd_wall,
+                "zeroed_wall": self.zeroed_wall,
+                "timeouts": self.timeouts,
+                "bad_commands": self.bad_commands,
+                "pose_odom": list(self.pose),
+                "pose_world": list(compose(self.start, *self.pose)),
+            }
 
 
-def run_robots(scenario: Scenario, ids: list[int], options: RobotOptions,
-               stop: threading.Event, report: Path | None = None) -> int:
+def run_robots(
+    scenario: Scenario,
+    ids: list[int],
+    options: RobotOptions,
+    stop: threading.Event,
+    report: Path | None = None,
+) -> int:
     """Run robots ``ids`` of ``scenario`` until ``stop``; write ``report`` (JSON: per robot
     its last command received, counts, final pose) at the end. Returns 0."""
     ros = RosContext()
     holonomic = scenario.kinematics != "unicycle"
     rng = np.random.default_rng(options.seed)
-    robots = [Robot(ros, i, (float(scenario.positions[i, 0]), float(scenario.positions[i, 1]),
-                             float(scenario.headings[i])), holonomic, options, rng)
-              for i in ids]
+    robots = [
+        Robot(
+            ros,
+            i,
+            (
+                float(scenario.positions[i, 0]),
+                float(scenario.positions[i, 1]),
+                float(scenario.headings[i]),
+            ),
+            holonomic,
+            options,
+            rng,
+        )
+        for i in ids
+    ]
     # One timer for the process's robots: every timer is one more entity that each spin of
     # the executor waits on and one more wake-up.
     period = 1.0 / options.rate_hz
@@ -247,10 +302,15 @@ def run_robots(scenario: Scenario, ids: list[int], options: RobotOptions,
             r.tick(now)
 
     robots[0].node.create_timer(period, tick_all)
-    log.info("robots: %d %s robots (%s) on %s, odometry at %g Hz%s", len(robots),
-             "holonomic" if holonomic else "differential-drive", ", ".join(map(str, ids)),
-             options.cmd_type, options.rate_hz,
-             f", world poses on {options.pose_topic}" if options.pose_topic else "")
+    log.info(
+        "robots: %d %s robots (%s) on %s, odometry at %g Hz%s",
+        len(robots),
+        "holonomic" if holonomic else "differential-drive",
+        ", ".join(map(str, ids)),
+        options.cmd_type,
+        options.rate_hz,
+        f", world poses on {options.pose_topic}" if options.pose_topic else "",
+    )
     try:
         while not stop.is_set():
             ros.executor.spin_once(timeout_sec=0.1)
@@ -258,8 +318,12 @@ def run_robots(scenario: Scenario, ids: list[int], options: RobotOptions,
         out = {str(r.i): r.summary() for r in robots}
         for r in robots:
             s = out[str(r.i)]
-            log.info("robots: robot %d: last command received %s after %d commands", r.i,
-                     s["last_command"], s["commands"])
+            log.info(
+                "robots: robot %d: last command received %s after %d commands",
+                r.i,
+                s["last_command"],
+                s["commands"],
+            )
         if report is not None:
             tmp = report.with_suffix(".tmp")
             tmp.write_text(json.dumps({"robots": out}, indent=2) + "\n")

@@ -26,28 +26,60 @@ log = logging.getLogger("world")
 def add_world_args(p: argparse.ArgumentParser) -> None:
     """The flags of the world's contract, shared by the simulated world and every bridge."""
     add_process_args(p)
-    p.add_argument("--sense", choices=["odom", "query"], default="odom",
-                   help="odom: carry each robot's scan in its odometry (fast; the sense "
-                        "queryable is served too); query: agents must ask {ns}/sense/{i}")
-    p.add_argument("--no-observer", action="store_true",
-                   help="do not wait for an observer before starting")
-    p.add_argument("--cmd-timeout", type=float, default=None, metavar="S",
-                   help="realtime watchdog: a command older than S seconds stops the robot "
-                        "(default 5 dt)")
-    p.add_argument("--max-lag", type=int, default=None, metavar="TICKS",
-                   help="realtime: apply a command only if it was computed from odometry at "
-                        f"most TICKS ticks old, else hold the robot (default {MAX_LAG_TICKS}; "
-                        f"over real robots at least {BRIDGE_MIN_LAG_S:g} s of ticks)")
-    p.add_argument("--start-timeout", type=float, default=120.0, metavar="S",
-                   help="give up if the start barrier is not met within S seconds")
-    p.add_argument("--state", type=Path, default=None, metavar="FILE",
-                   help="persist the world's state (tick, time, poses) to FILE, atomically, "
-                        "every 0.1 s and at stop")
-    p.add_argument("--resume", action="store_true",
-                   help="realtime: go on from the state in --state FILE (if it exists; "
-                        "otherwise start from the scenario) instead of the start barrier")
-    p.add_argument("--history", type=float, default=30.0, metavar="S",
-                   help="serve the last S seconds of truth on {ns}/world/history")
+    p.add_argument(
+        "--sense",
+        choices=["odom", "query"],
+        default="odom",
+        help="odom: carry each robot's scan in its odometry (fast; the sense "
+        "queryable is served too); query: agents must ask {ns}/sense/{i}",
+    )
+    p.add_argument(
+        "--no-observer", action="store_true", help="do not wait for an observer before starting"
+    )
+    p.add_argument(
+        "--cmd-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="realtime watchdog: a command older than S seconds stops the robot (default 5 dt)",
+    )
+    p.add_argument(
+        "--max-lag",
+        type=int,
+        default=None,
+        metavar="TICKS",
+        help="realtime: apply a command only if it was computed from odometry at "
+        f"most TICKS ticks old, else hold the robot (default {MAX_LAG_TICKS}; "
+        f"over real robots at least {BRIDGE_MIN_LAG_S:g} s of ticks)",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="give up if the start barrier is not met within S seconds",
+    )
+    p.add_argument(
+        "--state",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="persist the world's state (tick, time, poses) to FILE, atomically, "
+        "every 0.1 s and at stop",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="realtime: go on from the state in --state FILE (if it exists; "
+        "otherwise start from the scenario) instead of the start barrier",
+    )
+    p.add_argument(
+        "--history",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="serve the last S seconds of truth on {ns}/world/history",
+    )
 
 
 def load_with_state(args: argparse.Namespace) -> tuple[Scenario, WorldState | None]:
@@ -63,8 +95,9 @@ def load_with_state(args: argparse.Namespace) -> tuple[Scenario, WorldState | No
     if args.state is None:
         raise ScenarioError("--resume: needs --state FILE")
     if scenario.run.mode != "realtime":
-        raise ScenarioError("--resume: realtime only (lockstep agents do not go back to an "
-                            "earlier tick)")
+        raise ScenarioError(
+            "--resume: realtime only (lockstep agents do not go back to an earlier tick)"
+        )
     if not args.state.exists():
         log.warning("world: no saved state at %s; starting from the scenario", args.state)
         return scenario, None
@@ -74,9 +107,13 @@ def load_with_state(args: argparse.Namespace) -> tuple[Scenario, WorldState | No
         raise ScenarioError(str(exc)) from None
 
 
-def serve_world(args: argparse.Namespace, who: str, *,
-                plant_of: Callable[[Scenario], Plant] | None = None,
-                check: Callable[[Scenario], None] | None = None) -> int:
+def serve_world(
+    args: argparse.Namespace,
+    who: str,
+    *,
+    plant_of: Callable[[Scenario], Plant] | None = None,
+    check: Callable[[Scenario], None] | None = None,
+) -> int:
     """Load, then run a WorldNode over the plant ``plant_of(scenario)`` (default: the
     simulator) until the run ends or a signal; ``check(scenario)`` may refuse the scenario
     (raising ScenarioError or UsageError) before anything starts."""
@@ -93,10 +130,18 @@ def serve_world(args: argparse.Namespace, who: str, *,
         plant: Plant | None = plant_of(scenario) if plant_of is not None else None
         try:
             return WorldNode(
-                scenario, session, scenario.run.mode, scan_in_odom=args.sense == "odom",
-                expect_observer=not args.no_observer, cmd_timeout_s=args.cmd_timeout,
+                scenario,
+                session,
+                scenario.run.mode,
+                scan_in_odom=args.sense == "odom",
+                expect_observer=not args.no_observer,
+                cmd_timeout_s=args.cmd_timeout,
                 max_lag_ticks=args.max_lag,
-                state_path=args.state, resume=resume[0], history_s=args.history, plant=plant)
+                state_path=args.state,
+                resume=resume[0],
+                history_s=args.history,
+                plant=plant,
+            )
         except BaseException:
             if plant is not None:
                 try:
@@ -106,6 +151,9 @@ def serve_world(args: argparse.Namespace, who: str, *,
             raise
 
     return run_process(
-        args, who, make,
+        args,
+        who,
+        make,
         lambda node, parent: node.run(start_timeout_s=args.start_timeout, parent=parent),
-        load_args)
+        load_args,
+    )

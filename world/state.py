@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 STATE_SCHEMA = 1
-STATE_PERIOD_S = 0.1     # [s] between two writes at most: what a restarted world can lose
+STATE_PERIOD_S = 0.1  # [s] between two writes at most: what a restarted world can lose
 
 
 class StateError(ValueError):
@@ -61,18 +61,29 @@ class WorldState(msgspec.Struct, frozen=True, kw_only=True):
 
     def arrays(self) -> tuple[FloatArray, FloatArray]:
         """q (N, 2) and theta (N,) as float arrays."""
-        return (np.array(self.q, dtype=np.float64).reshape(self.n, 2),
-                np.array(self.theta, dtype=np.float64))
+        return (
+            np.array(self.q, dtype=np.float64).reshape(self.n, 2),
+            np.array(self.theta, dtype=np.float64),
+        )
 
 
-def snapshot(scenario: Scenario, tick: int, q: FloatArray, theta: FloatArray,
-             alive: npt.NDArray[np.bool_]) -> WorldState:
+def snapshot(
+    scenario: Scenario, tick: int, q: FloatArray, theta: FloatArray, alive: npt.NDArray[np.bool_]
+) -> WorldState:
     """The state to persist (copies the arrays)."""
-    return WorldState(schema=STATE_SCHEMA, scenario=scenario.name,
-                      namespace=scenario.namespace, n=scenario.n, dt=scenario.run.dt,
-                      tick=int(tick), time=tick * scenario.run.dt, q=q.tolist(),
-                      theta=[float(v) for v in theta], alive=[bool(v) for v in alive],
-                      written_at=time.time())
+    return WorldState(
+        schema=STATE_SCHEMA,
+        scenario=scenario.name,
+        namespace=scenario.namespace,
+        n=scenario.n,
+        dt=scenario.run.dt,
+        tick=int(tick),
+        time=tick * scenario.run.dt,
+        q=q.tolist(),
+        theta=[float(v) for v in theta],
+        alive=[bool(v) for v in alive],
+        written_at=time.time(),
+    )
 
 
 _ENCODER = msgspec.json.Encoder()
@@ -114,13 +125,20 @@ def load(path: Path, scenario: Scenario) -> WorldState:
         raise StateError(f"{path}: not a world state: {exc}") from None
     if st.schema != STATE_SCHEMA:
         raise StateError(f"{path}: schema: is {st.schema}, this build reads {STATE_SCHEMA}")
-    for field, have, want in (("scenario", st.scenario, scenario.name),
-                              ("namespace", st.namespace, scenario.namespace),
-                              ("n", st.n, scenario.n), ("dt", st.dt, scenario.run.dt)):
+    for field, have, want in (
+        ("scenario", st.scenario, scenario.name),
+        ("namespace", st.namespace, scenario.namespace),
+        ("n", st.n, scenario.n),
+        ("dt", st.dt, scenario.run.dt),
+    ):
         if have != want:
             raise StateError(f"{path}: {field}: is {have!r}, the scenario has {want!r}")
-    if len(st.q) != st.n or any(len(row) != 2 for row in st.q) or len(st.theta) != st.n \
-            or len(st.alive) != st.n:
+    if (
+        len(st.q) != st.n
+        or any(len(row) != 2 for row in st.q)
+        or len(st.theta) != st.n
+        or len(st.alive) != st.n
+    ):
         raise StateError(f"{path}: q, theta, alive: expected {st.n} robots")
     q, theta = st.arrays()
     if not (np.isfinite(q).all() and np.isfinite(theta).all()):
@@ -136,8 +154,9 @@ class StateWriter:
     pays nothing for it: the thread takes the state when it is ready to write.
     """
 
-    def __init__(self, path: Path, source: Callable[[], WorldState],
-                 period_s: float = STATE_PERIOD_S) -> None:
+    def __init__(
+        self, path: Path, source: Callable[[], WorldState], period_s: float = STATE_PERIOD_S
+    ) -> None:
         self.path, self._source, self._period = path, source, period_s
         path.parent.mkdir(parents=True, exist_ok=True)
         self._closing = threading.Event()
@@ -158,7 +177,7 @@ class StateWriter:
             return
         try:
             save(self.path, state)
-        except OSError as exc:                     # a full disk must not stop the world
+        except OSError as exc:  # a full disk must not stop the world
             log.error("world: cannot persist the state to %s: %s", self.path, exc)
             return
         self.writes += 1

@@ -67,18 +67,22 @@ MESSAGES: dict[Capability, tuple[tuple[Flow, tuple[str, ...], bool], ...]] = {
     "publish": (("ingress", ("put",), False), ("egress", ("declare_subscriber",), True)),
     "subscribe": (("ingress", ("declare_subscriber",), False), ("egress", ("put",), False)),
     "token": (("ingress", ("liveliness_token",), False),),
-    "watch": (("ingress", ("declare_liveliness_subscriber", "liveliness_query"), False),
-              ("egress", ("liveliness_token",), False)),
-    "ask": (("ingress", ("query",), False), ("egress", ("reply",), False),
-            ("egress", ("declare_queryable",), True)),
-    "serve": (("ingress", ("declare_queryable", "reply"), False),
-              ("egress", ("query",), False)),
+    "watch": (
+        ("ingress", ("declare_liveliness_subscriber", "liveliness_query"), False),
+        ("egress", ("liveliness_token",), False),
+    ),
+    "ask": (
+        ("ingress", ("query",), False),
+        ("egress", ("reply",), False),
+        ("egress", ("declare_queryable",), True),
+    ),
+    "serve": (("ingress", ("declare_queryable", "reply"), False), ("egress", ("query",), False)),
 }
 
 ROUTER_USER = "router"
-CREDENTIALS = "credentials.txt"          # the router's usrpwd dictionary ("user:password" lines)
+CREDENTIALS = "credentials.txt"  # the router's usrpwd dictionary ("user:password" lines)
 CA_CERT = "ca.pem"
-LEASE_MS = 1000                          # as swarm.bus: a frozen host is gone after ~1 s
+LEASE_MS = 1000  # as swarm.bus: a frozen host is gone after ~1 s
 
 
 class SecureError(ValueError):
@@ -118,37 +122,55 @@ def principals(scenario: Scenario) -> list[Principal]:
     nbrs = scenario.neighbours()
     ids = range(n)
     out = [
-        Principal("world", (
-            Grant("publish", (*(keys.odom(ns, i) for i in ids), keys.truth(ns),
-                              keys.stats(ns, "world"))),
-            Grant("token", (keys.alive(ns, "world"),)),
-            Grant("subscribe", (keys.all_cmds(ns), keys.control(ns))),
-            Grant("watch", (keys.alive_of(ns, "agent"), keys.alive(ns, "observer"))),
-            Grant("serve", (keys.all_sense(ns), keys.history(ns))),
-        )),
-        Principal("observer", (
-            Grant("publish", (keys.stats(ns, "observer"),)),
-            Grant("token", (keys.alive(ns, "observer"),)),
-            Grant("subscribe", (keys.all_keys(ns),)),
-            Grant("watch", (keys.all_alive(ns),)),
-            Grant("ask", (keys.history(ns),)),         # ticks it missed (FAULTS.md)
-        )),
-        Principal("operator", (
-            Grant("publish", (keys.goal(ns), keys.control(ns))),
-            Grant("watch", (keys.all_alive(ns),)),
-        )),
+        Principal(
+            "world",
+            (
+                Grant(
+                    "publish",
+                    (*(keys.odom(ns, i) for i in ids), keys.truth(ns), keys.stats(ns, "world")),
+                ),
+                Grant("token", (keys.alive(ns, "world"),)),
+                Grant("subscribe", (keys.all_cmds(ns), keys.control(ns))),
+                Grant("watch", (keys.alive_of(ns, "agent"), keys.alive(ns, "observer"))),
+                Grant("serve", (keys.all_sense(ns), keys.history(ns))),
+            ),
+        ),
+        Principal(
+            "observer",
+            (
+                Grant("publish", (keys.stats(ns, "observer"),)),
+                Grant("token", (keys.alive(ns, "observer"),)),
+                Grant("subscribe", (keys.all_keys(ns),)),
+                Grant("watch", (keys.all_alive(ns),)),
+                Grant("ask", (keys.history(ns),)),  # ticks it missed (FAULTS.md)
+            ),
+        ),
+        Principal(
+            "operator",
+            (
+                Grant("publish", (keys.goal(ns), keys.control(ns))),
+                Grant("watch", (keys.all_alive(ns),)),
+            ),
+        ),
     ]
     for i in ids:
         role: keys.Role = "leader" if i == leader else "agent"
         reads = () if i == leader else tuple(nbrs[i])
-        tokens = (keys.alive(ns, "agent", i),) + ((keys.alive(ns, "leader", i),)
-                                                  if i == leader else ())
+        tokens = (keys.alive(ns, "agent", i),) + (
+            (keys.alive(ns, "leader", i),) if i == leader else ()
+        )
         grants = [
             Grant("publish", (keys.pose(ns, i), keys.cmd(ns, i), keys.stats(ns, role, i))),
             Grant("token", tokens),
-            Grant("subscribe", (keys.odom(ns, i), keys.control(ns),
-                                *(keys.pose(ns, j) for j in reads),
-                                *((keys.goal(ns),) if i == leader else ()))),
+            Grant(
+                "subscribe",
+                (
+                    keys.odom(ns, i),
+                    keys.control(ns),
+                    *(keys.pose(ns, j) for j in reads),
+                    *((keys.goal(ns),) if i == leader else ()),
+                ),
+            ),
             Grant("ask", (keys.sense(ns, i),)),
         ]
         if reads:
@@ -157,8 +179,7 @@ def principals(scenario: Scenario) -> list[Principal]:
     return out
 
 
-def access_control(members: Sequence[Principal], ns: str, *, mtls: bool = False
-                   ) -> dict[str, Any]:
+def access_control(members: Sequence[Principal], ns: str, *, mtls: bool = False) -> dict[str, Any]:
     """The router's ``access_control`` section: one subject, rule set and policy per
     principal. With ``mtls`` a subject must present both its username and a certificate
     whose common name is its name."""
@@ -171,29 +192,44 @@ def access_control(members: Sequence[Principal], ns: str, *, mtls: bool = False
         for g in p.grants:
             for flow, messages, whole_namespace in MESSAGES[g.capability]:
                 # a namespace-wide rule is the same for everyone: one rule, shared
-                rule_id = (f"{g.capability}/{flow}/{'+'.join(messages)}" if whole_namespace
-                           else f"{p.name}/{g.capability}/{flow}")
+                rule_id = (
+                    f"{g.capability}/{flow}/{'+'.join(messages)}"
+                    if whole_namespace
+                    else f"{p.name}/{g.capability}/{flow}"
+                )
                 ids.append(rule_id)
                 if rule_id not in seen:
                     seen.add(rule_id)
-                    rules.append({"id": rule_id, "permission": "allow", "flows": [flow],
-                                  "messages": list(messages),
-                                  "key_exprs": [keys.all_keys(ns)] if whole_namespace
-                                  else list(g.key_exprs)})
+                    rules.append(
+                        {
+                            "id": rule_id,
+                            "permission": "allow",
+                            "flows": [flow],
+                            "messages": list(messages),
+                            "key_exprs": [keys.all_keys(ns)]
+                            if whole_namespace
+                            else list(g.key_exprs),
+                        }
+                    )
         subject: dict[str, Any] = {"id": p.name, "usernames": [p.name]}
         if mtls:
             subject["cert_common_names"] = [p.name]
         subjects.append(subject)
         policies.append({"id": p.name, "subjects": [p.name], "rules": ids})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 # ---- endpoints ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Endpoint:
     protocol: Literal["tcp", "tls"]
-    host: str                   # as written: an IPv4 address, [IPv6] or a DNS name
+    host: str  # as written: an IPv4 address, [IPv6] or a DNS name
     port: int
 
     def __str__(self) -> str:
@@ -222,8 +258,10 @@ def parse_endpoint(text: str, what: str = "--endpoint") -> Endpoint:
     """
     m = _ENDPOINT.match(text)
     if m is None or not 0 < int(m[3]) < 65536:
-        raise SecureError(f"{what}: bad endpoint {text!r}: expected tcp/HOST:PORT or "
-                          f"tls/HOST:PORT with a port 1-65535")
+        raise SecureError(
+            f"{what}: bad endpoint {text!r}: expected tcp/HOST:PORT or "
+            f"tls/HOST:PORT with a port 1-65535"
+        )
     return Endpoint(m[1], m[2], int(m[3]))  # type: ignore[arg-type]
 
 
@@ -240,14 +278,26 @@ def _b64(pem: bytes) -> str:
     return base64.b64encode(pem).decode("ascii")
 
 
-def router_config(listen: Endpoint, credentials_path: str, router_password: str,
-                  acl: dict[str, Any], *, ca_pem: bytes | None = None,
-                  identity: Identity | None = None, mtls: bool = False) -> dict[str, Any]:
+def router_config(
+    listen: Endpoint,
+    credentials_path: str,
+    router_password: str,
+    acl: dict[str, Any],
+    *,
+    ca_pem: bytes | None = None,
+    identity: Identity | None = None,
+    mtls: bool = False,
+) -> dict[str, Any]:
     """The router's zenoh config (also valid for ``zenohd -c``)."""
     transport: dict[str, Any] = {
         "link": {"tx": {"lease": LEASE_MS}},
-        "auth": {"usrpwd": {"user": ROUTER_USER, "password": router_password,
-                            "dictionary_file": credentials_path}},
+        "auth": {
+            "usrpwd": {
+                "user": ROUTER_USER,
+                "password": router_password,
+                "dictionary_file": credentials_path,
+            }
+        },
     }
     if identity is not None:
         assert ca_pem is not None
@@ -258,14 +308,24 @@ def router_config(listen: Endpoint, credentials_path: str, router_password: str,
             "listen_certificate_base64": _b64(identity.cert_pem),
             "enable_mtls": mtls,
         }
-    return {"mode": "router", "listen": {"endpoints": [str(listen)]},
-            "connect": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}},
-            "transport": transport, "access_control": acl}
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [str(listen)]},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": transport,
+        "access_control": acl,
+    }
 
 
-def client_config(name: str, password: str, connect: Endpoint, *,
-                  ca_pem: bytes | None = None, identity: Identity | None = None
-                  ) -> dict[str, Any]:
+def client_config(
+    name: str,
+    password: str,
+    connect: Endpoint,
+    *,
+    ca_pem: bytes | None = None,
+    identity: Identity | None = None,
+) -> dict[str, Any]:
     """One process's zenoh client config: the router's endpoint, its credentials and, with
     TLS, the CA (and with mTLS its own key pair), inline so that one file is all a host
     needs."""
@@ -274,14 +334,18 @@ def client_config(name: str, password: str, connect: Endpoint, *,
         link["protocols"] = ["tls"]
         tls: dict[str, Any] = {"root_ca_certificate_base64": _b64(ca_pem)}
         if identity is not None:
-            tls |= {"connect_private_key_base64": _b64(identity.key_pem),
-                    "connect_certificate_base64": _b64(identity.cert_pem),
-                    "enable_mtls": True}
+            tls |= {
+                "connect_private_key_base64": _b64(identity.key_pem),
+                "connect_certificate_base64": _b64(identity.cert_pem),
+                "enable_mtls": True,
+            }
         link["tls"] = tls
-    return {"mode": "client", "connect": {"endpoints": [str(connect)]},
-            "scouting": {"multicast": {"enabled": False}},
-            "transport": {"link": link,
-                          "auth": {"usrpwd": {"user": name, "password": password}}}}
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [str(connect)]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": link, "auth": {"usrpwd": {"user": name, "password": password}}},
+    }
 
 
 def json5_text(config: dict[str, Any], header: Iterable[str]) -> str:
@@ -292,9 +356,11 @@ def json5_text(config: dict[str, Any], header: Iterable[str]) -> str:
 
 def _flat(v: Any) -> bool:
     if isinstance(v, dict):
-        return all(not isinstance(x, dict | list) or (isinstance(x, list) and
-                                                      all(not isinstance(y, dict | list)
-                                                          for y in x)) for x in v.values())
+        return all(
+            not isinstance(x, dict | list)
+            or (isinstance(x, list) and all(not isinstance(y, dict | list) for y in x))
+            for x in v.values()
+        )
     return not isinstance(v, list) or all(not isinstance(y, dict | list) for y in v)
 
 
@@ -346,8 +412,9 @@ def _san_section(names: Sequence[str]) -> str:
 
 def _openssl(*args: str, stdin: bytes | None = None) -> bytes:
     try:
-        done = subprocess.run(["openssl", *args], input=stdin, capture_output=True,
-                              check=False, timeout=60)
+        done = subprocess.run(
+            ["openssl", *args], input=stdin, capture_output=True, check=False, timeout=60
+        )
     except FileNotFoundError:
         raise SecureError("--tls needs the openssl command (apt-get install openssl)") from None
     if done.returncode != 0:
@@ -356,8 +423,9 @@ def _openssl(*args: str, stdin: bytes | None = None) -> bytes:
     return done.stdout
 
 
-def make_certificates(router_names: Sequence[str], clients: Sequence[str], *,
-                      days: int = 365) -> tuple[bytes, Identity, dict[str, Identity]]:
+def make_certificates(
+    router_names: Sequence[str], clients: Sequence[str], *, days: int = 365
+) -> tuple[bytes, Identity, dict[str, Identity]]:
     """A fresh CA, a router certificate for ``router_names`` (its subjectAltName: the
     addresses or DNS names clients connect to) and one client certificate per name in
     ``clients`` (common name = the name). EC P-256 keys.
@@ -368,12 +436,19 @@ def make_certificates(router_names: Sequence[str], clients: Sequence[str], *,
     Returns:
         (CA certificate PEM, router identity, {client name: identity}).
     """
-    with tempfile.TemporaryDirectory(prefix="zswarm-ca-") as tmp:   # created 0700
+    with tempfile.TemporaryDirectory(prefix="zswarm-ca-") as tmp:  # created 0700
         work = Path(tmp)
 
         def new_key(path: Path) -> bytes:
-            _openssl("genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256",
-                     "-out", str(path))
+            _openssl(
+                "genpkey",
+                "-algorithm",
+                "EC",
+                "-pkeyopt",
+                "ec_paramgen_curve:P-256",
+                "-out",
+                str(path),
+            )
             return path.read_bytes()
 
         def issue(name: str, sans: Sequence[str]) -> Identity:
@@ -381,20 +456,48 @@ def make_certificates(router_names: Sequence[str], clients: Sequence[str], *,
             key = new_key(key_path)
             cnf = work / f"{name}.cnf"
             cnf.write_text(_OPENSSL_CNF + _san_section(sans))
-            csr = _openssl("req", "-new", "-key", str(key_path), "-subj", f"/CN={name}",
-                           "-config", str(cnf))
-            cert = _openssl("x509", "-req", "-CA", str(work / CA_CERT), "-CAkey",
-                            str(work / "ca.key"), "-set_serial", "0x" + secrets.token_hex(16),
-                            "-days", str(days), "-sha256", "-extfile", str(cnf),
-                            "-extensions", "leaf", stdin=csr)
+            csr = _openssl(
+                "req", "-new", "-key", str(key_path), "-subj", f"/CN={name}", "-config", str(cnf)
+            )
+            cert = _openssl(
+                "x509",
+                "-req",
+                "-CA",
+                str(work / CA_CERT),
+                "-CAkey",
+                str(work / "ca.key"),
+                "-set_serial",
+                "0x" + secrets.token_hex(16),
+                "-days",
+                str(days),
+                "-sha256",
+                "-extfile",
+                str(cnf),
+                "-extensions",
+                "leaf",
+                stdin=csr,
+            )
             key_path.unlink()
             return Identity(key, cert)
 
         new_key(work / "ca.key")
         (work / "ca.cnf").write_text(_OPENSSL_CNF)
-        ca = _openssl("req", "-x509", "-new", "-key", str(work / "ca.key"), "-subj",
-                      f"/CN=zswarm CA {secrets.token_hex(4)}", "-days", str(days),
-                      "-sha256", "-config", str(work / "ca.cnf"), "-extensions", "ca")
+        ca = _openssl(
+            "req",
+            "-x509",
+            "-new",
+            "-key",
+            str(work / "ca.key"),
+            "-subj",
+            f"/CN=zswarm CA {secrets.token_hex(4)}",
+            "-days",
+            str(days),
+            "-sha256",
+            "-config",
+            str(work / "ca.cnf"),
+            "-extensions",
+            "ca",
+        )
         (work / CA_CERT).write_bytes(ca)
         router = issue(ROUTER_USER, router_names)
         members = {name: issue(name, [name]) for name in clients}
@@ -412,11 +515,19 @@ def _write_private(path: Path, text: str) -> None:
         f.write(text)
 
 
-def write_secure_dir(out: Path, scenario: Scenario, listen: Endpoint, *,
-                     connect: Endpoint | None = None, tls: bool = False, mtls: bool = False,
-                     install_dir: str | None = None, force: bool = False, days: int = 365,
-                     token: Callable[[], str] = lambda: secrets.token_urlsafe(24)
-                     ) -> list[Path]:
+def write_secure_dir(
+    out: Path,
+    scenario: Scenario,
+    listen: Endpoint,
+    *,
+    connect: Endpoint | None = None,
+    tls: bool = False,
+    mtls: bool = False,
+    install_dir: str | None = None,
+    force: bool = False,
+    days: int = 365,
+    token: Callable[[], str] = lambda: secrets.token_urlsafe(24),
+) -> list[Path]:
     """Write ``out/router.json5``, ``out/credentials.txt`` and one client config per
     principal (0600, in a 0700 folder); with ``tls``, also ``out/ca.pem``.
 
@@ -436,21 +547,29 @@ def write_secure_dir(out: Path, scenario: Scenario, listen: Endpoint, *,
     Raises:
         SecureError: bad usage (an existing folder, a wildcard endpoint without connect).
     """
-    tls = tls or mtls or listen.protocol == "tls" or (connect is not None
-                                                     and connect.protocol == "tls")
+    tls = (
+        tls
+        or mtls
+        or listen.protocol == "tls"
+        or (connect is not None and connect.protocol == "tls")
+    )
     proto: Literal["tcp", "tls"] = "tls" if tls else "tcp"
     listen = listen.with_protocol(proto)
     if connect is None:
         if listen.wildcard:
-            raise SecureError(f"--endpoint {listen}: the router listens on every address; "
-                              f"give --connect ENDPOINT, the address clients reach it at")
+            raise SecureError(
+                f"--endpoint {listen}: the router listens on every address; "
+                f"give --connect ENDPOINT, the address clients reach it at"
+            )
         connect = listen
     connect = connect.with_protocol(proto)
     if connect.wildcard:
         raise SecureError(f"--connect {connect}: clients need the router's own address")
     if install_dir is not None and not Path(install_dir).is_absolute():
-        raise SecureError(f"--install-dir {install_dir}: must be an absolute path (the "
-                          f"router resolves a relative one from its working directory)")
+        raise SecureError(
+            f"--install-dir {install_dir}: must be an absolute path (the "
+            f"router resolves a relative one from its working directory)"
+        )
     if out.exists() and not force:
         raise SecureError(f"{out} exists; refusing to overwrite it (--force replaces it)")
     if out.exists() and not (out / "router.json5").is_file():
@@ -461,33 +580,55 @@ def write_secure_dir(out: Path, scenario: Scenario, listen: Endpoint, *,
     router_id: Identity | None = None
     ids: dict[str, Identity] = {}
     if tls:
-        sans = sorted({connect.bare_host} | ({listen.bare_host} if not listen.wildcard
-                                             else set()))
+        sans = sorted({connect.bare_host} | ({listen.bare_host} if not listen.wildcard else set()))
         ca_pem, router_id, ids = make_certificates(
-            sans, [p.name for p in members] if mtls else [], days=days)
+            sans, [p.name for p in members] if mtls else [], days=days
+        )
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    build = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))   # 0700
+    build = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))  # 0700
     home = install_dir or str(out.resolve())
     passwords = {p.name: token() for p in members}
-    head = [f"zswarm secure: {scenario.name}, namespace {scenario.namespace!r}, "
-            f"{scenario.n} agents; router {listen}"]
+    head = [
+        f"zswarm secure: {scenario.name}, namespace {scenario.namespace!r}, "
+        f"{scenario.n} agents; router {listen}"
+    ]
     try:
         written = []
         acl = access_control(members, scenario.namespace, mtls=mtls)
-        router = router_config(listen, f"{home}/{CREDENTIALS}", token(), acl, ca_pem=ca_pem,
-                               identity=router_id, mtls=mtls)
-        files = {"router.json5": json5_text(router, [
-            *head, "The router's config: zswarm router --config FILE (or zenohd -c FILE).",
-            f"Keep it and {CREDENTIALS} on the router host only, both readable by the "
-            f"router alone; it names {home}/{CREDENTIALS}."]),
-            CREDENTIALS: "".join(f"{n}:{pw}\n" for n, pw in passwords.items())}
+        router = router_config(
+            listen,
+            f"{home}/{CREDENTIALS}",
+            token(),
+            acl,
+            ca_pem=ca_pem,
+            identity=router_id,
+            mtls=mtls,
+        )
+        files = {
+            "router.json5": json5_text(
+                router,
+                [
+                    *head,
+                    "The router's config: zswarm router --config FILE (or zenohd -c FILE).",
+                    f"Keep it and {CREDENTIALS} on the router host only, both readable by the "
+                    f"router alone; it names {home}/{CREDENTIALS}.",
+                ],
+            ),
+            CREDENTIALS: "".join(f"{n}:{pw}\n" for n, pw in passwords.items()),
+        }
         for p in members:
-            cfg = client_config(p.name, passwords[p.name], connect, ca_pem=ca_pem,
-                                identity=ids.get(p.name))
-            files[client_file(p.name)] = json5_text(cfg, [
-                *head, f"Client config of {p.name}: --zenoh-config FILE. It holds {p.name}'s "
-                f"password{' and key' if mtls else ''}: keep it on that host only, mode 0600."])
+            cfg = client_config(
+                p.name, passwords[p.name], connect, ca_pem=ca_pem, identity=ids.get(p.name)
+            )
+            files[client_file(p.name)] = json5_text(
+                cfg,
+                [
+                    *head,
+                    f"Client config of {p.name}: --zenoh-config FILE. It holds {p.name}'s "
+                    f"password{' and key' if mtls else ''}: keep it on that host only, mode 0600.",
+                ],
+            )
         if ca_pem is not None:
             files[CA_CERT] = ca_pem.decode()
         for name, text in files.items():
@@ -512,8 +653,8 @@ class SecureDir:
     """A folder ``zswarm secure`` wrote, checked against the scenario a run is about to use."""
 
     router: Path
-    endpoint: str                        # where the router listens (its first endpoint)
-    clients: dict[str, Path]             # principal name -> client config
+    endpoint: str  # where the router listens (its first endpoint)
+    clients: dict[str, Path]  # principal name -> client config
 
 
 def open_secure_dir(path: Path, scenario: Scenario) -> SecureDir:
@@ -528,25 +669,31 @@ def open_secure_dir(path: Path, scenario: Scenario) -> SecureDir:
 
     router = path / "router.json5"
     if not router.is_file():
-        raise SecureError(f"--secure {path}: no {router.name} there (zswarm secure SCENARIO "
-                          f"--out {path} --endpoint ENDPOINT writes it)")
+        raise SecureError(
+            f"--secure {path}: no {router.name} there (zswarm secure SCENARIO "
+            f"--out {path} --endpoint ENDPOINT writes it)"
+        )
     try:
         cfg = zenoh.Config.from_file(str(router))
     except zenoh.ZError as exc:
-        reason = str(exc).split(" at /")[0]       # zenoh appends its source location
+        reason = str(exc).split(" at /")[0]  # zenoh appends its source location
         raise SecureError(f"--secure {path}: cannot load {router}: {reason}") from None
     members = principals(scenario)
     clients = {p.name: path / client_file(p.name) for p in members}
     missing = [str(f) for f in clients.values() if not f.is_file()]
     if missing:
-        raise SecureError(f"--secure {path}: no client config {missing[0]} (generated for "
-                          f"another scenario? run zswarm secure again)")
+        raise SecureError(
+            f"--secure {path}: no client config {missing[0]} (generated for "
+            f"another scenario? run zswarm secure again)"
+        )
     rules = json.loads(cfg.get_json("access_control/rules")) or []
     want = access_control(members, scenario.namespace)["rules"]
     if [_rule_key(r) for r in rules] != [_rule_key(r) for r in want]:
-        raise SecureError(f"--secure {path}: its access rules are not those of "
-                          f"{scenario.source} (namespace {scenario.namespace!r}, its graph "
-                          f"and leader): run zswarm secure again")
+        raise SecureError(
+            f"--secure {path}: its access rules are not those of "
+            f"{scenario.source} (namespace {scenario.namespace!r}, its graph "
+            f"and leader): run zswarm secure again"
+        )
     endpoints = json.loads(cfg.get_json("listen/endpoints")) or []
     if not endpoints:
         raise SecureError(f"--secure {path}: {router} has no listen endpoint")
@@ -554,5 +701,10 @@ def open_secure_dir(path: Path, scenario: Scenario) -> SecureDir:
 
 
 def _rule_key(rule: dict[str, Any]) -> tuple[Any, ...]:
-    return (rule.get("id"), rule.get("permission"), tuple(rule.get("flows") or ()),
-            tuple(rule.get("messages") or ()), tuple(rule.get("key_exprs") or ()))
+    return (
+        rule.get("id"),
+        rule.get("permission"),
+        tuple(rule.get("flows") or ()),
+        tuple(rule.get("messages") or ()),
+        tuple(rule.get("key_exprs") or ()),
+    )

@@ -67,13 +67,16 @@ class Forked:
 def _forked_main(package: str, args: list[str], log_path: str, env: dict[str, str]) -> None:
     """The fork server's child: become ``python -m <package> args`` with output to
     ``log_path``, and exit with its status."""
-    os.setsid()                                  # its own session, as exec'd children
+    os.setsid()  # its own session, as exec'd children
     # multiprocessing hands every child the launcher's end of two pipes (the fork server's
     # and its resource tracker's "a client is alive"): kept open here they would keep both
     # running after the launcher died, and then this child's parent would never change.
     from multiprocessing import forkserver, resource_tracker
-    for holder, name in ((forkserver._forkserver, "_forkserver_alive_fd"),
-                         (resource_tracker._resource_tracker, "_fd")):
+
+    for holder, name in (
+        (forkserver._forkserver, "_forkserver_alive_fd"),
+        (resource_tracker._resource_tracker, "_fd"),
+    ):
         fd = getattr(holder, name, None)
         if fd is not None:
             with contextlib.suppress(OSError):
@@ -89,6 +92,7 @@ def _forked_main(package: str, args: list[str], log_path: str, env: dict[str, st
     # The title first: setproctitle moves the environment out of the way of the command line
     # it writes, which it cannot do once the environment has been rewritten.
     import setproctitle
+
     setproctitle.setproctitle(" ".join([sys.executable, "-m", package, *args]))
     os.environ.clear()
     os.environ.update(env)
@@ -99,12 +103,13 @@ def _forked_main(package: str, args: list[str], log_path: str, env: dict[str, st
     code = 1
     try:
         code = importlib.import_module(f"{package}.__main__").main(list(args))
-    except SystemExit as exc:                    # argparse and friends
+    except SystemExit as exc:  # argparse and friends
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
         if exc.code is not None and not isinstance(exc.code, int):
             print(exc.code, file=sys.stderr)
     except BaseException:
         import traceback
+
         traceback.print_exc()
     finally:
         logging.shutdown()
@@ -120,7 +125,7 @@ class Child:
     proc: subprocess.Popen[bytes] | Forked
     log_path: Path
     _log: IO[bytes] | None = field(default=None, repr=False)
-    argv: tuple[str, ...] = ()          # package and arguments, for a restart
+    argv: tuple[str, ...] = ()  # package and arguments, for a restart
     restarts: int = 0
 
     def alive(self) -> bool:
@@ -161,16 +166,17 @@ class RestartPolicy:
             return None
         if child.restarts >= self.limit:
             return None
-        return float(self.delay_s * 2 ** child.restarts)
+        return float(self.delay_s * 2**child.restarts)
 
 
 class Supervisor:
     """Starts ``python -m <package> ...`` children with output to ``log_dir/<name>.log``."""
 
-    def __init__(self, log_dir: Path, *, zenoh_runtime: str | None = None,
-                 spawn: Spawn = "exec") -> None:
+    def __init__(
+        self, log_dir: Path, *, zenoh_runtime: str | None = None, spawn: Spawn = "exec"
+    ) -> None:
         self.log_dir = log_dir
-        self._zenoh_runtime = zenoh_runtime        # the user's ZENOH_RUNTIME, if any
+        self._zenoh_runtime = zenoh_runtime  # the user's ZENOH_RUNTIME, if any
         log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
         self._forks: multiprocessing.context.ForkServerContext | None = None
@@ -194,31 +200,41 @@ class Supervisor:
             child._log.close()
         child.restarts += 1
         out = child.log_path.open("ab")
-        out.write(f"---- zswarm run: {child.name} {child.how_it_ended()}; restart "
-                  f"{child.restarts} ----\n".encode())
+        out.write(
+            f"---- zswarm run: {child.name} {child.how_it_ended()}; restart "
+            f"{child.restarts} ----\n".encode()
+        )
         out.flush()
         package, *args = child.argv
         child.proc = self._spawn(out, package, (*args, *extra))
         child._log = out
 
-    def _spawn(self, out: IO[bytes], package: str,
-               args: tuple[str, ...] | list[str]) -> subprocess.Popen[bytes] | Forked:
+    def _spawn(
+        self, out: IO[bytes], package: str, args: tuple[str, ...] | list[str]
+    ) -> subprocess.Popen[bytes] | Forked:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         # Each child picks its zenoh threads (swarm.bus.CLIENT_RUNTIME) unless the user set
         # ZENOH_RUNTIME; never the launcher's own router setting.
         env.pop("ZENOH_RUNTIME", None)
         if self._zenoh_runtime:
             env["ZENOH_RUNTIME"] = self._zenoh_runtime
-        env["ZSWARM_LAUNCHER_PID"] = str(os.getpid())   # children exit if we vanish
+        env["ZSWARM_LAUNCHER_PID"] = str(os.getpid())  # children exit if we vanish
         argv = [sys.executable, "-m", package, *args]
         if self._forks is not None and package in FORKED:
             out.flush()
-            proc = self._forks.Process(target=_forked_main, daemon=True,
-                                       args=(package, list(args), out.name, env))
+            proc = self._forks.Process(
+                target=_forked_main, daemon=True, args=(package, list(args), out.name, env)
+            )
             proc.start()
             return Forked(proc, argv)
-        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+        return subprocess.Popen(
+            argv,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env=env,
+        )
 
     def stop_all(self, grace_s: float = 5.0) -> None:
         """SIGTERM every child still running, wait up to ``grace_s``, then SIGKILL."""

@@ -28,9 +28,9 @@ def command(me, params):
     """
     gain, push, bubble = params["gain"], params["push"], params["bubble"]
     u = np.zeros(2)
-    for q_j in me.neighbours.values():                # attraction: the static links
+    for q_j in me.neighbours.values():  # attraction: the static links
         u += gain * (q_j - me.q)
-    for o in me.scan:                                 # repulsion: anyone too close
+    for o in me.scan:  # repulsion: anyone too close
         r2 = float(o @ o)
         if 0.0 < r2 < bubble * bubble:
             u -= push * (1.0 / r2 - 1.0 / (bubble * bubble)) * o
@@ -42,7 +42,13 @@ def checks(traj, params):
     within spread_limit of the swarm's centre."""
     q = traj.q[-1]
     spread = float(np.linalg.norm(q - q.mean(axis=0), axis=1).max())
-    closest = min((math.dist(a, b) for i, a in enumerate(q) for b in q[i + 1:]),
-                  default=math.inf)
-    return [{"name": "spread", "passed": spread <= params["spread_limit"], "value": spread,
-             "limit": params["spread_limit"], "closest_pair": closest}]
+    closest = min((math.dist(a, b) for i, a in enumerate(q) for b in q[i + 1 :]), default=math.inf)
+    return [
+        {
+            "name": "spread",
+            "passed": spread <= params["spread_limit"],
+            "value": spread,
+            "limit": params["spread_limit"],
+            "closest_pair": closest,
+        }
+    ]
