@@ -33,6 +33,7 @@ import zenoh
 from swarm import codec, keys, metrics, msgs
 from swarm.bus import matching, undeclare_all, wait_until, zenoh_config
 from swarm.errors import ScenarioError, UsageError
+from swarm.laws import LawSpec
 from swarm.lifecycle import configure_logging, stop_on_signals
 from swarm.scenario import Scenario
 
@@ -172,7 +173,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     os.environ.setdefault("CI", "1")  # rerun: no telemetry (see observer)
     from observer.recorder import Recorder, write_report, write_trajectory
     from observer.report import Series, build_report
-    from swarm.laws import LawError, LawSpec
+    from swarm.laws import LawError
     from world import ode, sim
 
     scenario = _load(args)
@@ -731,7 +732,9 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     print(
         f"{scenario.source}: ok: {scenario.name}, {scenario.n} {scenario.kinematics} agents, "
         f"{len(scenario.edges)} links, {scenario.run.mode}, dt {scenario.run.dt:g} s, "
-        f"{scenario.run.ticks} ticks" + (f", leader {lead.agent_id}" if lead else "")
+        f"{scenario.run.ticks} ticks"
+        + (f", leader {lead.agent_id}" if lead else "")
+        + (f", law {scenario.law.name}" if scenario.law != LawSpec() else "")
     )
     if not scenario.robots.ideal or scenario.robots.radius > 0 or scenario.arena is not None:
         print(f"  robots: {describe_robots(scenario)}")
