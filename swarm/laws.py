@@ -27,6 +27,7 @@ with status 3 (``swarm.member``); the batch simulator stops with the same line.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
 import math
@@ -45,7 +46,7 @@ from swarm import control
 from swarm.errors import ScenarioError
 from swarm.potentials import Potential
 
-__all__ = ["KINDS", "Law", "LawError", "LawSpec", "Me", "Swarm", "UserLaw", "load"]
+__all__ = ["KINDS", "Law", "LawError", "LawSpec", "Me", "Swarm", "UserLaw", "frozen", "load"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -70,7 +71,8 @@ class LawSpec:
         return self.module if self.module is not None else self.kind
 
 
-def _frozen(a: FloatArray) -> FloatArray:
+def frozen(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """``a``, made read-only (what a law is given it may not change)."""
     a.flags.writeable = False
     return a
 
@@ -124,19 +126,19 @@ class Me:
     @property
     def q(self) -> FloatArray:
         if self._q is None:
-            self._q = _frozen(np.array([self.x, self.y]))
+            self._q = frozen(np.array([self.x, self.y]))
         return self._q
 
     @property
     def neighbours(self) -> Mapping[int, FloatArray]:
         return MappingProxyType(
-            {j: _frozen(np.array(p, dtype=np.float64)) for j, p in self._nbrs.items()}
+            {j: frozen(np.array(p, dtype=np.float64)) for j, p in self._nbrs.items()}
         )
 
     @property
     def scan(self) -> FloatArray:
         if self._scan is None:
-            self._scan = _frozen(np.asarray(self._scan_rows, dtype=np.float64).reshape(-1, 2))
+            self._scan = frozen(np.asarray(self._scan_rows, dtype=np.float64).reshape(-1, 2))
         return self._scan
 
 
@@ -372,7 +374,9 @@ def _import(module: str) -> ModuleType:
     the law may import its own helpers beside it."""
     if module.endswith(".py"):
         path = Path(module)
-        name = "zswarm_law_" + re.sub(r"\W", "_", str(path))  # one module per file
+        # one module per file: named from its resolved path (distinct paths, distinct names)
+        digest = hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:16]
+        name = f"zswarm_law_{re.sub(r'[^0-9A-Za-z_]', '_', path.stem)}_{digest}"
         if name in sys.modules:
             return sys.modules[name]
         spec = importlib.util.spec_from_file_location(name, path)
@@ -380,14 +384,13 @@ def _import(module: str) -> ModuleType:
             raise ImportError(f"cannot load {path}")
         mod = importlib.util.module_from_spec(spec)
         sys.modules[name] = mod
-        sys.path.insert(0, str(path.parent))
+        if str(path.parent) not in sys.path:  # its helpers beside it, while it runs too
+            sys.path.append(str(path.parent))
         try:
             spec.loader.exec_module(mod)
         except BaseException:
             del sys.modules[name]
             raise
-        finally:
-            sys.path.remove(str(path.parent))
         return mod
     return importlib.import_module(module)
 
@@ -399,7 +402,7 @@ def load(spec: LawSpec, potential: Potential, n: int | None, where: str = "<scen
     if spec.module is not None:
         try:
             mod = _import(spec.module)
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:
             raise ScenarioError(
                 f"{where}: law.module {spec.module!r} does not import: {type(exc).__name__}: {exc}"
             ) from None
@@ -428,7 +431,7 @@ def checked(law: Law, me: Me) -> FloatArray:
     numbers."""
     try:
         u = law.command(me)
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:  # (a law's sys.exit ends nothing but its tick)
         raise LawError(
             f"law {law.name}: agent {me.id}, tick {me.tick}: raised {type(exc).__name__}: {exc}"
         ) from None
@@ -444,7 +447,7 @@ def checked_unicycle(law: Law, me: Me) -> tuple[float, float] | None:
     """``law.unicycle_command(me)`` (None: the law has none), or :class:`LawError`."""
     try:
         vw = law.unicycle_command(me)
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:
         raise LawError(
             f"law {law.name}: agent {me.id}, tick {me.tick}: unicycle_command "
             f"raised {type(exc).__name__}: {exc}"

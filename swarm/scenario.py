@@ -11,7 +11,9 @@ Schema (docs/architecture.md, "Scenario schema"): top level ``name``, ``namespac
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import functools
+import json
 import math
 import operator
 import re
@@ -300,7 +302,9 @@ class AgentConfig(_Overrides):
 
 
 def _toml_str(s: str) -> str:
-    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    """A TOML basic string: JSON's escapes are TOML's (control characters included), and
+    DEL, which JSON leaves raw, is escaped too."""
+    return json.dumps(s, ensure_ascii=False).replace("\x7f", "\\u007f")
 
 
 def _toml_value(v: Any) -> str:
@@ -311,6 +315,8 @@ def _toml_value(v: Any) -> str:
         return repr(v) if math.isfinite(v) else {math.inf: "inf", -math.inf: "-inf"}.get(v, "nan")
     if isinstance(v, str):
         return _toml_str(v)
+    if isinstance(v, datetime.date | datetime.time):  # (datetime is a date)
+        return v.isoformat()
     if isinstance(v, Mapping):
         return (
             "{ " + ", ".join(f"{_toml_str(str(k))} = {_toml_value(x)}" for k, x in v.items()) + " }"

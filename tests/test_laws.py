@@ -3,10 +3,12 @@ law from a folder outside the package run as processes, and a law that fails."""
 
 from __future__ import annotations
 
+import datetime
 import re
 import shutil
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -192,7 +194,8 @@ def test_a_law_that_raises_in_an_agent_stops_it_at_zero_and_the_run_with_status_
                 "push": 0.05,
                 "bubble": 0.5,
                 "spread_limit": 1.5,
-                "note": 'a "quoted" string',
+                "note": 'a "quoted" string\non two lines\t\x7f',
+                "since": datetime.date(2026, 12, 22),
                 "flags": [True, False],
                 "nested": {"a": 1},
             },
@@ -263,3 +266,58 @@ def test_me_is_read_only() -> None:
             array[0] = 9.0
     with pytest.raises(TypeError):
         me.neighbours[5] = np.zeros(2)  # type: ignore[index]
+
+
+def test_two_law_files_of_one_stem_are_two_laws(tmp_path: Path) -> None:
+    """Laws are modules named from their resolved paths: same stem, other folder, other law."""
+    laws_of = []
+    for folder, ux in (("a_b", 1.0), ("a-b", 2.0)):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "law.py").write_text(
+            f"def command(me, params):\n    return ({ux}, 0.0)\n", encoding="utf-8"
+        )
+        sc = _scenario({"module": str(tmp_path / folder / "law.py")})
+        laws_of.append(laws.load(sc.law, sc.potential, sc.n))
+    me = laws.Me(0, 0, 0.0, 0.01, 0.0, 0.0, 0.0, {}, [])
+    assert [float(law.command(me)[0]) for law in laws_of] == [1.0, 2.0]
+
+
+def test_the_simulator_never_runs_the_followers_law_for_the_leader(tmp_path: Path) -> None:
+    """The leader runs law (11) alone, in the processes and in the batch simulator."""
+    (tmp_path / "law.py").write_text(
+        "def command(me, params):\n"
+        "    assert me.id != 3, 'the leader got the followers law'\n"
+        "    return (0.0, 0.0)\n",
+        encoding="utf-8",
+    )
+    sc = parse_scenario(
+        {
+            "name": "lead",
+            "graph": {"kind": "path"},
+            "agents": {"positions": [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]},
+            "potential": {"kind": "log_barrier", "d": 0.5, "k": 0.01},
+            "leader": {"id": 3, "goal": [4.0, 0.0]},
+            "law": {"module": str(tmp_path / "law.py")},
+            "run": {"dt": 0.1, "duration": 0.5},
+        }
+    )
+    traj = simulate(sc)
+    assert traj.u[0, 3, 0] > 0.0  # law (11): toward its goal
+
+
+def test_an_agent_whose_law_failed_is_not_restarted() -> None:
+    """--restart on-failure: a law that failed would fail the same way again; a crash (any
+    other status) is still restarted, and a world's status 3 too."""
+    from types import SimpleNamespace
+
+    from zswarm.supervise import LAW_FAILED, RestartPolicy
+
+    policy = RestartPolicy("on-failure")
+
+    def child(name: str, code: int) -> Any:
+        return SimpleNamespace(name=name, proc=SimpleNamespace(returncode=code), restarts=0)
+
+    assert policy.delay(child("agent-4", LAW_FAILED)) is None
+    assert policy.delay(child("leader-8", LAW_FAILED)) is None
+    assert policy.delay(child("agent-4", 1)) is not None
+    assert policy.delay(child("world", LAW_FAILED)) is not None

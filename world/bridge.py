@@ -14,6 +14,7 @@ from swarm.scenario import Scenario
 from world.plant import Plant
 from world.plants import PLANTS
 from world.serve import add_world_args, serve_world
+from world.state import WorldState
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,8 +43,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"zswarm: {command}: {exc}", file=sys.stderr)
         return 2
 
-    def plant_of(scenario: Scenario) -> Plant:
-        return kind.factory(scenario, options)
+    def plant_of(scenario: Scenario, state: WorldState | None) -> Plant:
+        return kind.factory(scenario, options, state)
 
     return serve_world(
         args,

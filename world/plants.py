@@ -16,6 +16,7 @@ from typing import Any
 from swarm.scenario import Scenario
 from world import ros2_cli
 from world.plant import Plant
+from world.state import WorldState
 
 __all__ = ["PLANTS", "PlantKind"]
 
@@ -26,7 +27,8 @@ class PlantKind:
         checks them (UsageError, one line), ``argv(args)`` gives them back as flags for a bridge
         process, ``check(scenario, command, options)`` refuses what it cannot run before anything
     starts,
-        and ``factory(scenario, options)`` builds it."""
+        and ``factory(scenario, options, state)`` builds it (``state``: what ``--resume`` goes
+        on from, for what the plant simulates; None: the scenario's start)."""
 
     name: str
     help: str
@@ -34,7 +36,7 @@ class PlantKind:
     options: Callable[[argparse.Namespace], Any]
     argv: Callable[[argparse.Namespace], list[str]]
     check: Callable[[Scenario, str, Any], None]
-    factory: Callable[[Scenario, Any], Plant]
+    factory: Callable[[Scenario, Any, WorldState | None], Plant]
 
 
 PLANTS: dict[str, PlantKind] = {

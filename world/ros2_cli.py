@@ -26,6 +26,7 @@ from swarm.scenario import Scenario, load_scenario
 
 if TYPE_CHECKING:
     from world.plant import Plant
+    from world.state import WorldState
 
 
 @dataclass(frozen=True)
@@ -267,9 +268,9 @@ def check(
         )
 
 
-def plant(scenario: Scenario, options: BridgeOptions) -> Plant:
+def plant(scenario: Scenario, options: BridgeOptions, state: WorldState | None = None) -> Plant:
     """The robots on ROS 2, or with ``--ros2-ids`` those beside simulated ones
-    (``world.mixed``)."""
+    (``world.mixed``), which a resumed world (``state``) puts back where they were."""
     from world.ros2 import Ros2Plant
 
     if options.ids is None or sorted(options.ids) == list(range(scenario.n)):
@@ -279,7 +280,8 @@ def plant(scenario: Scenario, options: BridgeOptions) -> Plant:
 
     real = sorted(options.ids)
     virtual = [i for i in range(scenario.n) if i not in set(real)]
-    sim = SimPlant.of(scenario, scenario.positions[virtual], scenario.headings[virtual])
+    q, theta = state.arrays() if state is not None else (scenario.positions, scenario.headings)
+    sim = SimPlant.of(scenario, q[virtual], theta[virtual])
     return MixedPlant(scenario.n, real, Ros2Plant(scenario, options, real), sim, scenario.run.dt)
 
 

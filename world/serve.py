@@ -111,10 +111,11 @@ def serve_world(
     args: argparse.Namespace,
     who: str,
     *,
-    plant_of: Callable[[Scenario], Plant] | None = None,
+    plant_of: Callable[[Scenario, WorldState | None], Plant] | None = None,
     check: Callable[[Scenario], None] | None = None,
 ) -> int:
-    """Load, then run a WorldNode over the plant ``plant_of(scenario)`` (default: the
+    """Load, then run a WorldNode over the plant ``plant_of(scenario, state)`` (``state``:
+    what ``--resume`` goes on from, or None; default: the
     simulator) until the run ends or a signal; ``check(scenario)`` may refuse the scenario
     (raising ScenarioError or UsageError) before anything starts."""
     resume: list[WorldState | None] = []
@@ -127,7 +128,7 @@ def serve_world(
         return scenario
 
     def make(scenario: Scenario, session: Any) -> WorldNode:
-        plant: Plant | None = plant_of(scenario) if plant_of is not None else None
+        plant: Plant | None = plant_of(scenario, resume[0]) if plant_of is not None else None
         try:
             return WorldNode(
                 scenario,

@@ -71,12 +71,19 @@ def law_commands(
     """The law's commands u (N, 2) before saturation: its ``command_batch``, else agent by
     agent (``laws.LawError`` if it fails)."""
     run = scenario.run
+    ro = laws.frozen  # read-only copies: the law may not change the run's arrays
     swarm = laws.Swarm(
-        q, theta, scenario.edges, close, q[close[:, 1]] - q[close[:, 0]], tick * run.dt, run.dt
+        ro(np.array(q)),
+        ro(np.array(theta)),
+        ro(np.array(scenario.edges)),
+        ro(np.array(close)),
+        ro(q[close[:, 1]] - q[close[:, 0]]),
+        tick * run.dt,
+        run.dt,
     )
     try:
         u = law.command_batch(swarm)
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:
         raise laws.LawError(
             f"law {law.name}: command_batch at tick {tick} raised {type(exc).__name__}: {exc}"
         ) from None
@@ -87,7 +94,13 @@ def law_commands(
                 f"shape {u.shape} or a non-finite value, expected {q.shape}"
             )
         return u
-    return np.array([laws.checked(law, me) for me in _mes(scenario, law, q, theta, tick)])
+    lead = scenario.leader.agent_id if scenario.leader is not None else -1
+    return np.array(
+        [
+            np.zeros(2) if me.id == lead else laws.checked(law, me)  # the leader: law (11)
+            for me in _mes(scenario, law, q, theta, tick)
+        ]
+    )
 
 
 def _mes(

@@ -149,12 +149,17 @@ class Child:
         return "\n".join(text.splitlines()[-lines:])
 
 
+# a member's exit status when its law failed (swarm.member): not restarted
+LAW_FAILED = 3
+
+
 @dataclass(frozen=True)
 class RestartPolicy:
     """systemd's ``Restart=`` for ``zswarm run``'s children: ``no``, or ``on-failure`` (a
     child that exits with a non-zero status or is killed by a signal is started again), at
     most ``limit`` times per child (``StartLimitBurst``), after ``delay_s`` doubled on every
-    restart of that child (``RestartSec``, with a backoff)."""
+    restart of that child (``RestartSec``, with a backoff). A member whose law failed
+    (status ``LAW_FAILED``) is not restarted (``RestartPreventExitStatus``)."""
 
     mode: str = "no"
     limit: int = 3
@@ -164,6 +169,8 @@ class RestartPolicy:
         """The wait before restarting ``child`` (which has ended), or None: not restarted."""
         if self.mode != "on-failure" or child.proc.returncode == 0:
             return None
+        if child.proc.returncode == LAW_FAILED and child.name.startswith(("agent", "leader")):
+            return None  # its law failed: it would fail the same way again (swarm.member)
         if child.restarts >= self.limit:
             return None
         return float(self.delay_s * 2**child.restarts)
