@@ -240,11 +240,7 @@ def build_report(
             worst["beta_max"],
             worst["beta_max_bound"],
             rho_bar=worst["rho_bar"],
-            rho_bar_source=(
-                "k (|rho| <= k/beta everywhere)"
-                if pot.kind == "log_barrier"
-                else "max |rho(beta)| beta over the final pair distances"
-            ),
+            rho_bar_source=pot.shape.rho_bar_source,
         ),
     }
     if scenario.arena is not None:

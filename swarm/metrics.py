@@ -230,7 +230,7 @@ def stiffness(potential: Potential, q: FloatArray, edges: IntArray) -> float:
     degree = np.bincount(edges.ravel(), minlength=n) if len(edges) else np.zeros(n)
     lap = 2.0 * float(degree.max()) if n else 0.0
     # β* solves 1 + 2 ρ(β) = 0 on (0, cut-off): ρ rises from −∞ to 0, bisect in log β.
-    lo, hi = 1e-300, potential.d**2 * (1.0 / 3.0 if potential.kind == "paper" else 1.0)
+    lo, hi = 1e-300, potential.cut
     if float(1.0 + 2.0 * potential.rho(np.array(hi * (1 - 1e-12)))) < 0:
         return lap
     for _ in range(200):

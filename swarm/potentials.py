@@ -92,12 +92,91 @@ def paper_rho(beta: FloatArray, d: float, h: float) -> FloatArray:
     return np.where(inside, r, 0.0)
 
 
+class _LogBarrier:
+    """``log_barrier``: zero from β = d², gain k [m²]; |ρ| ≤ k/β, so ρ̄ = k everywhere."""
+
+    gain_key = "k"
+    rho_bar_source = "k (|rho| <= k/beta everywhere)"
+
+    @staticmethod
+    def cut(d2: float) -> float:
+        return d2
+
+    @staticmethod
+    def value(beta: FloatArray, d: float, gain: float) -> FloatArray:
+        return log_barrier_value(beta, d, gain)
+
+    @staticmethod
+    def rho(beta: FloatArray, d: float, gain: float) -> FloatArray:
+        return log_barrier_rho(beta, d, gain)
+
+    @staticmethod
+    def rho_inside(beta: float, d: float, gain: float) -> float:
+        return _log_barrier_rho_inside(beta, d * d, gain)
+
+    @staticmethod
+    def curvature(beta: FloatArray, d: float, gain: float) -> FloatArray:
+        d2 = d * d
+        inside = beta < d2
+        b = np.where(inside, beta, d2)
+        with np.errstate(divide="ignore"):
+            return np.where(inside, gain / b, 0.0)
+
+    @staticmethod
+    def rho_bar(beta: FloatArray, d: float, gain: float) -> float:
+        return gain
+
+
+class _Paper:
+    """``paper``: zero from β = d²/3, gain h (dimensionless); |ρ|·β is unbounded as β → 0, so
+    ρ̄ is max |ρ(β)|·β over the pair distances given."""
+
+    gain_key = "h"
+    rho_bar_source = "max |rho(beta)| beta over the final pair distances"
+
+    @staticmethod
+    def cut(d2: float) -> float:
+        return d2 / 3.0
+
+    @staticmethod
+    def value(beta: FloatArray, d: float, gain: float) -> FloatArray:
+        return paper_value(beta, d, gain)
+
+    @staticmethod
+    def rho(beta: FloatArray, d: float, gain: float) -> FloatArray:
+        return paper_rho(beta, d, gain)
+
+    @staticmethod
+    def rho_inside(beta: float, d: float, gain: float) -> float:
+        return _paper_rho_inside(beta, d * d, paper_a(d, gain))
+
+    @staticmethod
+    def curvature(beta: FloatArray, d: float, gain: float) -> FloatArray:
+        d2 = d * d
+        inside = beta < d2 / 3.0
+        b = np.where(inside, beta, d2 / 6.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = -_paper_rho_inside(b, d2, paper_a(d, gain)) * (
+                3.0 * b / (d2 - 3.0 * b) + 2.0 - 3.0 * b / (d2 - b)
+            )
+        return np.where(inside, c, 0.0)
+
+    @staticmethod
+    def rho_bar(beta: FloatArray, d: float, gain: float) -> float:
+        rho = paper_rho(beta, d, gain)
+        return float(np.max(np.abs(rho) * beta)) if beta.size else 0.0
+
+
+# Each kind's formulas, in one place: Potential looks its kind up here, once.
+KINDS: dict[str, type[_LogBarrier] | type[_Paper]] = {"log_barrier": _LogBarrier, "paper": _Paper}
+
+
 @dataclass(frozen=True)
 class Potential:
     """A repulsive potential chosen by the scenario.
 
     Attributes:
-        kind: ``log_barrier`` or ``paper``.
+        kind: ``log_barrier`` or ``paper`` (their formulas: :data:`KINDS`).
         d: sensing radius [m]; the potential is zero beyond it.
         gain: ``k`` of log_barrier [m²] or ``h`` of paper (dimensionless).
     """
@@ -106,29 +185,35 @@ class Potential:
     d: float
     gain: float
 
+    @property
+    def shape(self) -> type[_LogBarrier] | type[_Paper]:
+        return KINDS[self.kind]
+
+    @property
+    def gain_key(self) -> str:
+        """The gain's key in ``[potential]``: ``k`` or ``h``."""
+        return self.shape.gain_key
+
+    @property
+    def cut(self) -> float:
+        """β [m²] from which V and ρ are zero: d² (log_barrier) or d²/3 (paper)."""
+        return self.shape.cut(self.d * self.d)
+
     def value(self, beta: FloatArray) -> FloatArray:
         """V(β), same shape as ``beta``."""
-        if self.kind == "log_barrier":
-            return log_barrier_value(beta, self.d, self.gain)
-        return paper_value(beta, self.d, self.gain)
+        return self.shape.value(beta, self.d, self.gain)
 
     def rho(self, beta: FloatArray) -> FloatArray:
         """ρ(β) = ∂V/∂β, same shape as ``beta``."""
-        if self.kind == "log_barrier":
-            return log_barrier_rho(beta, self.d, self.gain)
-        return paper_rho(beta, self.d, self.gain)
+        return self.shape.rho(beta, self.d, self.gain)
 
     def rho_one(self, beta: float) -> float:
         """ρ(β) of one pair, in plain floats (the per-agent law's: numpy's cost per call on
         a handful of pairs outweighed the arithmetic). −inf at β = 0, as :meth:`rho`."""
-        d2 = self.d * self.d
-        if self.kind == "log_barrier":
-            if beta >= d2:
-                return 0.0
-            return _log_barrier_rho_inside(beta, d2, self.gain) if beta > 0.0 else -math.inf
-        if beta >= d2 / 3.0:
+        shape = KINDS[self.kind]
+        if beta >= shape.cut(self.d * self.d):
             return 0.0
-        return _paper_rho_inside(beta, d2, paper_a(self.d, self.gain)) if beta > 0.0 else -math.inf
+        return shape.rho_inside(beta, self.d, self.gain) if beta > 0.0 else -math.inf
 
     def curvature(self, beta: FloatArray) -> FloatArray:
         """ρ'(β)·β (≥ 0), exactly: k/β for log_barrier inside d;
@@ -137,20 +222,7 @@ class Potential:
         (for paper the log-derivative (12x − 4)/(6x² − 4x + 1) + (6x − 2)/(x(1 − x)) is
         negative on (0, 1/3)), so the value at a pair's closest approach bounds it over a step
         (metrics.sampling_rise_bound)."""
-        beta = np.asarray(beta, dtype=np.float64)
-        d2 = self.d * self.d
-        if self.kind == "log_barrier":
-            inside = beta < d2
-            b = np.where(inside, beta, d2)
-            with np.errstate(divide="ignore"):
-                return np.where(inside, self.gain / b, 0.0)
-        inside = beta < d2 / 3.0
-        b = np.where(inside, beta, d2 / 6.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            c = -_paper_rho_inside(b, d2, paper_a(self.d, self.gain)) * (
-                3.0 * b / (d2 - 3.0 * b) + 2.0 - 3.0 * b / (d2 - b)
-            )
-        return np.where(inside, c, 0.0)
+        return self.shape.curvature(np.asarray(beta, dtype=np.float64), self.d, self.gain)
 
     def rho_prime(self, beta: FloatArray, rel_step: float = 1e-6) -> FloatArray:
         """∂ρ/∂β by a central difference (used only for the stiffness estimate)."""
@@ -161,7 +233,4 @@ class Potential:
     def rho_bar(self, beta: FloatArray) -> float:
         """ρ̄ of the size bound (9): k for log_barrier (|ρ| ≤ k/β everywhere); for ``paper``,
         whose |ρ|·β is unbounded as β → 0, max |ρ(β)|·β over the given pair distances."""
-        if self.kind == "log_barrier":
-            return self.gain
-        beta = np.asarray(beta, dtype=np.float64)
-        return float(np.max(np.abs(self.rho(beta)) * beta)) if beta.size else 0.0
+        return self.shape.rho_bar(np.asarray(beta, dtype=np.float64), self.d, self.gain)

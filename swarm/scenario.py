@@ -242,7 +242,7 @@ class AgentConfig(_Overrides):
     def to_toml(self) -> str:
         """The TOML that :func:`parse_agent_config` reads back to an equal config."""
         pot = self.potential
-        gain = "k" if pot.kind == "log_barrier" else "h"
+        gain = pot.gain_key
         extra: list[str] = []
         if self.robots != RobotModel():
             extra += [

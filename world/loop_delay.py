@@ -67,7 +67,7 @@ class LoopPrediction:
             f"latency {m.latency:g}" if m.latency else "",
             f"dt {run.dt:g}",
         ]
-        gain = "k" if scenario.potential.kind == "log_barrier" else "h"
+        gain = scenario.potential.gain_key
         rate = f"{self.rate:.3g} 1/s" if self.rate < 1e6 else "over 1e6 1/s"
         return (
             f"the loop is too fast for these robots: they move at up to "
