@@ -1,4 +1,6 @@
-"""The verdict of a run: the paper's checks on a recorded trajectory (pure)."""
+"""The verdict of a run: its checks (``observer.checks``, one function each) on a recorded
+trajectory, with the rules of the leader, the safety layer and the law, and the metrics
+around them: report.json (pure)."""
 
 from __future__ import annotations
 
@@ -8,16 +10,15 @@ from typing import Any
 
 import numpy as np
 
-from swarm import graph, laws, metrics
+from observer.checks import (
+    CHECKS,
+    Check,
+    Judged,
+)
+from swarm import laws, metrics
 from swarm.goals import GoalPlan
 from swarm.scenario import Scenario
 from swarm.trajectory import OVERLOAD_SHARE, Trajectory
-
-# V may rise by rounding only: relative tolerance of the Lyapunov check (lockstep).
-LYAPUNOV_RTOL_LOCKSTEP = 1e-9
-# realtime: agents act on data up to a period old, so V may rise slightly between samples.
-LYAPUNOV_RTOL_REALTIME = 1e-3
-CENTER_DRIFT_LIMIT = 1e-9  # [m], Lemma 3 in lockstep
 
 
 def lyapunov_series(scenario: Scenario, traj: Trajectory) -> np.ndarray:
@@ -70,15 +71,6 @@ def overload_of(traj: Trajectory, dt: float) -> dict[str, Any]:
     }
 
 
-def arena_room(scenario: Scenario, q: np.ndarray) -> float:
-    """The smallest gap [m] between a robot's body and a wall of the arena over positions q
-    (..., N, 2): negative once a body is past a wall; inf with no arena."""
-    arena = scenario.arena
-    if arena is None or not q.size:
-        return math.inf
-    return float(arena.room(q, scenario.robots.radius).min())
-
-
 def link_of(wire: dict[str, float] | None) -> dict[str, Any] | None:
     """The report's ``link`` from what a bridge's world sent (``msgs.Stats.link``): by
     measure, in seconds (None: not measured), and how many robots the command-to-motion lag
@@ -99,7 +91,7 @@ def link_of(wire: dict[str, float] | None) -> dict[str, Any] | None:
 
 
 def _check(passed: bool, value: float, limit: float, **extra: Any) -> dict[str, Any]:
-    return {"passed": bool(passed), "value": float(value), "limit": float(limit), **extra}
+    return Check.of(passed, value, limit, **extra).as_dict()
 
 
 def build_report(
@@ -132,132 +124,21 @@ def build_report(
         link: what a bridge measured of its link to the robots (``msgs.Stats.link``); None
             for a simulated world.
     """
-    n, edges, pot = scenario.n, scenario.edges, scenario.potential
     series = series or Series.of(scenario, traj)
     v, dmin, speed = series.v, series.dmin, series.speed
-    q_end = traj.q[-1]
     saturation = bool(traj.saturated.any())
-    lockstep = mode in ("lockstep", "batch")
-
-    comps = graph.components(n, edges)
-    comp_rows: list[dict[str, Any]] = []
-    for comp in comps:
-        qc = traj.q[:, comp]
-        betas = metrics.close_betas(q_end[comp], pot.d)  # ρ = 0 beyond d
-        rho_bar = pot.rho_bar(betas)
-        comp_rows.append(
-            {
-                "agents": comp,
-                "beta_max": metrics.beta_max(q_end[comp]),
-                "beta_max_bound": metrics.size_bound(rho_bar, len(comp)),
-                "rho_bar": rho_bar,
-                "center_drift": float(
-                    np.linalg.norm(qc.mean(axis=1) - qc[0].mean(axis=0), axis=1).max()
-                ),
-            }
-        )
-
-    def ratio(c: dict[str, Any]) -> float:  # a lone agent has β_max = bound = 0
-        if c["beta_max_bound"] > 0:
-            return float(c["beta_max"] / c["beta_max_bound"])
-        return math.inf if c["beta_max"] > 0 else 0.0
-
-    worst = max(comp_rows, key=ratio)
-    center_drift = float(np.linalg.norm(traj.q.mean(axis=1) - traj.q[0].mean(axis=0), axis=1).max())
-    rtol = LYAPUNOV_RTOL_LOCKSTEP if lockstep else LYAPUNOV_RTOL_REALTIME
-    # Theorem 5's V̇ ≤ 0 holds in continuous time; a sampled unicycle step may raise V by its
-    # second-order term, at most metrics.sampling_rise_bound (README "Unicycles in sampled
-    # time"), and the check allows that much; in lockstep no robot's first-order term may be
-    # positive either. A single integrator's step gets no allowance, nor does a sample of the
-    # continuous-time loop, along which V never rises. (A moving leader's run has no V check:
-    # _leader_checks.)
-    rise = np.diff(v) if len(v) > 1 else np.zeros(1)
-    moving_leader = scenario.leader is not None and scenario.leader.mode != "stationary"
-    sampled_unicycle = (
-        traj.kinematics == "unicycle" and len(v) > 1 and not moving_leader and not continuous
+    judged = Judged(
+        scenario, traj, dmin, v, lockstep=mode in ("lockstep", "batch"), continuous=continuous
     )
-    allowed = metrics.sampling_rise_bound(traj.q, edges, pot) if sampled_unicycle else 0.0
-    v_rise = float(np.max(rise - allowed))
-    if sampled_unicycle and lockstep:
-        v_rise = max(v_rise, float(metrics.first_order_rise(traj.q, edges, pot).max()))
-    v_limit = rtol * max(1.0, abs(float(v[0])))
-
-    # Theorems 1 and 5: the swarm reaches an equilibrium (L + 2 R₂) q = 0. Judged on the final
-    # positions by the law's residual ‖f_i‖, not on the commands sent: a robot held still (its
-    # token gone) commands nothing, so a run whose robots all lost their tokens would pass on
-    # max |u| = 0 without moving. For a single integrator ‖f_i‖ is
-    # ‖u_i‖ of a live robot, unsaturated; for a unicycle, v = ‖f‖² and ω do not measure it.
-    # The leader's own arrival is leader_at_goal's to judge. A robot held at the end because
-    # its pose went stale (a bridge's robot that stopped reporting) is a fixed body for the
-    # others, which still descend V in their own coordinates: they are judged, it is not.
-    resid = metrics.equilibrium_residual(q_end, edges, pot)
-    held = [int(j) for j in np.flatnonzero(traj.stale[-1])]
-    members = [
-        j
-        for j in range(n)
-        if (scenario.leader is None or j != scenario.leader.agent_id) and j not in held
-    ]
-    if members:
-        final_speed = float(resid[members].max())
-        converged = _check(
-            final_speed <= scenario.checks.converged_speed,
-            final_speed,
-            scenario.checks.converged_speed,
-            measure="max |f_i| at the end",
-        )
-    else:  # every member held: nothing shows convergence
-        final_speed = math.inf
-        converged = _check(
-            False,
-            final_speed,
-            scenario.checks.converged_speed,
-            measure="every member was held for a stale pose at the end",
-        )
-    contact = scenario.contact_distance  # 2 radius + min_distance: bodies
-    bodies = (
-        {"measure": "closest centres, against 2 * robots.radius + checks.min_distance"}
-        if scenario.robots.radius > 0
-        else {}
-    )
-    checks: dict[str, dict[str, Any]] = {
-        "collision_free": _check(dmin.min() > contact, dmin.min(), contact, **bodies),
-        "converged": converged,
-        "lyapunov_nonincreasing": _check(
-            v_rise <= v_limit,
-            v_rise,
-            v_limit,
-            **(
-                {
-                    "measure": "max over steps of (V rise - its sampled-step bound)"
-                    + (" and of the robots' positive first-order terms" if lockstep else "")
-                }
-                if sampled_unicycle
-                else {}
-            ),
-        ),
-        "size_bound": _check(
-            all(c["beta_max"] <= c["beta_max_bound"] for c in comp_rows),
-            worst["beta_max"],
-            worst["beta_max_bound"],
-            rho_bar=worst["rho_bar"],
-            rho_bar_source=pot.shape.rho_bar_source,
-        ),
-    }
-    if scenario.arena is not None:
-        room = arena_room(scenario, traj.q)
-        checks["in_arena"] = _check(
-            room >= 0.0, room, 0.0, measure="smallest gap between a body and a wall [m]"
-        )
+    checks: dict[str, dict[str, Any]] = {}
+    for check in CHECKS:
+        c = check(judged)
+        if c is not None:
+            checks[check.__name__] = c.as_dict()
+    comp_rows, worst, held, members = (judged.components, judged.worst, judged.held, judged.members)
+    final_speed, center_drift = judged.final_residual, judged.center_drift
     leader_info: dict[str, Any] = {}
-    lead = scenario.leader
-    if lead is None:
-        # Lemma 3 (symmetric, simultaneous single-integrator updates): a unicycle moves along
-        # its heading, not along −f, so the centre of unicycles drifts
-        if lockstep and not saturation and traj.kinematics != "unicycle":
-            checks["center_fixed"] = _check(
-                center_drift <= CENTER_DRIFT_LIMIT, center_drift, CENTER_DRIFT_LIMIT
-            )
-    else:
+    if scenario.leader is not None:
         leader_info = _leader_checks(scenario, traj, checks, comp_rows, goals or [])
     safety = (
         _safety_checks(scenario, traj, checks, dmin, members)

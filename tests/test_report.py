@@ -6,8 +6,10 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from support import SCENARIOS
 
-from observer.report import build_report, speed_series
+from observer.checks import CHECKS, Check, Judged
+from observer.report import Series, build_report, speed_series
 from swarm import metrics
 from swarm.scenario import load_scenario
 from world.sim import simulate
@@ -78,3 +80,28 @@ def test_a_swarm_all_held_for_stale_poses_at_the_end_has_not_converged() -> None
     assert report["held_at_end"] == list(range(sc.n))
     assert not report["checks"]["converged"]["passed"]
     assert not report["passed"]
+
+
+def test_every_check_is_a_function_that_says_when_it_applies() -> None:
+    """observer.checks: each returns a typed Check, or None where it does not apply; the
+    report holds exactly those that applied, in CHECKS' order."""
+    for name, absent in (
+        ("fig1", {"in_arena"}),
+        ("fig3", {"in_arena", "center_fixed"}),
+        ("fig1-bases", set()),  # an arena: every check applies
+    ):
+        sc = load_scenario(SCENARIOS / f"{name}.toml").with_run(duration=1.0)
+        traj = simulate(sc)
+        report = build_report(sc, traj, "batch", wall_s=0.0)
+        series = Series.of(sc, traj)
+        judged = Judged(sc, traj, series.dmin, series.v, lockstep=True)
+        got = {f.__name__: f(judged) for f in CHECKS}
+        assert {k for k, c in got.items() if c is None} == absent, name
+        assert all(isinstance(c, Check) for c in got.values() if c is not None)
+        applied = [k for k in got if got[k] is not None]
+        kept = [k for k in applied if k in report["checks"]]  # (the filter drops the law's)
+        assert kept == applied or name == "fig1-bases", name
+        assert list(report["checks"])[: len(kept)] == kept, name
+        for k in kept:
+            if name != "fig1-bases" or k != "converged":  # (the filter's: at rest)
+                assert report["checks"][k] == got[k].as_dict(), (name, k)  # type: ignore[union-attr]
