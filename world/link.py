@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -36,9 +37,11 @@ MIN_CORRELATION = 0.5
 
 
 class LinkStats:
-    """Per robot: the last :data:`WINDOW` pose periods and ages [s]."""
+    """Per robot: the last :data:`WINDOW` pose periods and ages [s]. ``ids``: the scenario's
+    id of each robot, as the log names them (default 0..n-1)."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, ids: Sequence[int] | None = None) -> None:
+        self.ids = list(range(n)) if ids is None else list(ids)
         self._last = [-math.inf] * n
         self.periods: list[deque[float]] = [deque(maxlen=WINDOW) for _ in range(n)]
         self.ages: list[deque[float]] = [deque(maxlen=WINDOW) for _ in range(n)]
@@ -54,7 +57,7 @@ class LinkStats:
     def frozen(self) -> LinkStats:
         """A copy to compute on away from the lock (the rows are copied, not their
         immutable entries)."""
-        out = LinkStats(0)
+        out = LinkStats(0, self.ids)
         out._last = list(self._last)
         out.unsynced = list(self.unsynced)
         out.periods = [deque(r, maxlen=r.maxlen) for r in self.periods]
@@ -171,11 +174,9 @@ class LinkStats:
         def ms(key: str) -> str:
             return "?" if math.isnan(s[key]) else f"{1e3 * s[key]:.1f}"
 
+        other = [self.ids[i] for i, k in enumerate(self.unsynced) if k]
         clocks = (
-            ""
-            if not any(self.unsynced)
-            else f"; robots {[i for i, k in enumerate(self.unsynced) if k]} stamp on another "
-            f"clock (their age is not measured)"
+            f"; robots {other} stamp on another clock (their age is not measured)" if other else ""
         )
         return (
             f"link: pose period p50 {ms('pose_period_p50')} ms, p99 "

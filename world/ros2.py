@@ -279,7 +279,7 @@ class Ros2Plant:
         self._last_dry_log = 0.0
         self._reported: set[str] = set()
         self._unnamed: dict[str, int] = {}
-        self._link = LinkStats(n)  # the link's delays (world.link)
+        self._link = LinkStats(n, self.ids)  # the link's delays (world.link)
         self._link_logged = -math.inf
         self._ros = RosContext()
         try:
