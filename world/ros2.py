@@ -506,17 +506,7 @@ class Ros2Plant:
         with self._lock:
             theta = float(self._theta[i])
             fresh = bool(time.monotonic() - self._at[i] <= self.options.pose_timeout_s)
-        twist = (
-            twist_of(
-                (float(u[0]), float(u[1])),
-                theta,
-                unicycle=self._unicycle,
-                max_speed=self._max_speed,
-                max_turn_rate=self._max_turn_rate,
-            )
-            if fresh
-            else (0.0, 0.0, 0.0)
-        )
+        twist = self._twist(float(u[0]), float(u[1]), theta, fresh)
         try:
             self._send(i, *twist)
         except Exception as exc:
@@ -535,24 +525,25 @@ class Ros2Plant:
             fresh = self._fresh().tolist()
         rows = u.tolist()
         ids = range(self.n) if only is None else np.flatnonzero(only).tolist()
-        twists: dict[int, tuple[float, float, float]] = {}
-        for i in ids:
-            if not fresh[i]:
-                twists[i] = (0.0, 0.0, 0.0)
-            else:
-                twists[i] = twist_of(
-                    (rows[i][0], rows[i][1]),
-                    float(theta[i]),
-                    unicycle=self._unicycle,
-                    max_speed=self._max_speed,
-                    max_turn_rate=self._max_turn_rate,
-                )
+        twists = {i: self._twist(rows[i][0], rows[i][1], float(theta[i]), fresh[i]) for i in ids}
         self._send_all(twists)
         now = time.monotonic()
         with self._lock:
             for i, twist in twists.items():
                 self._link.command(i, now, *world_of(twist, float(theta[i])))
         self._dry_log()
+
+    def _twist(self, ux: float, uy: float, theta: float, fresh: bool) -> tuple[float, float, float]:
+        """The body twist of one robot's command, clamped; zero for a stale pose."""
+        if not fresh:
+            return (0.0, 0.0, 0.0)
+        return twist_of(
+            (ux, uy),
+            theta,
+            unicycle=self._unicycle,
+            max_speed=self._max_speed,
+            max_turn_rate=self._max_turn_rate,
+        )
 
     def _send_all(self, twists: dict[int, tuple[float, float, float]]) -> None:
         """Each robot its twist; one robot's failure does not keep the others from theirs."""
