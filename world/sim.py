@@ -104,11 +104,16 @@ def law_commands(
 
 
 def _mes(
-    scenario: Scenario, law: laws.Law, q: FloatArray, theta: FloatArray, tick: int
+    scenario: Scenario,
+    law: laws.Law,
+    q: FloatArray,
+    theta: FloatArray,
+    tick: int,
+    grid: SpatialGrid | None = None,
 ) -> list[laws.Me]:
     """Each agent's :class:`laws.Me`, as its process gets it (the scan as the world serves
-    it, none if the law reads none)."""
-    grid = SpatialGrid(q, scenario.potential.d)
+    it, from ``grid`` if given, none if the law reads none)."""
+    grid = grid if grid is not None else SpatialGrid(q, scenario.potential.d)
     nbrs = scenario.neighbours()
     run = scenario.run
     return [
@@ -143,9 +148,10 @@ def unicycle_command(
     lead = scenario.leader
     out = np.zeros((len(q), 2))
     sat = np.zeros(len(q), dtype=bool)
-    for i, me in enumerate(_mes(scenario, law, q, theta, tick)):
+    grid = SpatialGrid(q, scenario.potential.d)
+    for i, me in enumerate(_mes(scenario, law, q, theta, tick, grid)):
         if lead is not None and plan is not None and i == lead.agent_id:
-            offsets = SpatialGrid(q, scenario.potential.d).offsets(i)
+            offsets = grid.offsets(i)
             u = leader_command(
                 plan,
                 q[i],
