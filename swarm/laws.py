@@ -92,6 +92,7 @@ class Me:
     """
 
     __slots__ = (
+        "_nbr_view",
         "_nbrs",
         "_q",
         "_scan",
@@ -122,6 +123,7 @@ class Me:
         self._nbrs, self._scan_rows = neighbours, scan
         self._q: FloatArray | None = None
         self._scan: FloatArray | None = None
+        self._nbr_view: Mapping[int, FloatArray] | None = None
 
     @property
     def q(self) -> FloatArray:
@@ -131,9 +133,11 @@ class Me:
 
     @property
     def neighbours(self) -> Mapping[int, FloatArray]:
-        return MappingProxyType(
-            {j: frozen(np.array(p, dtype=np.float64)) for j, p in self._nbrs.items()}
-        )
+        if self._nbr_view is None:  # (built on first use, as q and scan)
+            self._nbr_view = MappingProxyType(
+                {j: frozen(np.array(p, dtype=np.float64)) for j, p in self._nbrs.items()}
+            )
+        return self._nbr_view
 
     @property
     def scan(self) -> FloatArray:
