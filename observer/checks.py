@@ -25,7 +25,7 @@ from swarm import graph, metrics
 from swarm.scenario import Scenario
 from swarm.trajectory import Trajectory
 
-__all__ = ["CENTER_DRIFT_LIMIT", "CHECKS", "Check", "Judged", "arena_room"]
+__all__ = ["CENTER_DRIFT_LIMIT", "CHECKS", "Check", "Judged", "arena_room", "rest_speed"]
 
 # V may rise by rounding only: relative tolerance of the Lyapunov check (lockstep).
 LYAPUNOV_RTOL_LOCKSTEP = 1e-9
@@ -59,6 +59,13 @@ def arena_room(scenario: Scenario, q: np.ndarray) -> float:
     if arena is None or not q.size:
         return math.inf
     return float(arena.room(q, scenario.robots.radius).min())
+
+
+def rest_speed(traj: Trajectory, robots: Any) -> float:
+    """The fastest commanded speed at the end among ``robots`` (ids, or a mask): the "at
+    rest" measure; inf for no robot."""
+    speeds = metrics.speeds(traj.u[-1], traj.kinematics)[robots]
+    return float(speeds.max()) if speeds.size else math.inf
 
 
 @dataclass(frozen=True)

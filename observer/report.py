@@ -4,7 +4,6 @@ around them: report.json (pure)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,6 +13,7 @@ from observer.checks import (
     CHECKS,
     Check,
     Judged,
+    rest_speed,
 )
 from swarm import laws, metrics
 from swarm.goals import GoalPlan
@@ -194,9 +194,7 @@ def _law_checks(
     law = laws.load(scenario.law, scenario.potential, scenario.n, scenario.source)
     if law.paper:
         return {}
-    live = traj.alive[-1] & ~traj.stale[-1]
-    speed_end = metrics.speeds(traj.u[-1], traj.kinematics)
-    rest = float(speed_end[live].max()) if live.any() else math.inf
+    rest = rest_speed(traj, traj.alive[-1] & ~traj.stale[-1])  # the live robots
     if "converged" in checks and scenario.safety.filter == "off":  # (the filter's: at rest)
         limit = scenario.checks.converged_speed
         checks["converged"] = _check(
@@ -237,8 +235,7 @@ def _safety_checks(
     live = traj.alive & ~traj.stale
     filtered, guarded = traj.filtered & live, traj.guarded & live
     changed = bool(filtered.any() or guarded.any())
-    speed_end = metrics.speeds(traj.u[-1], traj.kinematics)
-    rest = float(speed_end[members].max()) if members else math.inf
+    rest = rest_speed(traj, members)
     limit = scenario.checks.converged_speed
     if scenario.safety.filter != "off":
         checks["converged"] = _check(
