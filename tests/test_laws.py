@@ -121,6 +121,21 @@ def test_a_law_that_fails_stops_the_batch_simulator_in_one_line(
     assert str(exc.value).startswith(f"law {tmp_path / 'cohesion.py'}: agent 0, tick ")
 
 
+def _lockstep(zswarm: Zswarm, scenario: Path, out: Path, namespace: str) -> Any:
+    """``zswarm run SCENARIO --mode lockstep`` from the scenario's own folder."""
+    return zswarm.run(
+        "run",
+        str(scenario),
+        "--mode",
+        "lockstep",
+        "--out",
+        str(out),
+        "--namespace",
+        namespace,
+        cwd=scenario.parent,
+    )
+
+
 @pytest.mark.e2e
 def test_a_user_law_from_its_own_folder_runs_as_processes_and_equals_simulate(
     zswarm: Zswarm, tmp_path: Path, namespace: str
@@ -129,17 +144,7 @@ def test_a_user_law_from_its_own_folder_runs_as_processes_and_equals_simulate(
     batch, run = tmp_path / "batch", tmp_path / "run"
     s = zswarm.run("simulate", str(scenario), "--out", str(batch), cwd=tmp_path)
     assert s.returncode == 0, s.stdout + s.stderr
-    r = zswarm.run(
-        "run",
-        str(scenario),
-        "--mode",
-        "lockstep",
-        "--out",
-        str(run),
-        "--namespace",
-        namespace,
-        cwd=tmp_path,
-    )
+    r = _lockstep(zswarm, scenario, run, namespace)
     assert r.returncode == 0, r.stdout + r.stderr
     report = read_report(run)
     assert report["checks"]["law.spread"]["passed"], report["checks"]
@@ -164,17 +169,7 @@ def test_a_law_that_raises_in_an_agent_stops_it_at_zero_and_the_run_with_status_
         "    return (0.1, 0.0)",
     )
     run = tmp_path / "run"
-    r = zswarm.run(
-        "run",
-        str(scenario),
-        "--mode",
-        "lockstep",
-        "--out",
-        str(run),
-        "--namespace",
-        namespace,
-        cwd=tmp_path,
-    )
+    r = _lockstep(zswarm, scenario, run, namespace)
     assert r.returncode == 3, r.stdout + r.stderr
     log = (run / "logs" / "agent-4.log").read_text()
     line = f"law {tmp_path / 'cohesion.py'}: agent 4, tick 30: raised ValueError: no data"
